@@ -1,0 +1,94 @@
+"""The ``protocolscope`` command line.
+
+Every subcommand is a small function ``cmd_<name>(args)``; bad input raises
+:class:`~protocolscope.errors.ProtocolscopeError`, which :func:`main` prints as one
+line (``protocolscope: error: ...``) with exit status 2.  ``--debug`` shows the
+traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+import protocolscope
+from protocolscope.errors import ProtocolscopeError
+from protocolscope.games import GAMES, make_game
+from protocolscope.games.base import random_policy_reward
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors in the same one-line style."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"protocolscope: error: {message}\n")
+
+
+def cmd_games(args: argparse.Namespace) -> int:
+    for name, cls in GAMES.items():
+        print(f"{name}: {cls.description}")
+        for spec in cls.options:
+            print(f"    {spec.name} (default {spec.default!r}): {spec.help}")
+    return 0
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    """Random-policy baseline of every game, normalised by its oracle."""
+    names = args.games or list(GAMES)
+    rows = []
+    for name in names:
+        game = make_game(name)
+        if args.mnist_dir and hasattr(game, "mnist_dir"):
+            game = make_game(name, mnist_dir=args.mnist_dir)
+        reward = random_policy_reward(game, args.episodes, args.seed)
+        rows.append({"game": name, "mean_reward": reward,
+                     "oracle_reward": game.oracle_reward(),
+                     "normalised_reward": reward / game.oracle_reward()})
+        print(f"{name:>13}: random policy {reward:+.3f}, oracle {game.oracle_reward():.3f}, "
+              f"normalised {reward / game.oracle_reward():+.3f}")
+    if args.json:
+        print(json.dumps(rows))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="protocolscope", description=protocolscope.__doc__)
+    parser.add_argument("--version", action="version", version=f"protocolscope {protocolscope.__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("games", help="list the games and their options")
+    p.set_defaults(func=cmd_games)
+
+    p = sub.add_parser("rollout", help="random-policy rollout of each game (a baseline)")
+    p.add_argument("games", nargs="*", metavar="GAME", help="games to roll out (default: all)")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mnist-dir", default=None, help="directory of MNIST IDX files")
+    p.add_argument("--json", action="store_true", help="also print the results as JSON")
+    p.set_defaults(func=cmd_rollout)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except ProtocolscopeError as err:
+        if args.debug:
+            raise
+        print(f"protocolscope: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("protocolscope: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Colour-Digit MNIST (section 6.3 of the paper).
+
+Two agents each see a random digit ``d^a`` in a random colour ``c^a`` (a 2x28x28
+image with the digit in channel ``c^a``).  On every step but the last both send
+``message_bits`` bits; on the last step each receives the other's previous message
+and chooses ``u^a`` in {0, 1} (earlier steps allow only action 0).  The reward,
+given at the last step, is ``r(1) + r(2)`` with
+
+    r(a) = 2 (-1)^(u^a + c^a + d^a') + (-1)^(u^a + d^a + c^a')
+
+where ``d`` enters through its parity.  The oracle gets 4 on average: it makes the
+weight-2 term +1 always and the weight-1 term is then +1 or -1 with equal chance
+(3 + 1) / 2 = 2 per agent.  Sending the digit's parity reaches the oracle; sending
+the colour reaches 2 (half); no communication gets 0.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from protocolscope.games.base import GameBatch, OptionSpec
+from protocolscope.games.mnist_game import TwoAgentMnistGame
+
+
+def colour_digit_reward(actions: Tensor, colours: Tensor, digits: Tensor) -> Tensor:
+    """The cooperative reward r(1) + r(2) for (B, 2) actions, colours and digits."""
+    parity = digits % 2
+    other_parity, other_colour = parity.flip(1), colours.flip(1)
+    big = 1 - 2 * ((actions + colours + other_parity) % 2)
+    small = 1 - 2 * ((actions + parity + other_colour) % 2)
+    return (2 * big + small).sum(dim=1).float()
+
+
+class ColourDigit(TwoAgentMnistGame):
+    name = "colour-digit"
+    description = "Colour-Digit MNIST: share the digit's parity (reward 4) or its colour (2)."
+    options = (
+        OptionSpec("n_steps", 2, "steps per episode (>= 2); actions count on the last"),
+        OptionSpec("message_bits", 1, "bits each agent sends per step (1..16)"),
+        OptionSpec("mnist_dir", None, "directory of MNIST IDX files; default: embedded"),
+    )
+    n_actions = 2
+    obs_shape = (2, 28, 28)
+
+    def __init__(self, n_steps: int = 2, message_bits: int = 1, mnist_dir: str | None = None):
+        super().__init__(n_steps, message_bits, mnist_dir)
+
+    def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:
+        batch = self._new_mnist_batch(batch_size, generator, split)
+        batch.state["colours"] = torch.randint(0, 2, (batch_size, 2), generator=generator)
+        return batch
+
+    def observe(self, batch: GameBatch, t: int) -> Tensor:
+        grey = self._images(batch, self._split(batch))  # (B, 2, 1, 28, 28)
+        colour = torch.nn.functional.one_hot(batch.state["colours"], 2).float()
+        return grey * colour.view(batch.size, 2, 2, 1, 1)
+
+    def action_mask(self, batch: GameBatch, t: int) -> Tensor:
+        mask = torch.zeros(batch.size, 2, 2, dtype=torch.bool)
+        mask[..., 0] = True
+        if t == self.n_steps - 1:
+            mask[..., 1] = True
+        return mask
+
+    def step(
+        self, batch: GameBatch, t: int, actions: Tensor, messages: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        self._record(batch, t, messages)
+        last = t == self.n_steps - 1
+        if last:
+            reward = colour_digit_reward(actions, batch.state["colours"], batch.state["digits"])
+        else:
+            reward = torch.zeros(batch.size)
+        terminal = torch.full((batch.size,), last) & ~batch.done
+        batch.done = batch.done | terminal
+        return reward, terminal
+
+    def oracle_reward(self) -> float:
+        return 4.0

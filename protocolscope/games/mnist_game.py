@@ -1,0 +1,69 @@
+"""What the two MNIST games share: drawing digits from a split and routing messages."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from protocolscope.errors import require
+from protocolscope.games.base import Game, GameBatch, swap_two_agents
+from protocolscope.mnist import MNIST, load_mnist
+
+
+class TwoAgentMnistGame(Game):
+    """Two agents, one MNIST digit each; each receives the other's previous message."""
+
+    n_agents = 2
+    obs_kind = "image"
+
+    def __init__(self, n_steps: int, message_bits: int, mnist_dir: str | None) -> None:
+        require(
+            isinstance(n_steps, int) and n_steps >= 2,
+            f"{self.name}: n_steps must be an integer >= 2, got {n_steps!r}",
+        )
+        require(
+            isinstance(message_bits, int) and 1 <= message_bits <= 16,
+            f"{self.name}: message_bits must be an integer in 1..16, got {message_bits!r}",
+        )
+        self.n_steps = n_steps
+        self.message_bits = message_bits
+        self.mnist_dir = mnist_dir
+        self._data: MNIST | None = None
+
+    @property
+    def data(self) -> MNIST:
+        """The digits, loaded on first use (see :func:`protocolscope.mnist.load_mnist`)."""
+        if self._data is None:
+            self._data = load_mnist(self.mnist_dir)
+        return self._data
+
+    def _draw_digits(self, batch: GameBatch, split: str) -> None:
+        images, labels = self.data.split(split)
+        index = torch.randint(0, len(labels), (batch.size, 2), generator=batch.generator)
+        batch.state["image_index"] = index
+        batch.state["digits"] = labels[index]
+
+    def _images(self, batch: GameBatch, split: str) -> Tensor:
+        """(B, 2, 1, 28, 28) float images in [0, 1]."""
+        images, _ = self.data.split(split)
+        return images[batch.state["image_index"]].unsqueeze(2).float().div_(255.0)
+
+    def receive(self, batch: GameBatch, t: int, sent: Tensor | None) -> Tensor:
+        if t == 0 or sent is None:
+            return torch.zeros(batch.size, 2, self.message_bits)
+        return swap_two_agents(sent)
+
+    def _record(self, batch: GameBatch, t: int, messages: Tensor | None) -> None:
+        if messages is not None:
+            batch.state["messages"][:, t] = messages.detach().float()
+
+    def _new_mnist_batch(self, batch_size: int, generator: torch.Generator, split: str) -> GameBatch:
+        batch = self._new_batch(batch_size, generator, split)
+        batch.state["split_is_test"] = torch.tensor(split == "test")
+        self._draw_digits(batch, split)
+        batch.state["messages"] = torch.zeros(batch_size, self.n_steps, 2, self.message_bits)
+        return batch
+
+    @staticmethod
+    def _split(batch: GameBatch) -> str:
+        return "test" if bool(batch.state["split_is_test"]) else "train"
