@@ -9,8 +9,25 @@ try:
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0+unknown"
 
+from protocolscope.checkpoint import Checkpoint, load_checkpoint
+from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.evaluate import evaluate
 from protocolscope.games import GAMES, Game, make_game
 from protocolscope.mnist import load_mnist
+from protocolscope.train import TrainResult, train
 
-__all__ = ["GAMES", "Game", "ProtocolscopeError", "__version__", "load_mnist", "make_game"]
+__all__ = [
+    "GAMES",
+    "Checkpoint",
+    "Game",
+    "ProtocolscopeError",
+    "TrainConfig",
+    "TrainResult",
+    "__version__",
+    "evaluate",
+    "load_checkpoint",
+    "load_mnist",
+    "make_game",
+    "train",
+]

@@ -9,14 +9,19 @@ traceback instead.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
 
 import protocolscope
+from protocolscope.config import METHODS, TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import GAMES, make_game
 from protocolscope.games.base import random_policy_reward
+
+#: TrainConfig fields whose flag is not simply --field-name
+FLAG_NAMES = {"n_agents": "--agents", "n_steps": "--steps", "message_bits": "--bits"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,9 +58,56 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_config_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per TrainConfig field (game is positional, sharing is --no-sharing)."""
+    p.add_argument("game", metavar="GAME", help=f"one of: {', '.join(GAMES)}")
+    p.add_argument("--method", choices=METHODS, default="dial")
+    p.add_argument("--no-sharing", dest="share_parameters", action="store_false",
+                   help="one network per agent (the paper's -NS)")
+    types = {"int": int, "float": float, "str": str, "int | None": int,
+             "float | None": float, "str | None": str}
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("game", "method", "share_parameters"):
+            continue
+        flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
+        kind = types[str(f.type)]
+        p.add_argument(flag, dest=f.name, type=kind, default=f.default,
+                       help=f"(default: {f.default})")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    return TrainConfig(**{name: getattr(args, name) for name in names})
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from protocolscope.train import train
+
+    config = config_from_args(args)
+    result = train(config, args.out, resume=args.resume, overwrite=args.overwrite,
+                   checkpoint_every=args.checkpoint_every, quiet=args.quiet)
+    final = result.final
+    if not args.quiet:
+        print(f"{config.game}/{config.method}: epoch {final['epoch']}, test normalised reward "
+              f"{final['test_normalised']:.3f}, {result.wall_s:.1f} s; wrote {args.out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.evaluate import evaluate
+
+    ckpt = load_checkpoint(args.checkpoint)
+    result = evaluate(ckpt, episodes=args.episodes, seed=args.seed, split=args.split,
+                      channel=args.channel)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="protocolscope", description=protocolscope.__doc__)
-    parser.add_argument("--version", action="version", version=f"protocolscope {protocolscope.__version__}")
+    parser.add_argument("--version", action="version",
+                        version=f"protocolscope {protocolscope.__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
@@ -69,6 +121,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mnist-dir", default=None, help="directory of MNIST IDX files")
     p.add_argument("--json", action="store_true", help="also print the results as JSON")
     p.set_defaults(func=cmd_rollout)
+
+    p = sub.add_parser("train", help="train agents with DIAL, RIAL or NoComm")
+    add_config_flags(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="run directory")
+    p.add_argument("--resume", action="store_true", help="continue the run in DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
+    p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")
+    p.add_argument("checkpoint", metavar="CKPT")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--channel", choices=("discrete", "training"), default="discrete")
+    p.set_defaults(func=cmd_evaluate)
     return parser
 
 

@@ -16,7 +16,9 @@ each gzipped (``.gz``) or not.  The IDX parser is :func:`read_idx`.
 from __future__ import annotations
 
 import gzip
+import math
 import os
+import zlib
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -74,7 +76,7 @@ def read_idx(path: str | Path) -> np.ndarray:
     if raw[:2] == b"\x1f\x8b":
         try:
             raw = gzip.decompress(raw)
-        except (OSError, EOFError) as err:
+        except (OSError, EOFError, zlib.error) as err:
             raise ProtocolscopeError(f"{path}: corrupt gzip data ({err})") from None
     require(len(raw) >= 4, f"{path}: not an IDX file (only {len(raw)} bytes)")
     require(raw[0] == 0 and raw[1] == 0, f"{path}: not an IDX file (bad magic number)")
@@ -85,16 +87,18 @@ def read_idx(path: str | Path) -> np.ndarray:
     require(len(raw) >= header, f"{path}: truncated IDX header")
     shape = tuple(int.from_bytes(raw[4 + 4 * i : 8 + 4 * i], "big") for i in range(ndim))
     dtype = _IDX_DTYPES[code]
-    expected = int(np.prod(shape)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize
     require(
         len(raw) - header == expected,
         f"{path}: IDX data has {len(raw) - header} bytes, header {shape} says {expected}",
     )
-    return np.frombuffer(raw, dtype=dtype, offset=header).reshape(shape).astype(dtype.newbyteorder("="))
+    data = np.frombuffer(raw, dtype=dtype, offset=header).reshape(shape)
+    return data.astype(dtype.newbyteorder("="))
 
 
 def _find(directory: Path, stem: str) -> Path:
-    for name in (stem, stem + ".gz", stem.replace("-idx", ".idx"), stem.replace("-idx", ".idx") + ".gz"):
+    dotted = stem.replace("-idx", ".idx")  # some mirrors name them train-images.idx3-ubyte
+    for name in (stem, stem + ".gz", dotted, dotted + ".gz"):
         if (directory / name).is_file():
             return directory / name
     raise ProtocolscopeError(f"MNIST directory {directory}: missing {stem} (or {stem}.gz)")
@@ -115,7 +119,7 @@ def _load_idx_dir(directory: Path) -> MNIST:
             f"MNIST directory {directory}: {part} labels do not match its images",
         )
         require(
-            labels.size == 0 or int(labels.max()) <= 9,
+            labels.size == 0 or (int(labels.min()) >= 0 and int(labels.max()) <= 9),
             f"MNIST directory {directory}: {part} labels outside 0..9",
         )
     return MNIST(

@@ -65,6 +65,9 @@ class Game(ABC):
     obs_kind: str
     obs_size: int = 0
     obs_shape: tuple[int, ...] = ()
+    #: the observation is the same at every step of an episode (the MNIST games),
+    #: so a network may embed it once per episode
+    static_observation: bool = False
 
     @abstractmethod
     def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:

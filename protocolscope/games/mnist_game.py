@@ -15,6 +15,7 @@ class TwoAgentMnistGame(Game):
 
     n_agents = 2
     obs_kind = "image"
+    static_observation = True
 
     def __init__(self, n_steps: int, message_bits: int, mnist_dir: str | None) -> None:
         require(
@@ -57,7 +58,9 @@ class TwoAgentMnistGame(Game):
         if messages is not None:
             batch.state["messages"][:, t] = messages.detach().float()
 
-    def _new_mnist_batch(self, batch_size: int, generator: torch.Generator, split: str) -> GameBatch:
+    def _new_mnist_batch(
+        self, batch_size: int, generator: torch.Generator, split: str
+    ) -> GameBatch:
         batch = self._new_batch(batch_size, generator, split)
         batch.state["split_is_test"] = torch.tensor(split == "test")
         self._draw_digits(batch, split)

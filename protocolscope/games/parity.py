@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from protocolscope.games.base import Game, GameBatch, OptionSpec
+from protocolscope.games.base import Game, GameBatch
 
 
 class Parity(Game):

@@ -1,0 +1,147 @@
+"""Checkpoints: one ``torch.save`` file of tensors, numbers and strings only.
+
+Loading uses ``torch.load(weights_only=True)``: nothing in a checkpoint can run
+code.  Layout (format version 1)::
+
+    format            "protocolscope-checkpoint"
+    format_version    1
+    config            TrainConfig as JSON text
+    model             state dict of the online C-Net
+    target, optimizer state dicts (absent in an exported, inference-only file)
+    epoch             epochs trained
+    rng               torch.Generator state of the run (resume)
+    wall_s            training wall time so far
+    version, git_revision, saved_at
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import protocolscope
+from protocolscope.cnet import CNet
+from protocolscope.config import TrainConfig
+from protocolscope.errors import ProtocolscopeError
+from protocolscope.games import Game
+from protocolscope.storage import atomic_torch_save, git_revision
+
+FORMAT = "protocolscope-checkpoint"
+FORMAT_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: its config, its game and its network, ready to evaluate."""
+
+    path: Path
+    config: TrainConfig
+    game: Game
+    net: CNet
+    epoch: int
+    meta: dict[str, Any] = field(default_factory=dict)
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def evaluate(self, episodes: int = 1000, seed: int = 0, **kwargs: Any) -> dict[str, Any]:
+        from protocolscope.evaluate import evaluate
+
+        return evaluate(self, episodes=episodes, seed=seed, **kwargs)
+
+
+def save_checkpoint(
+    path: str | Path,
+    config: TrainConfig,
+    net: CNet,
+    epoch: int,
+    *,
+    target: CNet | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    generator: torch.Generator | None = None,
+    wall_s: float = 0.0,
+) -> None:
+    """Write a checkpoint atomically; without target/optimizer/generator it is inference-only."""
+    data: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": config.to_json(),
+        "model": net.state_dict(),
+        "epoch": int(epoch),
+        "wall_s": float(wall_s),
+        "version": protocolscope.__version__,
+        "git_revision": git_revision(),
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    if target is not None:
+        data["target"] = target.state_dict()
+    if optimizer is not None:
+        data["optimizer"] = optimizer.state_dict()
+    if generator is not None:
+        data["rng"] = generator.get_state()
+    atomic_torch_save(path, data)
+
+
+def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
+    """The raw dict of a checkpoint file, after every safety and format check."""
+    path = Path(path)
+    if not path.is_file():
+        raise ProtocolscopeError(f"{path}: no such checkpoint file")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ProtocolscopeError(
+            f"{path}: refused: the file holds objects that are not plain data "
+            f"(possibly code); nothing was run ({first[:120]})"
+        ) from None
+    except Exception as err:  # torch.load raises many types on a damaged or foreign file
+        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ProtocolscopeError(
+            f"{path}: not a readable checkpoint (truncated or corrupt: {msg[:120]})"
+        ) from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise ProtocolscopeError(f"{path}: not a protocolscope checkpoint")
+    version = data.get("format_version")
+    if version not in SUPPORTED_VERSIONS:
+        raise ProtocolscopeError(
+            f"{path}: checkpoint format version {version!r} is not supported "
+            f"(this protocolscope reads {', '.join(map(str, SUPPORTED_VERSIONS))})"
+        )
+    for key in ("config", "model", "epoch"):
+        if key not in data:
+            raise ProtocolscopeError(f"{path}: checkpoint is missing {key!r}")
+    return data
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Load a checkpoint for evaluation and analysis (network in eval mode)."""
+    from protocolscope.learner import build_network
+
+    path = Path(path)
+    data = read_checkpoint_file(path)
+    try:
+        config = TrainConfig.from_dict(json.loads(data["config"]))
+    except (json.JSONDecodeError, TypeError) as err:
+        raise ProtocolscopeError(f"{path}: checkpoint config is not valid ({err})") from None
+    except ProtocolscopeError as err:
+        raise ProtocolscopeError(f"{path}: checkpoint config is not valid ({err})") from None
+    game = config.make_game()
+    net = build_network(config, game)
+    try:
+        net.load_state_dict(data["model"])
+    except (RuntimeError, KeyError, TypeError) as err:
+        first = str(err).strip().splitlines()
+        detail = first[1].strip() if len(first) > 1 else (first[0] if first else "")
+        raise ProtocolscopeError(
+            f"{path}: weights do not match the checkpoint's config ({detail[:160]})"
+        ) from None
+    net.eval()
+    meta = {k: data.get(k) for k in ("version", "git_revision", "saved_at", "wall_s")}
+    return Checkpoint(path=path, config=config, game=game, net=net,
+                      epoch=int(data["epoch"]), meta=meta, raw=data)

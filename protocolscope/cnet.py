@@ -1,0 +1,251 @@
+"""C-Net, the agent network of section 6.1, for all agents at once.
+
+Per agent and step::
+
+    z = TaskNet(o) + MsgNet(m_in) + Lookup(u_prev) + Lookup(a) [+ Lookup(m_prev), RIAL]
+    h1 = GRU(z, h1);  h2 = GRU(h1, h2)
+    Q_u, m_out = MLP[H -> H -> |U| + M](h2)
+
+``M`` is ``message_bits`` real values for DIAL, ``2**message_bits`` Q-values for
+RIAL and 0 for NoComm.  TaskNet is a lookup for discrete observations (switch,
+parity) and a 2-layer MLP [C*28*28 -> H -> H] with batch norm after the first layer
+for images.  MsgNet is batch norm on the incoming bits, then a linear layer to H.
+
+Parameter sharing and the paper's "-NS" variant are the same code: every weight
+carries a leading *group* dimension G, with G = 1 (shared: all B*n rows in one
+group, the agent index an input) or G = n (NS: agent a's B rows use weights [a]).
+Every layer is a batched matmul over groups (``torch.baddbmm``), so both modes
+make one call per layer for all agents, never a loop over agents.
+
+All discrete inputs (observation, previous action, agent index, previous own
+message) go through one ``embedding_bag(mode="sum")`` over a single table: one
+kernel instead of three or four lookups and adds.
+
+The embedding ``z`` only ever enters the first GRU through its input projection
+``W_ih z``, and that is linear: ``W_ih (E_1 + E_2 + MsgNet + TaskNet) = W_ih E_1 +
+...``.  So the lookup table is projected first (a few rows times ``W_ih``) and the
+bag sums projected rows; the message and image paths are projected the same way.
+This computes the same function with the same gradients as materialising ``z``,
+but skips one (B*n x H x 3H) matmul per step, forward and backward.  The image
+embedding, constant over an episode, is projected once per episode
+(:meth:`CNet.task_gates`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class CNetSpec:
+    """Shapes of a C-Net, derived from a game and a method."""
+
+    n_agents: int
+    n_actions: int
+    message_bits: int
+    message_outputs: int  # DIAL: bits, RIAL: 2**bits, NoComm: 0
+    obs_kind: str  # "discrete" or "image"
+    obs_size: int = 0  # discrete observations
+    obs_shape: tuple[int, ...] = ()  # image observations
+    hidden: int = 128
+    share_parameters: bool = True
+    listens: bool = True  # False for NoComm: no MsgNet, incoming messages ignored
+    own_message_input: bool = False  # RIAL: last own message is an input
+
+    @property
+    def groups(self) -> int:
+        return 1 if self.share_parameters else self.n_agents
+
+
+def _uniform(shape: tuple[int, ...], fan_in: int) -> nn.Parameter:
+    bound = 1.0 / math.sqrt(fan_in)
+    return nn.Parameter(torch.empty(shape).uniform_(-bound, bound))
+
+
+def group_affine(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
+    """bias + x @ weight for every group: (G,1,out) + (G,R,in) @ (G,in,out).
+
+    With one group this is a plain ``addmm``: on CPU, ``baddbmm`` with a batch of
+    one is several times slower than ``addmm`` for these shapes (docs/performance.md).
+    """
+    if x.shape[0] == 1:
+        return torch.addmm(bias[0], x[0], weight[0]).unsqueeze(0)
+    return torch.baddbmm(bias, x, weight)
+
+
+class GroupLinear(nn.Module):
+    """G independent linear layers applied to (G, R, in) in one ``baddbmm``."""
+
+    def __init__(self, groups: int, d_in: int, d_out: int) -> None:
+        super().__init__()
+        self.weight = _uniform((groups, d_in, d_out), d_in)
+        self.bias = _uniform((groups, 1, d_out), d_in)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return group_affine(self.bias, x, self.weight)
+
+
+class GroupBatchNorm(nn.Module):
+    """Batch norm with separate statistics and affine parameters per group."""
+
+    def __init__(self, groups: int, features: int) -> None:
+        super().__init__()
+        self.groups, self.features = groups, features
+        self.bn = nn.BatchNorm1d(groups * features)
+
+    def forward(self, x: Tensor) -> Tensor:  # (G, R, F)
+        g, r, f = x.shape
+        y = self.bn(x.transpose(0, 1).reshape(r, g * f))
+        return y.view(r, g, f).transpose(0, 1)
+
+
+class GroupGRUCell(nn.Module):
+    """A GRU cell (PyTorch's gate order r, z, n) with per-group weights."""
+
+    def __init__(self, groups: int, d_in: int, hidden: int) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.w_ih = _uniform((groups, d_in, 3 * hidden), hidden)
+        self.w_hh = _uniform((groups, hidden, 3 * hidden), hidden)
+        self.b_ih = _uniform((groups, 1, 3 * hidden), hidden)
+        self.b_hh = _uniform((groups, 1, 3 * hidden), hidden)
+
+    def forward(self, x: Tensor, h: Tensor) -> Tensor:
+        return self.from_input_gates(group_affine(self.b_ih, x, self.w_ih), h)
+
+    def from_input_gates(self, gi: Tensor, h: Tensor) -> Tensor:
+        """The cell, given its input projection ``gi = b_ih + x @ w_ih`` (G, R, 3H)."""
+        gh = group_affine(self.b_hh, h, self.w_hh)
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        return torch.lerp(n, h, z)  # (1 - z) * n + z * h
+
+
+class CNet(nn.Module):
+    """The C-Net for all agents of a game; inputs and outputs are (B, n, ...) tensors."""
+
+    def __init__(self, spec: CNetSpec) -> None:
+        super().__init__()
+        self.spec = spec
+        g, hdim = spec.groups, spec.hidden
+        # one lookup table holding every discrete input, per group
+        sizes = {"action": spec.n_actions + 1, "agent": spec.n_agents}
+        if spec.obs_kind == "discrete":
+            sizes = {"obs": spec.obs_size, **sizes}
+        if spec.own_message_input:
+            sizes["own_message"] = 2**spec.message_bits + 1
+        offsets, total = {}, 0
+        for name, size in sizes.items():
+            offsets[name] = total
+            total += size
+        self.lookup_offsets = offsets
+        self.vocab = total
+        self.lookup = nn.Parameter(torch.randn(g * total, hdim))
+        if spec.obs_kind == "image":
+            d_img = math.prod(spec.obs_shape)
+            self.task_fc1 = GroupLinear(g, d_img, hdim)
+            self.task_bn = GroupBatchNorm(g, hdim)
+            self.task_fc2 = GroupLinear(g, hdim, hdim)
+        if spec.listens:
+            self.msg_bn = GroupBatchNorm(g, spec.message_bits)
+            self.msg_fc = GroupLinear(g, spec.message_bits, hdim)
+        self.gru1 = GroupGRUCell(g, hdim, hdim)
+        self.gru2 = GroupGRUCell(g, hdim, hdim)
+        self.out_fc1 = GroupLinear(g, hdim, hdim)
+        self.out_fc2 = GroupLinear(g, hdim, spec.n_actions + spec.message_outputs)
+        self._agent_index: dict[int, Tensor] = {}
+
+    # ----------------------------------------------------------- layout helpers
+    def to_groups(self, x: Tensor) -> Tensor:
+        """(B, n, ...) -> (G, R, ...): one group of B*n rows, or n groups of B rows."""
+        b, n = x.shape[:2]
+        if self.spec.share_parameters:
+            return x.reshape(1, b * n, *x.shape[2:])
+        return x.transpose(0, 1)
+
+    def from_groups(self, x: Tensor, batch_size: int) -> Tensor:
+        """(G, R, ...) -> (B, n, ...), the inverse of :meth:`to_groups`."""
+        if self.spec.share_parameters:
+            return x.reshape(batch_size, self.spec.n_agents, *x.shape[2:])
+        return x.transpose(0, 1)
+
+    def initial_state(self, batch_size: int) -> Tensor:
+        """Zero recurrent state (layers=2, G, R, H)."""
+        g = self.spec.groups
+        rows = batch_size * self.spec.n_agents // g
+        return torch.zeros(2, g, rows, self.spec.hidden)
+
+    def _agents(self, batch_size: int) -> Tensor:
+        if batch_size not in self._agent_index:
+            self._agent_index[batch_size] = (
+                torch.arange(self.spec.n_agents).expand(batch_size, -1).contiguous()
+            )
+        return self._agent_index[batch_size]
+
+    # ----------------------------------------------------------------- forward
+    def embed_task(self, obs: Tensor) -> Tensor:
+        """TaskNet of image observations (B, n, C, 28, 28) -> (G, R, H)."""
+        x = self.to_groups(obs.flatten(2))
+        return F.relu(self.task_fc2(F.relu(self.task_bn(self.task_fc1(x)))))
+
+    def task_gates(self, obs: Tensor) -> Tensor:
+        """TaskNet(obs) projected by the first GRU's input weights: (G, R, 3H)."""
+        return torch.bmm(self.embed_task(obs), self.gru1.w_ih)
+
+    def forward(
+        self,
+        obs: Tensor,
+        incoming: Tensor,
+        prev_action: Tensor,
+        h: Tensor,
+        prev_message: Tensor | None = None,
+        task_embedding: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """One step for every agent of every episode.
+
+        Args:
+            obs: (B, n) long (discrete) or (B, n, C, 28, 28) float (image).
+            incoming: (B, n, bits) messages received this step.
+            prev_action: (B, n) long, ``n_actions`` meaning "no action yet".
+            h: recurrent state from :meth:`initial_state` or the previous call.
+            prev_message: (B, n) long, own last message index (RIAL), ``2**bits`` = none.
+            task_embedding: a cached :meth:`task_gates` of ``obs`` (static images).
+
+        Returns:
+            q (B, n, |U|), message outputs (B, n, M), new recurrent state.
+        """
+        spec = self.spec
+        b = prev_action.shape[0]
+        off = self.lookup_offsets
+        columns = [prev_action + off["action"], self._agents(b) + off["agent"]]
+        if spec.obs_kind == "discrete":
+            columns.append(obs + off["obs"])
+        if spec.own_message_input:
+            columns.append(prev_message + off["own_message"])
+        idx = self.to_groups(torch.stack(columns, dim=-1))  # (G, R, k)
+        g, rows, _ = idx.shape
+        if g > 1:
+            idx = idx + (torch.arange(g) * self.vocab).view(g, 1, 1)
+        w_ih, bias = self.gru1.w_ih, self.gru1.b_ih  # (G, H, 3H), (G, 1, 3H)
+        table = torch.bmm(self.lookup.view(g, self.vocab, spec.hidden), w_ih)
+        gi = F.embedding_bag(idx.reshape(g * rows, -1), table.view(g * self.vocab, -1),
+                             mode="sum").view(g, rows, -1)
+        if spec.obs_kind == "image":
+            gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
+        if spec.listens:
+            w_msg = torch.bmm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
+            bias = bias + torch.bmm(self.msg_fc.bias, w_ih)
+            gi = gi + torch.bmm(self.msg_bn(self.to_groups(incoming)), w_msg)
+        h1 = self.gru1.from_input_gates(gi + bias, h[0])
+        h2 = self.gru2(h1, h[1])
+        out = self.out_fc2(F.relu(self.out_fc1(h2)))
+        out = self.from_groups(out, b)
+        return out[..., : spec.n_actions], out[..., spec.n_actions :], torch.stack([h1, h2])

@@ -1,0 +1,107 @@
+"""The learning step shared by DIAL, RIAL and NoComm: one epoch = one batch of B
+parallel episodes, a TD loss over all (step, episode, agent) at once, one update.
+
+Loss (docs/learners.md)::
+
+    y_t = r_t + gamma * (1 - terminal_t) * max_u' Q^-(t+1, u')      (legal u' only)
+    L   = sum_{t, b, a} alive_t,b * (y_t - Q(t, u^a_t))^2 / (B * n)
+
+DIAL trains only the environment Q-head this way; the message head learns from
+the receivers' TD errors backpropagated through the DRU.  RIAL adds the same loss
+for the message Q-head (its own bootstrap ``max_m' Q_m^-``), with no gradient
+through the channel.  NoComm has no message head.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import Tensor
+
+from protocolscope.cnet import CNet, CNetSpec
+from protocolscope.config import TrainConfig
+from protocolscope.dru import DRU
+from protocolscope.games import Game
+from protocolscope.rollout import Trace, rollout
+
+
+def build_network(config: TrainConfig, game: Game) -> CNet:
+    """The C-Net that ``config.method`` needs for ``game``."""
+    outputs = {"dial": game.message_bits, "rial": 2**game.message_bits, "nocomm": 0}
+    spec = CNetSpec(
+        n_agents=game.n_agents,
+        n_actions=game.n_actions,
+        message_bits=game.message_bits,
+        message_outputs=outputs[config.method],
+        obs_kind=game.obs_kind,
+        obs_size=game.obs_size,
+        obs_shape=tuple(game.obs_shape),
+        hidden=config.hidden,
+        share_parameters=config.share_parameters,
+        listens=config.method != "nocomm",
+        own_message_input=config.method == "rial",
+    )
+    return CNet(spec)
+
+
+def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:
+    """Sum over (t, b, a) of the masked squared TD error, for one Q-head."""
+    bootstrap = torch.zeros_like(target_max)
+    bootstrap[:-1] = target_max[1:]
+    not_terminal = (~trace.terminal).unsqueeze(-1)
+    y = trace.rewards.unsqueeze(-1) + gamma * not_terminal * bootstrap
+    err = (y - q_taken) * trace.alive.unsqueeze(-1)
+    return err.pow(2).sum()
+
+
+def td_loss(trace: Trace, gamma: float) -> Tensor:
+    """The loss of one batch: environment head, plus the message head for RIAL."""
+    b, n = trace.q_taken.shape[1:]
+    loss = td_error_sq(trace.q_taken, trace.target_max, trace, gamma)
+    if trace.qm_taken is not None:
+        loss = loss + td_error_sq(trace.qm_taken, trace.qm_target_max, trace, gamma)
+    return loss / (b * n)
+
+
+class Learner:
+    """Online and target C-Nets, the DRU and the optimiser of one run."""
+
+    def __init__(self, config: TrainConfig, game: Game) -> None:
+        self.config, self.game = config, game
+        self.net = build_network(config, game)
+        self.target = copy.deepcopy(self.net)
+        self.target.requires_grad_(False)
+        self.dru = DRU(config.sigma, config.threshold)
+        self.optimizer = torch.optim.RMSprop(
+            self.net.parameters(),
+            lr=config.lr,
+            alpha=config.rms_alpha,
+            eps=config.rms_eps,
+            momentum=config.momentum,
+        )
+
+    def train_epoch(self, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """Play one batch with exploration and the noisy channel, take one step.
+
+        Returns (loss, mean episode reward) as 0-d tensors: no host sync here.
+        """
+        cfg = self.config
+        self.net.train()
+        self.target.train()
+        trace = rollout(
+            self.net, self.game, cfg.batch_size, generator,
+            method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
+            noisy_channel=True, target=self.target,
+        )
+        loss = td_loss(trace, cfg.gamma)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        return loss.detach(), trace.episode_reward.mean()
+
+    def sync_target(self) -> None:
+        """theta^- <- theta (every ``target_update`` epochs)."""
+        self.target.load_state_dict(self.net.state_dict())

@@ -1,0 +1,156 @@
+"""Play a batch of episodes with a C-Net: the one rollout behind training,
+evaluation and episode sampling.
+
+All agents of all ``B`` episodes go through the network in one call per step.
+What is sent on the channel depends on the method:
+
+- DIAL: the real-valued message output ``m`` goes through the DRU: noisy logistic
+  when ``noisy_channel`` (training), ``1{m > threshold}`` otherwise (execution).
+  The receivers' inputs are a differentiable function of ``m``, so the TD loss of
+  a receiver backpropagates into the sender.
+- RIAL: a message index is chosen epsilon-greedily from the message Q-values and
+  sent as its ``message_bits`` binary digits (no gradient through the channel).
+- NoComm: nothing is sent; incoming messages are zeros and ignored.
+
+Episodes that have ended are masked (``alive``), not removed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from protocolscope.cnet import CNet
+from protocolscope.dru import DRU
+from protocolscope.games.base import Game, GameBatch, sample_legal
+
+
+@dataclass
+class Trace:
+    """Per-step tensors of one rollout, stacked over time (T first)."""
+
+    batch: GameBatch
+    rewards: Tensor  # (T, B)
+    alive: Tensor  # (T, B) bool: the step happened
+    terminal: Tensor  # (T, B) bool: the episode ended at this step
+    q_taken: Tensor  # (T, B, n) online Q of the action taken
+    target_max: Tensor | None = None  # (T, B, n) max over legal actions of the target's Q
+    qm_taken: Tensor | None = None  # RIAL: online Q of the message sent
+    qm_target_max: Tensor | None = None  # RIAL: max over messages of the target's Q_m
+    records: dict[str, Tensor] = field(default_factory=dict)  # see ``record=True``
+
+    @property
+    def episode_reward(self) -> Tensor:
+        """(B,) total reward of each episode."""
+        return self.rewards.sum(dim=0)
+
+
+def epsilon_greedy(
+    q: Tensor, mask: Tensor | None, epsilon: float, generator: torch.Generator
+) -> Tensor:
+    """Greedy legal action with probability 1 - epsilon, else a uniform legal one."""
+    if mask is not None:
+        q = q.masked_fill(~mask, float("-inf"))
+    greedy = q.argmax(dim=-1)
+    if epsilon <= 0:
+        return greedy
+    if mask is None:
+        mask = torch.ones_like(q, dtype=torch.bool)
+    random = sample_legal(mask, generator)
+    explore = torch.rand(greedy.shape, generator=generator) < epsilon
+    return torch.where(explore, random, greedy)
+
+
+def index_to_bits(index: Tensor, bits: int) -> Tensor:
+    """Message indices (...) -> their binary digits (..., bits) as floats, bit 0 first."""
+    shifts = torch.arange(bits)
+    return ((index.unsqueeze(-1) >> shifts) & 1).float()
+
+
+def rollout(
+    net: CNet,
+    game: Game,
+    batch_size: int,
+    generator: torch.Generator,
+    *,
+    method: str,
+    dru: DRU,
+    epsilon: float,
+    noisy_channel: bool,
+    target: CNet | None = None,
+    split: str = "train",
+    record: bool = False,
+) -> Trace:
+    """Play ``batch_size`` episodes; with ``target`` also run the target network alongside."""
+    batch = game.reset(batch_size, generator, split=split)
+    b, n, bits, n_act = batch_size, game.n_agents, game.message_bits, game.n_actions
+    h = net.initial_state(b)
+    h_target = target.initial_state(b) if target is not None else None
+    prev_action = torch.full((b, n), n_act, dtype=torch.long)
+    prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
+    sent: Tensor | None = None
+    task = task_target = None
+    cols: dict[str, list[Tensor]] = {
+        k: [] for k in ("rewards", "alive", "terminal", "q_taken", "target_max", "qm_taken",
+                        "qm_target_max", "actions", "messages", "messages_raw", "q_values")
+    }
+    for t in range(game.n_steps):
+        alive = ~batch.done
+        obs = game.observe(batch, t)
+        incoming = game.receive(batch, t, sent)
+        mask = game.action_mask(batch, t)
+        if game.static_observation and game.obs_kind == "image" and t == 0:
+            task = net.task_gates(obs)
+        q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task)
+        if target is not None:
+            with torch.no_grad():
+                if game.static_observation and game.obs_kind == "image" and t == 0:
+                    task_target = target.task_gates(obs)
+                q_t, m_t, h_target = target(
+                    obs, incoming.detach(), prev_action, h_target, prev_message, task_target
+                )
+                cols["target_max"].append(q_t.masked_fill(~mask, float("-inf")).amax(-1))
+                if method == "rial":
+                    cols["qm_target_max"].append(m_t.amax(-1))
+        actions = epsilon_greedy(q.detach(), mask, epsilon, generator)
+        if method == "dial":
+            sent = dru(m_out, training=noisy_channel, generator=generator)
+            discrete = (m_out.detach() > dru.threshold).float()
+            raw = m_out.detach()
+        elif method == "rial":
+            message = epsilon_greedy(m_out.detach(), None, epsilon, generator)
+            sent = discrete = raw = index_to_bits(message, bits)
+            cols["qm_taken"].append(m_out.gather(-1, message.unsqueeze(-1)).squeeze(-1))
+            prev_message = message
+        else:
+            sent = discrete = raw = torch.zeros(b, n, bits)
+        reward, terminal = game.step(batch, t, actions, discrete)
+        cols["rewards"].append(reward)
+        cols["alive"].append(alive)
+        cols["terminal"].append(terminal)
+        cols["q_taken"].append(q.gather(-1, actions.unsqueeze(-1)).squeeze(-1))
+        if record:
+            cols["actions"].append(actions)
+            cols["messages"].append(discrete)
+            cols["messages_raw"].append(raw)
+            cols["q_values"].append(q.detach())
+        prev_action = actions
+
+    def stacked(name: str) -> Tensor | None:
+        return torch.stack(cols[name]) if cols[name] else None
+
+    trace = Trace(
+        batch=batch,
+        rewards=stacked("rewards"),
+        alive=stacked("alive"),
+        terminal=stacked("terminal"),
+        q_taken=stacked("q_taken"),
+        target_max=stacked("target_max"),
+        qm_taken=stacked("qm_taken"),
+        qm_target_max=stacked("qm_target_max"),
+    )
+    if record:
+        trace.records = {k: stacked(k) for k in ("actions", "messages", "messages_raw", "q_values")}
+    return trace

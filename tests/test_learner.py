@@ -1,0 +1,170 @@
+"""The learners: gradient paths, NS weights, the TD target, target syncs, learning."""
+
+import pytest
+import torch
+
+from protocolscope.config import TrainConfig
+from protocolscope.errors import ProtocolscopeError
+from protocolscope.learner import Learner, build_network, td_loss
+from protocolscope.rollout import Trace, index_to_bits, rollout
+from protocolscope.train import train
+
+
+def _small(**kw):
+    base = dict(game="parity", hidden=16, eval_every=50, eval_episodes=200)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _sender_grad_from_receiver(method: str) -> float:
+    """|grad| on agent 1's (group 0) weights from agent 2's step-2 Q alone (NS mode)."""
+    torch.manual_seed(0)
+    cfg = _small(method=method, share_parameters=False)
+    game = cfg.make_game()
+    learner = Learner(cfg, game)
+    learner.net.train()
+    trace = rollout(learner.net, game, 64, torch.Generator().manual_seed(1), method=method,
+                    dru=learner.dru, epsilon=0.0, noisy_channel=True, target=learner.target)
+    # the receiver's (agent index 1) Q-value at the last step only
+    trace.q_taken[1, :, 1].sum().backward()
+    net = learner.net
+    sender = [p.grad[0] for p in (net.out_fc2.weight, net.gru1.w_ih, net.lookup)
+              if p.grad is not None]
+    if net.lookup.grad is not None:  # lookup rows of group 0 only
+        sender[-1] = net.lookup.grad[: net.vocab]
+    return float(sum(g.abs().sum() for g in sender))
+
+
+def test_dial_gradient_flows_from_receiver_to_sender():
+    assert _sender_grad_from_receiver("dial") > 0
+
+
+def test_rial_no_gradient_through_channel():
+    assert _sender_grad_from_receiver("rial") == 0
+
+
+def test_ns_mode_gives_agents_different_weights():
+    torch.manual_seed(0)
+    cfg = _small(game="switch", share_parameters=False)
+    net = build_network(cfg, cfg.make_game())
+    assert net.gru1.w_hh.shape[0] == 3
+    assert not torch.equal(net.gru1.w_hh[0], net.gru1.w_hh[1])
+    shared = build_network(_small(game="switch"), cfg.make_game())
+    assert shared.gru1.w_hh.shape[0] == 1
+
+
+def test_ns_outputs_depend_only_on_own_weights():
+    torch.manual_seed(0)
+    cfg = _small(game="switch", share_parameters=False)
+    game = cfg.make_game()
+    net = build_network(cfg, game).eval()
+    batch = game.reset(8, torch.Generator().manual_seed(0))
+    args = (game.observe(batch, 0), torch.zeros(8, 3, 1), torch.full((8, 3), 2),
+            net.initial_state(8))
+    q0, _, _ = net(*args)
+    with torch.no_grad():
+        net.out_fc2.weight[2] += 1.0  # perturb agent 3's head only
+    q1, _, _ = net(*args)
+    assert torch.equal(q0[:, :2], q1[:, :2])
+    assert not torch.equal(q0[:, 2], q1[:, 2])
+
+
+def test_td_target_gamma_one_with_terminal_masking():
+    # T=3, B=2, n=1.  Episode 0 ends at step 1 (Tell, reward -1); episode 1 runs to the end.
+    q = torch.tensor([[[0.5], [0.1]], [[0.2], [0.3]], [[9.0], [0.4]]])
+    target_max = torch.tensor([[[7.0], [7.0]], [[0.6], [0.8]], [[5.0], [0.9]]])
+    trace = Trace(
+        batch=None,
+        rewards=torch.tensor([[0.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]),
+        alive=torch.tensor([[True, True], [True, True], [False, True]]),
+        terminal=torch.tensor([[False, False], [True, False], [False, True]]),
+        q_taken=q,
+        target_max=target_max,
+    )
+    # y: ep0: t0 = 0 + 0.6, t1 = -1 (terminal), t2 masked; ep1: t0 = 0.8, t1 = 0.9, t2 = 1
+    expected = ((0.6 - 0.5) ** 2 + (-1 - 0.2) ** 2 + (0.8 - 0.1) ** 2 + (0.9 - 0.3) ** 2
+                + (1 - 0.4) ** 2) / 2
+    assert td_loss(trace, gamma=1.0).item() == pytest.approx(expected)
+    # gamma scales only the bootstrap
+    expected_half = ((0.3 - 0.5) ** 2 + (-1 - 0.2) ** 2 + (0.4 - 0.1) ** 2 + (0.45 - 0.3) ** 2
+                     + (1 - 0.4) ** 2) / 2
+    assert td_loss(trace, gamma=0.5).item() == pytest.approx(expected_half)
+
+
+def test_target_network_resets_every_100_epochs(monkeypatch):
+    calls = []
+    original = Learner.sync_target
+
+    def counting(self):
+        calls.append(True)
+        original(self)
+
+    monkeypatch.setattr(Learner, "sync_target", counting)
+    train(_small(epochs=250, eval_every=250), quiet=True)
+    assert len(calls) == 2  # before epochs 100 and 200
+
+
+def test_target_network_frozen_between_resets():
+    torch.manual_seed(0)
+    cfg = _small()
+    learner = Learner(cfg, cfg.make_game())
+    before = {k: v.clone() for k, v in learner.target.state_dict().items()}
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        learner.train_epoch(gen)
+    after = learner.target.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if "running" not in k
+               and "num_batches" not in k)
+    assert not torch.equal(learner.net.gru1.w_hh, learner.target.gru1.w_hh)
+    learner.sync_target()
+    assert torch.equal(learner.net.gru1.w_hh, learner.target.gru1.w_hh)
+
+
+def test_index_to_bits():
+    assert index_to_bits(torch.tensor([0, 1, 2, 3, 5]), 3).tolist() == [
+        [0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [1, 0, 1]]
+
+
+@pytest.mark.parametrize("method", ["dial", "rial", "nocomm"])
+@pytest.mark.parametrize("game", ["switch", "colour-digit", "multi-step"])
+@pytest.mark.parametrize("share", [True, False])
+def test_every_method_runs_on_every_game(method, game, share):
+    cfg = TrainConfig(game=game, method=method, share_parameters=share, hidden=8, epochs=2,
+                      batch_size=4, eval_every=2, eval_episodes=8)
+    result = train(cfg, quiet=True)
+    assert len(result.history) == 1
+    assert torch.isfinite(torch.tensor(result.final["loss"]))
+
+
+def test_parity_dial_learns():
+    """End to end: a broken gradient path through the channel fails this test."""
+    result = train(TrainConfig(game="parity", method="dial", epochs=400, eval_every=50,
+                               eval_episodes=500), quiet=True)
+    best = max(row["test_normalised"] for row in result.history)
+    assert best >= 0.95, result.history
+    assert result.final["test_normalised"] >= 0.95
+
+
+def test_nocomm_cannot_solve_parity():
+    result = train(TrainConfig(game="parity", method="nocomm", epochs=200, eval_every=100,
+                               hidden=32, eval_episodes=2000), quiet=True)
+    assert abs(result.final["test_normalised"]) < 0.1
+
+
+def test_bad_config_rejected():
+    with pytest.raises(ProtocolscopeError, match="method"):
+        TrainConfig(method="telepathy")
+    with pytest.raises(ProtocolscopeError, match="epochs"):
+        TrainConfig(epochs=0)
+    with pytest.raises(ProtocolscopeError, match="n_agents"):
+        TrainConfig(game="switch", n_agents=1)
+    with pytest.raises(ProtocolscopeError, match="sigma"):
+        TrainConfig(sigma=-1.0)
+    with pytest.raises(ProtocolscopeError, match="no option"):
+        TrainConfig(game="parity", n_agents=3)
+
+
+def test_default_sigma_per_game():
+    assert TrainConfig(game="switch").sigma == 2.0
+    assert TrainConfig(game="multi-step").sigma == 0.5
+    assert TrainConfig(game="multi-step", sigma=1.0).sigma == 1.0
