@@ -73,9 +73,16 @@ def group_affine(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
     With one group this is a plain ``addmm``: on CPU, ``baddbmm`` with a batch of
     one is several times slower than ``addmm`` for these shapes (docs/performance.md).
     """
-    if x.shape[0] == 1:
-        return torch.addmm(bias[0], x[0], weight[0]).unsqueeze(0)
+    if x.shape[0] == 1:  # squeeze, not [0]: its backward is a view, not zeros + copy
+        return torch.addmm(bias.squeeze(0), x.squeeze(0), weight.squeeze(0)).unsqueeze(0)
     return torch.baddbmm(bias, x, weight)
+
+
+def group_mm(x: Tensor, weight: Tensor) -> Tensor:
+    """x @ weight for every group, (G, R, in) @ (G, in, out); ``mm`` for one group."""
+    if x.shape[0] == 1:
+        return torch.mm(x.squeeze(0), weight.squeeze(0)).unsqueeze(0)
+    return torch.bmm(x, weight)
 
 
 class GroupLinear(nn.Module):
@@ -177,11 +184,12 @@ class CNet(nn.Module):
             return x.reshape(batch_size, self.spec.n_agents, *x.shape[2:])
         return x.transpose(0, 1)
 
-    def initial_state(self, batch_size: int) -> Tensor:
-        """Zero recurrent state (layers=2, G, R, H)."""
+    def initial_state(self, batch_size: int) -> tuple[Tensor, Tensor]:
+        """Zero recurrent state: one (G, R, H) tensor per GRU layer."""
         g = self.spec.groups
         rows = batch_size * self.spec.n_agents // g
-        return torch.zeros(2, g, rows, self.spec.hidden)
+        zeros = torch.zeros(g, rows, self.spec.hidden)
+        return (zeros, zeros)
 
     def _agents(self, batch_size: int) -> Tensor:
         if batch_size not in self._agent_index:
@@ -198,17 +206,17 @@ class CNet(nn.Module):
 
     def task_gates(self, obs: Tensor) -> Tensor:
         """TaskNet(obs) projected by the first GRU's input weights: (G, R, 3H)."""
-        return torch.bmm(self.embed_task(obs), self.gru1.w_ih)
+        return group_mm(self.embed_task(obs), self.gru1.w_ih)
 
     def forward(
         self,
         obs: Tensor,
         incoming: Tensor,
         prev_action: Tensor,
-        h: Tensor,
+        h: tuple[Tensor, Tensor],
         prev_message: Tensor | None = None,
         task_embedding: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor, Tensor]:
+    ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """One step for every agent of every episode.
 
         Args:
@@ -235,17 +243,17 @@ class CNet(nn.Module):
         if g > 1:
             idx = idx + (torch.arange(g) * self.vocab).view(g, 1, 1)
         w_ih, bias = self.gru1.w_ih, self.gru1.b_ih  # (G, H, 3H), (G, 1, 3H)
-        table = torch.bmm(self.lookup.view(g, self.vocab, spec.hidden), w_ih)
+        table = group_mm(self.lookup.view(g, self.vocab, spec.hidden), w_ih)
         gi = F.embedding_bag(idx.reshape(g * rows, -1), table.view(g * self.vocab, -1),
                              mode="sum").view(g, rows, -1)
         if spec.obs_kind == "image":
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
         if spec.listens:
-            w_msg = torch.bmm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
-            bias = bias + torch.bmm(self.msg_fc.bias, w_ih)
-            gi = gi + torch.bmm(self.msg_bn(self.to_groups(incoming)), w_msg)
+            w_msg = group_mm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
+            bias = bias + group_mm(self.msg_fc.bias, w_ih)
+            gi = gi + group_mm(self.msg_bn(self.to_groups(incoming)), w_msg)
         h1 = self.gru1.from_input_gates(gi + bias, h[0])
         h2 = self.gru2(h1, h[1])
         out = self.out_fc2(F.relu(self.out_fc1(h2)))
         out = self.from_groups(out, b)
-        return out[..., : spec.n_actions], out[..., spec.n_actions :], torch.stack([h1, h2])
+        return out[..., : spec.n_actions], out[..., spec.n_actions :], (h1, h2)

@@ -79,6 +79,7 @@ class Learner:
             alpha=config.rms_alpha,
             eps=config.rms_eps,
             momentum=config.momentum,
+            foreach=True,
         )
 
     def train_epoch(self, generator: torch.Generator) -> tuple[Tensor, Tensor]:
@@ -98,7 +99,7 @@ class Learner:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip, foreach=True)
         self.optimizer.step()
         return loss.detach(), trace.episode_reward.mean()
 
