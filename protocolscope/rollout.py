@@ -17,6 +17,7 @@ Episodes that have ended are masked (``alive``), not removed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -82,8 +83,13 @@ def rollout(
     target: CNet | None = None,
     split: str = "train",
     record: bool = False,
+    channel_hook: Callable[[int, Tensor], Tensor] | None = None,
 ) -> Trace:
-    """Play ``batch_size`` episodes; with ``target`` also run the target network alongside."""
+    """Play ``batch_size`` episodes; with ``target`` also run the target network alongside.
+
+    ``channel_hook(t, incoming) -> incoming`` may replace the (B, n, bits) messages
+    the agents receive at step ``t`` (interventions such as message ablations).
+    """
     batch = game.reset(batch_size, generator, split=split)
     b, n, bits, n_act = batch_size, game.n_agents, game.message_bits, game.n_actions
     h = net.initial_state(b)
@@ -94,12 +100,15 @@ def rollout(
     task = task_target = None
     cols: dict[str, list[Tensor]] = {
         k: [] for k in ("rewards", "alive", "terminal", "q_taken", "target_max", "qm_taken",
-                        "qm_target_max", "actions", "messages", "messages_raw", "q_values")
+                        "qm_target_max", "actions", "messages", "messages_raw", "q_values",
+                        "received")
     }
     for t in range(game.n_steps):
         alive = ~batch.done
         obs = game.observe(batch, t)
         incoming = game.receive(batch, t, sent)
+        if channel_hook is not None:
+            incoming = channel_hook(t, incoming)
         mask = game.action_mask(batch, t)
         if game.static_observation and game.obs_kind == "image" and t == 0:
             task = net.task_gates(obs)
@@ -136,6 +145,7 @@ def rollout(
             cols["messages"].append(discrete)
             cols["messages_raw"].append(raw)
             cols["q_values"].append(q.detach())
+            cols["received"].append(incoming.detach())
         prev_action = actions
 
     def stacked(name: str) -> Tensor | None:
@@ -152,5 +162,6 @@ def rollout(
         qm_target_max=stacked("qm_target_max"),
     )
     if record:
-        trace.records = {k: stacked(k) for k in ("actions", "messages", "messages_raw", "q_values")}
+        names = ("actions", "messages", "messages_raw", "q_values", "received")
+        trace.records = {k: stacked(k) for k in names}
     return trace
