@@ -92,13 +92,16 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ProtocolscopeError(f"{path}: no such checkpoint file")
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic != b"PK\x03\x04":  # torch.save writes a zip archive
+        raise ProtocolscopeError(f"{path}: not a protocolscope checkpoint (not a torch file)")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+    except pickle.UnpicklingError:
         raise ProtocolscopeError(
-            f"{path}: refused: the file holds objects that are not plain data "
-            f"(possibly code); nothing was run ({first[:120]})"
+            f"{path}: refused: the file holds objects other than tensors and plain data "
+            "(possibly code); nothing in it was run"
         ) from None
     except Exception as err:  # torch.load raises many types on a damaged or foreign file
         msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__

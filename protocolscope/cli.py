@@ -104,6 +104,44 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sample(args: argparse.Namespace) -> int:
+    from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.episodes import sample_episodes
+
+    ckpt = load_checkpoint(args.checkpoint)
+    episodes = sample_episodes(ckpt, n_episodes=args.episodes, seed=args.seed,
+                               channel=args.channel, split=args.split)
+    episodes.save(args.out)
+    mean = float(episodes.episode_reward.mean())
+    print(f"wrote {episodes.n_episodes} episodes to {args.out} "
+          f"(mean reward {mean:.3f}, normalised {mean / ckpt.game.oracle_reward():.3f})")
+    return 0
+
+
+def cmd_capacity(args: argparse.Namespace) -> int:
+    from protocolscope.analysis.channel import (
+        channel_capacity,
+        distinguishable_levels,
+        plot_dru_density,
+    )
+
+    rows = []
+    for sigma in args.sigma:
+        levels = distinguishable_levels(sigma, eps=args.eps, m_range=args.m_range)
+        cap = channel_capacity(sigma, m_range=args.m_range)
+        rows.append({"sigma": sigma, "levels": levels.count, "m_values": list(levels.m_values),
+                     "capacity_bits": cap.capacity_bits})
+        print(f"sigma {sigma:g}: {levels.count} distinguishable levels (eps {args.eps:g}), "
+              f"capacity {cap.capacity_bits:.3f} bits for |m| <= {args.m_range:g}")
+    if args.plot:
+        fig = plot_dru_density(sigmas=tuple(args.sigma), eps=args.eps)
+        fig.savefig(args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+    if args.json:
+        print(json.dumps(rows))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="protocolscope", description=protocolscope.__doc__)
     parser.add_argument("--version", action="version",
@@ -138,6 +176,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--channel", choices=("discrete", "training"), default="discrete")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("sample", help="record greedy episodes of a checkpoint to .npz")
+    p.add_argument("checkpoint", metavar="CKPT")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--channel", choices=("discrete", "training"), default="discrete")
+    p.add_argument("--out", required=True, metavar="FILE.npz")
+    p.set_defaults(func=cmd_sample)
+
+    p = sub.add_parser("capacity", help="DRU channel: distinguishable levels and capacity")
+    p.add_argument("--sigma", type=float, nargs="+", default=[0.5, 1.0, 2.0])
+    p.add_argument("--eps", type=float, default=0.1)
+    p.add_argument("--m-range", type=float, default=10.0)
+    p.add_argument("--plot", metavar="FILE.png", default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_capacity)
     return parser
 
 

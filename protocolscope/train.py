@@ -9,6 +9,7 @@ atomically).  ``resume=True`` continues from the last checkpoint exactly.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -56,7 +57,7 @@ class TrainResult:
 def _metrics_line(row: dict[str, float]) -> str:
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow(
-        [row["epoch"]] + [f"{row[k]:.6g}" for k in METRICS_FIELDS[1:]]
+        [row["epoch"]] + [f"{row[k]:.9g}" for k in METRICS_FIELDS[1:]]
     )
     return buf.getvalue()
 
@@ -139,7 +140,12 @@ def train(
     if out is not None and resume:
         data = read_checkpoint_file(out / "checkpoint.pt")
         saved = TrainConfig.from_dict(json.loads(data["config"]))
-        require(saved == config, f"{out}: --resume with a different config than the saved run")
+        # a resumed run may be given more epochs; everything else must match
+        same = dataclasses.replace(saved, epochs=config.epochs) == config
+        require(same, f"{out}: --resume with a different config than the saved run "
+                      "(only --epochs may change)")
+        require(int(data["epoch"]) <= config.epochs,
+                f"{out}: the saved run is at epoch {data['epoch']}, past --epochs {config.epochs}")
         require("optimizer" in data and "rng" in data,
                 f"{out / 'checkpoint.pt'}: an inference-only checkpoint cannot be resumed")
         learner.net.load_state_dict(data["model"])

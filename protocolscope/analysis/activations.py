@@ -1,0 +1,253 @@
+"""DIAL's message activations before the channel, and how bimodal they are (Fig. 5).
+
+Section 6.4 of the paper shows that DIAL trained without channel noise learns centred
+message activations ``m``, while noise (``sigma = 2``) pushes them into two modes, away from
+the execution threshold.  This module histograms ``episodes.messages_raw`` over the messages
+that are actually received (:func:`used_message_mask`) and scores the bimodality of the
+values (:func:`bimodality`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from sklearn.mixture import GaussianMixture
+
+from protocolscope.episodes import Episodes
+from protocolscope.errors import require
+
+if TYPE_CHECKING:  # matplotlib is imported lazily: only the plot needs it
+    from matplotlib.figure import Figure
+
+#: at most this many values go into the mixture fit of :func:`bimodality` (a random subset)
+_MAX_FIT_VALUES = 50_000
+
+
+def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
+    """(E, T, n) bool: agent ``a``'s message of step ``t`` is received by some agent.
+
+    * ``switch``: only the bulb left by the agent in the room on day ``t`` is seen, by the
+      next day's visitor, so it counts when day ``t + 1`` happens;
+    * ``multi-step``, ``colour-digit``: both agents' messages of steps ``0 .. T-2``;
+    * ``parity``: agent 1's (index 0) message of step 1 (index 0).
+
+    Raises
+    ------
+    ProtocolscopeError
+        For a game this function does not know.
+    """
+    e, t, n = episodes.actions.shape
+    alive = np.asarray(episodes.alive, dtype=bool)
+    mask = np.zeros((e, t, n), dtype=bool)
+    if t < 2:
+        return mask
+    if episodes.game == "switch":
+        from protocolscope.analysis.switch_tree import room_of
+
+        room = room_of(episodes)
+        rows, days = np.nonzero(alive[:, 1:])  # day t + 1 happened
+        mask[rows, days, room[rows, days]] = True
+    elif episodes.game in ("multi-step", "colour-digit"):
+        mask[:, :-1, :] = alive[:, 1:, None]
+    elif episodes.game == "parity":
+        mask[:, 0, 0] = alive[:, 1]
+    else:
+        episodes.require_game("switch", "multi-step", "colour-digit", "parity")
+    return mask
+
+
+def used_activations(episodes: Episodes) -> NDArray[np.float64]:
+    """The ``messages_raw`` values of the received messages, all bits, as one flat array."""
+    mask = used_message_mask(episodes)
+    return np.asarray(episodes.messages_raw, dtype=np.float64)[mask].reshape(-1)
+
+
+def bimodality(
+    values: ArrayLike,
+    noise_sd: float = 0.0,
+    min_weight: float = 0.02,
+    seed: int = 0,
+) -> float:
+    """Ashman's D of a two-component Gaussian mixture fitted to ``values``.
+
+    A two-component 1-D Gaussian mixture (weights ``w_k``, means ``mu_k``, standard
+    deviations ``s_k``) is fitted by EM, and its separation is
+
+        D = sqrt(2) |mu_1 - mu_2| / sqrt(s_1^2 + s_2^2 + 2 noise_sd^2).
+
+    With ``noise_sd = 0`` this is Ashman's D: a mixture of two equal Gaussians is bimodal
+    exactly when ``D > 2``, and clean separation needs ``D`` well above 2.  One Gaussian
+    gives ``D`` about 1.5 (EM splits it into two overlapping halves) and the uniform
+    distribution, the boundary case, about 3.5.  D does not change when the values are
+    shifted or scaled.  ``noise_sd`` makes it channel-aware: with the DRU's ``sigma`` it is
+    the separation of the two modes after the training-time noise ``N(0, sigma^2)`` is
+    added, i.e. as a receiver sees them during centralised learning.
+
+    Parameters
+    ----------
+    values : array_like
+        The activations (flattened).
+    noise_sd : float, default 0.0
+        Standard deviation of noise added to each component, in the units of ``values``.
+    min_weight : float, default 0.02
+        If the lighter component holds less than this fraction of the mass (a few
+        outliers), the distribution counts as unimodal and the result is 0.
+    seed : int, default 0
+        Seed of the mixture fit (and of the subsample when there are over 50,000 values).
+
+    Returns
+    -------
+    float
+        ``D >= 0``; 0 for fewer than two distinct values.
+    """
+    x = np.asarray(values, dtype=np.float64).reshape(-1)
+    require(x.size >= 2, f"bimodality needs at least 2 values, got {x.size}")
+    require(bool(np.all(np.isfinite(x))), "bimodality: values must be finite")
+    require(math.isfinite(noise_sd) and noise_sd >= 0, f"noise_sd must be >= 0, got {noise_sd!r}")
+    require(0.0 <= min_weight < 0.5, f"min_weight must be in [0, 0.5), got {min_weight!r}")
+    if np.unique(x).size < 2:
+        return 0.0
+    if x.size > _MAX_FIT_VALUES:
+        x = np.random.default_rng(seed).choice(x, _MAX_FIT_VALUES, replace=False)
+    spread = float(x.std())
+    z = (x - x.mean()) / spread  # fit in standard units: reg_covar is then relative
+    gmm = GaussianMixture(n_components=2, n_init=3, random_state=seed, reg_covar=1e-6)
+    gmm.fit(z[:, None])
+    if float(gmm.weights_.min()) < min_weight:
+        return 0.0
+    mu = gmm.means_.reshape(-1) * spread
+    var = gmm.covariances_.reshape(-1) * spread**2
+    return float(math.sqrt(2.0) * abs(mu[0] - mu[1]) / math.sqrt(var.sum() + 2.0 * noise_sd**2))
+
+
+@dataclass(frozen=True)
+class Histogram:
+    """A histogram of received message activations (the result of
+    :func:`activation_histogram`).
+
+    Attributes
+    ----------
+    counts : numpy.ndarray
+        (bins,) number of activations per bin; they sum to ``n_values`` (values outside an
+        explicit ``range`` are not counted).
+    edges : numpy.ndarray
+        (bins + 1,) bin edges.
+    values : numpy.ndarray
+        The activations that were histogrammed.
+    n_values : int
+        ``values.size``.
+    bimodality : float
+        :func:`bimodality` of ``values`` with ``noise_sd``.
+    noise_sd : float
+        The noise used for ``bimodality``.
+    fraction_positive : float
+        Fraction of activations above 0, the execution threshold (they are sent as 1).
+    """
+
+    counts: NDArray[np.int64]
+    edges: NDArray[np.float64]
+    values: NDArray[np.float64]
+    n_values: int
+    bimodality: float
+    noise_sd: float
+    fraction_positive: float
+
+
+def activation_histogram(
+    episodes: Episodes,
+    bins: int = 50,
+    range: tuple[float, float] | None = None,  # numpy's name for it
+    noise_sd: float = 0.0,
+) -> Histogram:
+    """Histogram of ``messages_raw`` over the messages that are received.
+
+    Only messages that some agent receives are used (:func:`used_message_mask`): in the
+    switch riddle the bulb left by the agent in the room, on every day but an episode's
+    last; in the MNIST games both agents' messages of steps ``0 .. T-2``.  Messages nobody
+    receives get no gradient in DIAL and would blur the picture.  All bits are pooled.
+
+    Parameters
+    ----------
+    episodes : Episodes
+        Episodes of any game; for DIAL ``messages_raw`` is the real activation ``m``.
+    bins : int, default 50
+        Number of equal-width bins.
+    range : (float, float), optional
+        Lower and upper edge; by default the values' minimum and maximum.
+    noise_sd : float, default 0.0
+        Passed to :func:`bimodality` (e.g. the DRU's ``sigma``).
+
+    Returns
+    -------
+    Histogram
+        Counts, edges, the values and their bimodality.
+    """
+    require(isinstance(bins, (int, np.integer)) and bins >= 1,
+            f"bins must be a positive integer, got {bins!r}")
+    if range is not None:
+        require(len(range) == 2 and float(range[0]) < float(range[1]),
+                f"range must be (low, high) with low < high, got {range!r}")
+    values = used_activations(episodes)
+    require(values.size > 0, "these episodes contain no received message")
+    counts, edges = np.histogram(values, bins=int(bins), range=range)
+    return Histogram(
+        counts=counts.astype(np.int64),
+        edges=edges,
+        values=values,
+        n_values=int(values.size),
+        bimodality=bimodality(values, noise_sd=noise_sd) if values.size >= 2 else 0.0,
+        noise_sd=float(noise_sd),
+        fraction_positive=float(np.mean(values > 0)),
+    )
+
+
+def plot_activation_histograms(
+    named_episodes: Mapping[str, Episodes],
+    bins: int = 50,
+    shared_range: bool = True,
+    noise_sd: float = 0.0,
+) -> Figure:
+    """Side-by-side histograms of received message activations, one panel per run (Fig. 5).
+
+    Parameters
+    ----------
+    named_episodes : mapping of str to Episodes
+        Panel title -> episodes, e.g. ``{"sigma = 0": a, "sigma = 2": b}``.
+    bins : int, default 50
+        Bins per panel.
+    shared_range : bool, default True
+        Use the same bin range, and x axis, in every panel so that scales compare.
+    noise_sd : float, default 0.0
+        Passed to :func:`bimodality` for the ``D`` in each title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One axes per entry; built without pyplot.
+    """
+    from matplotlib.figure import Figure
+
+    require(len(named_episodes) > 0, "named_episodes must not be empty")
+    values = {name: used_activations(ep) for name, ep in named_episodes.items()}
+    for name, v in values.items():
+        require(v.size > 0, f"{name!r}: these episodes contain no received message")
+    shared = None
+    if shared_range:
+        lo = min(float(v.min()) for v in values.values())
+        hi = max(float(v.max()) for v in values.values())
+        shared = (lo, hi) if hi > lo else (lo - 0.5, hi + 0.5)
+    fig = Figure(figsize=(3.8 * len(values), 3.2), layout="constrained")
+    axes = fig.subplots(1, len(values), squeeze=False)[0]
+    for ax, (name, ep) in zip(axes, named_episodes.items(), strict=True):
+        hist = activation_histogram(ep, bins=bins, range=shared, noise_sd=noise_sd)
+        ax.stairs(hist.counts, hist.edges, fill=True, alpha=0.7)
+        ax.axvline(0.0, color="0.3", ls="--", lw=0.8)
+        ax.set_title(f"{name}: D = {hist.bimodality:.1f}", fontsize=9)
+        ax.set_xlabel("message activation m")
+        ax.set_ylabel("count")
+    return fig

@@ -1,0 +1,112 @@
+"""Bad input everywhere: one clear line on stderr, exit status 2, no traceback.
+
+Each case here is a row of the table in docs/errors.md.
+"""
+
+import gzip
+
+import pytest
+
+from protocolscope import TrainConfig, train
+from protocolscope.cli import main
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bad")
+    run = root / "run"
+    train(TrainConfig(game="parity", hidden=8, epochs=10, eval_every=10, eval_episodes=10),
+          run, quiet=True)
+    (root / "notes.pt").write_text("not a checkpoint")
+    data = (run / "checkpoint.pt").read_bytes()
+    (root / "truncated.pt").write_bytes(data[: len(data) // 3])
+    bad_mnist = root / "mnist"
+    bad_mnist.mkdir()
+    for name in ("train-images-idx3-ubyte", "train-labels-idx1-ubyte",
+                 "t10k-images-idx3-ubyte", "t10k-labels-idx1-ubyte"):
+        (bad_mnist / (name + ".gz")).write_bytes(gzip.compress(b"\x00\x00\x08\x03garbage"))
+    (root / "afile").write_text("x")
+    return root
+
+
+CASES = [
+    # (id, argv with {root} placeholders, fragment of the message)
+    ("unknown-game", ["train", "chess", "--out", "{root}/o1"], "unknown game 'chess'"),
+    ("unknown-method", ["train", "switch", "--method", "telepathy", "--out", "{root}/o2"],
+     "invalid choice: 'telepathy'"),
+    ("one-agent", ["train", "switch", "--agents", "1", "--out", "{root}/o3"], "n_agents must be"),
+    ("zero-steps", ["train", "switch", "--steps", "0", "--out", "{root}/o4"], "n_steps must be"),
+    ("negative-steps", ["train", "multi-step", "--steps", "-2", "--out", "{root}/o5"],
+     "n_steps must be"),
+    ("zero-bits", ["train", "multi-step", "--bits", "0", "--out", "{root}/o6"],
+     "message_bits must be"),
+    ("too-many-bits", ["train", "colour-digit", "--bits", "17", "--out", "{root}/o7"],
+     "message_bits must be"),
+    ("rial-bits", ["train", "multi-step", "--method", "rial", "--bits", "9", "--out", "{root}/o8"],
+     "message_bits <= 8"),
+    ("negative-sigma", ["train", "switch", "--sigma", "-1", "--out", "{root}/o9"],
+     "sigma must be >= 0"),
+    ("zero-epochs", ["train", "switch", "--epochs", "0", "--out", "{root}/o10"],
+     "epochs must be a positive integer"),
+    ("zero-batch", ["train", "switch", "--batch-size", "0", "--out", "{root}/o11"],
+     "batch_size must be a positive integer"),
+    ("zero-eval-episodes", ["train", "switch", "--eval-episodes", "0", "--out", "{root}/o12"],
+     "eval_episodes must be a positive integer"),
+    ("bad-epsilon", ["train", "switch", "--epsilon", "2", "--out", "{root}/o13"],
+     "epsilon must be in [0, 1]"),
+    ("bad-lr", ["train", "switch", "--lr", "-1", "--out", "{root}/o14"], "lr must be > 0"),
+    ("option-not-in-game", ["train", "parity", "--agents", "3", "--out", "{root}/o15"],
+     "has no option 'n_agents'"),
+    ("not-an-int", ["train", "switch", "--epochs", "many", "--out", "{root}/o16"],
+     "invalid int value"),
+    ("missing-mnist-dir", ["train", "multi-step", "--mnist-dir", "{root}/nowhere", "--epochs",
+                           "1", "--out", "{root}/o17"], "does not exist"),
+    ("malformed-mnist", ["train", "multi-step", "--mnist-dir", "{root}/mnist", "--epochs", "1",
+                         "--out", "{root}/o18"], "IDX"),
+    ("unwritable-out", ["train", "parity", "--epochs", "1", "--out", "{root}/afile/sub"],
+     "cannot create output directory"),
+    ("existing-run", ["train", "parity", "--hidden", "8", "--epochs", "10", "--out",
+                      "{root}/run"], "already holds a run"),
+    ("resume-nothing", ["train", "parity", "--resume", "--out", "{root}/o21"],
+     "nothing to resume"),
+    ("resume-and-overwrite", ["train", "parity", "--resume", "--overwrite", "--out", "{root}/run"],
+     "choose one of --resume and --overwrite"),
+    ("missing-checkpoint", ["evaluate", "{root}/missing.pt"], "no such checkpoint file"),
+    ("foreign-checkpoint", ["evaluate", "{root}/notes.pt"], "notes.pt"),
+    ("truncated-checkpoint", ["evaluate", "{root}/truncated.pt"], "truncated"),
+    ("zero-eval", ["evaluate", "{root}/run/checkpoint.pt", "--episodes", "0"],
+     "episodes must be a positive integer"),
+    ("negative-sample", ["sample", "{root}/run/checkpoint.pt", "--episodes", "-5", "--out",
+                         "{root}/e.npz"], "episodes must be a positive integer"),
+    ("sample-unwritable", ["sample", "{root}/run/checkpoint.pt", "--episodes", "5", "--out",
+                           "{root}/afile/e.npz"], "cannot write"),
+    ("rollout-zero", ["rollout", "parity", "--episodes", "0"], "episodes must be a positive"),
+    ("rollout-unknown", ["rollout", "poker"], "unknown game 'poker'"),
+    ("capacity-sigma-zero", ["capacity", "--sigma", "0"], "sigma must be > 0"),
+    ("unknown-command", ["fly"], "invalid choice: 'fly'"),
+]
+
+
+@pytest.mark.parametrize("case_id,argv,fragment", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_gives_one_clear_line(files, capsys, case_id, argv, fragment):
+    argv = [a.replace("{root}", str(files)) for a in argv]
+    with pytest.raises(SystemExit) as exit_info:
+        raise SystemExit(main(argv))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    last = err.splitlines()[-1]
+    assert last.startswith("protocolscope: error: "), err
+    assert fragment in last, last
+    assert len(err.splitlines()) == 1, err
+
+
+def test_debug_shows_the_traceback(files):
+    from protocolscope.errors import ProtocolscopeError
+
+    with pytest.raises(ProtocolscopeError):
+        main(["--debug", "evaluate", str(files / "missing.pt")])
+
+
+def test_at_least_twenty_cases():
+    assert len(CASES) >= 20
