@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from sklearn.mixture import GaussianMixture
 
+from protocolscope.analysis.switch_tree import room_of
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -47,8 +48,6 @@ def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
     if t < 2:
         return mask
     if episodes.game == "switch":
-        from protocolscope.analysis.switch_tree import room_of
-
         room = room_of(episodes)
         rows, days = np.nonzero(alive[:, 1:])  # day t + 1 happened
         mask[rows, days, room[rows, days]] = True
