@@ -11,6 +11,7 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 
 from protocolscope.checkpoint import Checkpoint, load_checkpoint
 from protocolscope.config import TrainConfig
+from protocolscope.episodes import Episodes, sample_episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import evaluate
 from protocolscope.games import GAMES, Game, make_game
@@ -20,6 +21,7 @@ from protocolscope.train import TrainResult, train
 __all__ = [
     "GAMES",
     "Checkpoint",
+    "Episodes",
     "Game",
     "ProtocolscopeError",
     "TrainConfig",
@@ -29,5 +31,15 @@ __all__ = [
     "load_checkpoint",
     "load_mnist",
     "make_game",
+    "sample_episodes",
     "train",
 ]
+
+
+def __getattr__(name: str):
+    # ``protocolscope.analysis`` loads scikit-learn and matplotlib: import it on first use
+    if name == "analysis":
+        import importlib
+
+        return importlib.import_module("protocolscope.analysis")
+    raise AttributeError(f"module 'protocolscope' has no attribute {name!r}")

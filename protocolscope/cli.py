@@ -142,6 +142,21 @@ def cmd_capacity(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from protocolscope.bench import format_table, run_bench, write_json
+
+    for name in ("threads", "repeats"):
+        if getattr(args, name) < 1:
+            raise ProtocolscopeError(f"--{name} must be a positive integer")
+    result = run_bench(quick=args.quick, threads=args.threads, warmup=args.warmup,
+                       repeats=args.repeats)
+    print(format_table(result))
+    if args.json:
+        write_json(result, args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="protocolscope", description=protocolscope.__doc__)
     parser.add_argument("--version", action="version",
@@ -193,6 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_capacity)
+
+    p = sub.add_parser("bench", help="training speed against the machine's FLOP bound")
+    p.add_argument("--quick", action="store_true", help="one tiny setting per section")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--json", metavar="FILE", default=None)
+    p.set_defaults(func=cmd_bench)
     return parser
 
 

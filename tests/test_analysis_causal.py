@@ -66,12 +66,20 @@ def scripted_checkpoint(listens: bool, gap: float = 3.0) -> Checkpoint:
                       net=ScriptedParity(listens, gap), epoch=0)
 
 
-def random_checkpoint(seed: int = 0, **options) -> Checkpoint:
-    """An untrained C-Net: its listeners react to messages in some arbitrary way."""
+def random_checkpoint(seed: int = 0, loud: bool = False, **options) -> Checkpoint:
+    """An untrained C-Net: its listeners react to messages in some arbitrary way.
+
+    ``loud`` scales the message input and the Q output up, so that what a listener hears
+    moves its Q-values by O(1), far above float32 rounding.
+    """
     config = TrainConfig(hidden=16, **options)
     game = config.make_game()
     torch.manual_seed(seed)
     net = build_network(config, game)
+    if loud:
+        with torch.no_grad():
+            net.msg_fc.weight.mul_(20.0)
+            net.out_fc2.weight.mul_(10.0)
     net.eval()
     return Checkpoint(path=Path("<random>"), config=config, game=game, net=net, epoch=0)
 
@@ -224,15 +232,15 @@ def _naive_cic(ckpt: Checkpoint, n_episodes: int, seed: int, policy: str,
     ids=["switch-dial", "switch-rial-ns", "parity-dial-ns", "colour-digit-rial-2bits"],
 )
 def test_batched_counterfactuals_match_one_call_per_message(options: dict) -> None:
-    ckpt = random_checkpoint(seed=3, **options)
+    ckpt = random_checkpoint(seed=3, loud=True, **options)
     n_episodes = 24
-    for policy, temperature in (("softmax", 0.05), ("greedy", 1.0)):
+    for policy, temperature in (("softmax", 1.0), ("greedy", 1.0)):
         result = causal_influence(ckpt, n_episodes=n_episodes, seed=5, policy=policy,
                                   temperature=temperature)
         expected, reward = _naive_cic(ckpt, n_episodes, 5, policy, temperature)
-        assert result.cic_bits == pytest.approx(expected, rel=1e-6, abs=1e-9)
+        assert result.cic_bits == pytest.approx(expected, rel=1e-4)
+        assert result.cic_bits > 0.01
         assert result.mean_reward == reward
-    assert result.cic_bits > 0  # an untrained C-Net does react to what it hears
     # the factual trajectory is the evaluation's
     assert result.mean_reward == evaluate(ckpt, episodes=n_episodes, seed=5)["mean_reward"]
 

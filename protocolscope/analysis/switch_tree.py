@@ -9,7 +9,7 @@ sees, its own visits so far) and the decision it took, as one of the classes
 * ``"Tell"``: it said Tell (the bulb it leaves does not matter: the episode ends);
 * ``"None/On"``, ``"None/Off"``: it said None and left the bulb On / Off;
 * ``"None"``: it said None on the last day, when the bulb it leaves is never seen
-  (only with ``ignore_unreceived_bulb=True``, the default).
+  (only with ``ignore_unreceived_bulb=True``).
 
 :func:`fit_switch_tree` fits a :class:`sklearn.tree.DecisionTreeClassifier` to them and
 measures how faithfully the tree reproduces held-out decisions.  :func:`play_switch_policy`
@@ -139,7 +139,7 @@ def _check_features(features: Sequence[str] | None) -> tuple[str, ...]:
 def switch_decisions(
     episodes: Episodes,
     features: Sequence[str] | None = None,
-    ignore_unreceived_bulb: bool = True,
+    ignore_unreceived_bulb: bool = False,
 ) -> tuple[NDArray[np.float64], NDArray[np.str_], NDArray[np.int64], tuple[str, ...]]:
     """One row per decision of the agent in the room: its features and what it did.
 
@@ -149,9 +149,9 @@ def switch_decisions(
         Switch episodes (``episodes.state["in_room"]`` is needed).
     features : sequence of str, optional
         Names from :data:`FEATURES`; :data:`DEFAULT_FEATURES` by default.
-    ignore_unreceived_bulb : bool, default True
+    ignore_unreceived_bulb : bool, default False
         Label "None" on the last day as ``"None"``: that bulb is never seen by anyone, so
-        the policy's choice there is arbitrary.  With False it is ``"None/On"`` or
+        the policy's choice there may be arbitrary.  By default it is ``"None/On"`` or
         ``"None/Off"`` like any other day.
 
     Returns
@@ -261,7 +261,7 @@ def fit_switch_tree(
     test_fraction: float = 0.3,
     seed: int = 0,
     features: Sequence[str] | None = None,
-    ignore_unreceived_bulb: bool = True,
+    ignore_unreceived_bulb: bool = False,
 ) -> SwitchTree:
     """Fit a decision tree to the decisions of the agent in the room (Fig. 3c).
 
@@ -282,8 +282,9 @@ def fit_switch_tree(
         Seed of the split and of the tree's tie-breaking.
     features : sequence of str, optional
         Features to use (see :func:`switch_decisions`); :data:`DEFAULT_FEATURES` by default.
-    ignore_unreceived_bulb : bool, default True
-        See :func:`switch_decisions`.
+    ignore_unreceived_bulb : bool, default False
+        See :func:`switch_decisions`; set it when the tree grows branches for the last day
+        only to follow bulbs nobody sees.
 
     Returns
     -------

@@ -1,0 +1,155 @@
+"""``protocolscope bench``: how fast training runs, against the machine's FLOP bound.
+
+For each setting it trains for a few warm-up epochs, then times ``repeats`` epochs
+and reports the median milliseconds per epoch, episodes per second, the peak
+resident memory of the process so far, the matmul FLOPs of one epoch counted from
+the network's shapes, and the ratio of the measured time to the *FLOP-bound* time:
+the FLOPs divided by the rate that a plain ``addmm`` of the network's main shape
+(B*n x H x 3H) reaches on this machine, measured in the same run.
+
+FLOPs of one epoch (multiply-add = 2 FLOPs), for R = B*n rows and hidden size H::
+
+    per network forward step:  GRU1 2R*H*3H  +  GRU2 2*(2R*H*3H)  +  2R*H*H  +  2R*H*(|U|+M)
+    one epoch:                 T * (3 * online forward + 1 * target forward)
+
+(backward costs twice the forward; image games add the TaskNet once per episode).
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from protocolscope.config import TrainConfig
+from protocolscope.learner import Learner
+
+
+@dataclass
+class BenchRow:
+    game: str
+    method: str
+    share_parameters: bool
+    n_agents: int
+    n_steps: int
+    batch_size: int
+    threads: int
+    ms_per_epoch: float
+    episodes_per_s: float
+    peak_rss_mb: float
+    gflop_per_epoch: float
+    flop_bound_ms: float
+    ratio_to_bound: float
+
+
+def epoch_flops(config: TrainConfig) -> float:
+    """Matmul FLOPs of one training epoch, from the network's shapes."""
+    game = config.make_game()
+    rows, h = config.batch_size * game.n_agents, config.hidden
+    outputs = {"dial": game.message_bits, "rial": 2**game.message_bits, "nocomm": 0}
+    out = game.n_actions + outputs[config.method]
+    step = 2 * rows * h * 3 * h + 2 * (2 * rows * h * 3 * h) + 2 * rows * h * h + 2 * rows * h * out
+    per_episode = 0.0
+    if game.obs_kind == "image":
+        d_img = 1
+        for d in game.obs_shape:
+            d_img *= d
+        per_episode = 2 * rows * (d_img * h + h * h + h * 3 * h)
+    return 4.0 * (game.n_steps * step + per_episode)  # 3x online (fwd + bwd) + 1x target
+
+
+def matmul_rate(rows: int, hidden: int, repeats: int = 200) -> float:
+    """FLOP/s of ``addmm`` (rows x H) @ (H x 3H) on this machine, now."""
+    a, b, c = torch.randn(rows, hidden), torch.randn(hidden, 3 * hidden), torch.randn(3 * hidden)
+    for _ in range(20):
+        torch.addmm(c, a, b)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        torch.addmm(c, a, b)
+    return 2 * rows * hidden * 3 * hidden * repeats / (time.perf_counter() - t0)
+
+
+def bench_config(config: TrainConfig, warmup: int = 5, repeats: int = 20) -> BenchRow:
+    """Time ``repeats`` training epochs of ``config`` after ``warmup`` epochs."""
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    game = config.make_game()
+    learner = Learner(config, game)
+    gen = torch.Generator().manual_seed(config.seed)
+    for _ in range(warmup):
+        learner.train_epoch(gen)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        loss, _ = learner.train_epoch(gen)
+        float(loss)  # the epoch is done when its loss exists
+        times.append(time.perf_counter() - t0)
+    ms = 1000 * statistics.median(times)
+    flops = epoch_flops(config)
+    rate = matmul_rate(config.batch_size * game.n_agents, config.hidden)
+    bound_ms = 1000 * flops / rate
+    return BenchRow(
+        game=config.game, method=config.method, share_parameters=config.share_parameters,
+        n_agents=game.n_agents, n_steps=game.n_steps, batch_size=config.batch_size,
+        threads=config.threads, ms_per_epoch=ms, episodes_per_s=config.batch_size / ms * 1000,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        gflop_per_epoch=flops / 1e9, flop_bound_ms=bound_ms, ratio_to_bound=ms / bound_ms,
+    )
+
+
+def default_suite(quick: bool = False) -> dict[str, list[TrainConfig]]:
+    """The settings ``protocolscope bench`` runs (``quick``: one tiny setting each)."""
+    if quick:
+        tiny = dict(hidden=16, batch_size=4)
+        return {"methods": [TrainConfig(game="switch", method="dial", **tiny)],
+                "agents": [TrainConfig(game="switch", n_agents=3, **tiny)],
+                "batch": [TrainConfig(game="switch", batch_size=8, hidden=16)]}
+    methods = [
+        TrainConfig(game=g, method=m, share_parameters=s)
+        for g in ("switch", "colour-digit", "multi-step", "parity")
+        for m in ("dial", "rial", "nocomm")
+        for s in (True, False)
+    ]
+    agents = [TrainConfig(game="switch", n_agents=n) for n in (3, 4, 6, 8)]
+    batch = [TrainConfig(game="switch", batch_size=b) for b in (32, 128, 512)]
+    return {"methods": methods, "agents": agents, "batch": batch}
+
+
+def run_bench(quick: bool = False, threads: int = 1, warmup: int = 5,
+              repeats: int = 20) -> dict[str, Any]:
+    suite = default_suite(quick)
+    out: dict[str, Any] = {"threads": threads, "torch": torch.__version__, "sections": {}}
+    for section, configs in suite.items():
+        rows = []
+        for cfg in configs:
+            cfg.threads = threads
+            rows.append(asdict(bench_config(cfg, warmup=warmup, repeats=repeats)))
+        out["sections"][section] = rows
+    return out
+
+
+def format_table(result: dict[str, Any]) -> str:
+    lines = []
+    head = (f"{'game':>12} {'method':>6} {'share':>5} {'n':>2} {'T':>3} {'B':>4} "
+            f"{'ms/ep':>8} {'ep/s':>8} {'GFLOP':>6} {'bound':>7} {'ratio':>5} {'RSS MB':>7}")
+    for section, rows in result["sections"].items():
+        lines += [f"== {section} (threads={result['threads']})", head]
+        for r in rows:
+            lines.append(
+                f"{r['game']:>12} {r['method']:>6} {str(r['share_parameters'])[0]:>5} "
+                f"{r['n_agents']:>2} {r['n_steps']:>3} {r['batch_size']:>4} "
+                f"{r['ms_per_epoch']:>8.2f} {r['episodes_per_s']:>8.0f} "
+                f"{r['gflop_per_epoch']:>6.2f} {r['flop_bound_ms']:>7.2f} "
+                f"{r['ratio_to_bound']:>5.2f} {r['peak_rss_mb']:>7.0f}")
+    return "\n".join(lines)
+
+
+def write_json(result: dict[str, Any], path: str) -> None:
+    from protocolscope.storage import atomic_write_text
+
+    atomic_write_text(path, json.dumps(result, indent=2) + "\n")

@@ -1,0 +1,24 @@
+from protocolscope.bench import epoch_flops, format_table, run_bench
+from protocolscope.cli import main
+from protocolscope.config import TrainConfig
+
+
+def test_epoch_flops_switch_n3_is_about_one_gflop():
+    flops = epoch_flops(TrainConfig(game="switch"))
+    assert 0.8e9 < flops < 1.2e9
+    # linear in agents (rows) at fixed T, linear in T at fixed agents
+    f3 = epoch_flops(TrainConfig(game="switch", n_agents=3, n_steps=6))
+    f6 = epoch_flops(TrainConfig(game="switch", n_agents=6, n_steps=6))
+    f3_12 = epoch_flops(TrainConfig(game="switch", n_agents=3, n_steps=12))
+    assert abs(f6 / f3 - 2) < 1e-9 and abs(f3_12 / f3 - 2) < 1e-9
+
+
+def test_quick_bench_runs(tmp_path, capsys):
+    result = run_bench(quick=True, warmup=1, repeats=2)
+    assert set(result["sections"]) == {"methods", "agents", "batch"}
+    row = result["sections"]["methods"][0]
+    assert row["ms_per_epoch"] > 0 and row["ratio_to_bound"] > 0
+    assert "ms/ep" in format_table(result)
+    out = tmp_path / "b.json"
+    assert main(["bench", "--quick", "--warmup", "1", "--repeats", "2", "--json", str(out)]) == 0
+    assert out.exists()
