@@ -218,6 +218,7 @@ def _naive_cic(ckpt: Checkpoint, n_episodes: int, seed: int, policy: str,
                 sent = index_to_bits(prev_message, bits)
             reward, _ = game.step(batch, t, actions, sent)
             reward_sum += reward
+            prev_action = actions
     return total / events, float(reward_sum.mean())
 
 
