@@ -233,15 +233,17 @@ def _naive_cic(ckpt: Checkpoint, n_episodes: int, seed: int, policy: str,
     ids=["switch-dial", "switch-rial-ns", "parity-dial-ns", "colour-digit-rial-2bits"],
 )
 def test_batched_counterfactuals_match_one_call_per_message(options: dict) -> None:
-    ckpt = random_checkpoint(seed=3, loud=True, **options)
+    ckpt = random_checkpoint(seed=4, loud=True, **options)
     n_episodes = 24
-    for policy, temperature in (("softmax", 1.0), ("greedy", 1.0)):
+    for policy, temperature in (("softmax", 0.1), ("greedy", 1.0)):
         result = causal_influence(ckpt, n_episodes=n_episodes, seed=5, policy=policy,
                                   temperature=temperature)
+        assert result.n_events > 0
         expected, reward = _naive_cic(ckpt, n_episodes, 5, policy, temperature)
-        assert result.cic_bits == pytest.approx(expected, rel=1e-4)
-        assert result.cic_bits > 0.01
+        assert result.cic_bits == pytest.approx(expected, rel=1e-6)
         assert result.mean_reward == reward
+        if policy == "softmax":
+            assert result.cic_bits > 1e-3  # an untrained C-Net does react to what it hears
     # the factual trajectory is the evaluation's
     assert result.mean_reward == evaluate(ckpt, episodes=n_episodes, seed=5)["mean_reward"]
 

@@ -42,6 +42,7 @@ def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
     ProtocolscopeError
         For a game this function does not know.
     """
+    episodes.require_game("switch", "multi-step", "colour-digit", "parity")
     e, t, n = episodes.actions.shape
     alive = np.asarray(episodes.alive, dtype=bool)
     mask = np.zeros((e, t, n), dtype=bool)
@@ -53,10 +54,8 @@ def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
         mask[rows, days, room[rows, days]] = True
     elif episodes.game in ("multi-step", "colour-digit"):
         mask[:, :-1, :] = alive[:, 1:, None]
-    elif episodes.game == "parity":
+    else:  # parity
         mask[:, 0, 0] = alive[:, 1]
-    else:
-        episodes.require_game("switch", "multi-step", "colour-digit", "parity")
     return mask
 
 

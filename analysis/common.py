@@ -1,0 +1,64 @@
+"""Shared helpers of the analysis scripts: reading the committed learning curves."""
+
+from __future__ import annotations
+
+import csv
+import re
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+FIGURES = HERE / "figures"
+TRAINED = HERE.parent / "trained"
+_NAME = re.compile(r"^(?P<config>.+)_s(?P<seed>\d+)\.csv$")
+
+
+def read_curve(path: Path) -> dict[str, np.ndarray]:
+    with open(path, encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+def load_results(prefix: str = "") -> dict[str, dict[int, dict[str, np.ndarray]]]:
+    """{config name: {seed: curve}} for every ``results/<config>_s<seed>.csv``."""
+    out: dict[str, dict[int, dict[str, np.ndarray]]] = defaultdict(dict)
+    for path in sorted(RESULTS.glob(f"{prefix}*.csv")):
+        match = _NAME.match(path.name)
+        if match:
+            out[match["config"]][int(match["seed"])] = read_curve(path)
+    return dict(out)
+
+
+def first_epoch_reaching(curve: dict[str, np.ndarray], level: float) -> float:
+    hit = np.nonzero(curve["test_normalised"] >= level)[0]
+    return float(curve["epoch"][hit[0]]) if len(hit) else float("nan")
+
+
+def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5) -> dict[str, float]:
+    """Final normalised reward (mean of the last ``last`` evaluations) over seeds, and more."""
+    finals = np.array([c["test_normalised"][-last:].mean() for c in seeds.values()])
+    e90 = [first_epoch_reaching(c, 0.9) for c in seeds.values()]
+    e95 = [first_epoch_reaching(c, 0.95) for c in seeds.values()]
+    return {
+        "seeds": len(seeds),
+        "epochs": float(max(c["epoch"][-1] for c in seeds.values())),
+        "final_mean": float(finals.mean()),
+        "final_std": float(finals.std()),
+        "solved_fraction": float(np.mean(finals >= 0.95)),
+        "epochs_to_0.9": float(np.nanmedian(e90)) if not np.all(np.isnan(e90)) else float("nan"),
+        "epochs_to_0.95": float(np.nanmedian(e95)) if not np.all(np.isnan(e95)) else float("nan"),
+        "wall_s_mean": float(np.mean([c["wall_s"][-1] for c in seeds.values()])),
+    }
+
+
+def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) -> None:
+    """Mean +- std over seeds of the test normalised reward (curves on a common grid)."""
+    n = min(len(c["epoch"]) for c in seeds.values())
+    epochs = next(iter(seeds.values()))["epoch"][:n]
+    values = np.stack([c["test_normalised"][:n] for c in seeds.values()])
+    mean, std = values.mean(0), values.std(0)
+    (line,) = ax.plot(epochs, mean, label=f"{label} ({len(seeds)} seeds)", **style)
+    ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)

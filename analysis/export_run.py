@@ -1,0 +1,55 @@
+"""Copy a finished run into the repository: its curve, and for seed 0 its checkpoint.
+
+    python analysis/export_run.py RUN_DIR NAME
+
+writes ``analysis/results/NAME_s<seed>.csv`` (the learning curve) and, for seed 0,
+``trained/NAME/`` with an inference-only ``checkpoint.pt`` (weights and config, no
+optimiser), ``metrics.csv``, ``config.json`` and ``command.txt`` (the exact command
+that produced the run, from its ``run.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import shutil
+import sys
+from pathlib import Path
+
+from common import RESULTS, TRAINED
+
+from protocolscope import load_checkpoint
+from protocolscope.checkpoint import save_checkpoint
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("name")
+    args = parser.parse_args(argv)
+    run = args.run_dir
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    if ckpt.epoch != ckpt.config.epochs:
+        print(f"{run}: unfinished ({ckpt.epoch}/{ckpt.config.epochs} epochs)", file=sys.stderr)
+        return 1
+    seed = ckpt.config.seed
+    RESULTS.mkdir(exist_ok=True)
+    shutil.copyfile(run / "metrics.csv", RESULTS / f"{args.name}_s{seed}.csv")
+    if seed == 0:
+        dest = TRAINED / args.name
+        dest.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(dest / "checkpoint.pt", ckpt.config, ckpt.net, ckpt.epoch,
+                        wall_s=float(ckpt.meta.get("wall_s") or 0.0))
+        shutil.copyfile(run / "metrics.csv", dest / "metrics.csv")
+        shutil.copyfile(run / "config.json", dest / "config.json")
+        meta = json.loads((run / "run.json").read_text())
+        argv0 = ["protocolscope", *meta["command"][1:]]
+        (dest / "command.txt").write_text(shlex.join(argv0) + "\n")
+        (dest / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"exported {run} as {args.name} (seed {seed})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

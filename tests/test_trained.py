@@ -1,0 +1,32 @@
+"""Every checkpoint in trained/ loads and evaluates to what its metrics.csv says."""
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from protocolscope import evaluate, load_checkpoint
+from protocolscope.train import EVAL_SEED_OFFSET
+
+TRAINED = Path(__file__).resolve().parent.parent / "trained"
+CHECKPOINTS = sorted(TRAINED.glob("*/checkpoint.pt"))
+
+
+def test_trained_directory_is_listed():
+    readme = (TRAINED / "README.md").read_text()
+    for path in CHECKPOINTS:
+        assert path.parent.name in readme, f"{path.parent.name} missing from trained/README.md"
+        assert (path.parent / "command.txt").is_file()
+        assert (path.parent / "metrics.csv").is_file()
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=[p.parent.name for p in CHECKPOINTS])
+def test_checkpoint_reproduces_its_final_evaluation(path):
+    ckpt = load_checkpoint(path)
+    with open(path.parent / "metrics.csv", encoding="utf-8") as fh:
+        last = list(csv.DictReader(fh))[-1]
+    assert int(last["epoch"]) == ckpt.epoch
+    # the final evaluation of training: same episodes, same seed -> the same number
+    cfg = ckpt.config
+    result = evaluate(ckpt, episodes=cfg.eval_episodes, seed=cfg.seed + EVAL_SEED_OFFSET)
+    assert result["mean_reward"] == pytest.approx(float(last["test_reward"]), abs=1e-6)
