@@ -13,6 +13,7 @@ import dataclasses
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import protocolscope
 from protocolscope.config import METHODS, TrainConfig
@@ -157,6 +158,39 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from protocolscope.analysis.report import analyze_checkpoint
+    from protocolscope.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(args.checkpoint)
+    metrics = analyze_checkpoint(ckpt, args.out, n_episodes=args.episodes, seed=args.seed,
+                                 causal=not args.no_causal)
+    print((Path(args.out) / "protocol.txt").read_text(), end="")
+    print(f"wrote {', '.join(metrics['files'])} to {args.out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Train Switch n=3 with DIAL, then print and draw its protocol."""
+    from protocolscope.analysis.report import analyze_checkpoint
+    from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.train import train
+
+    config = TrainConfig(game="switch", method="dial", n_agents=3, epochs=args.epochs,
+                         eval_every=100, seed=args.seed, threads=args.threads)
+    print(f"training switch n=3 with DIAL for {args.epochs} epochs (B=32) ...", flush=True)
+    result = train(config, args.out, overwrite=args.overwrite, quiet=False)
+    final = result.final
+    print(f"test normalised reward {final['test_normalised']:.3f} after {final['epoch']} epochs "
+          f"({result.wall_s:.1f} s)\n", flush=True)
+    ckpt = load_checkpoint(Path(args.out) / "checkpoint.pt")
+    analysis_dir = Path(args.out) / "analysis"
+    metrics = analyze_checkpoint(ckpt, analysis_dir, n_episodes=1000, seed=0)
+    print((analysis_dir / "protocol.txt").read_text(), end="")
+    print(f"wrote {', '.join(metrics['files'])} to {analysis_dir}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="protocolscope", description=protocolscope.__doc__)
     parser.add_argument("--version", action="version",
@@ -216,6 +250,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--json", metavar="FILE", default=None)
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("analyze", help="protocol, figures and metrics of a checkpoint")
+    p.add_argument("checkpoint", metavar="CKPT")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-causal", action="store_true", help="skip the intervention metrics")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("demo", help="train switch n=3 with DIAL, then open its protocol up")
+    p.add_argument("--out", default="demo_run", metavar="DIR")
+    p.add_argument("--epochs", type=int, default=600)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in DIR")
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

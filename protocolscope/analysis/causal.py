@@ -195,7 +195,12 @@ def _repeat_batch(x: Tensor, copies: int) -> Tensor:
 
 
 def _repeat_groups(x: Tensor, copies: int) -> Tensor:
-    """(G, R, ...) -> (G, copies * R, ...), copy-major within each group."""
+    """(G, R, ...) -> (G, copies * R, ...), copy-major within each group.
+
+    The C-Net's recurrent state and cached task embedding are (G, R, ...) with the episode
+    outermost within each group (:meth:`CNet.to_groups`: R = B * n shared, R = B per agent),
+    so this is the layout of a batch made by :func:`_repeat_batch`.
+    """
     return x.repeat(1, copies, *([1] * (x.dim() - 2)))
 
 
