@@ -9,7 +9,8 @@ Per agent and step::
 ``M`` is ``message_bits`` real values for DIAL, ``2**message_bits`` Q-values for
 RIAL and 0 for NoComm.  TaskNet is a lookup for discrete observations (switch,
 parity) and a 2-layer MLP [C*28*28 -> H -> H] with batch norm after the first layer
-for images.  MsgNet is batch norm on the incoming bits, then a linear layer to H.
+for images.  MsgNet is batch norm on the incoming bits (statistics per time step, see
+:class:`StepBatchNorm`), then a linear layer to H.
 
 Parameter sharing and the paper's "-NS" variant are the same code: every weight
 carries a leading *group* dimension G, with G = 1 (shared: all B*n rows in one
@@ -53,6 +54,7 @@ class CNetSpec:
     obs_size: int = 0  # discrete observations
     obs_shape: tuple[int, ...] = ()  # image observations
     hidden: int = 128
+    n_steps: int = 1  # episode length: the message batch norm keeps statistics per step
     share_parameters: bool = True
     listens: bool = True  # False for NoComm: no MsgNet, incoming messages ignored
     own_message_input: bool = False  # RIAL: last own message is an input
@@ -111,6 +113,35 @@ class GroupBatchNorm(nn.Module):
         return y.view(r, g, f).transpose(0, 1)
 
 
+class StepBatchNorm(nn.Module):
+    """Batch norm of the incoming messages, with running statistics per time step.
+
+    What an agent receives depends on the step (on step 1 nobody has sent anything
+    yet), so one running average over all steps describes no step: evaluation, which
+    uses running statistics, would normalise differently from training, which uses
+    each step's batch statistics.  Measured on a colour-digit DIAL run: 0.87
+    normalised reward with batch statistics, -0.03 with one shared running average,
+    0.89 with per-step running statistics (docs/learners.md).  The affine
+    parameters are shared over steps; statistics and parameters are per group.
+    """
+
+    def __init__(self, groups: int, features: int, n_steps: int) -> None:
+        super().__init__()
+        self.momentum, self.eps = 0.1, 1e-5
+        self.weight = nn.Parameter(torch.ones(groups * features))
+        self.bias = nn.Parameter(torch.zeros(groups * features))
+        self.register_buffer("running_mean", torch.zeros(n_steps, groups * features))
+        self.register_buffer("running_var", torch.ones(n_steps, groups * features))
+
+    def forward(self, x: Tensor, step: int) -> Tensor:  # (G, R, F)
+        g, r, f = x.shape
+        step = min(step, self.running_mean.shape[0] - 1)
+        y = F.batch_norm(x.transpose(0, 1).reshape(r, g * f), self.running_mean[step],
+                         self.running_var[step], self.weight, self.bias, self.training,
+                         self.momentum, self.eps)
+        return y.view(r, g, f).transpose(0, 1)
+
+
 class GroupGRUCell(nn.Module):
     """A GRU cell (PyTorch's gate order r, z, n) with per-group weights."""
 
@@ -162,7 +193,7 @@ class CNet(nn.Module):
             self.task_bn = GroupBatchNorm(g, hdim)
             self.task_fc2 = GroupLinear(g, hdim, hdim)
         if spec.listens:
-            self.msg_bn = GroupBatchNorm(g, spec.message_bits)
+            self.msg_bn = StepBatchNorm(g, spec.message_bits, spec.n_steps)
             self.msg_fc = GroupLinear(g, spec.message_bits, hdim)
         self.gru1 = GroupGRUCell(g, hdim, hdim)
         self.gru2 = GroupGRUCell(g, hdim, hdim)
@@ -216,6 +247,7 @@ class CNet(nn.Module):
         h: tuple[Tensor, Tensor],
         prev_message: Tensor | None = None,
         task_embedding: Tensor | None = None,
+        step: int = 0,
     ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """One step for every agent of every episode.
 
@@ -226,6 +258,7 @@ class CNet(nn.Module):
             h: recurrent state from :meth:`initial_state` or the previous call.
             prev_message: (B, n) long, own last message index (RIAL), ``2**bits`` = none.
             task_embedding: a cached :meth:`task_gates` of ``obs`` (static images).
+            step: the time step (0-based), for the message batch norm's statistics.
 
         Returns:
             q (B, n, |U|), message outputs (B, n, M), new recurrent state.
@@ -251,7 +284,7 @@ class CNet(nn.Module):
         if spec.listens:
             w_msg = group_mm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
             bias = bias + group_mm(self.msg_fc.bias, w_ih)
-            gi = gi + group_mm(self.msg_bn(self.to_groups(incoming)), w_msg)
+            gi = gi + group_mm(self.msg_bn(self.to_groups(incoming), step), w_msg)
         h1 = self.gru1.from_input_gates(gi + bias, h[0])
         h2 = self.gru2(h1, h[1])
         out = self.out_fc2(F.relu(self.out_fc1(h2)))

@@ -38,6 +38,7 @@ def build_network(config: TrainConfig, game: Game) -> CNet:
         obs_size=game.obs_size,
         obs_shape=tuple(game.obs_shape),
         hidden=config.hidden,
+        n_steps=game.n_steps,
         share_parameters=config.share_parameters,
         listens=config.method != "nocomm",
         own_message_input=config.method == "rial",

@@ -112,14 +112,13 @@ def rollout(
         mask = game.action_mask(batch, t)
         if game.static_observation and game.obs_kind == "image" and t == 0:
             task = net.task_gates(obs)
-        q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task)
+        q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task, step=t)
         if target is not None:
             with torch.no_grad():
                 if game.static_observation and game.obs_kind == "image" and t == 0:
                     task_target = target.task_gates(obs)
-                q_t, m_t, h_target = target(
-                    obs, incoming.detach(), prev_action, h_target, prev_message, task_target
-                )
+                q_t, m_t, h_target = target(obs, incoming.detach(), prev_action, h_target,
+                                            prev_message, task_target, step=t)
                 cols["target_max"].append(q_t.masked_fill(~mask, float("-inf")).amax(-1))
                 if method == "rial":
                     cols["qm_target_max"].append(m_t.amax(-1))

@@ -52,7 +52,8 @@ class ScriptedParity(torch.nn.Module):
 
     def forward(self, obs: Tensor, incoming: Tensor, prev_action: Tensor,
                 h: tuple[Tensor, Tensor], prev_message: Tensor | None = None,
-                task_embedding: Tensor | None = None) -> tuple[Tensor, Tensor, tuple]:
+                task_embedding: Tensor | None = None,
+                step: int = 0) -> tuple[Tensor, Tensor, tuple]:
         heard = incoming[..., 0].round().long() if self.listens else torch.zeros_like(obs)
         best = obs ^ heard
         q = self.gap * torch.nn.functional.one_hot(best, 2).float()
@@ -195,7 +196,7 @@ def _naive_cic(ckpt: Checkpoint, n_episodes: int, seed: int, policy: str,
             for v in range(k):
                 heard = torch.where(recv[..., None], index_to_bits(torch.tensor(v), bits),
                                     incoming)
-                q, _, _ = net(obs, heard, prev_action, h, prev_message, task)
+                q, _, _ = net(obs, heard, prev_action, h, prev_message, task, step=t)
                 q = q.double().masked_fill(~mask, float("-inf"))
                 if policy == "softmax":
                     dists.append(torch.softmax(q / temperature, -1).numpy())
@@ -209,7 +210,7 @@ def _naive_cic(ckpt: Checkpoint, n_episodes: int, seed: int, policy: str,
                     nz = row > 0
                     total += float(np.sum(row[nz] * np.log2(row[nz] / pbar[nz]))) / k
                 events += 1
-            q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task)
+            q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task, step=t)
             actions = q.masked_fill(~mask, float("-inf")).argmax(-1)
             if cfg.method == "dial":
                 sent = dru(m_out, training=False)

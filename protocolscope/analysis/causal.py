@@ -282,6 +282,7 @@ def _influence(
                 tuple(_repeat_groups(x, k) for x in h),
                 None if prev_message is None else _repeat_batch(prev_message, k),
                 task_cf,
+                step=t,
             )
             q_cf = q_cf.reshape(k, b, n, n_act)
             for i, (policy, temperature) in enumerate(policies):
@@ -289,7 +290,7 @@ def _influence(
                 sums[i, t] = mi[events].sum()
             counts[t] = events.sum()
         # the factual step, exactly as protocolscope.rollout plays it
-        q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task)
+        q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task, step=t)
         actions = q.masked_fill(~mask, float("-inf")).argmax(dim=-1)
         if method == "dial":
             sent = dru(m_out, training=False)
