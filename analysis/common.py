@@ -62,3 +62,57 @@ def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) 
     mean, std = values.mean(0), values.std(0)
     (line,) = ax.plot(epochs, mean, label=f"{label} ({len(seeds)} seeds)", **style)
     ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+
+
+def figure_args(description: str):
+    """Parse the one option every figure script has: ``--out DIR`` (default figures/)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNGs")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
+def new_figure(ncols: int = 1, width: float = 5.0, height: float = 3.6):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width * ncols, height), layout="constrained")
+    return fig, fig.subplots(1, ncols, squeeze=False)[0]
+
+
+METHOD_STYLE = {
+    "dial": dict(label="DIAL", color="C0"),
+    "dialns": dict(label="DIAL-NS", color="C0", linestyle="--"),
+    "rial": dict(label="RIAL", color="C1"),
+    "rialns": dict(label="RIAL-NS", color="C1", linestyle="--"),
+    "nocomm": dict(label="NoComm", color="C2"),
+}
+
+
+def plot_methods(ax, prefix: str, title: str) -> list[str]:
+    """Bands for ``<prefix>_<method>`` of every method with results; returns those drawn."""
+    results = load_results(prefix + "_")
+    drawn = []
+    for method, style in METHOD_STYLE.items():
+        seeds = results.get(f"{prefix}_{method}")
+        if seeds:
+            style = dict(style)
+            plot_band(ax, seeds, style.pop("label"), **style)
+            drawn.append(method)
+    ax.set_title(title)
+    ax.set_xlabel("epoch (batches of 32 episodes)")
+    ax.set_ylabel("test reward / oracle")
+    ax.axhline(1.0, color="grey", lw=0.8, ls=":")
+    if drawn:
+        ax.legend(fontsize=8)
+    return drawn
+
+
+def trained(name: str):
+    """The checkpoint ``trained/<name>``, or None when it has not been exported."""
+    from protocolscope import load_checkpoint
+
+    path = TRAINED / name / "checkpoint.pt"
+    return load_checkpoint(path) if path.exists() else None

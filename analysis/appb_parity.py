@@ -1,0 +1,26 @@
+"""Appendix B: the parity game, DIAL against RIAL, per seed.
+
+    python analysis/appb_parity.py [--out DIR]
+"""
+
+from common import figure_args, load_results, new_figure
+
+
+def main() -> None:
+    args = figure_args(__doc__.splitlines()[0])
+    results = load_results("parity_")
+    if not results:
+        return
+    fig, axes = new_figure(ncols=2, width=4.5)
+    for ax, method in zip(axes, ("dial", "rial"), strict=True):
+        for seed, curve in sorted(results.get(f"parity_{method}", {}).items()):
+            ax.plot(curve["epoch"], curve["test_normalised"], label=f"seed {seed}")
+        ax.set(title=f"Parity, {method.upper()}", xlabel="epoch", ylabel="test reward / oracle",
+               ylim=(-0.2, 1.1))
+        ax.legend(fontsize=8)
+    fig.savefig(args.out / "appb_parity.png", dpi=120)
+    print(f"wrote {args.out / 'appb_parity.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,34 @@
+"""Figure 3: Switch riddle learning curves (n = 3, n = 4) and the extracted protocol trees.
+
+    python analysis/fig3_switch.py [--out DIR]
+"""
+
+from common import figure_args, new_figure, plot_methods, trained
+
+from protocolscope import sample_episodes
+from protocolscope.analysis import fit_switch_tree
+
+
+def main() -> None:
+    args = figure_args(__doc__.splitlines()[0])
+    for prefix, name, title in (("switch3", "fig3a_switch3.png", "Switch, n = 3"),
+                                ("switch4", "fig3b_switch4.png", "Switch, n = 4")):
+        fig, (ax,) = new_figure()
+        drawn = plot_methods(ax, prefix, title)
+        if drawn:
+            fig.savefig(args.out / name, dpi=120)
+            print(f"wrote {args.out / name} ({', '.join(drawn)})")
+    for n, name in ((3, "fig3c_tree_n3.png"), (4, "fig3c_tree_n4.png")):
+        ckpt = trained(f"switch{n}_dial")
+        if ckpt is None:
+            continue
+        tree = fit_switch_tree(sample_episodes(ckpt, n_episodes=1000, seed=0))
+        fig, (ax,) = new_figure(width=9, height=5)
+        tree.plot(ax=ax)
+        ax.set_title(f"Switch n = {n}, DIAL: protocol tree (fidelity {tree.fidelity:.3f})")
+        fig.savefig(args.out / name, dpi=120)
+        print(f"wrote {args.out / name}: fidelity {tree.fidelity:.3f}\n{tree.text}")
+
+
+if __name__ == "__main__":
+    main()

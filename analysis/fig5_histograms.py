@@ -1,0 +1,31 @@
+"""Figure 5: DIAL's message activations on Switch n = 3, trained with sigma = 2 and sigma = 0.
+
+    python analysis/fig5_histograms.py [--out DIR]
+"""
+
+from common import figure_args, trained
+
+from protocolscope import sample_episodes
+from protocolscope.analysis import activation_histogram, bimodality, plot_activation_histograms
+
+
+def main() -> None:
+    args = figure_args(__doc__.splitlines()[0])
+    runs = {}
+    for name, label in (("switch3_dial", "sigma = 2"), ("switch3_dialsigma0", "sigma = 0")):
+        ckpt = trained(name)
+        if ckpt is not None:
+            runs[label] = sample_episodes(ckpt, n_episodes=1000, seed=0)
+    if not runs:
+        return
+    for label, episodes in runs.items():
+        values = activation_histogram(episodes).values
+        print(f"{label}: bimodality {bimodality(values):.2f}, fraction |m| > 2: "
+              f"{(abs(values) > 2).mean():.3f}")
+    fig = plot_activation_histograms(runs, shared_range=False)
+    fig.savefig(args.out / "fig5_histograms.png", dpi=120)
+    print(f"wrote {args.out / 'fig5_histograms.png'}")
+
+
+if __name__ == "__main__":
+    main()

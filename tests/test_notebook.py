@@ -1,0 +1,23 @@
+"""The walkthrough notebook runs headless against the shipped checkpoint."""
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+NOTEBOOK = ROOT / "analysis" / "protocols.ipynb"
+
+
+@pytest.mark.skipif(not (ROOT / "trained" / "switch3_dial" / "checkpoint.pt").exists(),
+                    reason="trained/switch3_dial is not exported yet")
+def test_notebook_executes():
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
+                                     resources={"metadata": {"path": str(ROOT / "analysis")}})
+    client.execute()
+    outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    assert "fidelity" in text and "capacity" in text
