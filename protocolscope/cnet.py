@@ -30,16 +30,25 @@ This computes the same function with the same gradients as materialising ``z``,
 but skips one (B*n x H x 3H) matmul per step, forward and backward.  The image
 embedding, constant over an episode, is projected once per episode
 (:meth:`CNet.task_gates`).
+
+Decentralised execution runs one agent alone (:mod:`protocolscope.agents`):
+``forward(..., agents=)`` names the agent of each column (shared mode), and
+:meth:`CNet.for_agent` gives agent ``a``'s own one-group network in NS mode.
+In eval mode (batch norm on running statistics) a row's output never depends on
+the other rows, so an agent alone computes what it computes inside the batch.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from protocolscope.errors import require
 
 
 @dataclass(frozen=True)
@@ -211,8 +220,8 @@ class CNet(nn.Module):
 
     def from_groups(self, x: Tensor, batch_size: int) -> Tensor:
         """(G, R, ...) -> (B, n, ...), the inverse of :meth:`to_groups`."""
-        if self.spec.share_parameters:
-            return x.reshape(batch_size, self.spec.n_agents, *x.shape[2:])
+        if self.spec.share_parameters:  # -1: n columns, or fewer with ``agents=``
+            return x.reshape(batch_size, -1, *x.shape[2:])
         return x.transpose(0, 1)
 
     def initial_state(self, batch_size: int) -> tuple[Tensor, Tensor]:
@@ -228,6 +237,37 @@ class CNet(nn.Module):
                 torch.arange(self.spec.n_agents).expand(batch_size, -1).contiguous()
             )
         return self._agent_index[batch_size]
+
+    def for_agent(self, agent: int) -> CNet:
+        """Agent ``agent``'s network alone, to run it on (B, 1) inputs (``agents=``).
+
+        Shared mode: every agent has the same weights, so this is ``self``.  NS mode:
+        a one-group C-Net whose parameters and buffers are views of group
+        ``agent``'s slices of this network's tensors (no copy: training this network
+        changes it too).  Call its ``forward`` with ``agents=`` holding ``agent``.
+        """
+        spec = self.spec
+        require(isinstance(agent, int) and 0 <= agent < spec.n_agents,
+                f"agent must be in 0..{spec.n_agents - 1}, got {agent!r}")
+        if spec.share_parameters:
+            return self
+        with torch.device("meta"):  # shapes only: no memory, no draw from the global RNG
+            single = CNet(dataclasses.replace(spec, share_parameters=True))
+        tensors = {**dict(self.named_parameters()), **dict(self.named_buffers())}
+        for name, placeholder in single.state_dict().items():
+            view = tensors[name].detach()
+            # the group axis is the one dimension where the shapes differ: G*k here, k there
+            for d, size in enumerate(placeholder.shape):
+                if view.shape[d] != size:
+                    view = view.narrow(d, agent * size, size)
+                    break
+            module_name, _, leaf = name.rpartition(".")
+            module = single.get_submodule(module_name)
+            if leaf in module._parameters:
+                module._parameters[leaf] = nn.Parameter(view)
+            else:
+                module._buffers[leaf] = view
+        return single.train(self.training)
 
     # ----------------------------------------------------------------- forward
     def embed_task(self, obs: Tensor) -> Tensor:
@@ -248,6 +288,7 @@ class CNet(nn.Module):
         prev_message: Tensor | None = None,
         task_embedding: Tensor | None = None,
         step: int = 0,
+        agents: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """One step for every agent of every episode.
 
@@ -259,6 +300,9 @@ class CNet(nn.Module):
             prev_message: (B, n) long, own last message index (RIAL), ``2**bits`` = none.
             task_embedding: a cached :meth:`task_gates` of ``obs`` (static images).
             step: the time step (0-based), for the message batch norm's statistics.
+            agents: (B, k) long, the agent of each column; default all ``n`` agents in
+                order.  Shared mode only: it lets ``k < n`` agents run alone (with
+                ``h`` of shape (1, B*k, H)); in NS mode use :meth:`for_agent`.
 
         Returns:
             q (B, n, |U|), message outputs (B, n, M), new recurrent state.
@@ -266,7 +310,11 @@ class CNet(nn.Module):
         spec = self.spec
         b = prev_action.shape[0]
         off = self.lookup_offsets
-        columns = [prev_action + off["action"], self._agents(b) + off["agent"]]
+        if agents is None:
+            agents = self._agents(b)
+        else:
+            require(spec.share_parameters, "agents= needs one group of weights: use for_agent(a)")
+        columns = [prev_action + off["action"], agents + off["agent"]]
         if spec.obs_kind == "discrete":
             columns.append(obs + off["obs"])
         if spec.own_message_input:
