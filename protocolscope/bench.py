@@ -45,6 +45,7 @@ class BenchRow:
     gflop_per_epoch: float
     flop_bound_ms: float
     ratio_to_bound: float
+    matmul_gflops: float  # the addmm rate the bound is computed from
 
 
 def epoch_flops(config: TrainConfig) -> float:
@@ -99,6 +100,7 @@ def bench_config(config: TrainConfig, warmup: int = 5, repeats: int = 20) -> Ben
         threads=config.threads, ms_per_epoch=ms, episodes_per_s=config.batch_size / ms * 1000,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         gflop_per_epoch=flops / 1e9, flop_bound_ms=bound_ms, ratio_to_bound=ms / bound_ms,
+        matmul_gflops=rate / 1e9,
     )
 
 
@@ -136,7 +138,8 @@ def run_bench(quick: bool = False, threads: int = 1, warmup: int = 5,
 def format_table(result: dict[str, Any]) -> str:
     lines = []
     head = (f"{'game':>12} {'method':>6} {'share':>5} {'n':>2} {'T':>3} {'B':>4} "
-            f"{'ms/ep':>8} {'ep/s':>8} {'GFLOP':>6} {'bound':>7} {'ratio':>5} {'RSS MB':>7}")
+            f"{'ms/ep':>8} {'ep/s':>8} {'GFLOP':>6} {'bound':>7} {'ratio':>5} {'GF/s':>5} "
+            f"{'RSS MB':>7}")
     for section, rows in result["sections"].items():
         lines += [f"== {section} (threads={result['threads']})", head]
         for r in rows:
@@ -145,7 +148,7 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{r['n_agents']:>2} {r['n_steps']:>3} {r['batch_size']:>4} "
                 f"{r['ms_per_epoch']:>8.2f} {r['episodes_per_s']:>8.0f} "
                 f"{r['gflop_per_epoch']:>6.2f} {r['flop_bound_ms']:>7.2f} "
-                f"{r['ratio_to_bound']:>5.2f} {r['peak_rss_mb']:>7.0f}")
+                f"{r['ratio_to_bound']:>5.2f} {r['matmul_gflops']:>5.1f} {r['peak_rss_mb']:>7.0f}")
     return "\n".join(lines)
 
 
