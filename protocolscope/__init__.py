@@ -38,8 +38,10 @@ __all__ = [
 
 def __getattr__(name: str):
     # ``protocolscope.analysis`` loads scikit-learn and matplotlib: import it on first use
-    if name == "analysis":
-        import importlib
+    import importlib
 
+    if name == "analysis":
         return importlib.import_module("protocolscope.analysis")
+    if name == "parallel_env":  # needs the optional pettingzoo extra
+        return importlib.import_module("protocolscope.pettingzoo_env").parallel_env
     raise AttributeError(f"module 'protocolscope' has no attribute {name!r}")

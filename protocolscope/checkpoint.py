@@ -54,6 +54,12 @@ class Checkpoint:
 
         return evaluate(self, episodes=episodes, seed=seed, **kwargs)
 
+    def agents(self) -> list[protocolscope.agents.AgentPolicy]:
+        """One policy per agent, each acting alone (:mod:`protocolscope.agents`)."""
+        from protocolscope.agents import decentralised_agents
+
+        return decentralised_agents(self)
+
 
 def save_checkpoint(
     path: str | Path,
