@@ -165,6 +165,7 @@ def train(
             "torch": torch.__version__,
             "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "resumed_from_epoch": start_epoch if resume else None,
+            "data": game.data.source if hasattr(game, "data") else None,
         }, indent=2) + "\n")
         header = ",".join(METRICS_FIELDS) + "\n"
         atomic_write_text(out / "metrics.csv", header + "".join(_metrics_line(r) for r in history))
