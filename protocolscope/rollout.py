@@ -97,7 +97,8 @@ def rollout(
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
     prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
     sent: Tensor | None = None
-    task = task_target = None
+    task = task_target = None  # image embeddings, computed once per episode
+    embed_once = game.static_observation and game.obs_kind == "image"
     cols: dict[str, list[Tensor]] = {
         k: [] for k in ("rewards", "alive", "terminal", "q_taken", "target_max", "qm_taken",
                         "qm_target_max", "actions", "messages", "messages_raw", "q_values",
@@ -110,12 +111,12 @@ def rollout(
         if channel_hook is not None:
             incoming = channel_hook(t, incoming)
         mask = game.action_mask(batch, t)
-        if game.static_observation and game.obs_kind == "image" and t == 0:
+        if embed_once and t == 0:
             task = net.task_gates(obs)
         q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task, step=t)
         if target is not None:
             with torch.no_grad():
-                if game.static_observation and game.obs_kind == "image" and t == 0:
+                if embed_once and t == 0:
                     task_target = target.task_gates(obs)
                 q_t, m_t, h_target = target(obs, incoming.detach(), prev_action, h_target,
                                             prev_message, task_target, step=t)
