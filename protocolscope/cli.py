@@ -86,11 +86,36 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     result = train(config, args.out, resume=args.resume, overwrite=args.overwrite,
-                   checkpoint_every=args.checkpoint_every, quiet=args.quiet)
+                   checkpoint_every=args.checkpoint_every, quiet=args.quiet,
+                   tensorboard=args.tensorboard)
     final = result.final
     if not args.quiet:
         print(f"{config.game}/{config.method}: epoch {final['epoch']}, test normalised reward "
               f"{final['test_normalised']:.3f}, {result.wall_s:.1f} s; wrote {args.out}")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Every run of a TOML spec; exit status 1 when a run failed (see summary.csv)."""
+    from protocolscope.sweep import run_sweep
+
+    result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
+                       address=args.address, checkpoint_every=args.checkpoint_every,
+                       tensorboard=args.tensorboard, quiet=args.quiet)
+    print(f"wrote {result.summary_path}: {result.count('done')} done, "
+          f"{result.count('skipped')} skipped, {result.count('failed')} failed")
+    return 1 if result.count("failed") else 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from protocolscope.plot import plot_runs, save_figure
+
+    plot = plot_runs(args.runs, metric=args.metric)
+    save_figure(plot.figure, args.out)
+    for path in plot.skipped:
+        print(f"skipped {path}: no evaluation yet", file=sys.stderr)
+    groups = "; ".join(f"{g.label} ({len(g.runs)})" for g in plot.groups)
+    print(f"wrote {args.out}: {len(plot.groups)} groups: {groups}")
     return 0
 
 
@@ -216,7 +241,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard event files to DIR/tensorboard")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("sweep", help="train every run of a TOML sweep spec (docs/sweeps.md)")
+    p.add_argument("spec", metavar="SPEC.toml")
+    p.add_argument("--out", required=True, metavar="DIR", help="one run directory per run")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: a process pool; ray: one Ray task per run")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="runs at a time (default: one per core)")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="Ray cluster to use (auto, ray://HOST:10001); default: a local one")
+    p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="each run also writes TensorBoard event files")
+    p.add_argument("--quiet", action="store_true", help="report only failures")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("plot", help="learning curves: mean +- std over seeds per config")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run or sweep directories")
+    p.add_argument("--out", required=True, metavar="FIG.png")
+    p.add_argument("--metric", default="test_normalised",
+                   choices=("train_reward", "test_reward", "test_normalised", "loss", "wall_s"))
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")
     p.add_argument("checkpoint", metavar="CKPT")

@@ -105,6 +105,18 @@ def _prepare_dir(out: Path, resume: bool, overwrite: bool) -> None:
             (out / f).unlink()
 
 
+def _summary_writer_class() -> Any:
+    """``torch.utils.tensorboard.SummaryWriter``, or a one-line error saying what to install."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ProtocolscopeError(
+            'tensorboard logging needs the tensorboard package: '
+            'pip install "protocolscope[tensorboard]"'
+        ) from None
+    return SummaryWriter
+
+
 def train(
     config: TrainConfig,
     out_dir: str | Path | None = None,
@@ -114,21 +126,25 @@ def train(
     checkpoint_every: int = 1000,
     quiet: bool = False,
     progress: bool | None = None,
+    tensorboard: bool = False,
 ) -> TrainResult:
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
 
     ``checkpoint_every`` (epochs) is rounded up to a multiple of ``eval_every``;
     a checkpoint is also written at the end.  ``progress`` shows a tqdm bar (default:
-    only when stderr is a terminal and not ``quiet``).
+    only when stderr is a terminal and not ``quiet``).  ``tensorboard`` also logs the
+    metrics.csv scalars to TensorBoard event files in ``out_dir/tensorboard``.
     """
     config.validate()
     require(isinstance(checkpoint_every, int) and checkpoint_every > 0,
             f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     out = Path(out_dir) if out_dir is not None else None
+    summary_writer = _summary_writer_class() if tensorboard else None
     if out is not None:
         _prepare_dir(out, resume, overwrite)
     else:
         require(not resume, "resume needs an output directory")
+        require(not tensorboard, "tensorboard needs an output directory")
 
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)  # network initialisation
@@ -184,6 +200,9 @@ def train(
     reward_sum = torch.zeros(())
     count = 0
     ckpt_path = out / "checkpoint.pt" if out is not None else None
+    writer = None
+    if summary_writer is not None:  # a resumed run drops the events logged after its checkpoint
+        writer = summary_writer(str(out / "tensorboard"), purge_step=start_epoch + 1)
 
     def save(epoch: int, wall: float) -> None:
         if ckpt_path is not None:
@@ -221,11 +240,17 @@ def train(
             _append_line(out / "metrics.csv", _metrics_line(row))
             if done % every == 0 or done == config.epochs:
                 save(done, wall)
+        if writer is not None:
+            for key in METRICS_FIELDS[1:]:
+                writer.add_scalar(key, row[key], done)
+            writer.flush()
         if bar is not None:
             bar.update(done - bar.n)
             bar.set_postfix(test=f"{ev['normalised_reward']:.3f}", loss=f"{mean_loss:.3g}")
     if bar is not None:
         bar.close()
+    if writer is not None:
+        writer.close()
     learner.net.eval()
     checkpoint = Checkpoint(path=ckpt_path or Path("<memory>"), config=config, game=game,
                             net=learner.net, epoch=config.epochs,

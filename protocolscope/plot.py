@@ -1,0 +1,148 @@
+"""Learning curves of many runs: mean +- std over seeds, one band per configuration.
+
+:func:`plot_runs` reads each run directory's ``metrics.csv`` and ``config.json``
+(a sweep directory stands for its run subdirectories), groups the runs whose configs
+differ only by ``seed`` (and ``threads``, which changes no result), and draws one
+band per group, labelled by the fields that differ between the groups.  The figure
+is a matplotlib ``Figure`` built without pyplot.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.storage import atomic_write_bytes
+from protocolscope.sweep import format_value
+from protocolscope.train import METRICS_FIELDS, read_metrics
+
+METRICS = METRICS_FIELDS[1:]
+#: config fields that do not make two runs different configurations
+IGNORED_FIELDS = ("seed", "threads")
+
+
+@dataclass(frozen=True)
+class RunCurve:
+    path: Path
+    config: dict[str, Any]
+    rows: list[dict[str, float]]
+
+
+@dataclass(frozen=True)
+class CurveGroup:
+    """The runs of one configuration: ``mean`` and ``std`` over seeds at ``epochs``."""
+
+    label: str
+    runs: tuple[RunCurve, ...]
+    epochs: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted(run.config.get("seed", 0) for run in self.runs)
+
+
+@dataclass(frozen=True)
+class Plot:
+    figure: Any
+    groups: tuple[CurveGroup, ...]
+    skipped: tuple[Path, ...]  # run directories without any evaluation yet
+
+
+def _is_run(path: Path) -> bool:
+    return (path / "metrics.csv").is_file() and (path / "config.json").is_file()
+
+
+def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
+    """Run directories: each path itself, or a sweep directory's run subdirectories."""
+    out = []
+    for path in map(Path, paths):
+        if _is_run(path):
+            out.append(path)
+            continue
+        require(path.is_dir(), f"{path}: no such run or sweep directory")
+        runs = sorted(p for p in path.iterdir() if p.is_dir() and _is_run(p))
+        require(runs, f"{path}: not a run directory (no metrics.csv and config.json) "
+                      "and no run directories in it")
+        out.extend(runs)
+    require(out, "no run directories given")
+    return out
+
+
+def load_run(path: str | Path) -> RunCurve:
+    path = Path(path)
+    try:
+        config = json.loads((path / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise ProtocolscopeError(f"{path / 'config.json'}: not a readable config ({err})") from None
+    require(isinstance(config, dict), f"{path / 'config.json'}: not a config")
+    return RunCurve(path=path, config=config, rows=read_metrics(path / "metrics.csv"))
+
+
+def group_runs(runs: list[RunCurve], metric: str = "test_normalised") -> list[CurveGroup]:
+    """Group runs by config less :data:`IGNORED_FIELDS`; mean/std over the common epochs."""
+    keyed: dict[str, list[RunCurve]] = {}
+    for run in runs:
+        key = json.dumps({k: v for k, v in run.config.items() if k not in IGNORED_FIELDS},
+                         sort_keys=True)
+        keyed.setdefault(key, []).append(run)
+    configs = [json.loads(k) for k in keyed]
+    fields = sorted({f for c in configs for f in c})
+    differing = [f for f in fields if len({json.dumps(c.get(f)) for c in configs}) > 1]
+    groups = []
+    for config, members in zip(configs, keyed.values(), strict=True):
+        if differing:
+            label = ", ".join(f"{f}={format_value(config.get(f))}" for f in differing)
+        else:
+            label = f"{config.get('game')}/{config.get('method')}"
+        common = set.intersection(*({r["epoch"] for r in run.rows} for run in members))
+        epochs = np.array(sorted(common))
+        values = np.array([[r[metric] for r in run.rows if r["epoch"] in common]
+                           for run in members]).reshape(len(members), len(epochs))
+        groups.append(CurveGroup(label=label, runs=tuple(members), epochs=epochs,
+                                 mean=values.mean(0), std=values.std(0)))
+    return groups
+
+
+def plot_runs(paths: Iterable[str | Path], metric: str = "test_normalised") -> Plot:
+    """Mean +- std bands over seeds of ``metric`` for the runs (or sweeps) at ``paths``."""
+    from matplotlib.figure import Figure
+
+    require(metric in METRICS, f"unknown metric {metric!r}; choose one of {', '.join(METRICS)}")
+    runs = [load_run(p) for p in expand_run_dirs(paths)]
+    skipped = tuple(run.path for run in runs if not run.rows)
+    runs = [run for run in runs if run.rows]
+    require(runs, "none of the runs has evaluated yet (every metrics.csv is empty)")
+    groups = group_runs(runs, metric)
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    for group in groups:
+        n = len(group.runs)
+        (line,) = ax.plot(group.epochs, group.mean,
+                          label=f"{group.label} ({n} seed{'s' if n != 1 else ''})")
+        ax.fill_between(group.epochs, group.mean - group.std, group.mean + group.std,
+                        color=line.get_color(), alpha=0.2, linewidth=0)
+    games = sorted({str(run.config.get("game")) for run in runs})
+    ax.set(xlabel="epoch", ylabel=metric, title=", ".join(games))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small" if len(groups) <= 8 else "x-small")
+    return Plot(figure=fig, groups=tuple(groups), skipped=skipped)
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> None:
+    """Render ``fig`` (format from the file name) and write it atomically."""
+    path = Path(path)
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format=path.suffix.lstrip(".").lower() or "png", dpi=dpi)
+    except ValueError as err:
+        raise ProtocolscopeError(f"cannot write {path}: {err}") from None
+    atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,220 @@
+"""Sweeps (local pool and Ray), skipping and resuming, failures, plots and TensorBoard."""
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from protocolscope import TrainConfig, load_checkpoint, train
+from protocolscope.cli import main
+from protocolscope.sweep import load_spec, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = """
+[base]
+game = "parity"
+hidden = 8
+epochs = 20
+eval_every = 10
+eval_episodes = 20
+"""
+SPEC = TINY + """
+[grid]
+method = ["dial", "rial"]
+seed = [0, 1]
+"""
+NAMES = ["method=dial,seed=0", "method=dial,seed=1", "method=rial,seed=0", "method=rial,seed=1"]
+#: the shipped reproduction specs and their run counts
+SHIPPED = {"fig3a_switch3.toml": 15, "fig3b_switch4.toml": 15, "fig4a_multistep.toml": 15,
+           "fig4b_colourdigit.toml": 15, "fig5_sigma.toml": 6, "appc_sigma_sweep.toml": 20}
+
+
+def _summary(path):
+    with open(path, encoding="utf-8") as fh:
+        return {row["run"]: row for row in csv.DictReader(fh)}
+
+
+def _write(path, text):
+    path.write_text(text, encoding="utf-8")
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The 4-run sweep on 2 local workers; one run was interrupted at epoch 10 beforehand."""
+    root = tmp_path_factory.mktemp("sweep")
+    spec = _write(root / "spec.toml", SPEC)
+    out = root / "out"
+    train(TrainConfig(game="parity", method="dial", hidden=8, epochs=10, eval_every=10,
+                      eval_episodes=20, seed=0), out / NAMES[0], quiet=True)
+    code = main(["sweep", spec, "--out", str(out), "--workers", "2", "--quiet"])
+    return spec, out, code
+
+
+def test_local_sweep_trains_every_run_and_resumes_the_interrupted_one(local_sweep):
+    _, out, code = local_sweep
+    assert code == 0
+    rows = _summary(out / "summary.csv")
+    assert list(rows) == NAMES
+    assert list(next(iter(rows.values()))) == [
+        "run", "method", "seed", "status", "final_epoch", "final_test_normalised",
+        "best_test_normalised", "wall_s", "error"]
+    for name, row in rows.items():
+        assert (row["status"], row["final_epoch"], row["error"]) == ("done", "20", "")
+        assert float(row["best_test_normalised"]) >= float(row["final_test_normalised"])
+        assert load_checkpoint(out / name / "checkpoint.pt").epoch == 20
+    assert json.loads((out / NAMES[0] / "run.json").read_text())["resumed_from_epoch"] == 10
+    assert json.loads((out / NAMES[1] / "run.json").read_text())["resumed_from_epoch"] is None
+
+
+def test_rerun_skips_finished_runs(local_sweep, capsys):
+    spec, out, _ = local_sweep
+    before = {n: (out / n / "checkpoint.pt").stat().st_mtime_ns for n in NAMES}
+    assert main(["sweep", spec, "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "4 finished (skipped), 0 to resume, 0 to start" in captured.err
+    assert "0 done, 4 skipped, 0 failed" in captured.out
+    rows = _summary(out / "summary.csv")
+    assert {r["status"] for r in rows.values()} == {"skipped"}
+    assert all(r["final_epoch"] == "20" for r in rows.values())
+    assert before == {n: (out / n / "checkpoint.pt").stat().st_mtime_ns for n in NAMES}
+
+
+def test_failing_run_is_reported_and_the_others_finish(tmp_path, capsys):
+    spec = _write(tmp_path / "fail.toml", 'name = "{game}_s{seed}"\n' + TINY + f"""
+[grid]
+seed = [0, 1]
+[[include]]
+game = "multi-step"
+mnist_dir = "{tmp_path / 'nowhere'}"
+""")
+    out = tmp_path / "out"
+    assert main(["sweep", spec, "--out", str(out), "--workers", "2", "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert "FAILED multi-step_s0: MNIST directory" in captured.err
+    assert "2 done, 0 skipped, 1 failed" in captured.out
+    rows = _summary(out / "summary.csv")
+    assert [r["status"] for r in rows.values()] == ["done", "done", "failed"]
+    assert rows["multi-step_s0"]["error"].endswith("nowhere does not exist")
+    assert "Traceback" in (out / "multi-step_s0" / "error.txt").read_text()
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_backend(ray_instance, tmp_path):
+    spec = _write(tmp_path / "spec.toml", SPEC)
+    result = run_sweep(spec, tmp_path / "out", backend="ray", quiet=True)
+    assert [r["run"] for r in result.rows] == NAMES
+    assert [r["status"] for r in result.rows] == ["done"] * 4
+    assert ray_instance.is_initialized()  # a caller's Ray instance is left running
+    again = run_sweep(spec, tmp_path / "out", backend="ray", quiet=True)
+    assert [r["status"] for r in again.rows] == ["skipped"] * 4
+
+
+def test_ray_missing_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    spec = _write(tmp_path / "spec.toml", SPEC)
+    assert main(["sweep", spec, "--out", str(tmp_path / "out"), "--backend", "ray"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ('protocolscope: error: the ray backend needs Ray: '
+                   'pip install "protocolscope[ray]"')
+    assert not (tmp_path / "out").exists()
+
+
+BAD_SPECS = [
+    ("top-level", "workers = 3\n" + SPEC, "unknown key 'workers' (a sweep spec has"),
+    ("grid", TINY + "[grid]\nhiden = [8]\n", "unknown key 'hiden' in [grid]"),
+    ("base", SPEC.replace("hidden = 8", "hidden = 8\nlearning_rate = 0.1"),
+     "unknown key 'learning_rate' in [base]"),
+    ("exclude", SPEC + "[[exclude]]\nmetod = 'rial'\n", "unknown key 'metod' in [[exclude]] #1"),
+    ("not-a-list", TINY + "[grid]\nseed = 0\n", "[grid] seed must be a non-empty list"),
+    ("wrong-type", TINY + "[grid]\nseed = ['a']\n", "[grid] seed must be an integer, got 'a'"),
+    ("invalid-run", TINY + "[grid]\nepsilon = [0.1, 2.0]\n",
+     "run epsilon=2: epsilon must be in [0, 1], got 2.0"),
+    ("exclude-nothing", SPEC + "[[exclude]]\nmethod = 'nocomm'\n",
+     "[[exclude]] #1 matches no run"),
+    ("same-name", 'name = "{method}"\n' + SPEC, "two runs share the directory name 'dial'"),
+    ("bad-toml", "[base\n", "not a valid TOML file"),
+]
+
+
+@pytest.mark.parametrize("case,text,fragment", BAD_SPECS, ids=[c[0] for c in BAD_SPECS])
+def test_bad_spec_is_one_line_before_any_run(tmp_path, capsys, case, text, fragment):
+    spec = _write(tmp_path / "spec.toml", text)
+    assert main(["sweep", spec, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"protocolscope: error: {spec}: "), err
+    assert fragment in err, err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name,count", sorted(SHIPPED.items()))
+def test_shipped_specs_parse(name, count):
+    spec = load_spec(ROOT / "analysis" / "sweeps" / name)
+    assert len(spec.runs) == count
+    assert len({run.name for run in spec.runs}) == count
+
+
+def test_every_shipped_spec_is_tested():
+    assert sorted(p.name for p in (ROOT / "analysis" / "sweeps").glob("*.toml")) == sorted(SHIPPED)
+
+
+def test_shipped_switch_spec_has_the_paper_variants():
+    spec = load_spec(ROOT / "analysis" / "sweeps" / "fig3a_switch3.toml")
+    variants = {(r.config.method, r.config.share_parameters) for r in spec.runs}
+    assert variants == {("dial", True), ("dial", False), ("rial", True), ("rial", False),
+                        ("nocomm", True)}
+    assert {r.config.n_agents for r in spec.runs} == {3}
+    assert {r.config.epochs for r in spec.runs} == {5000}
+
+
+def test_plot_writes_a_png_of_mean_and_std_over_seeds(local_sweep, tmp_path, capsys):
+    _, out, _ = local_sweep
+    fig = tmp_path / "curves.png"
+    assert main(["plot", str(out), "--out", str(fig)]) == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "2 groups: method=dial (2); method=rial (2)" in capsys.readouterr().out
+    two = tmp_path / "two.png"
+    assert main(["plot", str(out / NAMES[0]), str(out / NAMES[1]), "--out", str(two),
+                 "--metric", "loss"]) == 0
+    assert "1 groups: parity/dial (2)" in capsys.readouterr().out
+    assert two.stat().st_size > 0
+
+
+def test_plot_of_a_directory_without_runs_is_one_line(tmp_path, capsys):
+    assert main(["plot", str(tmp_path), "--out", str(tmp_path / "f.png")]) == 2
+    assert "no run directories in it" in capsys.readouterr().err
+
+
+def test_tensorboard_writes_event_files(tmp_path, capsys):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "run"
+    assert main(["train", "parity", "--hidden", "8", "--epochs", "20", "--eval-every", "10",
+                 "--eval-episodes", "20", "--out", str(out), "--quiet", "--tensorboard"]) == 0
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    assert set(events.Tags()["scalars"]) == {"wall_s", "train_reward", "test_reward",
+                                             "test_normalised", "loss"}
+    assert [e.step for e in events.Scalars("test_normalised")] == [10, 20]
+
+
+def test_tensorboard_missing_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
+    out = tmp_path / "run"
+    assert main(["train", "parity", "--epochs", "1", "--out", str(out), "--tensorboard"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ('protocolscope: error: tensorboard logging needs the tensorboard package: '
+                   'pip install "protocolscope[tensorboard]"')
+    assert not out.exists()
