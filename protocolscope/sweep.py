@@ -192,14 +192,15 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>", text: str = "") -> 
 
     runs, seen = [], {}
     for point in points:
-        merged = {**base, **point}
         effective = {**defaults, **point}
-        values = {k: effective[k] for k in keys}
-        name = _run_name(template, values, effective, source)
         try:
-            config = TrainConfig(**merged)
+            config = TrainConfig(**{**base, **point})
         except ProtocolscopeError as err:
+            name = _run_name(template, {k: effective[k] for k in keys}, effective, source)
             raise ProtocolscopeError(f"{source}: run {name}: {err}") from None
+        resolved = config.to_dict()  # sigma's default resolved
+        values = {k: resolved[k] for k in keys}
+        name = _run_name(template, values, resolved, source)
         require(name not in seen,
                 f"{source}: two runs share the directory name {name!r} "
                 f"({seen.get(name)} and {values}); give them a distinct `name` template")
@@ -232,38 +233,44 @@ def _run_name(template: str | None, values: dict[str, Any], effective: dict[str,
 
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
-    """Train one run of a sweep (in a worker process or a Ray task); never raises.
+    """Skip, resume or train one run of a sweep (in a worker process or a Ray task).
 
-    A failure is returned as ``status == "failed"`` with a one-line ``error``; its
-    traceback goes to ``error.txt`` in the run directory.
+    Never raises: a failure is returned as ``status == "failed"`` with a one-line
+    ``error``, and its traceback goes to ``error.txt`` in the run directory.  The result
+    carries the run's metrics summary, read where the run's files are.
     """
     from protocolscope.train import train
 
     out = Path(task["out"])
     try:
-        train(TrainConfig.from_dict(task["config"]), out, resume=task["action"] == "resume",
-              overwrite=task["action"] == "overwrite", checkpoint_every=task["checkpoint_every"],
-              quiet=True, progress=False, tensorboard=task["tensorboard"])
-    except Exception as err:  # reported in the summary, never raised: the other runs go on
-        message = str(err)
+        config = TrainConfig.from_dict(task["config"])
+        action, error = plan_run(config, out)
+        status = {"skip": "skipped", "fail": "failed"}.get(action, "done")
+        if action not in ("skip", "fail"):
+            train(config, out, resume=action == "resume", overwrite=action == "overwrite",
+                  checkpoint_every=task["checkpoint_every"], quiet=True, progress=False,
+                  tensorboard=task["tensorboard"])
+            (out / _ERROR_FILE).unlink(missing_ok=True)
+    except Exception as err:  # reported in the summary, never raised: the others go on
+        status, error = "failed", str(err)
         if not isinstance(err, ProtocolscopeError):
-            message = f"{type(err).__name__}: {err}"
+            error = f"{type(err).__name__}: {err}"
         if out.is_dir():
             try:
                 atomic_write_text(out / _ERROR_FILE, traceback.format_exc())
             except ProtocolscopeError:
                 pass
-        return {"name": task["name"], "status": "failed", "error": _one_line(message)}
-    (out / _ERROR_FILE).unlink(missing_ok=True)
-    return {"name": task["name"], "status": "done", "error": ""}
+    return {"name": task["name"], "status": status, "error": _one_line(error) if error else "",
+            **metrics_summary(out)}
 
 
 def _one_line(message: str) -> str:
     return " ".join(message.split()) or "unknown error"
 
 
-def _plan(run: SweepRun, out: Path) -> tuple[str, str]:
-    """(action, error): skip, resume, overwrite (started, no checkpoint yet), fresh or fail."""
+def plan_run(config: TrainConfig, out: Path) -> tuple[str, str]:
+    """(action, error) for a run directory: ``skip`` (finished), ``resume``, ``overwrite``
+    (started but no checkpoint yet: nothing to keep), ``fresh`` or ``fail``."""
     from protocolscope.checkpoint import read_checkpoint_file
     from protocolscope.train import RUN_FILES
 
@@ -277,22 +284,25 @@ def _plan(run: SweepRun, out: Path) -> tuple[str, str]:
     except (ProtocolscopeError, ValueError, TypeError) as err:
         return "fail", _one_line(str(err))
     changed = [f for f in FIELD_TYPES if f != "epochs"
-               and getattr(saved, f) != getattr(run.config, f)]
+               and getattr(saved, f) != getattr(config, f)]
     if changed:
         f = changed[0]
         return "fail", (f"{out} holds a run with a different config ({f}: saved "
-                        f"{getattr(saved, f)!r}, spec {getattr(run.config, f)!r}); "
+                        f"{getattr(saved, f)!r}, spec {getattr(config, f)!r}); "
                         "move it away or change the spec")
-    if int(data["epoch"]) == run.config.epochs:
+    if int(data["epoch"]) == config.epochs:
         return "skip", ""
     return "resume", ""
 
 
-def _metrics_summary(out: Path) -> dict[str, Any]:
+def metrics_summary(out: Path) -> dict[str, Any]:
     from protocolscope.train import read_metrics
 
     path = out / "metrics.csv"
-    rows = read_metrics(path) if path.is_file() else []
+    try:
+        rows = read_metrics(path) if path.is_file() else []
+    except OSError:
+        rows = []
     if not rows:
         return {"final_epoch": "", "final_test_normalised": "", "best_test_normalised": "",
                 "wall_s": ""}
@@ -310,7 +320,13 @@ def _run_local(tasks: list[dict[str, Any]], workers: int,
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    context = multiprocessing.get_context("spawn")  # never fork a process that holds torch
+    # Never fork this process (it may hold torch's threads): "forkserver" forks fresh workers
+    # from a clean server that imported torch once; "spawn" where there is no forkserver.
+    if sys.platform.startswith("linux"):
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(["protocolscope.sweep", "protocolscope.train"])
+    else:  # macOS and Windows: spawn, their safe default
+        context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
     try:
         futures = {pool.submit(run_one, task): task for task in tasks}
@@ -365,7 +381,9 @@ def _run_ray(tasks: list[dict[str, Any]], workers: int, workers_given: bool,
 
 
 def _failed(task: dict[str, Any], message: str) -> dict[str, Any]:
-    return {"name": task["name"], "status": "failed", "error": _one_line(message)}
+    """A run whose worker died: its summary is read here, where the sweep runs."""
+    return {"name": task["name"], "status": "failed", "error": _one_line(message),
+            **metrics_summary(Path(task["out"]))}
 
 
 # ---------------------------------------------------------------- the sweep
@@ -422,25 +440,25 @@ def run_sweep(
         if always or not quiet:
             print(f"sweep: {line}", file=sys.stderr, flush=True)
 
+    # Runs seen finished here are skipped without a task; every other run's worker plans
+    # it again where its files are (a Ray cluster may see a directory this machine doesn't).
     results: dict[str, dict[str, Any]] = {}
-    tasks = []
+    tasks, resumed = [], 0
     for run in spec.runs:
-        action, error = _plan(run, out / run.name)
+        action, _ = plan_run(run.config, out / run.name)
         if action == "skip":
-            results[run.name] = {"name": run.name, "status": "skipped", "error": ""}
-        elif action == "fail":
-            results[run.name] = {"name": run.name, "status": "failed", "error": error}
-            say(f"FAILED {run.name}: {error}", always=True)
-        else:
-            tasks.append({"name": run.name, "config": run.config.to_dict(),
-                          "out": str((out / run.name).absolute()), "action": action,
-                          "checkpoint_every": checkpoint_every, "tensorboard": tensorboard})
+            results[run.name] = {"name": run.name, "status": "skipped", "error": "",
+                                 **metrics_summary(out / run.name)}
+            continue
+        resumed += action == "resume"
+        tasks.append({"name": run.name, "config": run.config.to_dict(),
+                      "out": str((out / run.name).absolute()),
+                      "checkpoint_every": checkpoint_every, "tensorboard": tensorboard})
     n_workers = workers or default_workers(spec)
     if backend == "local":
         n_workers = min(n_workers, max(1, len(tasks)))
     where = (f"Ray at {address}" if address else f"local Ray, {n_workers} CPUs") \
         if backend == "ray" else f"{n_workers} local workers"
-    resumed = sum(t["action"] == "resume" for t in tasks)
     skipped = sum(r["status"] == "skipped" for r in results.values())
     say(f"{len(spec.runs)} runs in {out}: {skipped} finished (skipped), {resumed} to resume, "
         f"{len(tasks) - resumed} to start; {where}")
@@ -455,9 +473,9 @@ def run_sweep(
         if result["status"] == "failed":
             say(f"{head} FAILED {result['name']}: {result['error']}", always=True)
         else:
-            m = _metrics_summary(out / result["name"])
-            say(f"{head} done {result['name']}: epoch {m['final_epoch']}, test normalised "
-                f"{m['final_test_normalised']} (best {m['best_test_normalised']}), "
+            say(f"{head} {result['status']} {result['name']}: epoch {result['final_epoch']}, "
+                f"test normalised {result['final_test_normalised']} "
+                f"(best {result['best_test_normalised']}), "
                 f"{time.perf_counter() - start:.1f} s into the sweep")
 
     if tasks:
@@ -470,8 +488,7 @@ def run_sweep(
     for run in spec.runs:
         result = results[run.name]
         rows.append({"run": run.name, **{k: format_value(v) for k, v in run.values.items()},
-                     "status": result["status"], **_metrics_summary(out / run.name),
-                     "error": result["error"]})
+                     **{k: result.get(k, "") for k in SUMMARY_FIELDS}})
     summary = out / "summary.csv"
     atomic_write_text(summary, _csv_text(rows, ("run", *spec.keys, *SUMMARY_FIELDS)))
     return SweepResult(spec=spec, out_dir=out, rows=rows, summary_path=summary)

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
-from protocolscope.sweep import load_spec, run_sweep
+from protocolscope.sweep import load_spec, run_one, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -91,13 +92,20 @@ game = "multi-step"
 mnist_dir = "{tmp_path / 'nowhere'}"
 """)
     out = tmp_path / "out"
+    # a run directory that holds another config's run is reported, never replaced
+    train(TrainConfig(game="parity", hidden=16, epochs=10, eval_every=10, eval_episodes=20,
+                      seed=1), out / "parity_s1", quiet=True)
     assert main(["sweep", spec, "--out", str(out), "--workers", "2", "--quiet"]) == 1
     captured = capsys.readouterr()
     assert "FAILED multi-step_s0: MNIST directory" in captured.err
-    assert "2 done, 0 skipped, 1 failed" in captured.out
+    assert "1 done, 0 skipped, 2 failed" in captured.out
     rows = _summary(out / "summary.csv")
-    assert [r["status"] for r in rows.values()] == ["done", "done", "failed"]
+    assert [r["status"] for r in rows.values()] == ["done", "failed", "failed"]
     assert rows["multi-step_s0"]["error"].endswith("nowhere does not exist")
+    assert "holds a run with a different config (hidden: saved 16, spec 8)" in rows[
+        "parity_s1"]["error"]
+    assert rows["parity_s1"]["final_epoch"] == "10"
+    assert load_checkpoint(out / "parity_s1" / "checkpoint.pt").config.hidden == 16
     assert "Traceback" in (out / "multi-step_s0" / "error.txt").read_text()
 
 
@@ -218,3 +226,40 @@ def test_tensorboard_missing_is_one_line(tmp_path, capsys, monkeypatch):
     assert err == ('protocolscope: error: tensorboard logging needs the tensorboard package: '
                    'pip install "protocolscope[tensorboard]"')
     assert not out.exists()
+
+
+def test_a_worker_skips_a_finished_run_it_sees(local_sweep):
+    """With Ray the driver may not see the run directories; the worker plans each run."""
+    spec, out, _ = local_sweep
+    run = load_spec(spec).runs[1]
+    result = run_one({"name": run.name, "config": run.config.to_dict(),
+                      "out": str(out / run.name), "checkpoint_every": 1000,
+                      "tensorboard": False})
+    assert (result["status"], result["final_epoch"], result["error"]) == ("skipped", 20, "")
+
+
+def test_the_spec_in_the_docs_parses(tmp_path):
+    text = (ROOT / "docs" / "sweeps.md").read_text(encoding="utf-8")
+    block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
+    spec = load_spec(_write(tmp_path / "doc.toml", block))
+    assert len(spec.runs) == 3 * 2 * 3 - 3 + 2
+    assert spec.runs[-1].name == "dial_shareTrue_sigma1_s0"
+
+
+def test_resumed_tensorboard_run_drops_events_after_its_checkpoint(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from torch.utils.tensorboard import SummaryWriter
+
+    cfg = TrainConfig(game="parity", hidden=8, epochs=20, eval_every=10, eval_episodes=20)
+    train(cfg, tmp_path, quiet=True, tensorboard=True)
+    stale = SummaryWriter(str(tmp_path / "tensorboard"))  # as if logged, then killed
+    stale.add_scalar("test_normalised", 999.0, 30)
+    stale.close()
+    train(TrainConfig(**{**cfg.to_dict(), "epochs": 30}), tmp_path, resume=True, quiet=True,
+          tensorboard=True)
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    scalars = events.Scalars("test_normalised")
+    assert [e.step for e in scalars] == [10, 20, 30]
+    assert scalars[-1].value != 999.0
