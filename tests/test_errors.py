@@ -26,6 +26,7 @@ def files(tmp_path_factory):
                  "t10k-images-idx3-ubyte", "t10k-labels-idx1-ubyte"):
         (bad_mnist / (name + ".gz")).write_bytes(gzip.compress(b"\x00\x00\x08\x03garbage"))
     (root / "afile").write_text("x")
+    (root / "bad_spec.toml").write_text('[base]\ngame = "parity"\nlearning_rate = 0.1\n')
     return root
 
 
@@ -84,6 +85,9 @@ CASES = [
     ("rollout-unknown", ["rollout", "poker"], "unknown game 'poker'"),
     ("capacity-sigma-zero", ["capacity", "--sigma", "0"], "sigma must be > 0"),
     ("unknown-command", ["fly"], "invalid choice: 'fly'"),
+    ("sweep-unknown-key", ["sweep", "{root}/bad_spec.toml", "--out", "{root}/sw"],
+     "learning_rate"),
+    ("sweep-missing-spec", ["sweep", "{root}/nope.toml", "--out", "{root}/sw2"], "nope.toml"),
 ]
 
 
@@ -110,3 +114,35 @@ def test_debug_shows_the_traceback(files):
 
 def test_at_least_twenty_cases():
     assert len(CASES) >= 20
+
+
+def test_episodes_of_another_game_are_refused(files):
+    from protocolscope import load_checkpoint, sample_episodes
+    from protocolscope.analysis import digit_code_table, fit_switch_tree
+    from protocolscope.errors import ProtocolscopeError
+
+    parity = sample_episodes(load_checkpoint(files / "run" / "checkpoint.pt"), 20)
+    with pytest.raises(ProtocolscopeError, match="from game 'parity'"):
+        fit_switch_tree(parity)
+    with pytest.raises(ProtocolscopeError, match="from game 'parity'"):
+        digit_code_table(parity)
+
+
+def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    from protocolscope import load_checkpoint
+    from protocolscope.errors import ProtocolscopeError
+    from protocolscope.learner import Learner
+
+    cfg = TrainConfig(game="parity", hidden=8, epochs=40, eval_every=10, eval_episodes=10)
+    original = Learner.train_epoch
+    calls = []
+
+    def poisoned(self, generator):
+        loss, reward = original(self, generator)
+        calls.append(1)
+        return (loss * float("nan") if len(calls) > 25 else loss), reward
+
+    monkeypatch.setattr(Learner, "train_epoch", poisoned)
+    with pytest.raises(ProtocolscopeError, match="diverged: loss is nan at epoch 30"):
+        train(cfg, tmp_path / "run", checkpoint_every=10, quiet=True)
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt").epoch == 20
