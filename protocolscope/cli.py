@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import protocolscope
-from protocolscope.config import METHODS, TrainConfig
+from protocolscope.config import FIELD_HELP, METHODS, TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import GAMES, make_game
 from protocolscope.games.base import random_policy_reward
@@ -73,7 +73,9 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
         flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
         kind = types[str(f.type)]
         p.add_argument(flag, dest=f.name, type=kind, default=f.default,
-                       help=f"(default: {f.default})")
+                       metavar=f.name.split("_")[-1].upper(),
+                       help=FIELD_HELP.get(f.name, "")
+                       + ("" if f.default is None else f" (default: {f.default})"))
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

@@ -15,6 +15,32 @@ METHODS = ("dial", "rial", "nocomm")
 DEFAULT_SIGMA = {"multi-step": 0.5}
 
 
+#: one line per TrainConfig field, for ``protocolscope train --help``
+FIELD_HELP = {
+    "n_agents": "number of agents (switch; default 3)",
+    "n_steps": "steps per episode (default: the game's, e.g. 4n-6 for switch)",
+    "message_bits": "bits per message (MNIST games; default 1)",
+    "mnist_dir": "directory of MNIST IDX files (default: the embedded 5,000 digits)",
+    "epochs": "training epochs; one epoch is one batch of parallel episodes",
+    "batch_size": "parallel episodes per epoch (B)",
+    "hidden": "hidden size of every C-Net layer",
+    "sigma": "std of the DRU noise during training (default 2; 0.5 on multi-step)",
+    "threshold": "execution-time DRU threshold on m (the paper: 0)",
+    "epsilon": "epsilon of the epsilon-greedy policy",
+    "gamma": "discount factor",
+    "lr": "RMSProp learning rate",
+    "momentum": "RMSProp momentum (0 as the original code; the paper says 0.95)",
+    "rms_alpha": "RMSProp smoothing constant",
+    "rms_eps": "RMSProp epsilon",
+    "grad_clip": "clip the gradient's global L2 norm to this (0: off)",
+    "target_update": "epochs between target network resets",
+    "eval_every": "epochs between greedy test evaluations",
+    "eval_episodes": "episodes per test evaluation",
+    "seed": "seed of initialisation, episodes, exploration and channel noise",
+    "threads": "torch intra-op threads",
+}
+
+
 @dataclass
 class TrainConfig:
     """Everything that defines a training run (the paper's defaults)."""

@@ -150,3 +150,18 @@ def test_subprocess_unknown_game(cli_runs):
     assert result.stdout == ""
     assert result.stderr.startswith("protocolscope: error: unknown game 'nope'")
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+
+
+def test_every_train_config_field_has_a_documented_flag(capsys):
+    import dataclasses
+
+    from protocolscope.config import FIELD_HELP, TrainConfig
+
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert fields - {"game", "method", "share_parameters"} <= set(FIELD_HELP)
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
+    for flag in ("--agents", "--steps", "--bits", "--sigma", "--momentum", "--no-sharing",
+                 "--resume", "--overwrite", "--tensorboard", "--checkpoint-every"):
+        assert flag in out
