@@ -78,6 +78,17 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
                        + ("" if f.default is None else f" (default: {f.default})"))
 
 
+def add_rollout_flags(p: argparse.ArgumentParser) -> None:
+    """What ``evaluate`` and ``sample`` share: a checkpoint and which episodes to play."""
+    p.add_argument("checkpoint", metavar="CKPT")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", choices=("train", "test"), default="test",
+                   help="MNIST digits: held-out (test, default) or training")
+    p.add_argument("--channel", choices=("discrete", "training"), default="discrete",
+                   help="DIAL channel: thresholded (execution) or noisy (training)")
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     names = [f.name for f in dataclasses.fields(TrainConfig)]
     return TrainConfig(**{name: getattr(args, name) for name in names})
@@ -270,19 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")
-    p.add_argument("checkpoint", metavar="CKPT")
-    p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split", choices=("train", "test"), default="test")
-    p.add_argument("--channel", choices=("discrete", "training"), default="discrete")
+    add_rollout_flags(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("sample", help="record greedy episodes of a checkpoint to .npz")
-    p.add_argument("checkpoint", metavar="CKPT")
-    p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split", choices=("train", "test"), default="test")
-    p.add_argument("--channel", choices=("discrete", "training"), default="discrete")
+    add_rollout_flags(p)
     p.add_argument("--out", required=True, metavar="FILE.npz")
     p.set_defaults(func=cmd_sample)
 

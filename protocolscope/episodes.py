@@ -124,10 +124,9 @@ def sample_episodes(
     ``channel="discrete"`` is execution (DIAL messages thresholded); ``"training"``
     uses the noisy DRU.  ``split`` picks the MNIST digits (held-out by default).
     """
-    require(isinstance(n_episodes, int) and n_episodes > 0,
-            f"episodes must be a positive integer, got {n_episodes!r}")
-    require(channel in ("discrete", "training"),
-            f"channel must be 'discrete' or 'training', got {channel!r}")
+    from protocolscope.evaluate import check_rollout_request
+
+    check_rollout_request(n_episodes, channel)
     cfg, game, net = checkpoint.config, checkpoint.game, checkpoint.net
     net.eval()
     with torch.inference_mode():

@@ -16,6 +16,14 @@ if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
 
 
+def check_rollout_request(episodes: int, channel: str) -> None:
+    """Validate the episode count and channel of an evaluation or sampling request."""
+    require(isinstance(episodes, int) and episodes > 0,
+            f"episodes must be a positive integer, got {episodes!r}")
+    require(channel in ("discrete", "training"),
+            f"channel must be 'discrete' or 'training', got {channel!r}")
+
+
 def evaluate_network(
     net: CNet,
     game: Game,
@@ -31,10 +39,7 @@ def evaluate_network(
     ``channel="discrete"`` thresholds DIAL messages (execution); ``"training"`` uses
     the noisy DRU of training instead.  Batch norm uses its running statistics.
     """
-    require(isinstance(episodes, int) and episodes > 0,
-            f"episodes must be a positive integer, got {episodes!r}")
-    require(channel in ("discrete", "training"),
-            f"channel must be 'discrete' or 'training', got {channel!r}")
+    check_rollout_request(episodes, channel)
     was_training = net.training
     net.eval()
     try:
