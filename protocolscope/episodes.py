@@ -11,6 +11,7 @@ as bits (RIAL has no real-valued message); for NoComm zeros.
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +23,9 @@ import torch
 import protocolscope
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.evaluate import check_rollout_request
 from protocolscope.rollout import rollout
+from protocolscope.storage import atomic_write_bytes
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
@@ -72,10 +75,6 @@ class Episodes:
 
     def save(self, path: str | Path) -> None:
         """Write a compressed ``.npz`` (atomically)."""
-        import io
-
-        from protocolscope.storage import atomic_write_bytes
-
         header = {"format": EPISODES_FORMAT, "game": self.game, "method": self.method,
                   "game_options": self.game_options, "meta": self.meta,
                   "state_keys": sorted(self.state)}
@@ -124,8 +123,6 @@ def sample_episodes(
     ``channel="discrete"`` is execution (DIAL messages thresholded); ``"training"``
     uses the noisy DRU.  ``split`` picks the MNIST digits (held-out by default).
     """
-    from protocolscope.evaluate import check_rollout_request
-
     check_rollout_request(n_episodes, channel)
     cfg, game, net = checkpoint.config, checkpoint.game, checkpoint.net
     net.eval()
