@@ -162,18 +162,24 @@ class GroupGRUCell(nn.Module):
         self.b_ih = _uniform((groups, 1, 3 * hidden), hidden)
         self.b_hh = _uniform((groups, 1, 3 * hidden), hidden)
 
-    def forward(self, x: Tensor, h: Tensor) -> Tensor:
+    def forward(self, x: Tensor, h: Tensor | None) -> Tensor:
         return self.from_input_gates(group_affine(self.b_ih, x, self.w_ih), h)
 
-    def from_input_gates(self, gi: Tensor, h: Tensor) -> Tensor:
-        """The cell, given its input projection ``gi = b_ih + x @ w_ih`` (G, R, 3H)."""
-        gh = group_affine(self.b_hh, h, self.w_hh)
+    def from_input_gates(self, gi: Tensor, h: Tensor | None) -> Tensor:
+        """The cell, given its input projection ``gi = b_ih + x @ w_ih`` (G, R, 3H).
+
+        ``h=None`` is the zero state of an episode's first step: then ``h @ w_hh`` is
+        zero and its matmul (forward and backward) is skipped, ~7 % of a Switch n=3
+        epoch's FLOPs (docs/performance.md).
+        """
+        gh = self.b_hh if h is None else group_affine(self.b_hh, h, self.w_hh)
         i_r, i_z, i_n = gi.chunk(3, dim=-1)
         h_r, h_z, h_n = gh.chunk(3, dim=-1)
         r = torch.sigmoid(i_r + h_r)
         z = torch.sigmoid(i_z + h_z)
         n = torch.tanh(i_n + r * h_n)
-        return torch.lerp(n, h, z)  # (1 - z) * n + z * h
+        # (1 - z) * n + z * h; a 0-d zero for h=None keeps lerp's rounding, bit for bit
+        return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
 
 class CNet(nn.Module):
@@ -284,7 +290,7 @@ class CNet(nn.Module):
         obs: Tensor,
         incoming: Tensor,
         prev_action: Tensor,
-        h: tuple[Tensor, Tensor],
+        h: tuple[Tensor, Tensor] | None,
         prev_message: Tensor | None = None,
         task_embedding: Tensor | None = None,
         step: int = 0,
@@ -296,7 +302,8 @@ class CNet(nn.Module):
             obs: (B, n) long (discrete) or (B, n, C, 28, 28) float (image).
             incoming: (B, n, bits) messages received this step.
             prev_action: (B, n) long, ``n_actions`` meaning "no action yet".
-            h: recurrent state from :meth:`initial_state` or the previous call.
+            h: recurrent state from :meth:`initial_state` or the previous call;
+                ``None`` is the zero state (as :meth:`initial_state`, cheaper).
             prev_message: (B, n) long, own last message index (RIAL), ``2**bits`` = none.
             task_embedding: a cached :meth:`task_gates` of ``obs`` (static images).
             step: the time step (0-based), for the message batch norm's statistics.
@@ -333,8 +340,8 @@ class CNet(nn.Module):
             w_msg = group_mm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
             bias = bias + group_mm(self.msg_fc.bias, w_ih)
             gi = gi + group_mm(self.msg_bn(self.to_groups(incoming), step), w_msg)
-        h1 = self.gru1.from_input_gates(gi + bias, h[0])
-        h2 = self.gru2(h1, h[1])
+        h1 = self.gru1.from_input_gates(gi + bias, None if h is None else h[0])
+        h2 = self.gru2(h1, None if h is None else h[1])
         out = self.out_fc2(F.relu(self.out_fc1(h2)))
         out = self.from_groups(out, b)
         return out[..., : spec.n_actions], out[..., spec.n_actions :], (h1, h2)

@@ -92,8 +92,7 @@ def rollout(
     """
     batch = game.reset(batch_size, generator, split=split)
     b, n, bits, n_act = batch_size, game.n_agents, game.message_bits, game.n_actions
-    h = net.initial_state(b)
-    h_target = target.initial_state(b) if target is not None else None
+    h = h_target = None  # the zero state: the first step skips the recurrent matmuls
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
     prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
     sent: Tensor | None = None

@@ -69,6 +69,31 @@ def test_ns_outputs_depend_only_on_own_weights():
     assert not torch.equal(q0[:, 2], q1[:, 2])
 
 
+@pytest.mark.parametrize("share", [True, False])
+def test_zero_state_shortcut_matches_explicit_zeros(share):
+    """h=None (the first step, recurrent matmuls skipped) equals initial_state(): bit for bit
+    in outputs and new state, to rounding in the gradients."""
+    torch.manual_seed(0)
+    cfg = _small(game="switch", share_parameters=share)
+    game = cfg.make_game()
+    net = build_network(cfg, game).train()
+    batch = game.reset(8, torch.Generator().manual_seed(0))
+    args = (game.observe(batch, 0), torch.rand(8, 3, 1), torch.full((8, 3), 2))
+    results = []
+    for h in (None, net.initial_state(8)):
+        net.zero_grad()
+        q, m, (h1, h2) = net(*args, h)
+        (q.sum() + m.sum() + h2.sum()).backward()
+        grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone()  # w_hh unused
+                 for p in net.parameters()]
+        results.append([q, m, h1, h2, *grads])
+    for i, (a, b) in enumerate(zip(*results)):
+        if i < 4:  # forward: the same arithmetic
+            assert torch.equal(a, b)
+        else:  # gradients: the bias gradient is summed in another order
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
 def test_td_target_gamma_one_with_terminal_masking():
     # T=3, B=2, n=1.  Episode 0 ends at step 1 (Tell, reward -1); episode 1 runs to the end.
     q = torch.tensor([[[0.5], [0.1]], [[0.2], [0.3]], [[9.0], [0.4]]])
