@@ -1,9 +1,10 @@
 """Copy a finished run into the repository: its curve, and for seed 0 its checkpoint.
 
-    python analysis/export_run.py RUN_DIR NAME
+    python analysis/export_run.py RUN_DIR NAME [--checkpoint auto|always|never]
 
-writes ``analysis/results/NAME_s<seed>.csv`` (the learning curve) and, for seed 0,
-``trained/NAME/`` with an inference-only ``checkpoint.pt`` (weights and config, no
+writes ``analysis/results/NAME_s<seed>.csv`` (the learning curve) and, for seed 0
+(``--checkpoint auto``, the default; ``always``: any seed, into ``trained/NAME_s<seed>/``
+when the seed is not 0; ``never``: the curve only, for sweep cells), ``trained/NAME/`` with an inference-only ``checkpoint.pt`` (weights and config, no
 optimiser), ``metrics.csv``, ``config.json`` and ``command.txt`` (the exact command
 that produced the run, from its ``run.json``).
 """
@@ -27,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("name")
+    parser.add_argument("--checkpoint", choices=("auto", "always", "never"), default="auto",
+                        help="export the checkpoint too: seed 0 only (auto), always, never")
     args = parser.parse_args(argv)
     run = args.run_dir
     ckpt = load_checkpoint(run / "checkpoint.pt")
@@ -36,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     seed = ckpt.config.seed
     RESULTS.mkdir(exist_ok=True)
     shutil.copyfile(run / "metrics.csv", RESULTS / f"{args.name}_s{seed}.csv")
-    if seed == 0:
-        dest = TRAINED / args.name
+    if args.checkpoint == "always" or (args.checkpoint == "auto" and seed == 0):
+        dest = TRAINED / (args.name if seed == 0 else f"{args.name}_s{seed}")
         dest.mkdir(parents=True, exist_ok=True)
         save_checkpoint(dest / "checkpoint.pt", ckpt.config, ckpt.net, ckpt.epoch,
                         wall_s=float(ckpt.meta.get("wall_s") or 0.0))

@@ -138,7 +138,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     ckpt = load_checkpoint(args.checkpoint)
     result = evaluate(ckpt, episodes=args.episodes, seed=args.seed, split=args.split,
-                      channel=args.channel)
+                      channel=args.channel, recalibrate=args.recalibrate)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -282,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")
     add_rollout_flags(p)
+    p.add_argument("--recalibrate", action="store_true",
+                   help="re-estimate the message batch norm statistics on the discrete "
+                        "channel first (DIAL; docs/learners.md)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("sample", help="record greedy episodes of a checkpoint to .npz")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -55,18 +56,75 @@ def evaluate_network(
             "episodes": episodes, "seed": seed, "split": split, "channel": channel}
 
 
+def recalibrate_message_norm(
+    net: CNet,
+    game: Game,
+    method: str,
+    dru: DRU,
+    episodes: int = 1000,
+    seed: int = 0,
+    split: str = "train",
+) -> CNet:
+    """A copy of ``net`` whose message batch norm statistics describe the discrete channel.
+
+    The running statistics of the message batch norm are averages over training, where
+    DIAL's receivers get ``Logistic(m + noise)``; at execution they get ``1{m > 0}``.
+    When a protocol uses intermediate message levels the two distributions differ, and
+    the receivers normalise the discrete messages with the wrong mean and variance.
+    This re-estimates each step's statistics from one greedy rollout of ``episodes``
+    episodes through the discretised channel (the batch statistics of that rollout),
+    leaving every weight as it is.  Only DIAL has a channel that changes at execution;
+    for RIAL and NoComm the copy is unchanged.  See docs/learners.md for the measured
+    effect.
+    """
+    check_rollout_request(episodes, "discrete")
+    calibrated = copy.deepcopy(net).eval()
+    if method != "dial" or not calibrated.spec.listens:
+        return calibrated
+    norm = calibrated.msg_bn
+    norm.train()  # batch statistics, and running statistics := those (momentum 1)
+    norm.momentum = 1.0
+    try:
+        with torch.inference_mode():
+            gen = torch.Generator().manual_seed(seed)
+            rollout(calibrated, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
+                    noisy_channel=False, split=split)
+    finally:
+        norm.momentum = net.msg_bn.momentum
+        calibrated.eval()
+    return calibrated
+
+
 def evaluate(
     checkpoint: Checkpoint,
     episodes: int = 1000,
     seed: int = 0,
     split: str = "test",
     channel: str = "discrete",
+    recalibrate: bool = False,
 ) -> dict[str, Any]:
-    """Evaluate a loaded checkpoint (see :func:`protocolscope.load_checkpoint`)."""
+    """Evaluate a loaded checkpoint (see :func:`protocolscope.load_checkpoint`).
+
+    ``recalibrate=True`` first re-estimates the message batch norm statistics on the
+    discrete channel (:func:`recalibrate_message_norm`, ``episodes`` episodes of the
+    training split, seed ``seed + 1``); it applies to ``channel="discrete"`` only.
+    """
     cfg = checkpoint.config
+    dru = DRU(cfg.sigma, cfg.threshold)
+    require(isinstance(recalibrate, bool), f"recalibrate must be True or False, got "
+            f"{recalibrate!r}")
+    require(not (recalibrate and channel != "discrete"),
+            "recalibrate re-estimates the statistics of the discrete channel: use it with "
+            "channel='discrete'")
+    net = checkpoint.net
+    if recalibrate:
+        check_rollout_request(episodes, channel)
+        net = recalibrate_message_norm(net, checkpoint.game, cfg.method, dru,
+                                       episodes=episodes, seed=seed + 1)
     result: dict[str, Any] = evaluate_network(
-        checkpoint.net, checkpoint.game, cfg.method, DRU(cfg.sigma, cfg.threshold),
+        net, checkpoint.game, cfg.method, dru,
         episodes=episodes, seed=seed, split=split, channel=channel,
     )
     result["epoch"] = checkpoint.epoch
+    result["recalibrated"] = recalibrate
     return result

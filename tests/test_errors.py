@@ -77,6 +77,8 @@ CASES = [
     ("truncated-checkpoint", ["evaluate", "{root}/truncated.pt"], "truncated"),
     ("zero-eval", ["evaluate", "{root}/run/checkpoint.pt", "--episodes", "0"],
      "episodes must be a positive integer"),
+    ("recalibrate-training", ["evaluate", "{root}/run/checkpoint.pt", "--recalibrate",
+                              "--channel", "training"], "use it with channel='discrete'"),
     ("negative-sample", ["sample", "{root}/run/checkpoint.pt", "--episodes", "-5", "--out",
                          "{root}/e.npz"], "episodes must be a positive integer"),
     ("sample-unwritable", ["sample", "{root}/run/checkpoint.pt", "--episodes", "5", "--out",
