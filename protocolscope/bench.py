@@ -54,14 +54,17 @@ def epoch_flops(config: TrainConfig) -> float:
     rows, h = config.batch_size * game.n_agents, config.hidden
     outputs = {"dial": game.message_bits, "rial": 2**game.message_bits, "nocomm": 0}
     out = game.n_actions + outputs[config.method]
-    step = 2 * rows * h * 3 * h + 2 * (2 * rows * h * 3 * h) + 2 * rows * h * h + 2 * rows * h * out
+    recurrent = 2 * (2 * rows * h * 3 * h)  # h @ w_hh of both GRU layers
+    step = recurrent + 2 * rows * h * 3 * h + 2 * rows * h * h + 2 * rows * h * out
     per_episode = 0.0
     if game.obs_kind == "image":
         d_img = 1
         for d in game.obs_shape:
             d_img *= d
         per_episode = 2 * rows * (d_img * h + h * h + h * 3 * h)
-    return 4.0 * (game.n_steps * step + per_episode)  # 3x online (fwd + bwd) + 1x target
+    # 3x online (fwd + bwd) + 1x target; the first step starts from h = 0 and skips the
+    # recurrent matmuls (cnet.GroupGRUCell)
+    return 4.0 * (game.n_steps * step - recurrent + per_episode)
 
 
 def matmul_rate(rows: int, hidden: int, repeats: int = 200) -> float:

@@ -5,12 +5,15 @@ from protocolscope.config import TrainConfig
 
 def test_epoch_flops_switch_n3_is_about_one_gflop():
     flops = epoch_flops(TrainConfig(game="switch"))
-    assert 0.6e9 < flops < 1.2e9  # ~0.76 GFLOP: GRU1 input projection is folded
-    # linear in agents (rows) at fixed T, linear in T at fixed agents
+    # ~0.68 GFLOP: GRU1's input projection is folded, step 1 skips the recurrent matmuls
+    assert 0.6e9 < flops < 1.2e9
+    # linear in agents (rows) at fixed T; affine in T at fixed agents (step 1 is cheaper)
     f3 = epoch_flops(TrainConfig(game="switch", n_agents=3, n_steps=6))
     f6 = epoch_flops(TrainConfig(game="switch", n_agents=6, n_steps=6))
     f3_12 = epoch_flops(TrainConfig(game="switch", n_agents=3, n_steps=12))
-    assert abs(f6 / f3 - 2) < 1e-9 and abs(f3_12 / f3 - 2) < 1e-9
+    f3_18 = epoch_flops(TrainConfig(game="switch", n_agents=3, n_steps=18))
+    assert abs(f6 / f3 - 2) < 1e-9
+    assert abs((f3_18 - f3_12) / (f3_12 - f3) - 1) < 1e-9 and f3_12 > 2 * f3
 
 
 def test_quick_bench_runs(tmp_path, capsys):
