@@ -8,7 +8,8 @@ import pytest
 
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
-           "appc_channel.py", "appc_sigma_sweep.py", "summary.py"]
+           "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py",
+           "summary.py"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -18,7 +19,7 @@ def test_script_runs(script, tmp_path):
         args += ["--out", str(tmp_path)]
     done = subprocess.run(args, cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    if script in ("appc_channel.py", "appb_parity.py", "appc_sigma_sweep.py"):
+    if script in ("appc_channel.py", "appb_parity.py", "appc_sigma_sweep.py", "bench_scaling.py"):
         assert list(tmp_path.glob("*.png")), done.stdout
     if script == "summary.py":
         assert "| configuration |" in done.stdout
