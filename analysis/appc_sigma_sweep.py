@@ -72,7 +72,7 @@ def main() -> None:
         points = [(steps, np.mean(cells[(steps, sigma)]["ratio"]))
                   for steps in STEPS if (steps, sigma) in cells]
         if points:
-            x, y = zip(*points)
+            x, y = zip(*points, strict=True)
             ax.plot(x, y, marker="o", color=f"C{i}", label=f"sigma = {sigma:g}")
     ax.axhline(1.0, color="grey", lw=0.8, ls=":")
     ax.set_xticks(STEPS)

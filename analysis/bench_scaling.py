@@ -34,9 +34,10 @@ def main() -> None:
         ax_b.plot([r["batch_size"] for r in rows], [r["ms_per_epoch"] for r in rows],
                   marker="o", label=f"{threads} thread(s)")
         for r in sections["agents"]:
+            per_agent_step = r["ms_per_epoch"] / (r["n_agents"] * r["n_steps"])
             print(f"threads={threads} n={r['n_agents']} T={r['n_steps']}: "
-                  f"{r['ms_per_epoch']:.1f} ms, {r['ms_per_epoch'] / (r['n_agents'] * r['n_steps']):.2f}"
-                  f" ms per agent-step, {r['ratio_to_bound']:.2f}x the FLOP bound")
+                  f"{r['ms_per_epoch']:.1f} ms, {per_agent_step:.2f} ms per agent-step, "
+                  f"{r['ratio_to_bound']:.2f}x the FLOP bound")
     one = runs[min(runs)]
     ax_n.plot([r["n_agents"] * r["n_steps"] for r in one["agents"]],
               [r["flop_bound_ms"] for r in one["agents"]], ls=":", color="grey",

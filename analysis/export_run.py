@@ -2,11 +2,13 @@
 
     python analysis/export_run.py RUN_DIR NAME [--checkpoint auto|always|never]
 
-writes ``analysis/results/NAME_s<seed>.csv`` (the learning curve) and, for seed 0
-(``--checkpoint auto``, the default; ``always``: any seed, into ``trained/NAME_s<seed>/``
-when the seed is not 0; ``never``: the curve only, for sweep cells), ``trained/NAME/`` with an inference-only ``checkpoint.pt`` (weights and config, no
-optimiser), ``metrics.csv``, ``config.json`` and ``command.txt`` (the exact command
-that produced the run, from its ``run.json``).
+writes ``analysis/results/NAME_s<seed>.csv`` (the learning curve) and the checkpoint
+directory ``trained/NAME/``: an inference-only ``checkpoint.pt`` (weights and config,
+no optimiser), ``metrics.csv``, ``config.json`` and ``command.txt`` (the exact command
+that produced the run, from its ``run.json``).  ``--checkpoint auto`` (the default)
+exports the checkpoint for seed 0 only; ``always`` for any seed (into
+``trained/NAME_s<seed>/`` when the seed is not 0); ``never`` writes the curve only
+(sweep cells).
 """
 
 from __future__ import annotations

@@ -87,7 +87,7 @@ def test_zero_state_shortcut_matches_explicit_zeros(share):
         grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone()  # w_hh unused
                  for p in net.parameters()]
         results.append([q, m, h1, h2, *grads])
-    for i, (a, b) in enumerate(zip(*results)):
+    for i, (a, b) in enumerate(zip(*results, strict=True)):
         if i < 4:  # forward: the same arithmetic
             assert torch.equal(a, b)
         else:  # gradients: the bias gradient is summed in another order
