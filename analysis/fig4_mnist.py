@@ -18,13 +18,17 @@ def main() -> None:
         if drawn:
             fig.savefig(args.out / name, dpi=120)
             print(f"wrote {args.out / name} ({', '.join(drawn)})")
-    ckpt = trained("multistep_dial")
-    if ckpt is not None:
+    for run, name in (("multistep_dial", "fig4c_multistep_code.png"),
+                      ("multistep_dial_s1", "fig4c_multistep_code_s1.png")):
+        ckpt = trained(run)
+        if ckpt is None:
+            continue
         code = digit_code_table(sample_episodes(ckpt, n_episodes=1000, seed=0), agent=0)
         fig, (ax,) = new_figure(width=5, height=4.5)
         code.plot(ax=ax)
-        fig.savefig(args.out / "fig4c_multistep_code.png", dpi=120)
-        print(f"wrote fig4c_multistep_code.png: decoding accuracy {code.decoding_accuracy:.3f} "
+        ax.set_title(f"{ax.get_title()} ({run})")
+        fig.savefig(args.out / name, dpi=120)
+        print(f"wrote {name}: decoding accuracy {code.decoding_accuracy:.3f} "
               f"(held-out {code.held_out_accuracy:.3f}, chance {code.chance:.3f})")
     ckpt = trained("colourdigit_dial")
     if ckpt is not None:
