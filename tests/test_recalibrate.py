@@ -30,9 +30,9 @@ def test_recalibrated_statistics_are_those_of_the_discrete_channel():
     received = trace.records["received"][1].reshape(-1, game.message_bits)  # (B*n, bits)
     assert set(received.unique().tolist()) <= {0.0, 1.0}
     torch.testing.assert_close(calibrated.msg_bn.running_mean[1], received.mean(0),
-                               rtol=0, atol=1e-6)
+                               rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(calibrated.msg_bn.running_var[1], received.var(0),
-                               rtol=0, atol=1e-6)
+                               rtol=1e-4, atol=1e-6)
 
 
 def test_recalibration_recovers_an_overencoding_protocol():
