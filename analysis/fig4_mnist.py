@@ -26,7 +26,7 @@ def main() -> None:
         code = digit_code_table(sample_episodes(ckpt, n_episodes=1000, seed=0), agent=0)
         fig, (ax,) = new_figure(width=5, height=4.5)
         code.plot(ax=ax)
-        ax.set_title(f"{ax.get_title()} ({run})")
+        ax.set_title(f"{run}\n{ax.get_title()}", fontsize=10)
         fig.savefig(args.out / name, dpi=120)
         print(f"wrote {name}: decoding accuracy {code.decoding_accuracy:.3f} "
               f"(held-out {code.held_out_accuracy:.3f}, chance {code.chance:.3f})")
