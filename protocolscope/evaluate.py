@@ -11,7 +11,7 @@ from protocolscope.cnet import CNet
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
-from protocolscope.rollout import rollout
+from protocolscope.rollout import Trace, rollout
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
@@ -23,6 +23,15 @@ def check_rollout_request(episodes: int, channel: str) -> None:
             f"episodes must be a positive integer, got {episodes!r}")
     require(channel in ("discrete", "training"),
             f"channel must be 'discrete' or 'training', got {channel!r}")
+
+
+def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int, seed: int,
+                    split: str, noisy_channel: bool) -> Trace:
+    """One batch of ``episodes`` greedy episodes (epsilon = 0), without autograd."""
+    with torch.inference_mode():
+        gen = torch.Generator().manual_seed(seed)
+        return rollout(net, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
+                       noisy_channel=noisy_channel, split=split)
 
 
 def evaluate_network(
@@ -44,11 +53,9 @@ def evaluate_network(
     was_training = net.training
     net.eval()
     try:
-        with torch.inference_mode():
-            gen = torch.Generator().manual_seed(seed)
-            trace = rollout(net, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
-                            noisy_channel=channel == "training", split=split)
-            mean = float(trace.episode_reward.mean())
+        trace = _greedy_rollout(net, game, method, dru, episodes, seed, split,
+                                noisy_channel=channel == "training")
+        mean = float(trace.episode_reward.mean())
     finally:
         net.train(was_training)
     oracle = game.oracle_reward()
@@ -84,15 +91,9 @@ def recalibrate_message_norm(
     norm = calibrated.msg_bn
     norm.train()  # batch statistics, and running statistics := those (momentum 1)
     norm.momentum = 1.0
-    try:
-        with torch.inference_mode():
-            gen = torch.Generator().manual_seed(seed)
-            rollout(calibrated, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
-                    noisy_channel=False, split=split)
-    finally:
-        norm.momentum = net.msg_bn.momentum
-        calibrated.eval()
-    return calibrated
+    _greedy_rollout(calibrated, game, method, dru, episodes, seed, split, noisy_channel=False)
+    norm.momentum = net.msg_bn.momentum
+    return calibrated.eval()
 
 
 def evaluate(
@@ -118,7 +119,6 @@ def evaluate(
             "channel='discrete'")
     net = checkpoint.net
     if recalibrate:
-        check_rollout_request(episodes, channel)
         net = recalibrate_message_norm(net, checkpoint.game, cfg.method, dru,
                                        episodes=episodes, seed=seed + 1)
     result: dict[str, Any] = evaluate_network(
