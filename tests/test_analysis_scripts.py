@@ -23,3 +23,12 @@ def test_script_runs(script, tmp_path):
         assert list(tmp_path.glob("*.png")), done.stdout
     if script == "summary.py":
         assert "| configuration |" in done.stdout
+
+
+def test_bench_alternatives_runs_one_variant():
+    done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
+                           "--variants", "eager", "fused_rz", "--epochs", "1"],
+                          cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "eager:" in done.stdout and "fused_rz:" in done.stdout
+    assert "failed" not in done.stderr
