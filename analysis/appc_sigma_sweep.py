@@ -13,6 +13,12 @@ paper: our test episodes draw held-out digits (the original code tested on its
 training images), so the ratio here also contains the generalisation gap, a few
 points on these runs (docs/results.md gives both splits for the trained/ checkpoints).
 
+The "ceiling" column is the best normalised reward that any protocol of binary messages
+can reach with ``steps - 1`` bits (``protocolscope.analysis.code_ceiling``: 0.2, 0.4,
+0.8 and 1.0 for 2-5 steps).  A noisy-channel training reward above it is proof of
+over-encoding: the continuous channel carried more than the bits that survive the
+threshold.
+
 Runs: ``results/appc_steps<k>_sigma<s>_s<seed>.csv``; the Figure 4a runs
 (``multistep_dial``: 5 steps, sigma 0.5) and ``multistep_dialsigma1`` (5 steps,
 sigma 1) fill their cells too.  Cells without a run are left out.
@@ -24,6 +30,8 @@ import re
 
 import numpy as np
 from common import RESULTS, figure_args, load_results, new_figure
+
+from protocolscope.analysis import code_ceiling
 
 SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0)
 STEPS = (2, 3, 4, 5)
@@ -60,12 +68,15 @@ def main() -> None:
     if not cells:
         print(f"no Appendix C runs under {RESULTS}")
         return
-    print("| steps | sigma | runs | epochs | train (noisy) | test (discrete) | test / train |")
-    print("|---|---|---|---|---|---|---|")
+    print("| steps | sigma | runs | epochs | ceiling | train (noisy) | test (discrete) "
+          "| test / train |")
+    print("|---|---|---|---|---|---|---|---|")
     for (steps, sigma), cell in sorted(cells.items()):
         r = np.array(cell["ratio"])
+        train = np.mean(cell["train"])
+        over = " (over)" if train > code_ceiling(steps - 1) else ""
         print(f"| {steps} | {sigma:g} | {len(r)} | {min(cell['epochs']):.0f} | "
-              f"{np.mean(cell['train']):.3f} | {np.mean(cell['test']):.3f} | "
+              f"{code_ceiling(steps - 1):.1f} | {train:.3f}{over} | {np.mean(cell['test']):.3f} | "
               f"{r.mean():.3f}" + (f" +- {r.std():.3f}" if len(r) > 1 else "") + " |")
     fig, (ax,) = new_figure(width=5.5, height=3.8)
     for i, sigma in enumerate(SIGMAS):

@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from protocolscope.analysis import (
     activation_histogram,
     bimodality,
+    code_ceiling,
     colour_digit_protocol,
     digit_code_table,
     fit_switch_tree,
@@ -178,6 +179,25 @@ def test_digit_code_table_of_a_binary_code() -> None:
     assert code.codebook[6] == "0110" and code.n_code_words == 10
     assert code.column_labels() == ["t1", "t2", "t3", "t4"]
     assert isinstance(code.plot(), Figure)
+
+
+def test_code_ceiling_bounds_every_decoder_and_is_reached() -> None:
+    assert [code_ceiling(b) for b in range(6)] == pytest.approx([0.1, 0.2, 0.4, 0.8, 1.0, 1.0])
+    assert code_ceiling(1, [0.5, 0.3, 0.2]) == pytest.approx(0.8)
+    assert code_ceiling(0, n_classes=4) == pytest.approx(0.25)
+    rng = np.random.default_rng(0)
+    digits = np.repeat(np.arange(10), 50)  # class-balanced, as the MNIST splits
+    for bits in (1, 2, 3):
+        # the best code: a word of its own for each of 2**bits - 1 digits, one for the rest
+        best = np.minimum(digits, 2**bits - 1)
+        assert map_decoder_accuracy(best, digits) == pytest.approx(code_ceiling(bits))
+        for _ in range(20):  # and no other code of that many words does better
+            words = rng.integers(0, 2**bits, size=10)[digits]
+            assert map_decoder_accuracy(words, digits) <= code_ceiling(bits) + 1e-12
+    for bad in (dict(n_bits=-1), dict(n_bits=1.5), dict(n_bits=1, class_probs=[0.5, 0.6]),
+                dict(n_bits=1, n_classes=0)):
+        with pytest.raises(ProtocolscopeError):
+            code_ceiling(**bad)
 
 
 def test_digit_code_table_of_several_bits_and_of_colour_digit() -> None:

@@ -30,6 +30,7 @@ from protocolscope.analysis.channel import (
 from protocolscope.analysis.codes import (
     ColourDigitProtocol,
     DigitCode,
+    code_ceiling,
     colour_digit_protocol,
     digit_code_table,
     map_decoder_accuracy,
@@ -64,6 +65,7 @@ __all__ = [
     "capacity_convergence",
     "causal_influence",
     "channel_capacity",
+    "code_ceiling",
     "colour_digit_protocol",
     "communication_report",
     "digit_code_table",

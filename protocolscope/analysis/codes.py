@@ -84,6 +84,35 @@ def map_decoder_accuracy(code: NDArray, target: NDArray) -> float:
     return float(table.max(axis=1).sum() / code.size)
 
 
+def code_ceiling(n_bits: int, class_probs: NDArray | None = None, n_classes: int = 10) -> float:
+    """Best accuracy of naming a class from an ``n_bits``-bit code word.
+
+    A code word has ``2**n_bits`` values and a decoder maps each to one class, so at
+    most ``2**n_bits`` classes are ever named correctly; the best code spends its words
+    on the most probable classes and scores their total probability.  ``class_probs``
+    defaults to ``n_classes`` equally likely classes (the MNIST splits here are
+    class-balanced): 1 bit names 2 of 10 digits, 0.2; 4 bits name all 10, 1.0.
+
+    On Multi-Step MNIST with ``T`` steps of ``b`` bits the guesser receives
+    ``(T - 1) * b`` bits, and the normalised reward of any protocol that sends binary
+    messages is at most this ceiling.  A training reward above it (through the noisy,
+    continuous channel) shows that the agents carry more than the binary channel holds:
+    they over-encode (Appendix C).
+    """
+    require(isinstance(n_bits, (int, np.integer)) and n_bits >= 0,
+            f"n_bits must be a non-negative integer, got {n_bits!r}")
+    if class_probs is None:
+        require(isinstance(n_classes, (int, np.integer)) and n_classes >= 1,
+                f"n_classes must be a positive integer, got {n_classes!r}")
+        probs = np.full(int(n_classes), 1.0 / int(n_classes))
+    else:
+        probs = np.asarray(class_probs, dtype=np.float64).reshape(-1)
+        require(probs.size > 0 and bool(np.all(probs >= 0)) and abs(probs.sum() - 1) < 1e-6,
+                "class_probs must be non-negative and sum to 1")
+    words = 2 ** int(min(n_bits, 62))
+    return float(np.sort(probs)[::-1][:words].sum())
+
+
 def _held_out_accuracy(code: NDArray, target: NDArray, seed: int) -> float:
     """Fit the MAP decoder on a random half, score it on the other half."""
     n = code.size
