@@ -24,6 +24,7 @@ from common import RESULTS, TRAINED
 
 from protocolscope import load_checkpoint
 from protocolscope.checkpoint import save_checkpoint
+from protocolscope.errors import ProtocolscopeError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,7 +35,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="export the checkpoint too: seed 0 only (auto), always, never")
     args = parser.parse_args(argv)
     run = args.run_dir
-    ckpt = load_checkpoint(run / "checkpoint.pt")
+    try:
+        ckpt = load_checkpoint(run / "checkpoint.pt")
+    except ProtocolscopeError as err:
+        print(f"export_run: error: {err}", file=sys.stderr)
+        return 2
     if ckpt.epoch != ckpt.config.epochs:
         print(f"{run}: unfinished ({ckpt.epoch}/{ckpt.config.epochs} epochs)", file=sys.stderr)
         return 1
@@ -49,8 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copyfile(run / "metrics.csv", dest / "metrics.csv")
         shutil.copyfile(run / "config.json", dest / "config.json")
         meta = json.loads((run / "run.json").read_text())
-        argv0 = ["protocolscope", *meta["command"][1:]]
-        (dest / "command.txt").write_text(shlex.join(argv0) + "\n")
+        segments = meta.get("segments") or [meta]  # a resumed run: one command per sitting
+        (dest / "command.txt").write_text("".join(
+            shlex.join(["protocolscope", *seg["command"][1:]]) + "\n" for seg in segments))
         (dest / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(f"exported {run} as {args.name} (seed {seed})")
     return 0

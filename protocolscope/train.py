@@ -1,7 +1,8 @@
 """The training loop: CleanRL-style, one readable function.
 
 ``train(config, out_dir)`` writes ``out_dir/config.json``, ``out_dir/run.json``
-(package version, git revision, command), ``out_dir/metrics.csv`` (one row per
+(package version, git revision, command; a resumed run lists every sitting under
+``segments``), ``out_dir/metrics.csv`` (one row per
 evaluation) and ``out_dir/checkpoint.pt`` (periodically and at the end, always
 atomically).  ``resume=True`` continues from the last checkpoint exactly.
 """
@@ -81,6 +82,25 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
             row["epoch"] = int(row["epoch"])
             rows.append(row)
     return rows
+
+
+#: what ``run.json`` keeps of every sitting of a run (its ``segments``, oldest first)
+SEGMENT_FIELDS = ("version", "git_revision", "command", "torch", "started_at",
+                  "resumed_from_epoch")
+
+
+def _earlier_segments(out: Path) -> list[dict]:
+    """The sittings recorded in ``out/run.json`` before this resume (none if unreadable)."""
+    try:
+        old = json.loads((out / "run.json").read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(old, dict):
+        return []
+    segments = old.get("segments")
+    if isinstance(segments, list):
+        return [seg for seg in segments if isinstance(seg, dict)]
+    return [{k: old.get(k) for k in SEGMENT_FIELDS}]  # a run.json from before segments
 
 
 def _prepare_dir(out: Path, resume: bool, overwrite: bool) -> None:
@@ -173,7 +193,7 @@ def train(
             history = [r for r in read_metrics(out / "metrics.csv") if r["epoch"] <= start_epoch]
     if out is not None:
         atomic_write_text(out / "config.json", config.to_json() + "\n")
-        atomic_write_text(out / "run.json", json.dumps({
+        record = {
             "version": protocolscope.__version__,
             "git_revision": git_revision(),
             "command": sys.argv,
@@ -182,7 +202,10 @@ def train(
             "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "resumed_from_epoch": start_epoch if resume else None,
             "data": game.data.source if hasattr(game, "data") else None,
-        }, indent=2) + "\n")
+        }
+        record["segments"] = _earlier_segments(out) if resume else []
+        record["segments"].append({k: record[k] for k in SEGMENT_FIELDS})
+        atomic_write_text(out / "run.json", json.dumps(record, indent=2) + "\n")
         header = ",".join(METRICS_FIELDS) + "\n"
         atomic_write_text(out / "metrics.csv", header + "".join(_metrics_line(r) for r in history))
 

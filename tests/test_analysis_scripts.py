@@ -32,3 +32,24 @@ def test_bench_alternatives_runs_one_variant():
     assert done.returncode == 0, done.stderr
     assert "eager:" in done.stdout and "fused_rz:" in done.stdout
     assert "failed" not in done.stderr
+
+
+def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypatch, capsys):
+    from protocolscope import TrainConfig, load_checkpoint, train
+
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import export_run
+
+    monkeypatch.setattr(export_run, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(export_run, "TRAINED", tmp_path / "trained")
+    cfg = TrainConfig(game="parity", hidden=8, epochs=20, eval_every=10, eval_episodes=20)
+    run = tmp_path / "run"
+    train(TrainConfig(**{**cfg.to_dict(), "epochs": 10}), run, quiet=True)
+    train(cfg, run, resume=True, quiet=True)
+    assert export_run.main([str(run), "tiny"]) == 0
+    assert (tmp_path / "results" / "tiny_s0.csv").read_text() == (run / "metrics.csv").read_text()
+    assert load_checkpoint(tmp_path / "trained" / "tiny" / "checkpoint.pt").epoch == 20
+    commands = (tmp_path / "trained" / "tiny" / "command.txt").read_text().splitlines()
+    assert len(commands) == 2 and all(c.startswith("protocolscope ") for c in commands)
+    assert export_run.main([str(tmp_path / "nowhere"), "x"]) == 2
+    assert "export_run: error:" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """Crash and resume: a run killed with SIGKILL and resumed matches an uninterrupted one."""
 
+import json
 import os
 import random
 import signal
@@ -61,6 +62,13 @@ def test_resume_with_more_epochs_matches_a_longer_run(tmp_path):
     other = TrainConfig(**{**cfg.to_dict(), "lr": 1e-3})
     with pytest.raises(ProtocolscopeError, match="different config"):
         train(other, tmp_path / "part", resume=True, quiet=True)
+    # run.json keeps both sittings: what produced epochs 0-30 and what produced 30-60
+    meta = json.loads((tmp_path / "part" / "run.json").read_text())
+    assert [seg["resumed_from_epoch"] for seg in meta["segments"]] == [None, 30]
+    assert meta["resumed_from_epoch"] == 30 and meta["seed"] == cfg.seed
+    assert all(seg["git_revision"] == meta["git_revision"] for seg in meta["segments"])
+    assert json.loads((tmp_path / "full" / "run.json").read_text())["segments"][0][
+        "resumed_from_epoch"] is None
 
 
 def test_resume_needs_a_checkpoint(tmp_path):
