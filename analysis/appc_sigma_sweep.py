@@ -22,21 +22,40 @@ threshold.
 Runs: ``results/appc_steps<k>_sigma<s>_s<seed>.csv``; the Figure 4a runs
 (``multistep_dial``: 5 steps, sigma 0.5) and ``multistep_dialsigma1`` (5 steps,
 sigma 1) fill their cells too.  Cells without a run are left out.
+
+    python analysis/appc_sigma_sweep.py --evaluate RUNS_DIR [--episodes 2000]
+
+first evaluates the final checkpoint of every cell run found in ``RUNS_DIR`` (the run
+directories ``appc_steps<k>_sigma<s>_s<seed>``, ``multistep_dial_s<seed>`` and
+``multistep_dialsigma1_s0``) greedily on the *training* digits, through the discretised
+and through the noisy channel, and writes ``results/appc_final_eval.csv``.  Their
+ratio, the last column of the table, is the discretisation loss alone: no held-out
+digits, no exploration.
 """
 
 from __future__ import annotations
 
+import argparse
+import csv
 import re
+import sys
+from pathlib import Path
 
 import numpy as np
-from common import RESULTS, figure_args, load_results, new_figure
+from common import FIGURES, RESULTS, load_results, new_figure
 
+import protocolscope
 from protocolscope.analysis import code_ceiling
+from protocolscope.errors import ProtocolscopeError
 
 SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0)
 STEPS = (2, 3, 4, 5)
 _CELL = re.compile(r"^appc_steps(?P<steps>\d+)_sigma(?P<sigma>[0-9.]+)$")
 ALIASES = {"multistep_dial": (5, 0.5), "multistep_dialsigma1": (5, 1.0)}
+FINAL_EVAL = RESULTS / "appc_final_eval.csv"
+EVAL_FIELDS = ("run", "steps", "sigma", "seed", "epoch", "episodes", "train_discrete",
+               "train_noisy", "test_discrete")
+_RUN = re.compile(r"^(?P<config>.+)_s(?P<seed>\d+)$")
 
 
 def ratio(curve: dict[str, np.ndarray], last: int = 5) -> float:
@@ -49,8 +68,7 @@ def collect() -> dict[tuple[int, float], dict[str, list[float]]]:
     """{(steps, sigma): {"ratio": [...], "test": [...], "train": [...], "epochs": [...]}}."""
     cells: dict[tuple[int, float], dict[str, list[float]]] = {}
     for name, seeds in load_results().items():
-        match = _CELL.match(name)
-        key = (int(match["steps"]), float(match["sigma"])) if match else ALIASES.get(name)
+        key = cell_of(name)
         if key is None:
             continue
         cell = cells.setdefault(key, {"ratio": [], "test": [], "train": [], "epochs": []})
@@ -62,22 +80,100 @@ def collect() -> dict[tuple[int, float], dict[str, list[float]]]:
     return cells
 
 
-def main() -> None:
-    args = figure_args(__doc__.splitlines()[0])
+def cell_of(config: str) -> tuple[int, float] | None:
+    match = _CELL.match(config)
+    return (int(match["steps"]), float(match["sigma"])) if match else ALIASES.get(config)
+
+
+def evaluate_runs(runs_dir: Path, episodes: int) -> list[dict[str, float | str]]:
+    """Greedy rewards of every cell's final checkpoint in ``runs_dir``."""
+    rows: list[dict[str, float | str]] = []
+    for run in sorted(p for p in runs_dir.iterdir() if (p / "checkpoint.pt").exists()):
+        match = _RUN.match(run.name)
+        key = cell_of(match["config"]) if match else None
+        if key is None:
+            continue
+        ckpt = protocolscope.load_checkpoint(run / "checkpoint.pt")
+        if ckpt.epoch != ckpt.config.epochs:
+            print(f"skipping {run.name}: unfinished ({ckpt.epoch}/{ckpt.config.epochs})")
+            continue
+        row: dict[str, float | str] = {"run": run.name, "steps": key[0], "sigma": key[1],
+                                       "seed": ckpt.config.seed, "epoch": ckpt.epoch,
+                                       "episodes": episodes}
+        for field, split, channel in (("train_discrete", "train", "discrete"),
+                                      ("train_noisy", "train", "training"),
+                                      ("test_discrete", "test", "discrete")):
+            row[field] = protocolscope.evaluate(ckpt, episodes=episodes, split=split,
+                                                channel=channel)["normalised_reward"]
+        rows.append(row)
+        print(f"{run.name}: " + ", ".join(f"{k} {row[k]:.3f}" for k in EVAL_FIELDS[-3:]))
+    return rows
+
+
+def write_final_eval(rows: list[dict[str, float | str]], path: Path = FINAL_EVAL) -> None:
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=EVAL_FIELDS, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: f"{v:.4f}" if isinstance(v, float) else v
+                             for k, v in row.items()})
+
+
+def read_final_eval(path: Path = FINAL_EVAL) -> dict[tuple[int, float], list[float]]:
+    """{(steps, sigma): [discrete / noisy greedy reward on training digits, per seed]}."""
+    out: dict[tuple[int, float], list[float]] = {}
+    if not path.exists():
+        return out
+    with open(path, encoding="utf-8") as fh:
+        for row in csv.DictReader(fh):
+            noisy = float(row["train_noisy"])
+            out.setdefault((int(row["steps"]), float(row["sigma"])), []).append(
+                float(row["train_discrete"]) / noisy if noisy > 0 else float("nan"))
+    return out
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNG")
+    parser.add_argument("--evaluate", type=Path, metavar="RUNS_DIR",
+                        help="first evaluate the cell runs in RUNS_DIR into "
+                             "results/appc_final_eval.csv")
+    parser.add_argument("--episodes", type=int, default=2000,
+                        help="greedy episodes per evaluation (with --evaluate)")
+    args = parser.parse_args()
+    if args.evaluate is not None and not args.evaluate.is_dir():
+        parser.error(f"--evaluate: {args.evaluate} is not a directory")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be positive, got {args.episodes}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
+def main() -> int:
+    args = parse_args()
+    if args.evaluate is not None:
+        try:
+            rows = evaluate_runs(args.evaluate, args.episodes)
+        except ProtocolscopeError as err:
+            print(f"appc_sigma_sweep: error: {err}", file=sys.stderr)
+            return 2
+        write_final_eval(rows)
+        print(f"wrote {FINAL_EVAL} ({len(rows)} runs)")
+    final = read_final_eval()
     cells = collect()
     if not cells:
         print(f"no Appendix C runs under {RESULTS}")
-        return
+        return 0
     print("| steps | sigma | runs | epochs | ceiling | train (noisy) | test (discrete) "
-          "| test / train |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| test / train | training digits: discrete / noisy |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for (steps, sigma), cell in sorted(cells.items()):
         r = np.array(cell["ratio"])
         train = np.mean(cell["train"])
         over = " (over)" if train > code_ceiling(steps - 1) else ""
         print(f"| {steps} | {sigma:g} | {len(r)} | {min(cell['epochs']):.0f} | "
               f"{code_ceiling(steps - 1):.1f} | {train:.3f}{over} | {np.mean(cell['test']):.3f} | "
-              f"{r.mean():.3f}" + (f" +- {r.std():.3f}" if len(r) > 1 else "") + " |")
+              f"{_mean_std(r)} | {_mean_std(np.array(final.get((steps, sigma), [])))} |")
     fig, (ax,) = new_figure(width=5.5, height=3.8)
     for i, sigma in enumerate(SIGMAS):
         points = [(steps, np.mean(cells[(steps, sigma)]["ratio"]))
@@ -94,7 +190,14 @@ def main() -> None:
     path = args.out / "appc_sigma_sweep.png"
     fig.savefig(path, dpi=120)
     print(f"wrote {path} ({len(cells)} cells)")
+    return 0
+
+
+def _mean_std(values: np.ndarray) -> str:
+    if values.size == 0:
+        return "-"
+    return f"{values.mean():.3f}" + (f" +- {values.std():.3f}" if values.size > 1 else "")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

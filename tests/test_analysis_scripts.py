@@ -53,3 +53,24 @@ def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypa
     assert len(commands) == 2 and all(c.startswith("protocolscope ") for c in commands)
     assert export_run.main([str(tmp_path / "nowhere"), "x"]) == 2
     assert "export_run: error:" in capsys.readouterr().err
+
+
+def test_sigma_sweep_evaluates_cell_runs(tmp_path, monkeypatch):
+    from protocolscope import TrainConfig, train
+
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import appc_sigma_sweep as sweep
+
+    runs = tmp_path / "runs"
+    cfg = TrainConfig(game="multi-step", n_steps=2, method="dial",
+                      hidden=8, sigma=1.0, epochs=4, eval_every=4, eval_episodes=10)
+    train(cfg, runs / "appc_steps2_sigma1_s0", quiet=True)
+    train(cfg, runs / "not_a_cell_s0", quiet=True)
+    rows = sweep.evaluate_runs(runs, episodes=16)
+    assert [r["run"] for r in rows] == ["appc_steps2_sigma1_s0"]
+    assert (rows[0]["steps"], rows[0]["sigma"], rows[0]["epoch"]) == (2, 1.0, 4)
+    assert all(0.0 <= rows[0][k] <= 1.0 for k in ("train_discrete", "train_noisy",
+                                                  "test_discrete"))
+    sweep.write_final_eval(rows, tmp_path / "final.csv")
+    ratios = sweep.read_final_eval(tmp_path / "final.csv")
+    assert list(ratios) == [(2, 1.0)] and len(ratios[(2, 1.0)]) == 1
