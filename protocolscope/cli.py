@@ -99,7 +99,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     result = train(config, args.out, resume=args.resume, overwrite=args.overwrite,
-                   checkpoint_every=args.checkpoint_every, quiet=args.quiet,
+                   checkpoint_every=args.checkpoint_every,
+                   snapshot_every=args.snapshot_every, quiet=args.quiet,
                    tensorboard=args.tensorboard)
     final = result.final
     if not args.quiet:
@@ -253,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
+    p.add_argument("--snapshot-every", type=int, default=0, metavar="N",
+                   help="also keep an inference-only checkpoint every N epochs in "
+                        "DIR/snapshots/ (0: off)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard event files to DIR/tensorboard")

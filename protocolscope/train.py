@@ -144,6 +144,7 @@ def train(
     resume: bool = False,
     overwrite: bool = False,
     checkpoint_every: int = 1000,
+    snapshot_every: int = 0,
     quiet: bool = False,
     progress: bool | None = None,
     tensorboard: bool = False,
@@ -151,13 +152,19 @@ def train(
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
 
     ``checkpoint_every`` (epochs) is rounded up to a multiple of ``eval_every``;
-    a checkpoint is also written at the end.  ``progress`` shows a tqdm bar (default:
+    a checkpoint is also written at the end.  ``snapshot_every`` (epochs, 0: off) also
+    keeps an inference-only checkpoint of every evaluation whose epoch is a multiple of
+    it, as ``out_dir/snapshots/epoch<NNNNNNN>.pt``, to analyse the protocol over
+    training.  ``progress`` shows a tqdm bar (default:
     only when stderr is a terminal and not ``quiet``).  ``tensorboard`` also logs the
     metrics.csv scalars to TensorBoard event files in ``out_dir/tensorboard``.
     """
     config.validate()
     require(isinstance(checkpoint_every, int) and checkpoint_every > 0,
             f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
+    require(isinstance(snapshot_every, int) and snapshot_every >= 0,
+            f"snapshot_every must be a non-negative integer, got {snapshot_every!r}")
+    require(not snapshot_every or out_dir is not None, "snapshots need an output directory")
     out = Path(out_dir) if out_dir is not None else None
     summary_writer = _summary_writer_class() if tensorboard else None
     if out is not None:
@@ -263,6 +270,10 @@ def train(
             _append_line(out / "metrics.csv", _metrics_line(row))
             if done % every == 0 or done == config.epochs:
                 save(done, wall)
+            if snapshot_every and done % snapshot_every == 0:
+                (out / "snapshots").mkdir(exist_ok=True)
+                save_checkpoint(out / "snapshots" / f"epoch{done:07d}.pt", config, learner.net,
+                                done, wall_s=wall)
         if writer is not None:
             for key in METRICS_FIELDS[1:]:
                 writer.add_scalar(key, row[key], done)

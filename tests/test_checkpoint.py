@@ -11,6 +11,7 @@ import protocolscope
 from protocolscope import TrainConfig, evaluate, load_checkpoint, train
 from protocolscope.checkpoint import save_checkpoint
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.train import EVAL_SEED_OFFSET
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +32,23 @@ def test_run_writes_its_files(run_dir):
     lines = (run_dir / "metrics.csv").read_text().splitlines()
     assert lines[0] == "epoch,wall_s,train_reward,test_reward,test_normalised,loss"
     assert [int(line.split(",")[0]) for line in lines[1:]] == [10, 20, 30]
+
+
+def test_snapshots_keep_the_network_of_each_evaluation(tmp_path):
+    cfg = TrainConfig(game="parity", hidden=8, epochs=30, eval_every=10, eval_episodes=50)
+    result = train(cfg, tmp_path / "run", snapshot_every=20, quiet=True)
+    snaps = sorted((tmp_path / "run" / "snapshots").iterdir())
+    assert [p.name for p in snaps] == ["epoch0000020.pt"]
+    snap = load_checkpoint(snaps[0])
+    assert snap.epoch == 20 and snap.config == cfg
+    # the snapshot evaluates to what metrics.csv recorded at epoch 20
+    recorded = [r for r in result.history if r["epoch"] == 20][0]["test_normalised"]
+    assert evaluate(snap, episodes=50, seed=cfg.seed + EVAL_SEED_OFFSET)[
+        "normalised_reward"] == pytest.approx(recorded)
+    with pytest.raises(ProtocolscopeError, match="snapshot"):
+        train(cfg, None, snapshot_every=10, quiet=True)
+    with pytest.raises(ProtocolscopeError, match="snapshot_every"):
+        train(cfg, tmp_path / "other", snapshot_every=-1, quiet=True)
 
 
 def test_round_trip_reproduces_evaluation_exactly(run_dir):
