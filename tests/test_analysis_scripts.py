@@ -8,7 +8,7 @@ import pytest
 
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
-           "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py",
+           "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
            "summary.py"]
 
 
@@ -74,3 +74,27 @@ def test_sigma_sweep_evaluates_cell_runs(tmp_path, monkeypatch):
     sweep.write_final_eval(rows, tmp_path / "final.csv")
     ratios = sweep.read_final_eval(tmp_path / "final.csv")
     assert list(ratios) == [(2, 1.0)] and len(ratios[(2, 1.0)]) == 1
+
+
+def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
+    from protocolscope import TrainConfig, train
+    from protocolscope.errors import ProtocolscopeError
+
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import colourdigit_dips
+
+    cfg = TrainConfig(game="colour-digit", method="dial", hidden=8, epochs=4, eval_every=2,
+                      eval_episodes=10)
+    train(cfg, tmp_path / "run", snapshot_every=2, quiet=True)
+    rows = colourdigit_dips.evaluate_snapshots(tmp_path / "run", episodes=16)
+    assert [r["epoch"] for r in rows] == [2, 4]
+    assert all(-1.0 <= r[k] <= 1.5 for r in rows for k in colourdigit_dips.FIELDS[1:7])
+    colourdigit_dips.write_rows(rows, tmp_path / "dips.csv")
+    assert (tmp_path / "dips.csv").read_text().splitlines()[0] == ",".join(
+        colourdigit_dips.FIELDS)
+    other = TrainConfig(game="parity", hidden=8, epochs=2, eval_every=2, eval_episodes=10)
+    train(other, tmp_path / "parity", snapshot_every=2, quiet=True)
+    with pytest.raises(ProtocolscopeError, match="not colour-digit/dial"):
+        colourdigit_dips.evaluate_snapshots(tmp_path / "parity", episodes=16)
+    with pytest.raises(ProtocolscopeError, match="no snapshots"):
+        colourdigit_dips.evaluate_snapshots(tmp_path, episodes=16)
