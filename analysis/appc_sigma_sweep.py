@@ -35,14 +35,13 @@ digits, no exploration.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import re
 import sys
 from pathlib import Path
 
 import numpy as np
-from common import FIGURES, RESULTS, load_results, new_figure
+from common import RESULTS, evaluate_args, load_results, new_figure
 
 import protocolscope
 from protocolscope.analysis import code_ceiling
@@ -132,25 +131,10 @@ def read_final_eval(path: Path = FINAL_EVAL) -> dict[tuple[int, float], list[flo
     return out
 
 
-def parse_args() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNG")
-    parser.add_argument("--evaluate", type=Path, metavar="RUNS_DIR",
-                        help="first evaluate the cell runs in RUNS_DIR into "
-                             "results/appc_final_eval.csv")
-    parser.add_argument("--episodes", type=int, default=2000,
-                        help="greedy episodes per evaluation (with --evaluate)")
-    args = parser.parse_args()
-    if args.evaluate is not None and not args.evaluate.is_dir():
-        parser.error(f"--evaluate: {args.evaluate} is not a directory")
-    if args.episodes < 1:
-        parser.error(f"--episodes must be positive, got {args.episodes}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    return args
-
-
 def main() -> int:
-    args = parse_args()
+    args = evaluate_args(__doc__.splitlines()[0],
+                         "first evaluate the cell runs in DIR into "
+                         "results/appc_final_eval.csv", 2000)
     if args.evaluate is not None:
         try:
             rows = evaluate_runs(args.evaluate, args.episodes)

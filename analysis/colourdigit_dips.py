@@ -30,13 +30,12 @@ recorded test reward is more than 0.2 below the median of the rest.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 from pathlib import Path
 
 import numpy as np
-from common import FIGURES, RESULTS, new_figure, read_curve
+from common import RESULTS, evaluate_args, new_figure, read_curve
 
 import protocolscope
 from protocolscope.analysis import colour_digit_protocol
@@ -113,25 +112,10 @@ def dips(curve: dict[str, np.ndarray]) -> np.ndarray:
     return start + np.nonzero(later < np.median(later) - DIP)[0]
 
 
-def parse_args() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNG")
-    parser.add_argument("--evaluate", type=Path, metavar="RUN_DIR",
-                        help="first measure the snapshots of RUN_DIR into "
-                             "results/colourdigit_dips.csv")
-    parser.add_argument("--episodes", type=int, default=1000,
-                        help="greedy episodes per measurement (with --evaluate)")
-    args = parser.parse_args()
-    if args.evaluate is not None and not args.evaluate.is_dir():
-        parser.error(f"--evaluate: {args.evaluate} is not a directory")
-    if args.episodes < 1:
-        parser.error(f"--episodes must be positive, got {args.episodes}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    return args
-
-
 def main() -> int:
-    args = parse_args()
+    args = evaluate_args(__doc__.splitlines()[0],
+                         "first measure the snapshots of the run DIR into "
+                         "results/colourdigit_dips.csv", 1000)
     if args.evaluate is not None:
         try:
             write_rows(evaluate_snapshots(args.evaluate, args.episodes))

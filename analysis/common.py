@@ -75,6 +75,26 @@ def figure_args(description: str):
     return args
 
 
+def evaluate_args(description: str, evaluate_help: str, episodes: int):
+    """``--out DIR`` plus ``--evaluate DIR`` (measure run directories first) and
+    ``--episodes N``: the options of the scripts that also evaluate checkpoints."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNG")
+    parser.add_argument("--evaluate", type=Path, metavar="DIR", help=evaluate_help)
+    parser.add_argument("--episodes", type=int, default=episodes,
+                        help=f"greedy episodes per measurement (with --evaluate; "
+                             f"default {episodes})")
+    args = parser.parse_args()
+    if args.evaluate is not None and not args.evaluate.is_dir():
+        parser.error(f"--evaluate: {args.evaluate} is not a directory")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be positive, got {args.episodes}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
 def new_figure(ncols: int = 1, width: float = 5.0, height: float = 3.6):
     from matplotlib.figure import Figure
 
