@@ -20,7 +20,8 @@ trained with ``protocolscope train colour-digit --method dial --epochs 10000
 * ``parity_accuracy`` / ``colour_accuracy``: how well the best decoder reads agent 1's
   digit parity (colour) from its discretised message (``colour_digit_protocol``);
 * ``m_colour<c>_<even|odd>``: the median of agent 1's message activation ``m`` (before
-  the DRU) in each (colour, parity) cell; the threshold is at 0.
+  the DRU) in each (colour, parity) cell (``ColourDigitProtocol.activation``); the
+  threshold is at 0.
 
 and writes ``results/colourdigit_dips.csv``.  Without ``--evaluate`` the script draws
 ``figures/colourdigit_dips.png`` from that CSV and prints the dips: once the protocol
@@ -67,13 +68,8 @@ def evaluate_snapshots(run_dir: Path, episodes: int) -> list[dict[str, float]]:
         def reward(ckpt=ckpt, **kw) -> float:
             return protocolscope.evaluate(ckpt, episodes=episodes, **kw)["normalised_reward"]
 
-        episodes_ = protocolscope.sample_episodes(ckpt, episodes)
-        protocol = colour_digit_protocol(episodes_)
-        m = episodes_.messages_raw[:, 0, 0, 0]  # agent 1's activation before the threshold
-        colour = episodes_.state["colours"][:, 0]
-        parity = episodes_.state["digits"][:, 0] % 2
-        medians = {f: float(np.median(m[(colour == c) & (parity == p)]))
-                   if np.any((colour == c) & (parity == p)) else float("nan")
+        protocol = colour_digit_protocol(protocolscope.sample_episodes(ckpt, episodes))
+        medians = {f: float(protocol.activation[c, p, 0])
                    for f, (c, p) in zip(M_FIELDS, CELLS, strict=True)}
         rows.append({
             "epoch": ckpt.epoch,

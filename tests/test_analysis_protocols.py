@@ -244,6 +244,24 @@ def test_colour_digit_protocol_verdicts(code: str, verdict: str) -> None:
     assert isinstance(protocol.plot(), Figure)
 
 
+def test_colour_digit_protocol_reports_each_cells_activation() -> None:
+    # a DIAL-like parity sender: m = +12 for odd, -12 for even, but (colour 0, even) at 0.4
+    rng = np.random.default_rng(8)
+    n = 800
+    digits, colours = _digits(n, seed=9), rng.integers(0, 2, size=(n, 2))
+    parity, colour = digits[:, 0] % 2, colours[:, 0]
+    m = np.where(parity == 1, 12.0, -12.0)
+    m[(colour == 0) & (parity == 0)] = 0.4
+    raw = np.zeros((n, 2, 2, 1))
+    raw[:, 0, 0, 0] = m
+    sent = (raw[:, :, 0, :] > 0).astype(np.uint8)
+    protocol = colour_digit_protocol(_two_agent_episodes(
+        "colour-digit", sent, {"digits": digits, "colours": colours}, raw=raw))
+    np.testing.assert_allclose(protocol.activation[..., 0], [[0.4, 12.0], [-12.0, 12.0]])
+    # the cell at the threshold is sent as 1, like the odd digits: parity is 3/4 readable
+    assert protocol.parity_accuracy == pytest.approx(1 - np.mean((colour == 0) & (parity == 0)))
+
+
 def test_map_decoder_accuracy() -> None:
     assert map_decoder_accuracy([0, 0, 1, 1], [3, 3, 4, 5]) == 0.75
     assert map_decoder_accuracy([7, 7, 7, 7], [1, 1, 1, 2]) == 0.75

@@ -276,6 +276,11 @@ class ColourDigitProtocol:
         Accuracy of the MAP decoder of the parity (of the colour) from the message.
     parity_chance, colour_chance : float
         Accuracy of always guessing the more frequent parity (colour).
+    activation : numpy.ndarray
+        (2, 2, bits) median of the sender's message before the channel
+        (``episodes.messages_raw``: DIAL's ``m``, whose threshold is 0) per (colour,
+        parity).  A cell near 0 sends an intermediate level through the noisy training
+        channel, and its discretised bit is at the mercy of small drifts of ``m``.
     verdict : str
         ``"parity"``, ``"colour"``, ``"both"`` or ``"none"``: which of the two is decodable
         with accuracy at least ``threshold``.
@@ -287,6 +292,7 @@ class ColourDigitProtocol:
 
     table: NDArray[np.float64]
     counts: NDArray[np.int64]
+    activation: NDArray[np.float64]
     parity_accuracy: float
     colour_accuracy: float
     parity_chance: float
@@ -376,6 +382,12 @@ def colour_digit_protocol(
     np.add.at(sums, (colour, parity), message.astype(np.float64))
     with np.errstate(invalid="ignore", divide="ignore"):
         table = np.where(counts[..., None] > 0, sums / counts[..., None], np.nan)
+    raw = np.asarray(episodes.messages_raw[:, step, agent, :], dtype=np.float64)
+    activation = np.full((2, 2, message.shape[1]), np.nan)
+    for c in (0, 1):
+        for p in (0, 1):
+            if counts[c, p]:
+                activation[c, p] = np.median(raw[(colour == c) & (parity == p)], axis=0)
     code = code_words(message)
     parity_acc = map_decoder_accuracy(code, parity)
     colour_acc = map_decoder_accuracy(code, colour)
@@ -385,6 +397,7 @@ def colour_digit_protocol(
     return ColourDigitProtocol(
         table=table,
         counts=counts,
+        activation=activation,
         parity_accuracy=parity_acc,
         colour_accuracy=colour_acc,
         parity_chance=float(np.bincount(parity, minlength=2).max() / parity.size),
