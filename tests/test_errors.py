@@ -1,6 +1,6 @@
 """Bad input everywhere: one clear line on stderr, exit status 2, no traceback.
 
-Each case here is a row of the table in docs/errors.md.
+Each case here is a row of the table in docs/reliability.md.
 """
 
 import gzip
@@ -72,6 +72,8 @@ CASES = [
      "nothing to resume"),
     ("resume-and-overwrite", ["train", "parity", "--resume", "--overwrite", "--out", "{root}/run"],
      "choose one of --resume and --overwrite"),
+    ("negative-snapshots", ["train", "parity", "--snapshot-every", "-1", "--out", "{root}/o40"],
+     "snapshot_every must be a non-negative integer"),
     ("missing-checkpoint", ["evaluate", "{root}/missing.pt"], "no such checkpoint file"),
     ("foreign-checkpoint", ["evaluate", "{root}/notes.pt"], "notes.pt"),
     ("truncated-checkpoint", ["evaluate", "{root}/truncated.pt"], "truncated"),
