@@ -17,7 +17,8 @@ The "ceiling" column is the best normalised reward that any protocol of binary m
 can reach with ``steps - 1`` bits (``protocolscope.analysis.code_ceiling``: 0.2, 0.4,
 0.8 and 1.0 for 2-5 steps).  A noisy-channel training reward above it is proof of
 over-encoding: the continuous channel carried more than the bits that survive the
-threshold.
+threshold.  "test / ceiling" is how close the discretised protocol comes to the best
+binary one.
 
 Runs: ``results/appc_steps<k>_sigma<s>_s<seed>.csv``; the Figure 4a runs
 (``multistep_dial``: 5 steps, sigma 0.5) and ``multistep_dialsigma1`` (5 steps,
@@ -149,15 +150,16 @@ def main() -> int:
         print(f"no Appendix C runs under {RESULTS}")
         return 0
     print("| steps | sigma | runs | epochs | ceiling | train (noisy) | test (discrete) "
-          "| test / train | training digits: discrete / noisy |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| test / train | test / ceiling | training digits: discrete / noisy |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for (steps, sigma), cell in sorted(cells.items()):
         r = np.array(cell["ratio"])
         train = np.mean(cell["train"])
         over = " (over)" if train > code_ceiling(steps - 1) else ""
         print(f"| {steps} | {sigma:g} | {len(r)} | {min(cell['epochs']):.0f} | "
               f"{code_ceiling(steps - 1):.1f} | {train:.3f}{over} | {np.mean(cell['test']):.3f} | "
-              f"{_mean_std(r)} | {_mean_std(np.array(final.get((steps, sigma), [])))} |")
+              f"{_mean_std(r)} | {np.mean(cell['test']) / code_ceiling(steps - 1):.3f} | "
+              f"{_mean_std(np.array(final.get((steps, sigma), [])))} |")
     fig, (ax,) = new_figure(width=5.5, height=3.8)
     for i, sigma in enumerate(SIGMAS):
         points = [(steps, np.mean(cells[(steps, sigma)]["ratio"]))
