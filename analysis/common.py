@@ -51,7 +51,19 @@ def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5) -> dict[st
         "epochs_to_0.9": float(np.nanmedian(e90)) if not np.all(np.isnan(e90)) else float("nan"),
         "epochs_to_0.95": float(np.nanmedian(e95)) if not np.all(np.isnan(e95)) else float("nan"),
         "wall_s_mean": float(np.mean([c["wall_s"][-1] for c in seeds.values()])),
+        "trend": float(np.mean([trend(c) for c in seeds.values()])),
     }
+
+
+def trend(curve: dict[str, np.ndarray], fraction: float = 0.2) -> float:
+    """Is the curve still moving?  Mean test reward over the last ``fraction`` of the
+    epochs minus its mean over the ``fraction`` before (near 0: flattened)."""
+    epoch, value = curve["epoch"], curve["test_normalised"]
+    last = epoch[-1]
+    window = fraction * last
+    recent = value[epoch > last - window]
+    before = value[(epoch > last - 2 * window) & (epoch <= last - window)]
+    return float(recent.mean() - before.mean()) if len(recent) and len(before) else float("nan")
 
 
 def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) -> None:
