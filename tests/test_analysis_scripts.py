@@ -50,7 +50,7 @@ def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypa
     assert (tmp_path / "results" / "tiny_s0.csv").read_text() == (run / "metrics.csv").read_text()
     assert load_checkpoint(tmp_path / "trained" / "tiny" / "checkpoint.pt").epoch == 20
     commands = (tmp_path / "trained" / "tiny" / "command.txt").read_text().splitlines()
-    assert len(commands) == 2 and all(c.startswith("protocolscope ") for c in commands)
+    assert len(commands) == 2 and all(c.split()[0] == "protocolscope" for c in commands)
     assert export_run.main([str(tmp_path / "nowhere"), "x"]) == 2
     assert "export_run: error:" in capsys.readouterr().err
 
