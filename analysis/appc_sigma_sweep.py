@@ -42,7 +42,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, evaluate_args, load_results, new_figure
+from common import RESULTS, config_and_seed, evaluate_args, load_results, new_figure
 
 import protocolscope
 from protocolscope.analysis import code_ceiling
@@ -55,7 +55,6 @@ ALIASES = {"multistep_dial": (5, 0.5), "multistep_dialsigma1": (5, 1.0)}
 FINAL_EVAL = RESULTS / "appc_final_eval.csv"
 EVAL_FIELDS = ("run", "steps", "sigma", "seed", "epoch", "episodes", "train_discrete",
                "train_noisy", "test_discrete")
-_RUN = re.compile(r"^(?P<config>.+)_s(?P<seed>\d+)$")
 
 
 def ratio(curve: dict[str, np.ndarray], last: int = 5) -> float:
@@ -89,8 +88,8 @@ def evaluate_runs(runs_dir: Path, episodes: int) -> list[dict[str, float | str]]
     """Greedy rewards of every cell's final checkpoint in ``runs_dir``."""
     rows: list[dict[str, float | str]] = []
     for run in sorted(p for p in runs_dir.iterdir() if (p / "checkpoint.pt").exists()):
-        match = _RUN.match(run.name)
-        key = cell_of(match["config"]) if match else None
+        named = config_and_seed(run.name)
+        key = cell_of(named[0]) if named else None
         if key is None:
             continue
         ckpt = protocolscope.load_checkpoint(run / "checkpoint.pt")
@@ -154,11 +153,12 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for (steps, sigma), cell in sorted(cells.items()):
         r = np.array(cell["ratio"])
-        train = np.mean(cell["train"])
-        over = " (over)" if train > code_ceiling(steps - 1) else ""
+        train, test = np.mean(cell["train"]), np.mean(cell["test"])
+        ceiling = code_ceiling(steps - 1)
+        over = " (over)" if train > ceiling else ""
         print(f"| {steps} | {sigma:g} | {len(r)} | {min(cell['epochs']):.0f} | "
-              f"{code_ceiling(steps - 1):.1f} | {train:.3f}{over} | {np.mean(cell['test']):.3f} | "
-              f"{_mean_std(r)} | {np.mean(cell['test']) / code_ceiling(steps - 1):.3f} | "
+              f"{ceiling:.1f} | {train:.3f}{over} | {test:.3f} | "
+              f"{_mean_std(r)} | {test / ceiling:.3f} | "
               f"{_mean_std(np.array(final.get((steps, sigma), [])))} |")
     fig, (ax,) = new_figure(width=5.5, height=3.8)
     for i, sigma in enumerate(SIGMAS):

@@ -47,7 +47,7 @@ CELLS = tuple((c, p) for c in (0, 1) for p in (0, 1))  # (colour, parity 0 even 
 M_FIELDS = tuple(f"m_colour{c}_{'odd' if p else 'even'}" for c, p in CELLS)
 FIELDS = ("epoch", "train_reward", "test_discrete", "test_noisy", "test_recalibrated",
           "parity_accuracy", "colour_accuracy", *M_FIELDS)
-DIP = 0.2  # a dip: this far below the run's median recorded test reward
+DIP = 0.2  # a dip: this far below the median recorded test reward once formed
 
 
 def evaluate_snapshots(run_dir: Path, episodes: int) -> list[dict[str, float]]:

@@ -13,7 +13,13 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 FIGURES = HERE / "figures"
 TRAINED = HERE.parent / "trained"
-_NAME = re.compile(r"^(?P<config>.+)_s(?P<seed>\d+)\.csv$")
+_NAME = re.compile(r"^(?P<config>.+)_s(?P<seed>\d+)$")
+
+
+def config_and_seed(name: str) -> tuple[str, int] | None:
+    """``"switch3_dial_s2"`` -> ``("switch3_dial", 2)``: how runs and curves are named."""
+    match = _NAME.match(name)
+    return (match["config"], int(match["seed"])) if match else None
 
 
 def read_curve(path: Path) -> dict[str, np.ndarray]:
@@ -26,9 +32,9 @@ def load_results(prefix: str = "") -> dict[str, dict[int, dict[str, np.ndarray]]
     """{config name: {seed: curve}} for every ``results/<config>_s<seed>.csv``."""
     out: dict[str, dict[int, dict[str, np.ndarray]]] = defaultdict(dict)
     for path in sorted(RESULTS.glob(f"{prefix}*.csv")):
-        match = _NAME.match(path.name)
-        if match:
-            out[match["config"]][int(match["seed"])] = read_curve(path)
+        named = config_and_seed(path.stem)
+        if named:
+            out[named[0]][named[1]] = read_curve(path)
     return dict(out)
 
 
@@ -76,13 +82,17 @@ def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) 
     ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
 
 
-def figure_args(description: str):
-    """Parse the one option every figure script has: ``--out DIR`` (default figures/)."""
+def _figure_parser(description: str):
     import argparse
 
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNGs")
-    args = parser.parse_args()
+    return parser
+
+
+def figure_args(description: str):
+    """Parse the one option every figure script has: ``--out DIR`` (default figures/)."""
+    args = _figure_parser(description).parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     return args
 
@@ -90,10 +100,7 @@ def figure_args(description: str):
 def evaluate_args(description: str, evaluate_help: str, episodes: int):
     """``--out DIR`` plus ``--evaluate DIR`` (measure run directories first) and
     ``--episodes N``: the options of the scripts that also evaluate checkpoints."""
-    import argparse
-
-    parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNG")
+    parser = _figure_parser(description)
     parser.add_argument("--evaluate", type=Path, metavar="DIR", help=evaluate_help)
     parser.add_argument("--episodes", type=int, default=episodes,
                         help=f"greedy episodes per measurement (with --evaluate; "
