@@ -43,21 +43,40 @@ def first_epoch_reaching(curve: dict[str, np.ndarray], level: float) -> float:
     return float(curve["epoch"][hit[0]]) if len(hit) else float("nan")
 
 
-def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5) -> dict[str, float]:
-    """Final normalised reward (mean of the last ``last`` evaluations) over seeds, and more."""
-    finals = np.array([c["test_normalised"][-last:].mean() for c in seeds.values()])
-    e90 = [first_epoch_reaching(c, 0.9) for c in seeds.values()]
-    e95 = [first_epoch_reaching(c, 0.95) for c in seeds.values()]
+def truncate(curve: dict[str, np.ndarray], epoch: float) -> dict[str, np.ndarray]:
+    """The part of a learning curve up to and including ``epoch``."""
+    keep = curve["epoch"] <= epoch
+    return {k: v[keep] for k, v in curve.items()}
+
+
+def common_budget(seeds: dict[int, dict[str, np.ndarray]]) -> float:
+    """The last epoch that every seed reached (seeds may have been trained for longer)."""
+    return float(min(c["epoch"][-1] for c in seeds.values()))
+
+
+def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5,
+              budget: float | None = None) -> dict[str, float]:
+    """Final normalised reward (mean of the last ``last`` evaluations) over seeds, and more.
+
+    Every seed is cut at ``budget`` (default: the common budget, the last epoch all seeds
+    reached), so a seed that was resumed for longer is compared at the same epoch as
+    the others.
+    """
+    budget = common_budget(seeds) if budget is None else budget
+    curves = [truncate(c, budget) for c in seeds.values()]
+    finals = np.array([c["test_normalised"][-last:].mean() for c in curves])
+    e90 = [first_epoch_reaching(c, 0.9) for c in curves]
+    e95 = [first_epoch_reaching(c, 0.95) for c in curves]
     return {
-        "seeds": len(seeds),
-        "epochs": float(max(c["epoch"][-1] for c in seeds.values())),
+        "seeds": len(curves),
+        "epochs": float(max(c["epoch"][-1] for c in curves)),
         "final_mean": float(finals.mean()),
         "final_std": float(finals.std()),
         "solved_fraction": float(np.mean(finals >= 0.95)),
         "epochs_to_0.9": float(np.nanmedian(e90)) if not np.all(np.isnan(e90)) else float("nan"),
         "epochs_to_0.95": float(np.nanmedian(e95)) if not np.all(np.isnan(e95)) else float("nan"),
-        "wall_s_mean": float(np.mean([c["wall_s"][-1] for c in seeds.values()])),
-        "trend": float(np.mean([trend(c) for c in seeds.values()])),
+        "wall_s_mean": float(np.mean([c["wall_s"][-1] for c in curves])),
+        "trend": float(np.mean([trend(c) for c in curves])),
     }
 
 
@@ -73,13 +92,26 @@ def trend(curve: dict[str, np.ndarray], fraction: float = 0.2) -> float:
 
 
 def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) -> None:
-    """Mean +- std over seeds of the test normalised reward (curves on a common grid)."""
-    n = min(len(c["epoch"]) for c in seeds.values())
-    epochs = next(iter(seeds.values()))["epoch"][:n]
-    values = np.stack([c["test_normalised"][:n] for c in seeds.values()])
+    """Mean +- std over seeds of the test normalised reward, up to the common budget;
+    where only some seeds were trained longer, their mean goes on as a thin line."""
+    budget = common_budget(seeds)
+    curves = [truncate(c, budget) for c in seeds.values()]
+    n = min(len(c["epoch"]) for c in curves)
+    epochs = curves[0]["epoch"][:n]
+    values = np.stack([c["test_normalised"][:n] for c in curves])
     mean, std = values.mean(0), values.std(0)
     (line,) = ax.plot(epochs, mean, label=f"{label} ({len(seeds)} seeds)", **style)
     ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    longer = [c for c in seeds.values() if c["epoch"][-1] > budget]
+    if longer:
+        budget = common_budget(dict(enumerate(longer)))
+        rest = [c["test_normalised"][(c["epoch"] >= epochs[-1]) & (c["epoch"] <= budget)]
+                for c in longer]
+        tail = longer[0]["epoch"][(longer[0]["epoch"] >= epochs[-1])
+                                  & (longer[0]["epoch"] <= budget)]
+        k = min(len(r) for r in rest)
+        ax.plot(tail[:k], np.mean([r[:k] for r in rest], axis=0), color=line.get_color(),
+                lw=0.8, alpha=0.7, linestyle=style.get("linestyle", "-"))
 
 
 def _figure_parser(description: str):

@@ -7,9 +7,13 @@ evaluations, mean +- std over seeds), the fraction of seeds whose final reward i
 >= 0.95 ("formed a protocol"), the median epoch at which 0.9 and 0.95 were first
 reached, the mean wall time per run, and the trend: the mean test reward over the last
 20 % of the epochs minus the 20 % before (near 0: the curve has flattened).
+
+All seeds of a configuration are compared at their common budget (the last epoch every
+seed reached).  Where some seeds were resumed for longer, a second row ("name, longer")
+summarises just those seeds at their own budget.
 """
 
-from common import load_results, summarise
+from common import common_budget, load_results, summarise
 
 
 def main() -> None:
@@ -18,10 +22,18 @@ def main() -> None:
           "| wall s | trend |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, seeds in results.items():
-        s = summarise(seeds)
-        print(f"| {name} | {s['seeds']} | {s['epochs']:.0f} | {s['final_mean']:.3f} +- "
-              f"{s['final_std']:.3f} | {s['solved_fraction']:.2f} | {s['epochs_to_0.9']:.0f} | "
-              f"{s['epochs_to_0.95']:.0f} | {s['wall_s_mean']:.0f} | {s['trend']:+.3f} |")
+        rows = [(name, summarise(seeds))]
+        longer = {k: c for k, c in seeds.items() if c["epoch"][-1] > common_budget(seeds)}
+        if longer:
+            rows.append((f"{name}, longer", summarise(longer)))
+        for label, s in rows:
+            _print_row(label, s)
+
+
+def _print_row(name: str, s: dict[str, float]) -> None:
+    print(f"| {name} | {s['seeds']} | {s['epochs']:.0f} | {s['final_mean']:.3f} +- "
+          f"{s['final_std']:.3f} | {s['solved_fraction']:.2f} | {s['epochs_to_0.9']:.0f} | "
+          f"{s['epochs_to_0.95']:.0f} | {s['wall_s_mean']:.0f} | {s['trend']:+.3f} |")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
@@ -98,3 +99,30 @@ def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
         colourdigit_dips.evaluate_snapshots(tmp_path / "parity", episodes=16)
     with pytest.raises(ProtocolscopeError, match="no snapshots"):
         colourdigit_dips.evaluate_snapshots(tmp_path, episodes=16)
+
+
+def _curve(epochs, values):
+    epochs = np.asarray(epochs, dtype=float)
+    return {"epoch": epochs, "test_normalised": np.asarray(values, dtype=float),
+            "wall_s": epochs / 10}
+
+
+def test_summarise_compares_seeds_at_their_common_budget(monkeypatch):
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    from common import common_budget, new_figure, plot_band, summarise
+
+    short = _curve([100, 200, 300], [0.2, 0.5, 0.9])
+    resumed = _curve([100, 200, 300, 400, 500], [0.4, 0.7, 0.7, 1.0, 1.0])
+    seeds = {0: resumed, 1: short}
+    assert common_budget(seeds) == 300
+    s = summarise(seeds, last=1)
+    assert s["epochs"] == 300
+    assert s["final_mean"] == pytest.approx((0.9 + 0.7) / 2)
+    assert s["epochs_to_0.95"] != s["epochs_to_0.95"]  # nan: neither seed did by epoch 300
+    assert summarise({0: resumed}, last=1)["epochs_to_0.95"] == 400
+    fig, (ax,) = new_figure()
+    plot_band(ax, seeds, "DIAL")
+    band, tail = ax.lines
+    assert list(band.get_xdata()) == [100, 200, 300]
+    assert list(tail.get_xdata()) == [300, 400, 500]
+    assert list(tail.get_ydata()) == [0.7, 1.0, 1.0]
