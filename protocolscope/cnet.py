@@ -67,6 +67,7 @@ class CNetSpec:
     share_parameters: bool = True
     listens: bool = True  # False for NoComm: no MsgNet, incoming messages ignored
     own_message_input: bool = False  # RIAL: last own message is an input
+    identical_init: bool = False  # NS: every group starts with group 0's weights
 
     @property
     def groups(self) -> int:
@@ -215,6 +216,16 @@ class CNet(nn.Module):
         self.out_fc1 = GroupLinear(g, hdim, hdim)
         self.out_fc2 = GroupLinear(g, hdim, spec.n_actions + spec.message_outputs)
         self._agent_index: dict[int, Tensor] = {}
+        if spec.identical_init:
+            self._copy_group_zero()
+
+    def _copy_group_zero(self) -> None:
+        """Give every group group 0's initial weights (the original code's NS mode
+        copies one initialised network n times).  Every parameter is group-major."""
+        with torch.no_grad():
+            for p in self.parameters():
+                rows = p.view(self.spec.groups, -1)
+                rows[1:] = rows[0]
 
     # ----------------------------------------------------------- layout helpers
     def to_groups(self, x: Tensor) -> Tensor:

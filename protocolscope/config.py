@@ -11,6 +11,7 @@ from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import GAMES, Game, make_game
 
 METHODS = ("dial", "rial", "nocomm")
+NS_INITS = ("independent", "copy")
 #: sigma used when a config leaves it unset: the paper uses 0.5 on multi-step MNIST
 DEFAULT_SIGMA = {"multi-step": 0.5}
 
@@ -38,6 +39,8 @@ FIELD_HELP = {
     "eval_episodes": "episodes per test evaluation",
     "seed": "seed of initialisation, episodes, exploration and channel noise",
     "threads": "torch intra-op threads",
+    "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights, "
+               "'copy' starts all agents from one draw (the original code)",
 }
 
 
@@ -48,6 +51,7 @@ class TrainConfig:
     game: str = "switch"
     method: str = "dial"
     share_parameters: bool = True
+    ns_init: str = "independent"  # -NS only: "copy" starts every agent from one network
     # game options (None: the game's default)
     n_agents: int | None = None
     n_steps: int | None = None
@@ -93,6 +97,10 @@ class TrainConfig:
         require(self.lr > 0, f"lr must be > 0, got {self.lr!r}")
         require(0 <= self.momentum < 1, f"momentum must be in [0, 1), got {self.momentum!r}")
         require(self.grad_clip >= 0, f"grad_clip must be >= 0, got {self.grad_clip!r}")
+        require(self.ns_init in NS_INITS,
+                f"unknown ns_init {self.ns_init!r}; choose one of {', '.join(NS_INITS)}")
+        require(self.ns_init == "independent" or not self.share_parameters,
+                f"ns_init {self.ns_init!r} needs --no-sharing (shared agents have one network)")
         if self.method == "rial":
             bits = self.message_bits or 1
             require(bits <= 8,

@@ -40,6 +40,7 @@ def build_network(config: TrainConfig, game: Game) -> CNet:
         hidden=config.hidden,
         n_steps=game.n_steps,
         share_parameters=config.share_parameters,
+        identical_init=config.ns_init == "copy",
         listens=config.method != "nocomm",
         own_message_input=config.method == "rial",
     )

@@ -53,6 +53,26 @@ def test_ns_mode_gives_agents_different_weights():
     assert shared.gru1.w_hh.shape[0] == 1
 
 
+def test_ns_copy_init_starts_every_agent_from_one_network():
+    """ns_init="copy" (the original code's NS mode): the same weights in every group,
+    drawn with the same random numbers as the independent draw's group 0."""
+    torch.manual_seed(0)
+    independent = build_network(_small(game="switch", share_parameters=False),
+                                _small(game="switch").make_game())
+    torch.manual_seed(0)
+    cfg = _small(game="switch", share_parameters=False, ns_init="copy")
+    copied = build_network(cfg, cfg.make_game())
+    g = copied.spec.groups
+    for (name, p), q in zip(copied.named_parameters(), independent.parameters()):
+        rows = p.view(g, -1)
+        assert all(torch.equal(rows[0], rows[a]) for a in range(g)), name
+        assert torch.equal(rows[0], q.view(g, -1)[0]), name
+    # copies, not one tensor: the agents can still learn apart
+    with torch.no_grad():
+        copied.out_fc2.weight[1] += 1.0
+    assert not torch.equal(copied.out_fc2.weight[0], copied.out_fc2.weight[1])
+
+
 def test_ns_outputs_depend_only_on_own_weights():
     torch.manual_seed(0)
     cfg = _small(game="switch", share_parameters=False)
