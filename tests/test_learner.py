@@ -63,7 +63,7 @@ def test_ns_copy_init_starts_every_agent_from_one_network():
     cfg = _small(game="switch", share_parameters=False, ns_init="copy")
     copied = build_network(cfg, cfg.make_game())
     g = copied.spec.groups
-    for (name, p), q in zip(copied.named_parameters(), independent.parameters()):
+    for (name, p), q in zip(copied.named_parameters(), independent.parameters(), strict=True):
         rows = p.view(g, -1)
         assert all(torch.equal(rows[0], rows[a]) for a in range(g)), name
         assert torch.equal(rows[0], q.view(g, -1)[0]), name
