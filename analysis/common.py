@@ -159,6 +159,7 @@ METHOD_STYLE = {
     "rial": dict(label="RIAL", color="C1"),
     "rialns": dict(label="RIAL-NS", color="C1", linestyle="--"),
     "nocomm": dict(label="NoComm", color="C2"),
+    "dialnscopy": dict(label="DIAL-NS, agents start identical", color="C4", linestyle=":"),
     "rialnscopy": dict(label="RIAL-NS, agents start identical", color="C3", linestyle=":"),
 }
 
