@@ -65,19 +65,26 @@ def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5,
     budget = common_budget(seeds) if budget is None else budget
     curves = [truncate(c, budget) for c in seeds.values()]
     finals = np.array([c["test_normalised"][-last:].mean() for c in curves])
-    e90 = [first_epoch_reaching(c, 0.9) for c in curves]
-    e95 = [first_epoch_reaching(c, 0.95) for c in curves]
     return {
         "seeds": len(curves),
         "epochs": float(max(c["epoch"][-1] for c in curves)),
         "final_mean": float(finals.mean()),
         "final_std": float(finals.std()),
         "solved_fraction": float(np.mean(finals >= 0.95)),
-        "epochs_to_0.9": float(np.nanmedian(e90)) if not np.all(np.isnan(e90)) else float("nan"),
-        "epochs_to_0.95": float(np.nanmedian(e95)) if not np.all(np.isnan(e95)) else float("nan"),
+        **{key: value for level in (0.9, 0.95) for key, value in _reaching(curves, level).items()},
         "wall_s_mean": float(np.mean([c["wall_s"][-1] for c in curves])),
         "trend": float(np.mean([trend(c) for c in curves])),
     }
+
+
+def _reaching(curves: list[dict[str, np.ndarray]], level: float) -> dict[str, float]:
+    """Median over seeds of the first epoch at ``level``, a seed that never got there
+    counting as later than any (nan when half or more never did), and how many did."""
+    epochs = np.array([first_epoch_reaching(c, level) for c in curves])
+    reached = ~np.isnan(epochs)
+    median = float(np.median(np.where(reached, epochs, np.inf)))
+    return {f"epochs_to_{level}": median if np.isfinite(median) else float("nan"),
+            f"seeds_to_{level}": float(reached.sum())}
 
 
 def trend(curve: dict[str, np.ndarray], fraction: float = 0.2) -> float:

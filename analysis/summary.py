@@ -5,7 +5,8 @@
 For each configuration: seeds, epochs, final normalised reward (mean of the last 5
 evaluations, mean +- std over seeds), the fraction of seeds whose final reward is
 >= 0.95 ("formed a protocol"), the median epoch at which 0.9 and 0.95 were first
-reached, the mean wall time per run, and the trend: the mean test reward over the last
+reached (a seed that never reached it counts as later than all others, so "-" when half
+or more never did; in brackets, how many seeds did), the mean wall time per run, and the trend: the mean test reward over the last
 20 % of the epochs minus the 20 % before (near 0: the curve has flattened).
 
 All seeds of a configuration are compared at their common budget (the last epoch every
@@ -31,9 +32,15 @@ def main() -> None:
 
 
 def _print_row(name: str, s: dict[str, float]) -> None:
+    reach = [f"{_epoch(s[f'epochs_to_{x}'])} ({s[f'seeds_to_{x}']:.0f}/{s['seeds']})"
+             for x in (0.9, 0.95)]
     print(f"| {name} | {s['seeds']} | {s['epochs']:.0f} | {s['final_mean']:.3f} +- "
-          f"{s['final_std']:.3f} | {s['solved_fraction']:.2f} | {s['epochs_to_0.9']:.0f} | "
-          f"{s['epochs_to_0.95']:.0f} | {s['wall_s_mean']:.0f} | {s['trend']:+.3f} |")
+          f"{s['final_std']:.3f} | {s['solved_fraction']:.2f} | {reach[0]} | {reach[1]} | "
+          f"{s['wall_s_mean']:.0f} | {s['trend']:+.3f} |")
+
+
+def _epoch(value: float) -> str:
+    return "-" if value != value else f"{value:.0f}"
 
 
 if __name__ == "__main__":

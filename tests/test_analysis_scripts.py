@@ -119,7 +119,11 @@ def test_summarise_compares_seeds_at_their_common_budget(monkeypatch):
     assert s["epochs"] == 300
     assert s["final_mean"] == pytest.approx((0.9 + 0.7) / 2)
     assert s["epochs_to_0.95"] != s["epochs_to_0.95"]  # nan: neither seed did by epoch 300
+    assert s["seeds_to_0.95"] == 0 and s["seeds_to_0.9"] == 1
+    assert s["epochs_to_0.9"] != s["epochs_to_0.9"]  # one seed of two: the median is "never"
     assert summarise({0: resumed}, last=1)["epochs_to_0.95"] == 400
+    three = {0: resumed, 1: short, 2: _curve([100, 200, 300], [0.95, 1.0, 1.0])}
+    assert summarise(three, last=1)["epochs_to_0.9"] == 300  # median of 100, 300, never
     fig, (ax,) = new_figure()
     plot_band(ax, seeds, "DIAL")
     band, tail = ax.lines
