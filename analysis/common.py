@@ -54,20 +54,25 @@ def common_budget(seeds: dict[int, dict[str, np.ndarray]]) -> float:
     return float(min(c["epoch"][-1] for c in seeds.values()))
 
 
-def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5,
-              budget: float | None = None) -> dict[str, float]:
+def longer_seeds(seeds: dict[int, dict[str, np.ndarray]]) -> dict[int, dict[str, np.ndarray]]:
+    """The seeds that were trained past the common budget (resumed for longer)."""
+    budget = common_budget(seeds)
+    return {k: c for k, c in seeds.items() if c["epoch"][-1] > budget}
+
+
+def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5) -> dict[str, float]:
     """Final normalised reward (mean of the last ``last`` evaluations) over seeds, and more.
 
-    Every seed is cut at ``budget`` (default: the common budget, the last epoch all seeds
-    reached), so a seed that was resumed for longer is compared at the same epoch as
-    the others.
+    Every seed is cut at the common budget (the last epoch all seeds reached), so a seed
+    that was resumed for longer is compared at the same epoch as the others.
     """
-    budget = common_budget(seeds) if budget is None else budget
+    budget = common_budget(seeds)
     curves = [truncate(c, budget) for c in seeds.values()]
     finals = np.array([c["test_normalised"][-last:].mean() for c in curves])
     return {
         "seeds": len(curves),
-        "epochs": float(max(c["epoch"][-1] for c in curves)),
+        "epochs": budget,
+        "finals": finals,
         "final_mean": float(finals.mean()),
         "final_std": float(finals.std()),
         "solved_fraction": float(np.mean(finals >= 0.95)),
@@ -109,16 +114,13 @@ def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) 
     mean, std = values.mean(0), values.std(0)
     (line,) = ax.plot(epochs, mean, label=f"{label} ({len(seeds)} seeds)", **style)
     ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    longer = [c for c in seeds.values() if c["epoch"][-1] > budget]
+    longer = longer_seeds(seeds)
     if longer:
-        budget = common_budget(dict(enumerate(longer)))
-        rest = [c["test_normalised"][(c["epoch"] >= epochs[-1]) & (c["epoch"] <= budget)]
-                for c in longer]
-        tail = longer[0]["epoch"][(longer[0]["epoch"] >= epochs[-1])
-                                  & (longer[0]["epoch"] <= budget)]
-        k = min(len(r) for r in rest)
-        ax.plot(tail[:k], np.mean([r[:k] for r in rest], axis=0), color=line.get_color(),
-                lw=0.8, alpha=0.7, linestyle=style.get("linestyle", "-"))
+        ext = [truncate(c, common_budget(longer)) for c in longer.values()]
+        start, k = n - 1, min(len(c["epoch"]) for c in ext)
+        ax.plot(ext[0]["epoch"][start:k],
+                np.mean([c["test_normalised"][start:k] for c in ext], axis=0),
+                color=line.get_color(), lw=0.8, alpha=0.7, linestyle=style.get("linestyle", "-"))
 
 
 def _figure_parser(description: str):

@@ -4,9 +4,9 @@
 
 For each configuration: seeds, epochs, final normalised reward (mean of the last 5
 evaluations, mean +- std over seeds), the fraction of seeds whose final reward is
->= 0.95 ("formed a protocol"), the median epoch at which 0.9 and 0.95 were first
-reached (a seed that never reached it counts as later than all others, so "-" when half
-or more never did; in brackets, how many seeds did), the mean wall time per run, and the
+>= 0.95 ("formed a protocol"; "per seed": each seed's final value, in seed order), the
+median epoch at which 0.9 and 0.95 were first reached (a seed that never reached it
+counts as later than all others, so "-" when half or more never did; in brackets, how many seeds did), the mean wall time per run, and the
 trend: the mean test reward over the last 20 % of the epochs minus the 20 % before
 (near 0: the curve has flattened).
 
@@ -15,17 +15,19 @@ seed reached).  Where some seeds were resumed for longer, a second row ("name, l
 summarises just those seeds at their own budget.
 """
 
-from common import common_budget, load_results, summarise
+import math
+
+from common import load_results, longer_seeds, summarise
 
 
 def main() -> None:
     results = load_results()
-    print("| configuration | seeds | epochs | final (mean +- std) | solved | to 0.9 | to 0.95 "
-          "| wall s | trend |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| configuration | seeds | epochs | final (mean +- std) | per seed | solved | to 0.9 "
+          "| to 0.95 | wall s | trend |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, seeds in results.items():
         rows = [(name, summarise(seeds))]
-        longer = {k: c for k, c in seeds.items() if c["epoch"][-1] > common_budget(seeds)}
+        longer = longer_seeds(seeds)
         if longer:
             rows.append((f"{name}, longer", summarise(longer)))
         for label, s in rows:
@@ -36,12 +38,13 @@ def _print_row(name: str, s: dict[str, float]) -> None:
     reach = [f"{_epoch(s[f'epochs_to_{x}'])} ({s[f'seeds_to_{x}']:.0f}/{s['seeds']})"
              for x in (0.9, 0.95)]
     print(f"| {name} | {s['seeds']} | {s['epochs']:.0f} | {s['final_mean']:.3f} +- "
-          f"{s['final_std']:.3f} | {s['solved_fraction']:.2f} | {reach[0]} | {reach[1]} | "
+          f"{s['final_std']:.3f} | {' / '.join(f'{f:.2f}' for f in s['finals'])} | "
+          f"{s['solved_fraction']:.2f} | {reach[0]} | {reach[1]} | "
           f"{s['wall_s_mean']:.0f} | {s['trend']:+.3f} |")
 
 
 def _epoch(value: float) -> str:
-    return "-" if value != value else f"{value:.0f}"
+    return "-" if math.isnan(value) else f"{value:.0f}"
 
 
 if __name__ == "__main__":
