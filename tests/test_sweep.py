@@ -28,8 +28,8 @@ seed = [0, 1]
 """
 NAMES = ["method=dial,seed=0", "method=dial,seed=1", "method=rial,seed=0", "method=rial,seed=1"]
 #: the shipped reproduction specs and their run counts
-SHIPPED = {"fig3a_switch3.toml": 15, "fig3b_switch4.toml": 15, "fig4a_multistep.toml": 15,
-           "fig4b_colourdigit.toml": 15, "fig5_sigma.toml": 6, "appc_sigma_sweep.toml": 20}
+SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.toml": 15,
+           "fig4b_colourdigit.toml": 17, "fig5_sigma.toml": 6, "appc_sigma_sweep.toml": 20}
 
 
 def _summary(path):
@@ -178,9 +178,13 @@ def test_every_shipped_spec_is_tested():
 
 def test_shipped_switch_spec_has_the_paper_variants():
     spec = load_spec(ROOT / "analysis" / "sweeps" / "fig3a_switch3.toml")
-    variants = {(r.config.method, r.config.share_parameters) for r in spec.runs}
-    assert variants == {("dial", True), ("dial", False), ("rial", True), ("rial", False),
-                        ("nocomm", True)}
+    variants = {(r.config.method, r.config.share_parameters, r.config.ns_init)
+                for r in spec.runs}
+    ind = "independent"
+    assert variants == {("dial", True, ind), ("dial", False, ind), ("rial", True, ind),
+                        ("rial", False, ind), ("nocomm", True, ind), ("rial", False, "copy")}
+    copies = [r for r in spec.runs if r.config.ns_init == "copy"]
+    assert sorted(r.config.seed for r in copies) == [0, 1, 2]
     assert {r.config.n_agents for r in spec.runs} == {3}
     assert {r.config.epochs for r in spec.runs} == {5000}
 
