@@ -13,15 +13,49 @@ the last 20 % of the epochs minus the 20 % before (near 0: the curve has flatten
 All seeds of a configuration are compared at their common budget (the last epoch every
 seed reached).  Where some seeds were resumed for longer, a second row ("name, longer")
 summarises just those seeds at their own budget.
+
+    python analysis/summary.py --reach 0.6 --prefix colourdigit_
+
+prints instead, for each configuration whose name starts with the prefix, the first
+epoch at which each seed's test reward reached the level (the whole curve, not just the
+common budget) and their median ("-": never).
 """
 
+import argparse
 import math
 
-from common import load_results, longer_seeds, summarise
+import numpy as np
+from common import first_epoch_reaching, load_results, longer_seeds, summarise
 
 
-def main() -> None:
-    results = load_results()
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="The summary tables of docs/results.md.")
+    parser.add_argument("--prefix", default="",
+                        help="only the configurations whose name starts with this")
+    parser.add_argument("--reach", type=float, metavar="LEVEL",
+                        help="print the first epoch each seed reached LEVEL instead")
+    args = parser.parse_args(argv)
+    results = load_results(args.prefix)
+    if not results:
+        parser.error(f"no committed curves match --prefix {args.prefix!r}")
+    if args.reach is not None:
+        _print_reach(results, args.reach)
+    else:
+        _print_summary(results)
+    return 0
+
+
+def _print_reach(results, level: float) -> None:
+    print(f"| configuration | seeds | first epoch at {level:g}, per seed | median |")
+    print("|---|---|---|---|")
+    for name, seeds in results.items():
+        epochs = np.array([first_epoch_reaching(c, level) for c in seeds.values()])
+        median = np.median(np.where(np.isnan(epochs), np.inf, epochs))
+        print(f"| {name} | {len(seeds)} | {' / '.join(_epoch(e) for e in epochs)} | "
+              f"{_epoch(median if np.isfinite(median) else math.nan)} |")
+
+
+def _print_summary(results) -> None:
     print("| configuration | seeds | epochs | final (mean +- std) | per seed | solved | to 0.9 "
           "| to 0.95 | wall s | trend |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -48,4 +82,4 @@ def _epoch(value: float) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

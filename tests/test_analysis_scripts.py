@@ -26,6 +26,24 @@ def test_script_runs(script, tmp_path):
         assert "| configuration |" in done.stdout
 
 
+def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import summary
+    from common import first_epoch_reaching, load_results
+
+    assert summary.main(["--reach", "0.6", "--prefix", "colourdigit_dial"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    seeds = load_results("colourdigit_dial_")["colourdigit_dial"]
+    expected = " / ".join(f"{first_epoch_reaching(c, 0.6):.0f}" for c in seeds.values())
+    row = next(line for line in lines if line.startswith("| colourdigit_dial |"))
+    assert f"| {len(seeds)} | {expected} |" in row
+    nocomm = summary.main(["--reach", "0.6", "--prefix", "colourdigit_nocomm"])
+    assert nocomm == 0 and "| - / - / - | - |" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        summary.main(["--prefix", "no_such_game"])
+    assert exc.value.code == 2
+
+
 def test_bench_alternatives_runs_one_variant():
     done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
                            "--variants", "eager", "fused_rz", "--epochs", "1"],
