@@ -1,12 +1,17 @@
 """Figure 4: MNIST games learning curves, the multi-step digit code and the colour-digit protocol.
 
     python analysis/fig4_mnist.py [--out DIR]
+
+It also prints, for every Colour-Digit checkpoint in trained/, what each agent's message
+encodes (1,000 greedy episodes on held-out digits), what that pair of protocols is worth
+at best (``colour_digit_value``) and the normalised reward of those episodes, and draws
+both agents' tables of the DIAL-NS checkpoint (fig4e).
 """
 
-from common import figure_args, new_figure, plot_methods, trained
+from common import TRAINED, figure_args, new_figure, plot_methods, trained
 
 from protocolscope import sample_episodes
-from protocolscope.analysis import colour_digit_protocol, digit_code_table
+from protocolscope.analysis import colour_digit_protocol, colour_digit_value, digit_code_table
 
 
 def main() -> None:
@@ -38,6 +43,35 @@ def main() -> None:
         fig.savefig(args.out / "fig4d_colourdigit_protocol.png", dpi=120)
         print(f"wrote fig4d_colourdigit_protocol.png: {proto.verdict} (parity "
               f"{proto.parity_accuracy:.3f}, colour {proto.colour_accuracy:.3f})")
+    colour_digit_agents(args.out)
+
+
+def colour_digit_agents(out) -> None:
+    """Each Colour-Digit checkpoint's two protocols, their value, and fig4e (DIAL-NS)."""
+    print("| checkpoint | agent 0 sends (parity / colour accuracy) | agent 1 sends "
+          "| best reward of that pair | reward of these episodes (+- s.e.) |")
+    print("|---|---|---|---|---|")
+    drawn = False
+    for path in sorted(TRAINED.glob("colourdigit_*/checkpoint.pt")):
+        run = path.parent.name
+        ckpt = trained(run)
+        episodes = sample_episodes(ckpt, n_episodes=1000, seed=0)
+        protos = [colour_digit_protocol(episodes, agent=a) for a in (0, 1)]
+        sends = [f"{p.verdict} ({p.parity_accuracy:.2f} / {p.colour_accuracy:.2f})"
+                 for p in protos]
+        reward = episodes.episode_reward / ckpt.game.oracle_reward()
+        print(f"| {run} | {sends[0]} | {sends[1]} | "
+              f"{colour_digit_value(protos[0].verdict, protos[1].verdict):.2f} | "
+              f"{reward.mean():.3f} +- {reward.std() / len(reward) ** 0.5:.3f} |")
+        if run == "colourdigit_dialns":
+            fig, axes = new_figure(ncols=2, width=4.5, height=3.5)
+            for ax, proto in zip(axes, protos):
+                proto.plot(ax=ax)
+                ax.set_title(f"{run}, agent {proto.agent}: {proto.verdict}", fontsize=10)
+            fig.savefig(out / "fig4e_colourdigit_ns_protocols.png", dpi=120)
+            drawn = True
+    if drawn:
+        print("wrote fig4e_colourdigit_ns_protocols.png")
 
 
 if __name__ == "__main__":

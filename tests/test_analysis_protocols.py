@@ -14,6 +14,7 @@ from protocolscope.analysis import (
     bimodality,
     code_ceiling,
     colour_digit_protocol,
+    colour_digit_value,
     digit_code_table,
     fit_switch_tree,
     map_decoder_accuracy,
@@ -356,3 +357,48 @@ def test_plugin_mutual_information() -> None:
     assert plugin_mutual_information(x, x) == pytest.approx(1.0)
     assert plugin_mutual_information(x, ["a", "a", "b", "b"] * 2) == pytest.approx(0.0)
     assert plugin_mutual_information(x, 1 - x) == pytest.approx(1.0)
+
+
+def _best_joint_policy_value(sent0: str, sent1: str) -> float:
+    """Brute force over every pair of deterministic policies (no separability assumed)."""
+    import itertools
+
+    import torch
+
+    from protocolscope.games.colour_digit import colour_digit_reward
+
+    worlds = torch.tensor(list(itertools.product((0, 1), repeat=4)))  # c0, p0, c1, p1
+    colours, digits = worlds[:, [0, 2]], worlds[:, [1, 3]]
+    keep = {"none": [], "colour": [0], "parity": [1], "both": [0, 1]}
+
+    def info_index(agent: int, sent: str) -> torch.Tensor:
+        partner = 1 - agent
+        cols = [2 * agent, 2 * agent + 1] + [2 * partner + k for k in keep[sent]]
+        bits = worlds[:, cols]
+        return (bits * (2 ** torch.arange(len(cols)))).sum(1), 2 ** len(cols)
+
+    (i0, n0), (i1, n1) = info_index(0, sent1), info_index(1, sent0)
+    table0 = torch.tensor(list(itertools.product((0, 1), repeat=n0)))  # (P0, n0)
+    table1 = torch.tensor(list(itertools.product((0, 1), repeat=n1)))
+    a0 = table0[:, i0][:, None, :].expand(-1, len(table1), -1)  # (P0, P1, worlds)
+    a1 = table1[:, i1][None, :, :].expand(len(table0), -1, -1)
+    actions = torch.stack([a0, a1], dim=-1).reshape(-1, 2)
+    rewards = colour_digit_reward(actions, colours.repeat(len(table0) * len(table1), 1),
+                                  digits.repeat(len(table0) * len(table1), 1))
+    return float(rewards.reshape(-1, len(worlds)).float().mean(1).max()) / 4.0
+
+
+@pytest.mark.parametrize("sent0,sent1", [("parity", "colour"), ("colour", "none"),
+                                         ("colour", "colour"), ("none", "none")])
+def test_colour_digit_value_is_the_best_joint_policy(sent0: str, sent1: str) -> None:
+    assert colour_digit_value(sent0, sent1) == pytest.approx(_best_joint_policy_value(sent0, sent1))
+
+
+def test_colour_digit_value_table() -> None:
+    # being told the partner's parity is worth 0.5, its colour 0.25 (module docstring)
+    assert colour_digit_value("parity", "parity") == 1.0
+    assert colour_digit_value("both", "both") == 1.0
+    assert colour_digit_value("parity", "colour") == colour_digit_value("colour", "parity") == 0.75
+    assert colour_digit_value("none", "none") == 0.0
+    with pytest.raises(ProtocolscopeError, match="sent1 must be one of"):
+        colour_digit_value("parity", "digit")

@@ -26,6 +26,13 @@ def test_analyze_writes_protocol_figures_and_metrics(tmp_path, capsys, game, met
         assert "tree.png" in metrics["files"] and "fidelity" in text
     if game == "multi-step":
         assert "code_agent1.png" in metrics["files"]
+    if game == "colour-digit":
+        for agent in (1, 2):
+            assert f"colour_digit_protocol_agent{agent}.png" in metrics["files"]
+            verdict = metrics[f"colour_digit_protocol_agent{agent}"]["verdict"]
+            assert f"Colour-digit protocol of agent {agent}: {verdict}" in text
+        assert 0.0 <= metrics["colour_digit_value"] <= 1.0
+        assert "worth at most" in text
     if method == "nocomm":
         assert "communication" not in metrics
     else:

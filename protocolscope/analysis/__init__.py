@@ -32,6 +32,7 @@ from protocolscope.analysis.codes import (
     DigitCode,
     code_ceiling,
     colour_digit_protocol,
+    colour_digit_value,
     digit_code_table,
     map_decoder_accuracy,
 )
@@ -67,6 +68,7 @@ __all__ = [
     "channel_capacity",
     "code_ceiling",
     "colour_digit_protocol",
+    "colour_digit_value",
     "communication_report",
     "digit_code_table",
     "distinguishable_levels",

@@ -49,7 +49,11 @@ def _save(fig: Any, path: Path) -> str:
 
 def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str, Any]]:
     """(text, metrics, figures) describing the protocol in ``episodes``."""
-    from protocolscope.analysis.codes import colour_digit_protocol, digit_code_table
+    from protocolscope.analysis.codes import (
+        colour_digit_protocol,
+        colour_digit_value,
+        digit_code_table,
+    )
     from protocolscope.analysis.information import message_state_information
     from protocolscope.analysis.switch_tree import fit_switch_tree
 
@@ -85,13 +89,19 @@ def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str,
                 "table": code.table.tolist()}
             figures[f"code_agent{agent + 1}.png"] = code.plot()
         if episodes.game == "colour-digit":
-            proto = colour_digit_protocol(episodes, agent=0)
-            lines.append(f"Colour-digit protocol of agent 1: {proto.verdict} (parity decoded "
-                         f"{proto.parity_accuracy:.3f}, colour {proto.colour_accuracy:.3f})")
-            metrics["colour_digit_protocol"] = {
-                "verdict": proto.verdict, "parity_accuracy": proto.parity_accuracy,
-                "colour_accuracy": proto.colour_accuracy}
-            figures["colour_digit_protocol.png"] = proto.plot()
+            protos = [colour_digit_protocol(episodes, agent=a) for a in (0, 1)]
+            for proto in protos:
+                lines.append(f"Colour-digit protocol of agent {proto.agent + 1}: {proto.verdict} "
+                             f"(parity decoded {proto.parity_accuracy:.3f}, colour "
+                             f"{proto.colour_accuracy:.3f})")
+                metrics[f"colour_digit_protocol_agent{proto.agent + 1}"] = {
+                    "verdict": proto.verdict, "parity_accuracy": proto.parity_accuracy,
+                    "colour_accuracy": proto.colour_accuracy}
+                figures[f"colour_digit_protocol_agent{proto.agent + 1}.png"] = proto.plot()
+            value = colour_digit_value(protos[0].verdict, protos[1].verdict)
+            lines.append(f"These two protocols are worth at most {value:.2f} of the oracle's "
+                         "reward (1.00: both send their parity)")
+            metrics["colour_digit_value"] = value
     elif episodes.game == "parity":
         sent = episodes.messages[:, 0, 0, 0]
         bit = episodes.state["bits"][:, 0]
