@@ -65,7 +65,7 @@ def colour_digit_agents(out) -> None:
               f"{reward.mean():.3f} +- {reward.std() / len(reward) ** 0.5:.3f} |")
         if run == "colourdigit_dialns":
             fig, axes = new_figure(ncols=2, width=4.5, height=3.5)
-            for ax, proto in zip(axes, protos):
+            for ax, proto in zip(axes, protos, strict=True):
                 proto.plot(ax=ax)
                 ax.set_title(f"{run}, agent {proto.agent}: {proto.verdict}", fontsize=10)
             fig.savefig(out / "fig4e_colourdigit_ns_protocols.png", dpi=120)
