@@ -42,11 +42,18 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, config_and_seed, evaluate_args, load_results, new_figure
+from common import (
+    RESULTS,
+    config_and_seed,
+    evaluate_args,
+    load_results,
+    measure,
+    new_figure,
+    write_rows,
+)
 
 import protocolscope
 from protocolscope.analysis import code_ceiling
-from protocolscope.errors import ProtocolscopeError
 
 SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0)
 STEPS = (2, 3, 4, 5)
@@ -109,15 +116,6 @@ def evaluate_runs(runs_dir: Path, episodes: int) -> list[dict[str, float | str]]
     return rows
 
 
-def write_final_eval(rows: list[dict[str, float | str]], path: Path = FINAL_EVAL) -> None:
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=EVAL_FIELDS, lineterminator="\n")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: f"{v:.4f}" if isinstance(v, float) else v
-                             for k, v in row.items()})
-
-
 def read_final_eval(path: Path = FINAL_EVAL) -> dict[tuple[int, float], list[float]]:
     """{(steps, sigma): [discrete / noisy greedy reward on training digits, per seed]}."""
     out: dict[tuple[int, float], list[float]] = {}
@@ -136,12 +134,10 @@ def main() -> int:
                          "first evaluate the cell runs in DIR into "
                          "results/appc_final_eval.csv", 2000)
     if args.evaluate is not None:
-        try:
-            rows = evaluate_runs(args.evaluate, args.episodes)
-        except ProtocolscopeError as err:
-            print(f"appc_sigma_sweep: error: {err}", file=sys.stderr)
+        rows = measure("appc_sigma_sweep", evaluate_runs, args.evaluate, args.episodes)
+        if rows is None:
             return 2
-        write_final_eval(rows)
+        write_rows(FINAL_EVAL, EVAL_FIELDS, rows)
         print(f"wrote {FINAL_EVAL} ({len(rows)} runs)")
     final = read_final_eval()
     cells = collect()

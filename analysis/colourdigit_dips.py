@@ -31,12 +31,18 @@ recorded test reward is more than 0.2 below the median of the rest.
 
 from __future__ import annotations
 
-import csv
 import sys
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, evaluate_args, new_figure, read_curve
+from common import (
+    RESULTS,
+    evaluate_args,
+    measure,
+    new_figure,
+    read_curve,
+    write_rows,
+)
 
 import protocolscope
 from protocolscope.analysis import colour_digit_protocol
@@ -87,14 +93,6 @@ def evaluate_snapshots(run_dir: Path, episodes: int) -> list[dict[str, float]]:
     return rows
 
 
-def write_rows(rows: list[dict[str, float]], path: Path = OUT_CSV) -> None:
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=FIELDS, lineterminator="\n")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: row[k] if k == "epoch" else f"{row[k]:.4f}" for k in FIELDS})
-
-
 def formed(curve: dict[str, np.ndarray]) -> int:
     """Index of the first evaluation within 0.1 of the run's best: the protocol exists."""
     test = curve["test_discrete"]
@@ -113,11 +111,10 @@ def main() -> int:
                          "first measure the snapshots of the run DIR into "
                          "results/colourdigit_dips.csv", 1000)
     if args.evaluate is not None:
-        try:
-            write_rows(evaluate_snapshots(args.evaluate, args.episodes))
-        except ProtocolscopeError as err:
-            print(f"colourdigit_dips: error: {err}", file=sys.stderr)
+        rows = measure("colourdigit_dips", evaluate_snapshots, args.evaluate, args.episodes)
+        if rows is None:
             return 2
+        write_rows(OUT_CSV, FIELDS, rows)
         print(f"wrote {OUT_CSV}")
     if not OUT_CSV.exists():
         print(f"no {OUT_CSV}; run with --evaluate RUN_DIR first")

@@ -198,3 +198,27 @@ def trained(name: str):
 
     path = TRAINED / name / "checkpoint.pt"
     return load_checkpoint(path) if path.exists() else None
+
+
+def write_rows(path: Path, fields: tuple[str, ...], rows: list[dict]) -> None:
+    """A results CSV: the ``fields`` of each row, floats to four decimals."""
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: f"{row[k]:.4f}" if isinstance(row[k], float) else row[k]
+                             for k in fields})
+
+
+def measure(script: str, fn, *args):
+    """``fn(*args)``, or None after one line on stderr when it raises a protocolscope
+    error (a missing run directory, a foreign checkpoint): the scripts then exit 2."""
+    import sys
+
+    from protocolscope.errors import ProtocolscopeError
+
+    try:
+        return fn(*args)
+    except ProtocolscopeError as err:
+        print(f"{script}: error: {err}", file=sys.stderr)
+        return None

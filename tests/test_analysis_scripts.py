@@ -10,7 +10,7 @@ import pytest
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
            "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
-           "summary.py"]
+           "channel_gap.py", "summary.py"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -20,7 +20,8 @@ def test_script_runs(script, tmp_path):
         args += ["--out", str(tmp_path)]
     done = subprocess.run(args, cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    if script in ("appc_channel.py", "appb_parity.py", "appc_sigma_sweep.py", "bench_scaling.py"):
+    if script in ("appc_channel.py", "appb_parity.py", "appc_sigma_sweep.py", "bench_scaling.py",
+                  "channel_gap.py"):
         assert list(tmp_path.glob("*.png")), done.stdout
     if script == "summary.py":
         assert "| configuration |" in done.stdout
@@ -90,9 +91,36 @@ def test_sigma_sweep_evaluates_cell_runs(tmp_path, monkeypatch):
     assert (rows[0]["steps"], rows[0]["sigma"], rows[0]["epoch"]) == (2, 1.0, 4)
     assert all(0.0 <= rows[0][k] <= 1.0 for k in ("train_discrete", "train_noisy",
                                                   "test_discrete"))
-    sweep.write_final_eval(rows, tmp_path / "final.csv")
+    sweep.write_rows(tmp_path / "final.csv", sweep.EVAL_FIELDS, rows)
     ratios = sweep.read_final_eval(tmp_path / "final.csv")
     assert list(ratios) == [(2, 1.0)] and len(ratios[(2, 1.0)]) == 1
+
+
+def test_channel_gap_measures_finished_dial_runs(tmp_path, monkeypatch):
+    from protocolscope import TrainConfig, train
+    from protocolscope.errors import ProtocolscopeError
+
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import channel_gap
+
+    runs = tmp_path / "runs"
+    tiny = dict(game="parity", hidden=8, epochs=4, eval_every=4, eval_episodes=10)
+    train(TrainConfig(method="dial", **tiny), runs / "dial_s0", quiet=True)
+    train(TrainConfig(method="rial", **tiny), runs / "rial_s0", quiet=True)
+    rows = channel_gap.evaluate_runs(runs, episodes=16)
+    assert [r["run"] for r in rows] == ["dial_s0"]
+    assert 0.0 <= rows[0]["near_threshold"] <= 1.0
+    assert all(-1.0 <= rows[0][k] <= 1.0 for k in ("discrete", "noisy"))
+    channel_gap.write_rows(tmp_path / "gap.csv", channel_gap.FIELDS, rows)
+    assert channel_gap.read_rows(tmp_path / "gap.csv")[0]["run"] == "dial_s0"
+    with pytest.raises(ProtocolscopeError, match="no finished DIAL run"):
+        channel_gap.evaluate_runs(runs / "rial_s0", episodes=16)
+    done = subprocess.run([sys.executable, str(ANALYSIS / "channel_gap.py"), "--evaluate",
+                           str(runs / "rial_s0")], cwd=ANALYSIS, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.splitlines() == [
+        f"channel_gap: error: {runs / 'rial_s0'}: no finished DIAL run (*/checkpoint.pt)"]
 
 
 def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
@@ -108,7 +136,7 @@ def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
     rows = colourdigit_dips.evaluate_snapshots(tmp_path / "run", episodes=16)
     assert [r["epoch"] for r in rows] == [2, 4]
     assert all(-1.0 <= r[k] <= 1.5 for r in rows for k in colourdigit_dips.FIELDS[1:7])
-    colourdigit_dips.write_rows(rows, tmp_path / "dips.csv")
+    colourdigit_dips.write_rows(tmp_path / "dips.csv", colourdigit_dips.FIELDS, rows)
     assert (tmp_path / "dips.csv").read_text().splitlines()[0] == ",".join(
         colourdigit_dips.FIELDS)
     other = TrainConfig(game="parity", hidden=8, epochs=2, eval_every=2, eval_episodes=10)
