@@ -46,10 +46,9 @@ from common import (
     RESULTS,
     config_and_seed,
     evaluate_args,
+    evaluate_into,
     load_results,
-    measure,
     new_figure,
-    write_rows,
 )
 
 import protocolscope
@@ -133,12 +132,8 @@ def main() -> int:
     args = evaluate_args(__doc__.splitlines()[0],
                          "first evaluate the cell runs in DIR into "
                          "results/appc_final_eval.csv", 2000)
-    if args.evaluate is not None:
-        rows = measure("appc_sigma_sweep", evaluate_runs, args.evaluate, args.episodes)
-        if rows is None:
-            return 2
-        write_rows(FINAL_EVAL, EVAL_FIELDS, rows)
-        print(f"wrote {FINAL_EVAL} ({len(rows)} runs)")
+    if not evaluate_into("appc_sigma_sweep", evaluate_runs, args, FINAL_EVAL, EVAL_FIELDS):
+        return 2
     final = read_final_eval()
     cells = collect()
     if not cells:

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, evaluate_args, measure, new_figure, write_rows
+from common import RESULTS, evaluate_args, evaluate_into, new_figure
 
 import protocolscope
 from protocolscope.analysis import used_message_mask
@@ -70,12 +70,8 @@ def main() -> int:
     args = evaluate_args(__doc__.splitlines()[0],
                          "first measure the DIAL runs in DIR into results/channel_gap.csv",
                          2000)
-    if args.evaluate is not None:
-        rows = measure("channel_gap", evaluate_runs, args.evaluate, args.episodes)
-        if rows is None:
-            return 2
-        write_rows(OUT_CSV, FIELDS, rows)
-        print(f"wrote {OUT_CSV} ({len(rows)} runs)")
+    if not evaluate_into("channel_gap", evaluate_runs, args, OUT_CSV, FIELDS):
+        return 2
     if not OUT_CSV.exists():
         print(f"no {OUT_CSV}; run with --evaluate RUNS_DIR first")
         return 0

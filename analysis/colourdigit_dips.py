@@ -38,10 +38,9 @@ import numpy as np
 from common import (
     RESULTS,
     evaluate_args,
-    measure,
+    evaluate_into,
     new_figure,
     read_curve,
-    write_rows,
 )
 
 import protocolscope
@@ -110,12 +109,8 @@ def main() -> int:
     args = evaluate_args(__doc__.splitlines()[0],
                          "first measure the snapshots of the run DIR into "
                          "results/colourdigit_dips.csv", 1000)
-    if args.evaluate is not None:
-        rows = measure("colourdigit_dips", evaluate_snapshots, args.evaluate, args.episodes)
-        if rows is None:
-            return 2
-        write_rows(OUT_CSV, FIELDS, rows)
-        print(f"wrote {OUT_CSV}")
+    if not evaluate_into("colourdigit_dips", evaluate_snapshots, args, OUT_CSV, FIELDS):
+        return 2
     if not OUT_CSV.exists():
         print(f"no {OUT_CSV}; run with --evaluate RUN_DIR first")
         return 0

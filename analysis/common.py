@@ -210,15 +210,24 @@ def write_rows(path: Path, fields: tuple[str, ...], rows: list[dict]) -> None:
                              for k in fields})
 
 
-def measure(script: str, fn, *args):
-    """``fn(*args)``, or None after one line on stderr when it raises a protocolscope
-    error (a missing run directory, a foreign checkpoint): the scripts then exit 2."""
+def evaluate_into(script: str, evaluate, args, path: Path, fields: tuple[str, ...]) -> bool:
+    """With ``--evaluate DIR``: ``evaluate(DIR, episodes)`` written to the CSV ``path``.
+
+    False (after one line on stderr; the scripts then exit 2) when it raises a
+    protocolscope error, such as a foreign checkpoint; True otherwise, and when there
+    is nothing to evaluate.
+    """
     import sys
 
     from protocolscope.errors import ProtocolscopeError
 
+    if args.evaluate is None:
+        return True
     try:
-        return fn(*args)
+        rows = evaluate(args.evaluate, args.episodes)
     except ProtocolscopeError as err:
         print(f"{script}: error: {err}", file=sys.stderr)
-        return None
+        return False
+    write_rows(path, fields, rows)
+    print(f"wrote {path} ({len(rows)} rows)")
+    return True

@@ -80,6 +80,7 @@ def test_sigma_sweep_evaluates_cell_runs(tmp_path, monkeypatch):
 
     monkeypatch.syspath_prepend(str(ANALYSIS))
     import appc_sigma_sweep as sweep
+    import common
 
     runs = tmp_path / "runs"
     cfg = TrainConfig(game="multi-step", n_steps=2, method="dial",
@@ -91,7 +92,7 @@ def test_sigma_sweep_evaluates_cell_runs(tmp_path, monkeypatch):
     assert (rows[0]["steps"], rows[0]["sigma"], rows[0]["epoch"]) == (2, 1.0, 4)
     assert all(0.0 <= rows[0][k] <= 1.0 for k in ("train_discrete", "train_noisy",
                                                   "test_discrete"))
-    sweep.write_rows(tmp_path / "final.csv", sweep.EVAL_FIELDS, rows)
+    common.write_rows(tmp_path / "final.csv", sweep.EVAL_FIELDS, rows)
     ratios = sweep.read_final_eval(tmp_path / "final.csv")
     assert list(ratios) == [(2, 1.0)] and len(ratios[(2, 1.0)]) == 1
 
@@ -102,6 +103,7 @@ def test_channel_gap_measures_finished_dial_runs(tmp_path, monkeypatch):
 
     monkeypatch.syspath_prepend(str(ANALYSIS))
     import channel_gap
+    import common
 
     runs = tmp_path / "runs"
     tiny = dict(game="parity", hidden=8, epochs=4, eval_every=4, eval_episodes=10)
@@ -111,7 +113,7 @@ def test_channel_gap_measures_finished_dial_runs(tmp_path, monkeypatch):
     assert [r["run"] for r in rows] == ["dial_s0"]
     assert 0.0 <= rows[0]["near_threshold"] <= 1.0
     assert all(-1.0 <= rows[0][k] <= 1.0 for k in ("discrete", "noisy"))
-    channel_gap.write_rows(tmp_path / "gap.csv", channel_gap.FIELDS, rows)
+    common.write_rows(tmp_path / "gap.csv", channel_gap.FIELDS, rows)
     assert channel_gap.read_rows(tmp_path / "gap.csv")[0]["run"] == "dial_s0"
     with pytest.raises(ProtocolscopeError, match="no finished DIAL run"):
         channel_gap.evaluate_runs(runs / "rial_s0", episodes=16)
@@ -129,6 +131,7 @@ def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
 
     monkeypatch.syspath_prepend(str(ANALYSIS))
     import colourdigit_dips
+    import common
 
     cfg = TrainConfig(game="colour-digit", method="dial", hidden=8, epochs=4, eval_every=2,
                       eval_episodes=10)
@@ -136,7 +139,7 @@ def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
     rows = colourdigit_dips.evaluate_snapshots(tmp_path / "run", episodes=16)
     assert [r["epoch"] for r in rows] == [2, 4]
     assert all(-1.0 <= r[k] <= 1.5 for r in rows for k in colourdigit_dips.FIELDS[1:7])
-    colourdigit_dips.write_rows(tmp_path / "dips.csv", colourdigit_dips.FIELDS, rows)
+    common.write_rows(tmp_path / "dips.csv", colourdigit_dips.FIELDS, rows)
     assert (tmp_path / "dips.csv").read_text().splitlines()[0] == ",".join(
         colourdigit_dips.FIELDS)
     other = TrainConfig(game="parity", hidden=8, epochs=2, eval_every=2, eval_episodes=10)
