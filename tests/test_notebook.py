@@ -20,4 +20,4 @@ def test_notebook_executes():
     outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    assert "fidelity" in text and "capacity" in text
+    assert "fidelity" in text and "capacity" in text and "worth at most" in text
