@@ -18,14 +18,16 @@ summarises just those seeds at their own budget.
 
 prints instead, for each configuration whose name starts with the prefix, the first
 epoch at which each seed's test reward reached the level (the whole curve, not just the
-common budget) and their median ("-": never).
+common budget) and their median ("-": never).  ``--at EPOCH`` first cuts every curve
+at that epoch, so ``--prefix switch4_ --at 10000`` compares all methods at 10,000
+epochs although some seeds ran to 20,000.
 """
 
 import argparse
 import math
 
 import numpy as np
-from common import first_epoch_reaching, load_results, longer_seeds, summarise
+from common import first_epoch_reaching, load_results, longer_seeds, summarise, truncate
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,10 +36,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="only the configurations whose name starts with this")
     parser.add_argument("--reach", type=float, metavar="LEVEL",
                         help="print the first epoch each seed reached LEVEL instead")
+    parser.add_argument("--at", type=int, metavar="EPOCH",
+                        help="cut every curve at EPOCH first (compare at a smaller budget)")
     args = parser.parse_args(argv)
     results = load_results(args.prefix)
     if not results:
         parser.error(f"no committed curves match --prefix {args.prefix!r}")
+    if args.at is not None:
+        results = {name: {seed: truncate(curve, args.at) for seed, curve in seeds.items()}
+                   for name, seeds in results.items()}
+        if any(len(c["epoch"]) == 0 for seeds in results.values() for c in seeds.values()):
+            parser.error(f"--at {args.at}: some curve has no evaluation by that epoch")
     if args.reach is not None:
         _print_reach(results, args.reach)
     else:

@@ -45,6 +45,21 @@ def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
     assert exc.value.code == 2
 
 
+def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import summary
+    from common import load_results
+
+    seeds = load_results("switch4_dial_")["switch4_dial"]
+    assert max(c["epoch"][-1] for c in seeds.values()) > 10000
+    assert summary.main(["--prefix", "switch4_dial_", "--at", "10000"]) == 0
+    out = capsys.readouterr().out
+    assert f"| switch4_dial | {len(seeds)} | 10000 |" in out and "longer" not in out
+    with pytest.raises(SystemExit) as exc:
+        summary.main(["--prefix", "switch4_dial_", "--at", "10"])
+    assert exc.value.code == 2
+
+
 def test_bench_alternatives_runs_one_variant():
     done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
                            "--variants", "eager", "fused_rz", "--epochs", "1"],
