@@ -44,10 +44,10 @@ def evaluate_runs(runs_dir: Path, episodes: int) -> list[dict]:
         cfg = ckpt.config
         if cfg.method != "dial" or ckpt.epoch != cfg.epochs:
             continue
-        discrete = protocolscope.evaluate(ckpt, episodes=episodes)["normalised_reward"]
+        played = protocolscope.sample_episodes(ckpt, episodes)  # discretised channel
+        discrete = float(played.episode_reward.mean()) / ckpt.game.oracle_reward()
         noisy = protocolscope.evaluate(ckpt, episodes=episodes,
                                        channel="training")["normalised_reward"]
-        played = protocolscope.sample_episodes(ckpt, episodes)
         m = played.messages_raw[used_message_mask(played)]  # nan below: none received
         near = float(np.mean(np.abs(m - cfg.threshold) < NEAR)) if m.size else float("nan")
         rows.append({"run": path.parent.name, "game": cfg.game, "seed": cfg.seed,

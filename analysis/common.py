@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import re
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -82,14 +83,18 @@ def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5) -> dict[st
     }
 
 
+def median_epoch(epochs: np.ndarray) -> float:
+    """Median of first epochs at a level (nan: never), a seed that never got there
+    counting as later than any; nan when half or more never did."""
+    median = float(np.median(np.where(np.isnan(epochs), np.inf, epochs)))
+    return median if np.isfinite(median) else float("nan")
+
+
 def _reaching(curves: list[dict[str, np.ndarray]], level: float) -> dict[str, float]:
-    """Median over seeds of the first epoch at ``level``, a seed that never got there
-    counting as later than any (nan when half or more never did), and how many did."""
+    """:func:`median_epoch` of the seeds' first epochs at ``level``, and how many got there."""
     epochs = np.array([first_epoch_reaching(c, level) for c in curves])
-    reached = ~np.isnan(epochs)
-    median = float(np.median(np.where(reached, epochs, np.inf)))
-    return {f"epochs_to_{level}": median if np.isfinite(median) else float("nan"),
-            f"seeds_to_{level}": float(reached.sum())}
+    return {f"epochs_to_{level}": median_epoch(epochs),
+            f"seeds_to_{level}": float((~np.isnan(epochs)).sum())}
 
 
 def trend(curve: dict[str, np.ndarray], fraction: float = 0.2) -> float:
@@ -217,8 +222,6 @@ def evaluate_into(script: str, evaluate, args, path: Path, fields: tuple[str, ..
     protocolscope error, such as a foreign checkpoint; True otherwise, and when there
     is nothing to evaluate.
     """
-    import sys
-
     from protocolscope.errors import ProtocolscopeError
 
     if args.evaluate is None:

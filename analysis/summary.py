@@ -27,7 +27,14 @@ import argparse
 import math
 
 import numpy as np
-from common import first_epoch_reaching, load_results, longer_seeds, summarise, truncate
+from common import (
+    first_epoch_reaching,
+    load_results,
+    longer_seeds,
+    median_epoch,
+    summarise,
+    truncate,
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,9 +66,8 @@ def _print_reach(results, level: float) -> None:
     print("|---|---|---|---|")
     for name, seeds in results.items():
         epochs = np.array([first_epoch_reaching(c, level) for c in seeds.values()])
-        median = np.median(np.where(np.isnan(epochs), np.inf, epochs))
         print(f"| {name} | {len(seeds)} | {' / '.join(_epoch(e) for e in epochs)} | "
-              f"{_epoch(median if np.isfinite(median) else math.nan)} |")
+              f"{_epoch(median_epoch(epochs))} |")
 
 
 def _print_summary(results) -> None:

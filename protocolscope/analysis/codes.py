@@ -423,12 +423,13 @@ def colour_digit_value(sent0: str, sent1: str) -> float:
     and what it is told, the action with the higher reward summed over the worlds it
     cannot tell apart.  The 16 worlds (two colours, two parities per agent) are equally
     likely; the reward is the game's own ``colour_digit_reward`` and the result is
-    divided by the oracle's 4.  Both agents sending their parity give 1.0 (the optimal
-    protocol), both sending their colour 0.5, one of each 0.75, silence 0.
+    divided by the oracle's (``ORACLE_REWARD``, 4).  Both agents sending their parity
+    give 1.0 (the optimal protocol), both sending their colour 0.5, one of each 0.75,
+    silence 0.
     """
     import torch
 
-    from protocolscope.games.colour_digit import colour_digit_reward
+    from protocolscope.games.colour_digit import ORACLE_REWARD, colour_digit_reward
 
     for name, sent in (("sent0", sent0), ("sent1", sent1)):
         require(sent in REVEALS, f"{name} must be one of {', '.join(REVEALS)}, got {sent!r}")
@@ -453,4 +454,4 @@ def colour_digit_value(sent0: str, sent1: str) -> float:
         for key in info.unique(dim=0):
             rows = (info == key).all(dim=1)
             actions[rows, agent] = int(value[rows].sum(0).argmax())
-    return float(colour_digit_reward(actions, colours, digits).mean()) / 4.0
+    return float(colour_digit_reward(actions, colours, digits).mean()) / ORACLE_REWARD

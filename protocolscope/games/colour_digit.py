@@ -22,6 +22,9 @@ from torch import Tensor
 from protocolscope.games.base import GameBatch, OptionSpec
 from protocolscope.games.mnist_game import TwoAgentMnistGame
 
+#: expected episode reward of the oracle (module docstring)
+ORACLE_REWARD = 4.0
+
 
 def colour_digit_reward(actions: Tensor, colours: Tensor, digits: Tensor) -> Tensor:
     """The cooperative reward r(1) + r(2) for (B, 2) actions, colours and digits."""
@@ -77,4 +80,4 @@ class ColourDigit(TwoAgentMnistGame):
         return reward, terminal
 
     def oracle_reward(self) -> float:
-        return 4.0
+        return ORACLE_REWARD
