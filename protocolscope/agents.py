@@ -45,6 +45,9 @@ class AgentPolicy:
 
     def __init__(self, net: CNet, agent: int, method: str, threshold: float = 0.0) -> None:
         require(method in ("dial", "rial", "nocomm"), f"unknown method {method!r}")
+        require(net.spec.bn_eval == "running",
+                "bn_eval='batch' normalises each agent by the other episodes of its batch; "
+                "a decentralised agent alone needs a network with bn_eval='running'")
         self.agent = agent
         self.name = f"agent_{agent}"
         self.method = method

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import protocolscope
-from protocolscope.config import FIELD_HELP, METHODS, TrainConfig
+from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import GAMES, make_game
 from protocolscope.games.base import random_policy_reward
@@ -60,22 +60,36 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
 
 def add_config_flags(p: argparse.ArgumentParser) -> None:
-    """One flag per TrainConfig field (game is positional, sharing is --no-sharing)."""
+    """One flag per TrainConfig field (game is positional, sharing is --no-sharing).
+
+    A flag left out is absent from the namespace (``SUPPRESS``), so that
+    :func:`config_from_args` can tell an explicit value from a default: explicit
+    flags win over ``--preset``.
+    """
     p.add_argument("game", metavar="GAME", help=f"one of: {', '.join(GAMES)}")
-    p.add_argument("--method", choices=METHODS, default="dial")
+    p.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                   help="a named combination of the fields below, explicit flags win: "
+                        "'paper' (the paper's text), 'original' (the original code's first "
+                        "public release); docs/learners.md")
+    p.add_argument("--method", choices=METHODS, default=argparse.SUPPRESS,
+                   help="dial, rial or nocomm (default: dial)")
     p.add_argument("--no-sharing", dest="share_parameters", action="store_false",
-                   help="one network per agent (the paper's -NS)")
+                   default=argparse.SUPPRESS, help="one network per agent (the paper's -NS)")
     types = {"int": int, "float": float, "str": str, "int | None": int,
              "float | None": float, "str | None": str}
     for f in dataclasses.fields(TrainConfig):
         if f.name in ("game", "method", "share_parameters"):
             continue
         flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
-        kind = types[str(f.type)]
-        p.add_argument(flag, dest=f.name, type=kind, default=f.default,
-                       metavar=f.name.split("_")[-1].upper(),
-                       help=FIELD_HELP.get(f.name, "")
-                       + ("" if f.default is None else f" (default: {f.default})"))
+        text = FIELD_HELP.get(f.name, "") + ("" if f.default is None
+                                             else f" (default: {f.default})")
+        if str(f.type) == "bool":
+            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
+                           default=argparse.SUPPRESS, help=text)
+            continue
+        p.add_argument(flag, dest=f.name, type=types[str(f.type)], default=argparse.SUPPRESS,
+                       choices=CHOICES.get(f.name), metavar=f.name.split("_")[-1].upper(),
+                       help=text)
 
 
 def add_rollout_flags(p: argparse.ArgumentParser) -> None:
@@ -91,7 +105,10 @@ def add_rollout_flags(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     names = [f.name for f in dataclasses.fields(TrainConfig)]
-    return TrainConfig(**{name: getattr(args, name) for name in names})
+    given = {name: getattr(args, name) for name in names if hasattr(args, name)}
+    if args.preset is not None:
+        return TrainConfig.from_preset(args.preset, **given)
+    return TrainConfig(**given)
 
 
 def cmd_train(args: argparse.Namespace) -> int:

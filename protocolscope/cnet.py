@@ -68,6 +68,9 @@ class CNetSpec:
     listens: bool = True  # False for NoComm: no MsgNet, incoming messages ignored
     own_message_input: bool = False  # RIAL: last own message is an input
     identical_init: bool = False  # NS: every group starts with group 0's weights
+    message_relu: bool = False  # MsgNet = ReLU(Linear(BN(m))), the original code's
+    input_bn: bool = False  # batch norm on the image pixels before TaskNet (the original's)
+    bn_eval: str = "running"  # "batch": eval mode normalises with the batch's statistics
 
     @property
     def groups(self) -> int:
@@ -109,17 +112,34 @@ class GroupLinear(nn.Module):
         return group_affine(self.bias, x, self.weight)
 
 
+def _batch_norm(x: Tensor, mean: Tensor, var: Tensor, weight: Tensor, bias: Tensor,
+                training: bool, batch_stats_at_eval: bool, momentum: float,
+                eps: float) -> Tensor:
+    """``F.batch_norm``; in eval mode with ``batch_stats_at_eval`` the batch's own
+    statistics normalise (as the original code, which never left training mode) and
+    the running statistics are neither used nor updated."""
+    if not training and batch_stats_at_eval:
+        return F.batch_norm(x, None, None, weight, bias, True, 0.0, eps)
+    return F.batch_norm(x, mean, var, weight, bias, training, momentum, eps)
+
+
 class GroupBatchNorm(nn.Module):
     """Batch norm with separate statistics and affine parameters per group."""
 
-    def __init__(self, groups: int, features: int) -> None:
+    def __init__(self, groups: int, features: int, batch_stats_at_eval: bool = False) -> None:
         super().__init__()
         self.groups, self.features = groups, features
+        self.batch_stats_at_eval = batch_stats_at_eval
         self.bn = nn.BatchNorm1d(groups * features)
 
     def forward(self, x: Tensor) -> Tensor:  # (G, R, F)
         g, r, f = x.shape
-        y = self.bn(x.transpose(0, 1).reshape(r, g * f))
+        bn = self.bn
+        y = _batch_norm(x.transpose(0, 1).reshape(r, g * f), bn.running_mean, bn.running_var,
+                        bn.weight, bn.bias, self.training, self.batch_stats_at_eval,
+                        bn.momentum, bn.eps)
+        if self.training:  # what nn.BatchNorm1d counts (unused: momentum is set)
+            bn.num_batches_tracked.add_(1)
         return y.view(r, g, f).transpose(0, 1)
 
 
@@ -135,9 +155,11 @@ class StepBatchNorm(nn.Module):
     parameters are shared over steps; statistics and parameters are per group.
     """
 
-    def __init__(self, groups: int, features: int, n_steps: int) -> None:
+    def __init__(self, groups: int, features: int, n_steps: int,
+                 batch_stats_at_eval: bool = False) -> None:
         super().__init__()
         self.momentum, self.eps = 0.1, 1e-5
+        self.batch_stats_at_eval = batch_stats_at_eval
         self.weight = nn.Parameter(torch.ones(groups * features))
         self.bias = nn.Parameter(torch.zeros(groups * features))
         self.register_buffer("running_mean", torch.zeros(n_steps, groups * features))
@@ -146,9 +168,9 @@ class StepBatchNorm(nn.Module):
     def forward(self, x: Tensor, step: int) -> Tensor:  # (G, R, F)
         g, r, f = x.shape
         step = min(step, self.running_mean.shape[0] - 1)
-        y = F.batch_norm(x.transpose(0, 1).reshape(r, g * f), self.running_mean[step],
-                         self.running_var[step], self.weight, self.bias, self.training,
-                         self.momentum, self.eps)
+        y = _batch_norm(x.transpose(0, 1).reshape(r, g * f), self.running_mean[step],
+                        self.running_var[step], self.weight, self.bias, self.training,
+                        self.batch_stats_at_eval, self.momentum, self.eps)
         return y.view(r, g, f).transpose(0, 1)
 
 
@@ -203,13 +225,18 @@ class CNet(nn.Module):
         self.lookup_offsets = offsets
         self.vocab = total
         self.lookup = nn.Parameter(torch.randn(g * total, hdim))
+        require(spec.bn_eval in ("running", "batch"),
+                f"bn_eval must be 'running' or 'batch', got {spec.bn_eval!r}")
+        batch_stats = spec.bn_eval == "batch"
         if spec.obs_kind == "image":
             d_img = math.prod(spec.obs_shape)
+            if spec.input_bn:
+                self.input_bn = GroupBatchNorm(g, d_img, batch_stats)
             self.task_fc1 = GroupLinear(g, d_img, hdim)
-            self.task_bn = GroupBatchNorm(g, hdim)
+            self.task_bn = GroupBatchNorm(g, hdim, batch_stats)
             self.task_fc2 = GroupLinear(g, hdim, hdim)
         if spec.listens:
-            self.msg_bn = StepBatchNorm(g, spec.message_bits, spec.n_steps)
+            self.msg_bn = StepBatchNorm(g, spec.message_bits, spec.n_steps, batch_stats)
             self.msg_fc = GroupLinear(g, spec.message_bits, hdim)
         self.gru1 = GroupGRUCell(g, hdim, hdim)
         self.gru2 = GroupGRUCell(g, hdim, hdim)
@@ -290,6 +317,8 @@ class CNet(nn.Module):
     def embed_task(self, obs: Tensor) -> Tensor:
         """TaskNet of image observations (B, n, C, 28, 28) -> (G, R, H)."""
         x = self.to_groups(obs.flatten(2))
+        if self.spec.input_bn:
+            x = self.input_bn(x)
         return F.relu(self.task_fc2(F.relu(self.task_bn(self.task_fc1(x)))))
 
     def task_gates(self, obs: Tensor) -> Tensor:
@@ -347,7 +376,11 @@ class CNet(nn.Module):
                              mode="sum").view(g, rows, -1)
         if spec.obs_kind == "image":
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
-        if spec.listens:
+        if spec.listens and spec.message_relu:
+            # the ReLU makes MsgNet non-linear: materialise its output, then project it
+            z_msg = F.relu(self.msg_fc(self.msg_bn(self.to_groups(incoming), step)))
+            gi = gi + group_mm(z_msg, w_ih)
+        elif spec.listens:
             w_msg = group_mm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
             bias = bias + group_mm(self.msg_fc.bias, w_ih)
             gi = gi + group_mm(self.msg_bn(self.to_groups(incoming), step), w_msg)

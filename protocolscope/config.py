@@ -12,6 +12,33 @@ from protocolscope.games import GAMES, Game, make_game
 
 METHODS = ("dial", "rial", "nocomm")
 NS_INITS = ("independent", "copy")
+OPTIMIZERS = ("rmsprop", "graves")
+BN_EVALS = ("running", "batch")
+TARGET_MESSAGES = ("online", "own")
+#: the TrainConfig fields that a field's value must be one of (a CLI ``choices=``)
+CHOICES = {"method": METHODS, "ns_init": NS_INITS, "optimizer": OPTIMIZERS,
+           "bn_eval": BN_EVALS, "target_messages": TARGET_MESSAGES}
+
+#: Named combinations of fields (``--preset``; explicit fields win).  "paper" is the
+#: paper's text, with "RMSProp with momentum 0.95" read as Graves' RMSProp with decay
+#: 0.95 (the optimiser of the original code's first public release for the MNIST
+#: model); "original" is the original code's first public release as a whole.  Where
+#: each setting comes from, and why neither is the default: docs/learners.md.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"optimizer": "graves"},
+    "original": {
+        "optimizer": "graves",
+        "bn_eval": "batch",
+        "message_relu": True,
+        "input_bn": True,
+        "target_messages": "own",
+        "rial_avg_q": True,
+        "grad_clip": 0.0,
+        "grad_clip_value": 10.0,
+        "loss_scale": 0.5,
+        "threshold": 0.5,
+    },
+}
 #: sigma used when a config leaves it unset: the paper uses 0.5 on multi-step MNIST
 DEFAULT_SIGMA = {"multi-step": 0.5}
 
@@ -30,10 +57,25 @@ FIELD_HELP = {
     "epsilon": "epsilon of the epsilon-greedy policy",
     "gamma": "discount factor",
     "lr": "RMSProp learning rate",
-    "momentum": "RMSProp momentum (0 as the original code; the paper says 0.95)",
+    "momentum": "heavy-ball momentum of torch's RMSProp (0; the original code never used "
+                "one: the paper's 'momentum 0.95' is --optimizer graves)",
     "rms_alpha": "RMSProp smoothing constant",
     "rms_eps": "RMSProp epsilon",
     "grad_clip": "clip the gradient's global L2 norm to this (0: off)",
+    "grad_clip_value": "clamp every gradient element to +-this (0: off; the original: 10)",
+    "optimizer": "'rmsprop' (torch's RMSprop) or 'graves' (Graves 2013 RMSProp: centred, "
+                 "eps inside the root; the original code's first release)",
+    "graves_decay": "graves: decay of both running averages",
+    "graves_eps": "graves: epsilon inside the square root",
+    "bn_eval": "batch norm at evaluation: 'running' statistics, or each evaluation "
+               "batch's own statistics ('batch', as the original code)",
+    "message_relu": "ReLU after the message layer, MsgNet = ReLU(Linear(BN(m))) (the original)",
+    "input_bn": "MNIST games: batch norm on the input pixels before the task MLP (the original)",
+    "target_messages": "DIAL: the target network receives the online network's messages "
+                       "('online') or its own, through its own DRU ('own', the original)",
+    "rial_avg_q": "RIAL: both heads bootstrap on the mean of the two target maxima "
+                  "(the original's model_avg_q)",
+    "loss_scale": "factor on the TD loss (the original's 0.5 * delta^2: 0.5)",
     "target_update": "epochs between target network resets",
     "eval_every": "epochs between greedy test evaluations",
     "eval_episodes": "episodes per test evaluation",
@@ -66,10 +108,21 @@ class TrainConfig:
     epsilon: float = 0.05
     gamma: float = 1.0
     lr: float = 5e-4
-    momentum: float = 0.0  # RMSProp momentum; the paper says 0.95, its code used 0 (docs)
+    momentum: float = 0.0  # torch's heavy-ball term; the original code never had one
     rms_alpha: float = 0.99
     rms_eps: float = 1e-8
+    optimizer: str = "rmsprop"  # or "graves" (protocolscope.optim.Graves)
+    graves_decay: float = 0.95
+    graves_eps: float = 0.01
     grad_clip: float = 10.0  # max global L2 norm of the gradient (0: off)
+    grad_clip_value: float = 0.0  # element-wise clamp after the norm clip (0: off)
+    loss_scale: float = 1.0
+    # where the original code differs from the paper (docs/learners.md)
+    bn_eval: str = "running"
+    message_relu: bool = False
+    input_bn: bool = False
+    target_messages: str = "online"
+    rial_avg_q: bool = False
     target_update: int = 100  # epochs between target network resets
     # evaluation and bookkeeping
     eval_every: int = 100
@@ -97,8 +150,22 @@ class TrainConfig:
         require(self.lr > 0, f"lr must be > 0, got {self.lr!r}")
         require(0 <= self.momentum < 1, f"momentum must be in [0, 1), got {self.momentum!r}")
         require(self.grad_clip >= 0, f"grad_clip must be >= 0, got {self.grad_clip!r}")
-        require(self.ns_init in NS_INITS,
-                f"unknown ns_init {self.ns_init!r}; choose one of {', '.join(NS_INITS)}")
+        require(self.grad_clip_value >= 0,
+                f"grad_clip_value must be >= 0, got {self.grad_clip_value!r}")
+        require(self.loss_scale > 0, f"loss_scale must be > 0, got {self.loss_scale!r}")
+        require(0 <= self.graves_decay < 1,
+                f"graves_decay must be in [0, 1), got {self.graves_decay!r}")
+        require(self.graves_eps > 0, f"graves_eps must be > 0, got {self.graves_eps!r}")
+        for name in ("message_relu", "input_bn", "rial_avg_q"):
+            value = getattr(self, name)
+            require(isinstance(value, bool), f"{name} must be true or false, got {value!r}")
+        for name, allowed in CHOICES.items():
+            value = getattr(self, name)
+            require(value in allowed,
+                    f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
+        require(self.optimizer == "rmsprop" or self.momentum == 0,
+                "momentum is the heavy-ball term of torch's RMSprop: it needs "
+                "--optimizer rmsprop")
         require(self.ns_init == "independent" or not self.share_parameters,
                 f"ns_init {self.ns_init!r} needs --no-sharing (shared agents have one network)")
         if self.method == "rial":
@@ -133,7 +200,19 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """A config from its fields; a ``"preset"`` key applies :data:`PRESETS` first."""
+        data = dict(data)
+        preset = data.pop("preset", None)
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - fields)
         require(not unknown, f"unknown config key {unknown[0]!r}" if unknown else "")
+        if preset is not None:
+            return cls.from_preset(preset, **data)
         return cls(**data)
+
+    @classmethod
+    def from_preset(cls, name: str, **fields: Any) -> TrainConfig:
+        """The :data:`PRESETS` combination ``name``; the given ``fields`` win over it."""
+        require(isinstance(name, str) and name in PRESETS,
+                f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **fields})

@@ -85,6 +85,8 @@ def recalibrate_message_norm(
     effect.
     """
     check_rollout_request(episodes, "discrete")
+    require(net.spec.bn_eval == "running",
+            "recalibrate re-estimates running statistics, which bn_eval='batch' never uses")
     calibrated = copy.deepcopy(net).eval()
     if method != "dial" or not calibrated.spec.listens:
         return calibrated

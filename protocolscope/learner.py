@@ -23,6 +23,7 @@ from protocolscope.cnet import CNet, CNetSpec
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.games import Game
+from protocolscope.optim import Graves
 from protocolscope.rollout import Trace, rollout
 
 
@@ -41,6 +42,9 @@ def build_network(config: TrainConfig, game: Game) -> CNet:
         n_steps=game.n_steps,
         share_parameters=config.share_parameters,
         identical_init=config.ns_init == "copy",
+        message_relu=config.message_relu,
+        input_bn=config.input_bn,
+        bn_eval=config.bn_eval,
         listens=config.method != "nocomm",
         own_message_input=config.method == "rial",
     )
@@ -57,13 +61,29 @@ def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float)
     return err.pow(2).sum()
 
 
-def td_loss(trace: Trace, gamma: float) -> Tensor:
-    """The loss of one batch: environment head, plus the message head for RIAL."""
+def td_loss(trace: Trace, gamma: float, avg_q: bool = False) -> Tensor:
+    """The loss of one batch: environment head, plus the message head for RIAL.
+
+    ``avg_q`` (RIAL): both heads bootstrap on the mean of the two target maxima,
+    ``(max_u' Q_u^- + max_m' Q_m^-) / 2``, as the original code's ``model_avg_q``.
+    """
     b, n = trace.q_taken.shape[1:]
-    loss = td_error_sq(trace.q_taken, trace.target_max, trace, gamma)
-    if trace.qm_taken is not None:
-        loss = loss + td_error_sq(trace.qm_taken, trace.qm_target_max, trace, gamma)
+    if trace.qm_taken is None:
+        return td_error_sq(trace.q_taken, trace.target_max, trace, gamma) / (b * n)
+    env_max, msg_max = trace.target_max, trace.qm_target_max
+    if avg_q:
+        env_max = msg_max = (env_max + msg_max) / 2
+    loss = td_error_sq(trace.q_taken, env_max, trace, gamma)
+    loss = loss + td_error_sq(trace.qm_taken, msg_max, trace, gamma)
     return loss / (b * n)
+
+
+def make_optimizer(config: TrainConfig, params) -> torch.optim.Optimizer:
+    """``config.optimizer`` over ``params``: torch's RMSprop, or Graves' (optim.py)."""
+    if config.optimizer == "graves":
+        return Graves(params, lr=config.lr, decay=config.graves_decay, eps=config.graves_eps)
+    return torch.optim.RMSprop(params, lr=config.lr, alpha=config.rms_alpha,
+                               eps=config.rms_eps, momentum=config.momentum, foreach=True)
 
 
 class Learner:
@@ -75,14 +95,7 @@ class Learner:
         self.target = copy.deepcopy(self.net)
         self.target.requires_grad_(False)
         self.dru = DRU(config.sigma, config.threshold)
-        self.optimizer = torch.optim.RMSprop(
-            self.net.parameters(),
-            lr=config.lr,
-            alpha=config.rms_alpha,
-            eps=config.rms_eps,
-            momentum=config.momentum,
-            foreach=True,
-        )
+        self.optimizer = make_optimizer(config, self.net.parameters())
 
     def train_epoch(self, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """Play one batch with exploration and the noisy channel, take one step.
@@ -95,13 +108,16 @@ class Learner:
         trace = rollout(
             self.net, self.game, cfg.batch_size, generator,
             method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
-            noisy_channel=True, target=self.target,
+            noisy_channel=True, target=self.target, target_messages=cfg.target_messages,
         )
-        loss = td_loss(trace, cfg.gamma)
+        loss = td_loss(trace, cfg.gamma, avg_q=cfg.rial_avg_q)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        (loss * cfg.loss_scale if cfg.loss_scale != 1 else loss).backward()
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip, foreach=True)
+        if cfg.grad_clip_value > 0:  # the original: clamp(-10, 10) after dividing by n*B
+            torch.nn.utils.clip_grad_value_(self.net.parameters(), cfg.grad_clip_value,
+                                            foreach=True)
         self.optimizer.step()
         return loss.detach(), trace.episode_reward.mean()
 

@@ -81,11 +81,17 @@ def rollout(
     epsilon: float,
     noisy_channel: bool,
     target: CNet | None = None,
+    target_messages: str = "online",
     split: str = "train",
     record: bool = False,
     channel_hook: Callable[[int, Tensor], Tensor] | None = None,
 ) -> Trace:
     """Play ``batch_size`` episodes; with ``target`` also run the target network alongside.
+
+    ``target_messages`` says what the target network receives: the messages the
+    online network sent (``"online"``), or, for DIAL, the messages that the target's
+    own senders put through their own DRU (``"own"``, the original code; for RIAL and
+    NoComm the two are the same: the bits that were sent).
 
     ``channel_hook(t, incoming) -> incoming`` may replace the (B, n, bits) messages
     the agents receive at step ``t`` (interventions such as message ablations).
@@ -96,6 +102,8 @@ def rollout(
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
     prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
     sent: Tensor | None = None
+    sent_target: Tensor | None = None  # DIAL with target_messages="own"
+    own_target = target_messages == "own" and method == "dial"
     task = task_target = None  # image embeddings, computed once per episode
     embed_once = game.static_observation and game.obs_kind == "image"
     cols: dict[str, list[Tensor]] = {
@@ -117,8 +125,12 @@ def rollout(
             with torch.no_grad():
                 if embed_once and t == 0:
                     task_target = target.task_gates(obs)
-                q_t, m_t, h_target = target(obs, incoming.detach(), prev_action, h_target,
+                incoming_t = (game.receive(batch, t, sent_target) if own_target
+                              else incoming.detach())
+                q_t, m_t, h_target = target(obs, incoming_t, prev_action, h_target,
                                             prev_message, task_target, step=t)
+                if own_target:
+                    sent_target = dru(m_t, training=noisy_channel, generator=generator)
                 cols["target_max"].append(q_t.masked_fill(~mask, float("-inf")).amax(-1))
                 if method == "rial":
                     cols["qm_target_max"].append(m_t.amax(-1))

@@ -45,6 +45,8 @@ RAY_MISSING = 'the ray backend needs Ray: pip install "protocolscope[ray]"'
 #: TrainConfig field -> its TOML type ("int", "float", "str" or "bool"; None is never given)
 FIELD_TYPES = {f.name: str(f.type).split(" | ")[0] for f in dataclasses.fields(TrainConfig)}
 FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+# ``preset`` is no field but a spec key: TrainConfig.from_dict applies it, fields win
+FIELD_TYPES["preset"], FIELD_DEFAULTS["preset"] = "str", None
 _UNSAFE = re.compile(r"[^A-Za-z0-9._,=+-]")
 _ERROR_FILE = "error.txt"
 _KINDS = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false"}
@@ -194,11 +196,11 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>", text: str = "") -> 
     for point in points:
         effective = {**defaults, **point}
         try:
-            config = TrainConfig(**{**base, **point})
+            config = TrainConfig.from_dict({**base, **point})
         except ProtocolscopeError as err:
             name = _run_name(template, {k: effective[k] for k in keys}, effective, source)
             raise ProtocolscopeError(f"{source}: run {name}: {err}") from None
-        resolved = config.to_dict()  # sigma's default resolved
+        resolved = {**config.to_dict(), "preset": effective["preset"]}  # sigma resolved
         values = {k: resolved[k] for k in keys}
         name = _run_name(template, values, resolved, source)
         require(name not in seen,
@@ -283,7 +285,7 @@ def plan_run(config: TrainConfig, out: Path) -> tuple[str, str]:
         saved = TrainConfig.from_dict(json.loads(data["config"]))
     except (ProtocolscopeError, ValueError, TypeError) as err:
         return "fail", _one_line(str(err))
-    changed = [f for f in FIELD_TYPES if f != "epochs"
+    changed = [f for f in FIELD_TYPES if f not in ("epochs", "preset")
                and getattr(saved, f) != getattr(config, f)]
     if changed:
         f = changed[0]

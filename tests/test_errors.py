@@ -75,7 +75,7 @@ CASES = [
     ("negative-snapshots", ["train", "parity", "--snapshot-every", "-1", "--out", "{root}/o40"],
      "snapshot_every must be a non-negative integer"),
     ("unknown-ns-init", ["train", "switch", "--no-sharing", "--ns-init", "twins", "--out",
-                         "{root}/o41"], "unknown ns_init 'twins'"),
+                         "{root}/o41"], "invalid choice: 'twins'"),
     ("ns-init-shared", ["train", "switch", "--ns-init", "copy", "--out", "{root}/o42"],
      "needs --no-sharing"),
     ("missing-checkpoint", ["evaluate", "{root}/missing.pt"], "no such checkpoint file"),
