@@ -173,7 +173,7 @@ def main() -> int:
 def _mean_std(values: np.ndarray) -> str:
     if values.size == 0:
         return "-"
-    return f"{values.mean():.3f}" + (f" +- {values.std():.3f}" if values.size > 1 else "")
+    return f"{values.mean():.3f}" + (f" +- {values.std(ddof=1):.3f}" if values.size > 1 else "")
 
 
 if __name__ == "__main__":

@@ -75,12 +75,18 @@ def summarise(seeds: dict[int, dict[str, np.ndarray]], last: int = 5) -> dict[st
         "epochs": budget,
         "finals": finals,
         "final_mean": float(finals.mean()),
-        "final_std": float(finals.std()),
+        "final_std": sample_std(finals),
         "solved_fraction": float(np.mean(finals >= 0.95)),
         **{key: value for level in (0.9, 0.95) for key, value in _reaching(curves, level).items()},
         "wall_s_mean": float(np.mean([c["wall_s"][-1] for c in curves])),
         "trend": float(np.mean([trend(c) for c in curves])),
     }
+
+
+def sample_std(values: np.ndarray) -> float:
+    """The sample standard deviation (ddof = 1) over seeds; nan for a single seed."""
+    values = np.asarray(values, dtype=float)
+    return float(values.std(ddof=1)) if values.size > 1 else float("nan")
 
 
 def median_epoch(epochs: np.ndarray) -> float:
@@ -109,14 +115,15 @@ def trend(curve: dict[str, np.ndarray], fraction: float = 0.2) -> float:
 
 
 def plot_band(ax, seeds: dict[int, dict[str, np.ndarray]], label: str, **style) -> None:
-    """Mean +- std over seeds of the test normalised reward, up to the common budget;
+    """Mean +- sample std over seeds of the test normalised reward, up to the common budget;
     where only some seeds were trained longer, their mean goes on as a thin line."""
     budget = common_budget(seeds)
     curves = [truncate(c, budget) for c in seeds.values()]
     n = min(len(c["epoch"]) for c in curves)
     epochs = curves[0]["epoch"][:n]
     values = np.stack([c["test_normalised"][:n] for c in curves])
-    mean, std = values.mean(0), values.std(0)
+    mean = values.mean(0)
+    std = values.std(0, ddof=1) if len(values) > 1 else np.zeros_like(mean)
     (line,) = ax.plot(epochs, mean, label=f"{label} ({len(seeds)} seeds)", **style)
     ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     longer = longer_seeds(seeds)

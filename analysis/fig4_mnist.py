@@ -62,7 +62,7 @@ def colour_digit_agents(out) -> None:
         reward = episodes.episode_reward / ckpt.game.oracle_reward()
         print(f"| {run} | {sends[0]} | {sends[1]} | "
               f"{colour_digit_value(protos[0].verdict, protos[1].verdict):.2f} | "
-              f"{reward.mean():.3f} +- {reward.std() / len(reward) ** 0.5:.3f} |")
+              f"{reward.mean():.3f} +- {reward.std(ddof=1) / len(reward) ** 0.5:.3f} |")
         if run == "colourdigit_dialns":
             fig, axes = new_figure(ncols=2, width=4.5, height=3.5)
             for ax, proto in zip(axes, protos, strict=True):

@@ -3,8 +3,8 @@
     python analysis/summary.py
 
 For each configuration: seeds, epochs, final normalised reward (mean of the last 5
-evaluations, mean +- std over seeds), the fraction of seeds whose final reward is
->= 0.95 ("formed a protocol"; "per seed": each seed's final value, in seed order), the
+evaluations; mean +- sample std over seeds, ddof = 1), the fraction of seeds whose
+final reward is >= 0.95 ("formed a protocol"; "per seed": each seed's final value, in seed order), the
 median epoch at which 0.9 and 0.95 were first reached (a seed that never reached it
 counts as later than all others, so "-" when half or more never did; in brackets, how
 many seeds did), the mean wall time per run, and the trend: the mean test reward over
@@ -86,8 +86,9 @@ def _print_summary(results) -> None:
 def _print_row(name: str, s: dict[str, float]) -> None:
     reach = [f"{_epoch(s[f'epochs_to_{x}'])} ({s[f'seeds_to_{x}']:.0f}/{s['seeds']})"
              for x in (0.9, 0.95)]
-    print(f"| {name} | {s['seeds']} | {s['epochs']:.0f} | {s['final_mean']:.3f} +- "
-          f"{s['final_std']:.3f} | {' / '.join(f'{f:.2f}' for f in s['finals'])} | "
+    spread = "(1 seed)" if s["seeds"] < 2 else f"+- {s['final_std']:.3f}"
+    print(f"| {name} | {s['seeds']} | {s['epochs']:.0f} | {s['final_mean']:.3f} {spread} | "
+          f"{' / '.join(f'{f:.2f}' for f in s['finals'])} | "
           f"{s['solved_fraction']:.2f} | {reach[0]} | {reach[1]} | "
           f"{s['wall_s_mean']:.0f} | {s['trend']:+.3f} |")
 

@@ -9,7 +9,6 @@ is a matplotlib ``Figure`` built without pyplot.
 
 from __future__ import annotations
 
-import io
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.storage import atomic_write_bytes
+from protocolscope.storage import atomic_save_figure
 from protocolscope.sweep import format_value
 from protocolscope.train import METRICS_FIELDS, read_metrics
 
@@ -108,7 +107,9 @@ def group_runs(runs: list[RunCurve], metric: str = "test_normalised") -> list[Cu
         values = np.array([[r[metric] for r in run.rows if r["epoch"] in common]
                            for run in members]).reshape(len(members), len(epochs))
         groups.append(CurveGroup(label=label, runs=tuple(members), epochs=epochs,
-                                 mean=values.mean(0), std=values.std(0)))
+                                 mean=values.mean(0),  # the sample std, ddof = 1
+                                 std=(values.std(0, ddof=1) if len(members) > 1
+                                      else np.zeros(len(epochs)))))
     return groups
 
 
@@ -139,10 +140,4 @@ def plot_runs(paths: Iterable[str | Path], metric: str = "test_normalised") -> P
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> None:
     """Render ``fig`` (format from the file name) and write it atomically."""
-    path = Path(path)
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, format=path.suffix.lstrip(".").lower() or "png", dpi=dpi)
-    except ValueError as err:
-        raise ProtocolscopeError(f"cannot write {path}: {err}") from None
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_save_figure(fig, path, dpi=dpi)
