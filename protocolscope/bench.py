@@ -107,6 +107,83 @@ def bench_config(config: TrainConfig, warmup: int = 5, repeats: int = 20) -> Ben
     )
 
 
+def peak_matmul_rate(size: int = 512, tries: int = 5, repeats: int = 10) -> float:
+    """FLOP/s of the best of ``tries`` timings of ``size``^3 matmuls: the machine's
+    matmul peak, robust to a noisy neighbour (a slow try is simply not the best)."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(tries):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * size**3 * repeats / best
+
+
+@dataclass
+class PopulationRow:
+    game: str
+    n_agents: int
+    members: int
+    ms_per_epoch: float  # one epoch of every member
+    run_epochs_per_s: float  # members * epochs per second
+    speedup: float  # over one single run (Learner) at a time, measured in the same run
+    gflop_per_epoch: float  # all members
+    flop_bound_ms: float  # at the peak matmul rate
+    ratio_to_bound: float
+    peak_gflops: float
+
+
+def _median_epoch_s(step, warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 3,
+                     repeats: int = 10) -> list[PopulationRow]:
+    """Throughput of populations of ``sizes`` members of ``config`` (seeds 0..S-1),
+    against today's single run and the FLOP bound, all measured in this call."""
+    import dataclasses
+
+    from protocolscope.population import PopulationLearner
+
+    torch.set_num_threads(config.threads)
+    game = config.make_game()
+    torch.manual_seed(config.seed)
+    single = Learner(config, game)
+    gen = torch.Generator().manual_seed(config.seed)
+    single_s = _median_epoch_s(lambda: float(single.train_epoch(gen)[0]), warmup, repeats)
+    peak = peak_matmul_rate()
+    rows = []
+    for s in sizes:
+        pop = PopulationLearner([dataclasses.replace(config, seed=k) for k in range(s)], game)
+        gens = [torch.Generator().manual_seed(k) for k in range(s)]
+        sec = _median_epoch_s(lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0]),
+                              warmup, repeats)
+        flops = s * epoch_flops(config)
+        rows.append(PopulationRow(
+            game=config.game, n_agents=game.n_agents, members=s, ms_per_epoch=1000 * sec,
+            run_epochs_per_s=s / sec, speedup=s * single_s / sec, gflop_per_epoch=flops / 1e9,
+            flop_bound_ms=1000 * flops / peak, ratio_to_bound=sec * peak / flops,
+            peak_gflops=peak / 1e9))
+    return rows
+
+
+def population_suite(quick: bool = False) -> list[TrainConfig]:
+    """Switch n=3, Switch n=4 and Multi-Step DIAL (``quick``: one tiny setting)."""
+    if quick:
+        return [TrainConfig(game="switch", hidden=16, batch_size=4)]
+    return [TrainConfig(game="switch", n_agents=3), TrainConfig(game="switch", n_agents=4),
+            TrainConfig(game="multi-step")]
+
+
 def default_suite(quick: bool = False) -> dict[str, list[TrainConfig]]:
     """The settings ``protocolscope bench`` runs (``quick``: one tiny setting each)."""
     if quick:
@@ -126,15 +203,26 @@ def default_suite(quick: bool = False) -> dict[str, list[TrainConfig]]:
 
 
 def run_bench(quick: bool = False, threads: int = 1, warmup: int = 5,
-              repeats: int = 20) -> dict[str, Any]:
+              repeats: int = 20, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Every section (``sections``: only these; "population" is :func:`bench_population`)."""
     suite = default_suite(quick)
+    wanted = sections or (*suite, "population")
     out: dict[str, Any] = {"threads": threads, "torch": torch.__version__, "sections": {}}
     for section, configs in suite.items():
+        if section not in wanted:
+            continue
         rows = []
         for cfg in configs:
             cfg.threads = threads
             rows.append(asdict(bench_config(cfg, warmup=warmup, repeats=repeats)))
         out["sections"][section] = rows
+    if "population" in wanted:
+        sizes = (1, 2) if quick else (1, 2, 4, 8, 16)
+        rows = []
+        for cfg in population_suite(quick):
+            cfg.threads = threads
+            rows += [asdict(r) for r in bench_population(cfg, sizes, repeats=max(2, repeats // 2))]
+        out["population"] = rows
     return out
 
 
@@ -152,6 +240,16 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{r['ms_per_epoch']:>8.2f} {r['episodes_per_s']:>8.0f} "
                 f"{r['gflop_per_epoch']:>6.2f} {r['flop_bound_ms']:>7.2f} "
                 f"{r['ratio_to_bound']:>5.2f} {r['matmul_gflops']:>5.1f} {r['peak_rss_mb']:>7.0f}")
+    if result.get("population"):
+        lines += [f"== population (threads={result['threads']}; speedup: over one single run "
+                  "at a time; bound: the FLOPs at the best 512^3 matmul rate)",
+                  f"{'game':>12} {'n':>2} {'S':>3} {'ms/ep':>8} {'runs*ep/s':>9} "
+                  f"{'speedup':>7} {'bound':>7} {'ratio':>5} {'GF/s':>5}"]
+        for r in result["population"]:
+            lines.append(
+                f"{r['game']:>12} {r['n_agents']:>2} {r['members']:>3} "
+                f"{r['ms_per_epoch']:>8.2f} {r['run_epochs_per_s']:>9.1f} {r['speedup']:>7.2f} "
+                f"{r['flop_bound_ms']:>7.2f} {r['ratio_to_bound']:>5.2f} {r['peak_gflops']:>5.1f}")
     return "\n".join(lines)
 
 

@@ -71,10 +71,16 @@ class CNetSpec:
     message_relu: bool = False  # MsgNet = ReLU(Linear(BN(m))), the original code's
     input_bn: bool = False  # batch norm on the image pixels before TaskNet (the original's)
     bn_eval: str = "running"  # "batch": eval mode normalises with the batch's statistics
+    population: int = 1  # S independent runs stacked on the group axis (population.py)
+
+    @property
+    def member_groups(self) -> int:
+        """Weight groups of one run: 1 shared, n without sharing."""
+        return 1 if self.share_parameters else self.n_agents
 
     @property
     def groups(self) -> int:
-        return 1 if self.share_parameters else self.n_agents
+        return self.population * self.member_groups
 
 
 def _uniform(shape: tuple[int, ...], fan_in: int) -> nn.Parameter:
@@ -256,17 +262,30 @@ class CNet(nn.Module):
 
     # ----------------------------------------------------------- layout helpers
     def to_groups(self, x: Tensor) -> Tensor:
-        """(B, n, ...) -> (G, R, ...): one group of B*n rows, or n groups of B rows."""
+        """(B, n, ...) -> (G, R, ...): one group of B*n rows, or n groups of B rows.
+
+        A population of S stacks its members' rows member-major ((S*B, n, ...) in):
+        S groups of B*n rows, or S*n groups (member-major, then agent) of B rows.
+        """
         b, n = x.shape[:2]
+        s = self.spec.population
         if self.spec.share_parameters:
-            return x.reshape(1, b * n, *x.shape[2:])
-        return x.transpose(0, 1)
+            return x.reshape(s, b * n // s, *x.shape[2:])
+        if s == 1:
+            return x.transpose(0, 1)
+        return x.reshape(s, b // s, n, *x.shape[2:]).transpose(1, 2).reshape(
+            s * n, b // s, *x.shape[2:])
 
     def from_groups(self, x: Tensor, batch_size: int) -> Tensor:
         """(G, R, ...) -> (B, n, ...), the inverse of :meth:`to_groups`."""
         if self.spec.share_parameters:  # -1: n columns, or fewer with ``agents=``
             return x.reshape(batch_size, -1, *x.shape[2:])
-        return x.transpose(0, 1)
+        s = self.spec.population
+        if s == 1:
+            return x.transpose(0, 1)
+        n, rows = x.shape[0] // s, x.shape[1]
+        return x.reshape(s, n, rows, *x.shape[2:]).transpose(1, 2).reshape(
+            s * rows, n, *x.shape[2:])
 
     def initial_state(self, batch_size: int) -> tuple[Tensor, Tensor]:
         """Zero recurrent state: one (G, R, H) tensor per GRU layer."""
@@ -293,6 +312,8 @@ class CNet(nn.Module):
         spec = self.spec
         require(isinstance(agent, int) and 0 <= agent < spec.n_agents,
                 f"agent must be in 0..{spec.n_agents - 1}, got {agent!r}")
+        require(spec.population == 1, "for_agent needs one run: take a member first "
+                                      "(population.member_network)")
         if spec.share_parameters:
             return self
         with torch.device("meta"):  # shapes only: no memory, no draw from the global RNG

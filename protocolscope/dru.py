@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from protocolscope.errors import require
+from protocolscope.streams import Generators, per_member
 
 
 class DRU(nn.Module):
@@ -24,14 +25,16 @@ class DRU(nn.Module):
         self.sigma = float(sigma)
         self.threshold = float(threshold)
 
-    def forward(
-        self, m: Tensor, training: bool, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def forward(self, m: Tensor, training: bool, generator: Generators | None = None) -> Tensor:
         if not training:
             return (m > self.threshold).to(m.dtype)
         if self.sigma == 0:
             return torch.sigmoid(m)
-        noise = torch.randn(m.shape, generator=generator, dtype=m.dtype)
+        if generator is None:
+            noise = torch.randn(m.shape, dtype=m.dtype)
+        else:
+            noise = per_member(generator, m,
+                               lambda g, x: torch.randn(x.shape, generator=g, dtype=x.dtype))
         return torch.sigmoid(m + self.sigma * noise)
 
     def extra_repr(self) -> str:

@@ -51,14 +51,19 @@ def build_network(config: TrainConfig, game: Game) -> CNet:
     return CNet(spec)
 
 
-def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:
-    """Sum over (t, b, a) of the masked squared TD error, for one Q-head."""
+def td_errors_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:
+    """(T, B, n) masked squared TD errors of one Q-head."""
     bootstrap = torch.zeros_like(target_max)
     bootstrap[:-1] = target_max[1:]
     not_terminal = (~trace.terminal).unsqueeze(-1)
     y = trace.rewards.unsqueeze(-1) + gamma * not_terminal * bootstrap
     err = (y - q_taken) * trace.alive.unsqueeze(-1)
-    return err.pow(2).sum()
+    return err.pow(2)
+
+
+def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:
+    """Sum over (t, b, a) of the masked squared TD error, for one Q-head."""
+    return td_errors_sq(q_taken, target_max, trace, gamma).sum()
 
 
 def td_loss(trace: Trace, gamma: float, avg_q: bool = False) -> Tensor:

@@ -24,8 +24,10 @@ import torch
 from torch import Tensor
 
 from protocolscope.cnet import CNet
+from protocolscope.errors import require
 from protocolscope.dru import DRU
-from protocolscope.games.base import Game, GameBatch, sample_legal
+from protocolscope.games.base import Game, GameBatch, concat_batches, sample_legal
+from protocolscope.streams import Generators, members, per_member
 
 
 @dataclass
@@ -48,9 +50,8 @@ class Trace:
         return self.rewards.sum(dim=0)
 
 
-def epsilon_greedy(
-    q: Tensor, mask: Tensor | None, epsilon: float, generator: torch.Generator
-) -> Tensor:
+def epsilon_greedy(q: Tensor, mask: Tensor | None, epsilon: float,
+                   generator: Generators) -> Tensor:
     """Greedy legal action with probability 1 - epsilon, else a uniform legal one."""
     if mask is not None:
         q = q.masked_fill(~mask, float("-inf"))
@@ -59,8 +60,9 @@ def epsilon_greedy(
         return greedy
     if mask is None:
         mask = torch.ones_like(q, dtype=torch.bool)
-    random = sample_legal(mask, generator)
-    explore = torch.rand(greedy.shape, generator=generator) < epsilon
+    random = per_member(generator, mask, lambda g, x: sample_legal(x, g))
+    explore = per_member(generator, greedy, lambda g, x: torch.rand(x.shape, generator=g))
+    explore = explore < epsilon
     return torch.where(explore, random, greedy)
 
 
@@ -74,7 +76,7 @@ def rollout(
     net: CNet,
     game: Game,
     batch_size: int,
-    generator: torch.Generator,
+    generator: Generators,
     *,
     method: str,
     dru: DRU,
@@ -95,9 +97,18 @@ def rollout(
 
     ``channel_hook(t, incoming) -> incoming`` may replace the (B, n, bits) messages
     the agents receive at step ``t`` (interventions such as message ablations).
+
+    With a sequence of S generators (a population, :mod:`protocolscope.streams`) each
+    member plays ``batch_size`` episodes from its own generator: the batch has
+    ``S * batch_size`` rows, member-major, and ``net`` is a population network.
     """
-    batch = game.reset(batch_size, generator, split=split)
-    b, n, bits, n_act = batch_size, game.n_agents, game.message_bits, game.n_actions
+    if isinstance(generator, torch.Generator):
+        batch = game.reset(batch_size, generator, split=split)
+    else:
+        batch = concat_batches([game.reset(batch_size, g, split=split) for g in generator])
+    b, n, bits, n_act = batch.size, game.n_agents, game.message_bits, game.n_actions
+    require(members(generator) == net.spec.population,
+            f"{members(generator)} random streams for a population of {net.spec.population}")
     h = h_target = None  # the zero state: the first step skips the recurrent matmuls
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
     prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None

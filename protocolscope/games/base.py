@@ -123,6 +123,26 @@ class Game(ABC):
         return f"make_game({self.name!r}, {opts})"
 
 
+def concat_batches(batches: list[GameBatch]) -> GameBatch:
+    """One batch of all episodes of ``batches``, in order (a population's members).
+
+    Every per-episode tensor of the hidden state is batch-first and is concatenated;
+    a 0-d entry (a per-batch flag) must agree and is kept once.  The generator is the
+    first batch's: games draw only in ``reset``.
+    """
+    first = batches[0]
+    state = {}
+    for key, value in first.state.items():
+        if value.dim() == 0:
+            require(all(torch.equal(b.state[key], value) for b in batches),
+                    f"batches disagree on {key!r}")
+            state[key] = value
+        else:
+            state[key] = torch.cat([b.state[key] for b in batches])
+    return GameBatch(size=sum(b.size for b in batches), generator=first.generator,
+                     done=torch.cat([b.done for b in batches]), state=state)
+
+
 def swap_two_agents(sent: Tensor) -> Tensor:
     """Route messages in a two-agent game: each agent receives the other's."""
     return sent.flip(1)

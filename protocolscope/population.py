@@ -1,0 +1,224 @@
+"""Population training: S independent runs of one config (seeds differ) in one process.
+
+The runs are stacked on the C-Net's group axis (``CNetSpec.population``): a
+shared-parameter population has S weight groups, a -NS one S*n, so one batched matmul
+per layer and step serves every member.  Each member keeps everything a run owns:
+
+- its initial weights (member k is drawn exactly as ``train(..., seed=k)`` draws them);
+- its episodes, exploration and channel noise (one generator per member,
+  :mod:`protocolscope.streams`), so member k plays the same episodes as the single run;
+- its optimiser state: RMSProp and Graves are element-wise, so one optimiser over the
+  stacked tensors is S optimisers;
+- its gradient clipping: the global norm is taken per member (:func:`clip_per_member`),
+  never across members;
+- its target network and its batch norm statistics (per group);
+- its evaluation (its own test episodes) and its run directory (train.py).
+
+Nothing mixes across members: every layer is per group, batch norm is per feature
+column, and the loss is a sum of per-member losses over disjoint parameters.  A
+member whose loss becomes NaN is dropped from the loss (its gradient is zero) and
+reported; the others go on.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from protocolscope.cnet import CNet
+from protocolscope.config import TrainConfig
+from protocolscope.dru import DRU
+from protocolscope.errors import require
+from protocolscope.games import Game
+from protocolscope.learner import build_network, make_optimizer, td_errors_sq
+from protocolscope.rollout import Trace, rollout
+
+
+def _member_slice(full: Tensor, single_shape: torch.Size, k: int) -> Tensor:
+    """Member k's part of a stacked tensor: the one dimension where the shapes differ
+    (the group axis) narrowed to member k's block; the whole tensor where none does."""
+    for d, size in enumerate(single_shape):
+        if full.shape[d] != size:
+            return full.narrow(d, k * size, size)
+    return full
+
+
+def stack_networks(nets: Sequence[CNet]) -> CNet:
+    """One population C-Net holding ``nets`` (same spec, population 1) as its members."""
+    spec = nets[0].spec
+    require(all(n.spec == spec for n in nets), "population members need one spec")
+    require(spec.population == 1, "stack single runs, not populations")
+    with torch.device("meta"):  # shapes only: the members' tensors fill it
+        pop = CNet(dataclasses.replace(spec, population=len(nets)))
+    single = nets[0].state_dict()
+    states = [n.state_dict() for n in nets]
+    stacked = {}
+    for name, template in single.items():
+        full_shape = pop.state_dict()[name].shape
+        if full_shape == template.shape:  # not per group (a counter): member 0's
+            stacked[name] = template.clone()
+            continue
+        d = next(i for i, (a, b) in enumerate(zip(full_shape, template.shape, strict=True))
+                 if a != b)
+        stacked[name] = torch.cat([s[name] for s in states], dim=d)
+    pop.load_state_dict(stacked, assign=True)
+    return pop.train(nets[0].training)
+
+
+def member_network(pop: CNet, k: int) -> CNet:
+    """A copy of member ``k`` of a population C-Net as a single-run C-Net."""
+    spec = dataclasses.replace(pop.spec, population=1)
+    with torch.device("meta"):
+        single = CNet(spec)
+    full = pop.state_dict()
+    state = {name: _member_slice(full[name], t.shape, k).clone()
+             for name, t in single.state_dict().items()}
+    single.load_state_dict(state, assign=True)
+    return single.train(pop.training)
+
+
+def member_optimizer_state(optimizer: torch.optim.Optimizer, pop: CNet, k: int,
+                           template: CNet) -> dict[str, Any]:
+    """Member ``k``'s slice of a population optimiser's ``state_dict()``, in the layout
+    of the same optimiser over the single-run network ``template``."""
+    state = optimizer.state_dict()
+    shapes = [p.shape for p in template.parameters()]
+    sliced = {}
+    for idx, entry in state["state"].items():
+        sliced[idx] = {key: (_member_slice(v, shapes[idx], k).clone()
+                             if isinstance(v, Tensor) and v.dim() > 0 else v)
+                       for key, v in entry.items()}
+    return {"state": sliced, "param_groups": copy.deepcopy(state["param_groups"])}
+
+
+def stack_optimizer_states(states: Sequence[dict[str, Any]], pop: CNet) -> dict[str, Any]:
+    """The population optimiser state of the members' single-run ``states``."""
+    params = list(pop.parameters())
+    first = states[0]
+    stacked = {}
+    for idx, entry in first["state"].items():
+        full = params[idx].shape
+        stacked[idx] = {}
+        for key, v in entry.items():
+            if isinstance(v, Tensor) and v.dim() > 0:
+                d = next(i for i, (a, b) in enumerate(zip(full, v.shape, strict=True)) if a != b)
+                stacked[idx][key] = torch.cat([s["state"][idx][key] for s in states], dim=d)
+            else:
+                stacked[idx][key] = v
+    return {"state": stacked, "param_groups": copy.deepcopy(first["param_groups"])}
+
+
+class _StateDict:
+    """What :func:`protocolscope.checkpoint.save_checkpoint` asks of an optimiser."""
+
+    def __init__(self, state: dict[str, Any]) -> None:
+        self._state = state
+
+    def state_dict(self) -> dict[str, Any]:
+        return self._state
+
+
+def td_loss_per_member(trace: Trace, gamma: float, members: int,
+                       avg_q: bool = False) -> Tensor:
+    """(S,) losses: each member's :func:`protocolscope.learner.td_loss` on its rows."""
+    t, rows, n = trace.q_taken.shape
+    env_max, msg_max = trace.target_max, trace.qm_target_max
+    if trace.qm_taken is not None and avg_q:
+        env_max = msg_max = (env_max + msg_max) / 2
+    sq = td_errors_sq(trace.q_taken, env_max, trace, gamma)
+    if trace.qm_taken is not None:
+        sq = sq + td_errors_sq(trace.qm_taken, msg_max, trace, gamma)
+    b = rows // members
+    return sq.view(t, members, b, n).sum(dim=(0, 2, 3)) / (b * n)
+
+
+def clip_per_member(params: Sequence[nn.Parameter], members: int, max_norm: float) -> Tensor:
+    """Clip each member's global gradient L2 norm to ``max_norm``, as
+    ``clip_grad_norm_`` does for a single run; returns the (S,) norms before clipping.
+
+    Every parameter is group-major on its first axis, so ``grad.view(S, -1)`` is
+    member k's gradient in row k.
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    norms = torch.stack([g.reshape(members, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.view(members, -1).mul_(coef.unsqueeze(1))
+    return norms
+
+
+class PopulationLearner:
+    """Online and target population C-Nets, the DRU and one optimiser for S runs.
+
+    ``configs[k]`` is member k's config; they may differ only in ``seed``.
+    """
+
+    def __init__(self, configs: Sequence[TrainConfig], game: Game) -> None:
+        base = configs[0]
+        for cfg in configs:
+            require(dataclasses.replace(cfg, seed=base.seed) == base,
+                    "population members may differ only in their seed")
+        self.configs, self.game, self.config = list(configs), game, base
+        self.size = len(configs)
+        nets = []
+        for cfg in configs:
+            torch.manual_seed(cfg.seed)  # member k starts as the single run of seed k
+            nets.append(build_network(cfg, game))
+        self.net = stack_networks(nets)
+        self.target = copy.deepcopy(self.net)
+        self.target.requires_grad_(False)
+        self.dru = DRU(base.sigma, base.threshold)
+        self.optimizer = make_optimizer(base, self.net.parameters())
+        self.active = torch.ones(self.size, dtype=torch.bool)
+
+    def train_epoch(self, generators: Sequence[torch.Generator]) -> tuple[Tensor, Tensor]:
+        """One batch per member, one update; returns (S,) losses and (S,) mean rewards."""
+        cfg = self.config
+        self.net.train()
+        self.target.train()
+        trace = rollout(self.net, self.game, cfg.batch_size, generators,
+                        method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
+                        noisy_channel=True, target=self.target,
+                        target_messages=cfg.target_messages)
+        losses = td_loss_per_member(trace, cfg.gamma, self.size, avg_q=cfg.rial_avg_q)
+        # a diverged member leaves the loss: where() gives it an exact zero gradient
+        total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        (total * cfg.loss_scale if cfg.loss_scale != 1 else total).backward()
+        params = list(self.net.parameters())
+        if cfg.grad_clip > 0:
+            clip_per_member(params, self.size, cfg.grad_clip)
+        if cfg.grad_clip_value > 0:
+            torch.nn.utils.clip_grad_value_(params, cfg.grad_clip_value, foreach=True)
+        self.optimizer.step()
+        rewards = trace.episode_reward.view(self.size, -1).mean(1)
+        return losses.detach(), rewards
+
+    def sync_target(self) -> None:
+        """theta^- <- theta for every member (they share ``target_update``)."""
+        self.target.load_state_dict(self.net.state_dict())
+
+    def member(self, k: int) -> tuple[CNet, CNet, _StateDict]:
+        """Member k as a single run: (online, target, optimiser state) copies."""
+        online = member_network(self.net, k)
+        target = member_network(self.target, k)
+        opt = member_optimizer_state(self.optimizer, self.net, k, online)
+        return online, target, _StateDict(opt)
+
+    def load_members(self, states: Sequence[dict[str, Any]]) -> None:
+        """Restore every member from its checkpoint's raw dict (model, target, optimizer)."""
+        template = build_network(self.config, self.game)
+        for key, net in (("model", self.net), ("target", self.target)):
+            members = []
+            for data in states:
+                single = copy.deepcopy(template)
+                single.load_state_dict(data[key])
+                members.append(single)
+            net.load_state_dict(stack_networks(members).state_dict())
+        self.optimizer.load_state_dict(
+            stack_optimizer_states([d["optimizer"] for d in states], self.net))

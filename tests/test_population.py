@@ -1,0 +1,122 @@
+"""Population training: members are the single runs of their seeds, and independent."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from protocolscope.config import TrainConfig
+from protocolscope.learner import Learner, build_network
+from protocolscope.population import (
+    PopulationLearner,
+    clip_per_member,
+    member_network,
+    stack_networks,
+)
+
+SEEDS = (0, 3, 5)
+
+
+def _config(**kw):
+    base = dict(game="switch", hidden=16, batch_size=8, eval_episodes=64)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _single_losses(cfg, epochs):
+    torch.manual_seed(cfg.seed)
+    learner = Learner(cfg, cfg.make_game())
+    gen = torch.Generator().manual_seed(cfg.seed)
+    return [float(learner.train_epoch(gen)[0]) for _ in range(epochs)]
+
+
+@pytest.mark.parametrize("game,method,share", [
+    ("switch", "dial", True), ("switch", "rial", False), ("switch", "nocomm", True),
+    ("multi-step", "dial", False), ("colour-digit", "rial", True),
+])
+def test_members_match_single_runs(game, method, share):
+    """Member k plays the episodes of ``--seed k``: the same losses, epoch after epoch
+    (three updates, so the optimiser, the clipping and the target path agree too)."""
+    base = _config(game=game, method=method, share_parameters=share)
+    configs = [dataclasses.replace(base, seed=s) for s in SEEDS]
+    pop = PopulationLearner(configs, base.make_game())
+    gens = [torch.Generator().manual_seed(s) for s in SEEDS]
+    pop_losses = torch.stack([pop.train_epoch(gens)[0] for _ in range(3)])  # (3, S)
+    for k, cfg in enumerate(configs):
+        single = torch.tensor(_single_losses(cfg, 3))
+        torch.testing.assert_close(pop_losses[:, k], single, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_stack_and_member_round_trip(share):
+    cfg = _config(share_parameters=share)
+    game = cfg.make_game()
+    nets = []
+    for s in SEEDS:
+        torch.manual_seed(s)
+        nets.append(build_network(dataclasses.replace(cfg, seed=s), game))
+    pop = stack_networks(nets)
+    assert pop.spec.population == len(SEEDS)
+    assert pop.gru1.w_hh.shape[0] == len(SEEDS) * (1 if share else game.n_agents)
+    for k, net in enumerate(nets):
+        back = member_network(pop, k)
+        for (name, a), b in zip(net.state_dict().items(), back.state_dict().values(),
+                                strict=True):
+            assert torch.equal(a, b), name
+
+
+def test_members_are_independent():
+    """Changing member 1's weights changes nothing in member 0's or 2's outputs."""
+    cfg = _config(share_parameters=False)
+    game = cfg.make_game()
+    pop = PopulationLearner([dataclasses.replace(cfg, seed=s) for s in SEEDS], game).net.eval()
+    b, n = 4, game.n_agents
+    obs = torch.randint(0, game.obs_size, (3 * b, n))
+    incoming = torch.rand(3 * b, n, 1)
+    prev = torch.randint(0, game.n_actions + 1, (3 * b, n))
+    before, _, _ = pop(obs, incoming, prev, None, step=1)
+    with torch.no_grad():
+        for p in pop.parameters():  # member 1's block of every group-major tensor
+            p.view(3, -1)[1].add_(1.0)
+    after, _, _ = pop(obs, incoming, prev, None, step=1)
+    assert torch.equal(before[:b], after[:b]) and torch.equal(before[2 * b:], after[2 * b:])
+    assert not torch.allclose(before[b:2 * b], after[b:2 * b])
+
+
+def test_clipping_is_per_member():
+    """clip_per_member == clip_grad_norm_ on each member alone; a big gradient in one
+    member does not shrink the others'."""
+    params = [torch.nn.Parameter(torch.zeros(3, 4)), torch.nn.Parameter(torch.zeros(3 * 5, 2))]
+    grads = [torch.randn(3, 4), torch.randn(15, 2)]
+    grads[0][1] *= 100  # member 1 has a large gradient
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g.clone()
+    clip_per_member(params, 3, max_norm=1.0)
+    for k in range(3):
+        alone = [torch.nn.Parameter(torch.zeros(4)), torch.nn.Parameter(torch.zeros(5, 2))]
+        alone[0].grad, alone[1].grad = grads[0][k].clone(), grads[1][5 * k:5 * k + 5].clone()
+        torch.nn.utils.clip_grad_norm_(alone, 1.0)
+        torch.testing.assert_close(params[0].grad[k], alone[0].grad)
+        torch.testing.assert_close(params[1].grad[5 * k:5 * k + 5], alone[1].grad)
+
+
+def test_a_diverged_member_leaves_the_others_alone():
+    cfg = _config()
+    configs = [dataclasses.replace(cfg, seed=s) for s in SEEDS]
+    pop = PopulationLearner(configs, cfg.make_game())
+    gens = [torch.Generator().manual_seed(s) for s in SEEDS]
+    with torch.no_grad():
+        pop.net.out_fc2.weight[1].fill_(float("nan"))  # member 1 (shared: one group each)
+    pop.active[1] = False
+    losses = torch.stack([pop.train_epoch(gens)[0] for _ in range(2)])
+    assert not torch.isfinite(losses[:, 1]).any()
+    for k in (0, 2):
+        torch.testing.assert_close(losses[:, k], torch.tensor(_single_losses(configs[k], 2)),
+                                   rtol=1e-5, atol=1e-7)
+
+
+def test_population_members_must_share_the_config():
+    from protocolscope.errors import ProtocolscopeError
+
+    with pytest.raises(ProtocolscopeError, match="differ only in their seed"):
+        PopulationLearner([_config(seed=0), _config(seed=1, lr=1e-3)], _config().make_game())
