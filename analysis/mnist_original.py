@@ -9,6 +9,12 @@ directory ``DIR`` to ``results/orig_<game>_<cell>_<method>_s<seed>.csv``, the ce
 from the run's ``config.json``.  Cell "defaults" is today's defaults, i.e. the Figure 4
 runs (``results/{multistep,colourdigit}_{dial,rial}_s*.csv``), cut at the same budget.
 
+``--evaluate SWEEP_DIR`` also measures the final checkpoint of every finished
+``--bn-eval batch`` run with both batch norm modes (2,000 held-out episodes,
+``results/orig_bn_eval.csv``).  Those runs train exactly as today's defaults do (the
+mode only changes evaluation; a test checks it), so the pair isolates what batch
+statistics at test time change, on the same weights.
+
 For each game, method and cell: the final test reward (mean of the last 5
 evaluations; mean +- sample std over seeds, ddof = 1), each seed's, how many seeds
 reached 0.9 within the budget and their median first epoch.  The budget of a game is
@@ -33,6 +39,7 @@ from common import (
     plot_band,
     summarise,
     truncate,
+    write_rows,
 )
 
 GAMES = {"multistep": "multi-step", "colourdigit": "colour-digit"}
@@ -76,6 +83,53 @@ def collect(sweep_dir: Path) -> int:
         shutil.copyfile(metrics, RESULTS / name)
         copied += 1
     return copied
+
+
+BN_FIELDS = ("game", "method", "seed", "epoch", "episodes", "running", "batch")
+
+
+def evaluate_bn(sweep_dir: Path, episodes: int) -> list[dict]:
+    """Both batch norm modes on the final checkpoint of each finished bnbatch run."""
+    from protocolscope import evaluate, load_checkpoint
+
+    game_key = {v: k for k, v in GAMES.items()}
+    rows = []
+    for run in sorted(p for p in sweep_dir.iterdir() if (p / "checkpoint.pt").exists()):
+        config = json.loads((run / "config.json").read_text())
+        if cell_of(config) != "bnbatch":
+            continue
+        ckpt = load_checkpoint(run / "checkpoint.pt")
+        if ckpt.epoch != config["epochs"]:
+            continue
+        row = {"game": game_key[config["game"]], "method": config["method"],
+               "seed": config["seed"], "epoch": ckpt.epoch, "episodes": episodes}
+        for mode in ("running", "batch"):
+            row[mode] = evaluate(ckpt, episodes=episodes, bn_eval=mode)["normalised_reward"]
+        rows.append(row)
+    return rows
+
+
+def print_bn_pairs(game: str) -> None:
+    path = RESULTS / "orig_bn_eval.csv"
+    if not path.exists():
+        return
+    rows = [r for r in read_rows(path) if r["game"] == game]
+    if not rows:
+        return
+    print("\nThe same final weights (the bn-eval batch runs), evaluated both ways "
+          f"({rows[0]['episodes']} held-out episodes):\n")
+    print("| method | seed | running statistics | batch statistics |")
+    print("|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['method'].upper()} | {r['seed']} | {float(r['running']):.3f} | "
+              f"{float(r['batch']):.3f} |")
+
+
+def read_rows(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
 
 
 def load_cells(game: str) -> tuple[float, dict[str, dict[str, dict]]]:
@@ -134,18 +188,30 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--collect", type=Path, metavar="SWEEP_DIR",
                         help="first copy the finished runs of this sweep directory")
+    parser.add_argument("--evaluate", type=Path, metavar="SWEEP_DIR",
+                        help="also evaluate the bn-eval batch runs' checkpoints both ways")
+    parser.add_argument("--episodes", type=int, default=2000,
+                        help="episodes per evaluation (with --evaluate; default 2000)")
     parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNG")
     args = parser.parse_args(argv)
+    for flag in ("collect", "evaluate"):
+        path = getattr(args, flag)
+        if path is not None and not path.is_dir():
+            parser.error(f"--{flag}: {path} is not a directory")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be positive, got {args.episodes}")
     if args.collect is not None:
-        if not args.collect.is_dir():
-            parser.error(f"--collect: {args.collect} is not a directory")
         print(f"collected {collect(args.collect)} finished runs into {RESULTS}")
+    if args.evaluate is not None:
+        write_rows(RESULTS / "orig_bn_eval.csv", BN_FIELDS,
+                   evaluate_bn(args.evaluate, args.episodes))
     results = {game: load_cells(game) for game in GAMES
                if load_results(f"orig_{game}_")}
     if not results:
         parser.error("no results/orig_*.csv: run the sweeps, then --collect SWEEP_DIR")
     for game, (budget, cells) in results.items():
         print_table(game, budget, cells)
+        print_bn_pairs(game)
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"\nwrote {draw(results, args.out)}")
     return 0

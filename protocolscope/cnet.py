@@ -301,6 +301,17 @@ class CNet(nn.Module):
             )
         return self._agent_index[batch_size]
 
+    def set_bn_eval(self, mode: str) -> CNet:
+        """Evaluate batch norm with ``"running"`` or ``"batch"`` statistics from now on
+        (in place; the weights are unchanged).  Returns ``self``."""
+        require(mode in ("running", "batch"), f"bn_eval must be 'running' or 'batch', got "
+                                              f"{mode!r}")
+        self.spec = dataclasses.replace(self.spec, bn_eval=mode)
+        for module in self.modules():
+            if isinstance(module, (GroupBatchNorm, StepBatchNorm)):
+                module.batch_stats_at_eval = mode == "batch"
+        return self
+
     def for_agent(self, agent: int) -> CNet:
         """Agent ``agent``'s network alone, to run it on (B, 1) inputs (``agents=``).
 

@@ -105,8 +105,12 @@ def evaluate(
     split: str = "test",
     channel: str = "discrete",
     recalibrate: bool = False,
+    bn_eval: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate a loaded checkpoint (see :func:`protocolscope.load_checkpoint`).
+
+    ``bn_eval`` ("running" or "batch") overrides the checkpoint's batch norm
+    statistics at evaluation (``TrainConfig.bn_eval``) for this call only.
 
     ``recalibrate=True`` first re-estimates the message batch norm statistics on the
     discrete channel (:func:`recalibrate_message_norm`, ``episodes`` episodes of the
@@ -120,6 +124,8 @@ def evaluate(
             "recalibrate re-estimates the statistics of the discrete channel: use it with "
             "channel='discrete'")
     net = checkpoint.net
+    if bn_eval is not None and bn_eval != net.spec.bn_eval:
+        net = copy.deepcopy(net).set_bn_eval(bn_eval)
     if recalibrate:
         net = recalibrate_message_norm(net, checkpoint.game, cfg.method, dru,
                                        episodes=episodes, seed=seed + 1)
@@ -129,4 +135,5 @@ def evaluate(
     )
     result["epoch"] = checkpoint.epoch
     result["recalibrated"] = recalibrate
+    result["bn_eval"] = net.spec.bn_eval
     return result
