@@ -47,6 +47,8 @@ ARRAYS = ("actions", "messages", "messages_raw", "received", "q_values", "reward
 EPISODES_FORMAT = "protocolscope-episodes"
 #: the ``.npz`` schema version that :meth:`Episodes.save` writes (1: no routing, no features)
 EPISODES_FORMAT_VERSION = 2
+#: features of the built-in games that no agent observes (hidden state)
+HIDDEN_FEATURES = {"switch": ("n_visited",)}
 #: arrays :meth:`Episodes.from_arrays` can fill in when a record does not give them
 OPTIONAL_ARRAYS = ("actions", "rewards", "alive", "messages_raw", "received", "q_values",
                    "received_from")
@@ -111,6 +113,13 @@ class Episodes:
             return int(self.meta["vocab_size"])
         top = int(self.messages.max()) if self.messages.size else 0
         return max(2, top + 1)
+
+    @property
+    def observed_features(self) -> tuple[str, ...]:
+        """The features an agent itself observes: all but the hidden ones
+        (``meta["hidden_features"]``; for the switch riddle ``n_visited``)."""
+        hidden = set(self.meta.get("hidden_features", HIDDEN_FEATURES.get(self.game, ())))
+        return tuple(sorted(k for k in self.features if k not in hidden))
 
     @property
     def missing(self) -> tuple[str, ...]:
@@ -259,7 +268,8 @@ class Episodes:
             Names of the game and the learner (``"external"``).  Naming a built-in game
             (``"switch"`` ...) asks for its game-specific analyses too.
         game_options, meta : mapping, optional
-            Kept in the record (and in the ``.npz`` header).
+            Kept in the record (and in the ``.npz`` header).  ``meta["hidden_features"]``
+            names the features no agent observes (:attr:`observed_features`).
         vocab_size : int, optional
             Symbols per position, when the record does not use them all.
         threshold : float, default 0.0
