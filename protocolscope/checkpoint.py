@@ -10,6 +10,8 @@ code.  Layout (format version 1)::
     target, optimizer state dicts (absent in an exported, inference-only file)
     epoch             epochs trained
     rng               torch.Generator state of the run (resume)
+    partial           sums of loss and reward since the last evaluation, and their count
+                      (resume; absent in files from before it, which are at an evaluation)
     wall_s            training wall time so far
     version, git_revision, saved_at
 """
@@ -71,8 +73,13 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer | None = None,
     generator: torch.Generator | None = None,
     wall_s: float = 0.0,
+    partial: dict[str, Any] | None = None,
 ) -> None:
-    """Write a checkpoint atomically; without target/optimizer/generator it is inference-only."""
+    """Write a checkpoint atomically; without target/optimizer/generator it is inference-only.
+
+    ``partial`` holds the training loop's sums since its last evaluation (a checkpoint
+    taken between two evaluations), so that a resumed run logs the same next row.
+    """
     data: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -90,6 +97,8 @@ def save_checkpoint(
         data["optimizer"] = optimizer.state_dict()
     if generator is not None:
         data["rng"] = generator.get_state()
+    if partial is not None:
+        data["partial"] = partial
     atomic_torch_save(path, data)
 
 
@@ -128,18 +137,26 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def checkpoint_config(data: dict[str, Any], path: str | Path) -> TrainConfig:
+    """The validated :class:`TrainConfig` of a checkpoint read by :func:`read_checkpoint_file`;
+    anything wrong with it (not JSON, NaN, a string for a number) is one line naming ``path``."""
+    try:
+        config = data["config"]
+        fields = json.loads(config) if isinstance(config, str) else config
+        if not isinstance(fields, dict):
+            raise TypeError(f"a {type(fields).__name__}, not a table of fields")
+        return TrainConfig.from_dict(fields)
+    except (ValueError, TypeError) as err:  # ProtocolscopeError is a ValueError
+        raise ProtocolscopeError(f"{path}: checkpoint config is not valid ({err})") from None
+
+
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Load a checkpoint for evaluation and analysis (network in eval mode)."""
     from protocolscope.learner import build_network
 
     path = Path(path)
     data = read_checkpoint_file(path)
-    try:
-        config = TrainConfig.from_dict(json.loads(data["config"]))
-    except (json.JSONDecodeError, TypeError) as err:
-        raise ProtocolscopeError(f"{path}: checkpoint config is not valid ({err})") from None
-    except ProtocolscopeError as err:
-        raise ProtocolscopeError(f"{path}: checkpoint config is not valid ({err})") from None
+    config = checkpoint_config(data, path)
     game = config.make_game()
     net = build_network(config, game)
     try:

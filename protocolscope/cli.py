@@ -3,7 +3,9 @@
 Every subcommand is a small function ``cmd_<name>(args)``; bad input raises
 :class:`~protocolscope.errors.ProtocolscopeError`, which :func:`main` prints as one
 line (``protocolscope: error: ...``) with exit status 2.  ``--debug`` shows the
-traceback instead.
+traceback instead.  An OS error that escapes a command (every write of an output
+is meant to be turned into a :class:`ProtocolscopeError` where it happens) is printed
+the same way, naming its path.
 """
 
 from __future__ import annotations
@@ -23,6 +25,17 @@ from protocolscope.games.base import random_policy_reward
 
 #: TrainConfig fields whose flag is not simply --field-name
 FLAG_NAMES = {"n_agents": "--agents", "n_steps": "--steps", "message_bits": "--bits"}
+
+
+def seed_value(text: str) -> int:
+    """argparse type of a ``--seed``: an integer torch can seed with (and add offsets to)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**63), got {value}")
+    return value
 
 
 class _Parser(argparse.ArgumentParser):
@@ -96,7 +109,7 @@ def add_rollout_flags(p: argparse.ArgumentParser) -> None:
     """What ``evaluate`` and ``sample`` share: a checkpoint and which episodes to play."""
     p.add_argument("checkpoint", metavar="CKPT")
     p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--split", choices=("train", "test"), default="test",
                    help="MNIST digits: held-out (test, default) or training")
     p.add_argument("--channel", choices=("discrete", "training"), default="discrete",
@@ -111,36 +124,73 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(**given)
 
 
+def seed_list(text: str) -> list[int]:
+    """argparse type of ``--seeds``: "0-7", "0,3,5" or a mix ("0-2,5")."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        try:
+            first, last = int(lo), int(hi) if sep else int(lo)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"seeds are a list such as 0-7 or 0,3,5, got {text!r}") from None
+        if not 0 <= first <= last < 2**63:
+            raise argparse.ArgumentTypeError(
+                f"seed range {part!r} must be LOW-HIGH with 0 <= LOW <= HIGH")
+        seeds += range(first, last + 1)
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"seeds repeat in {text!r}")
+    return seeds
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    from protocolscope.train import train
+    from protocolscope.train import member_dir, train, train_population
 
     config = config_from_args(args)
-    result = train(config, args.out, resume=args.resume, overwrite=args.overwrite,
-                   checkpoint_every=args.checkpoint_every,
-                   snapshot_every=args.snapshot_every, quiet=args.quiet,
-                   tensorboard=args.tensorboard)
-    final = result.final
+    options = dict(resume=args.resume, overwrite=args.overwrite,
+                   checkpoint_every=args.checkpoint_every, snapshot_every=args.snapshot_every,
+                   quiet=args.quiet, tensorboard=args.tensorboard,
+                   checkpoint_seconds=args.checkpoint_seconds, force=args.force)
+    if args.seeds is None:
+        results = [train(config, args.out, **options)]
+        outs = [args.out]
+    else:
+        if hasattr(args, "seed"):
+            raise ProtocolscopeError("choose one of --seed and --seeds")
+        results = train_population(config, args.seeds, args.out, **options)
+        outs = [member_dir(args.out, s) for s in args.seeds]
     if not args.quiet:
-        print(f"{config.game}/{config.method}: epoch {final['epoch']}, test normalised reward "
-              f"{final['test_normalised']:.3f}, {result.wall_s:.1f} s; wrote {args.out}")
+        for result, out in zip(results, outs, strict=True):
+            final = result.final
+            state = f"; diverged, stopped at epoch {final['epoch']}" if result.extra.get(
+                "diverged") else ""
+            print(f"{config.game}/{config.method} seed {result.config.seed}: epoch "
+                  f"{final['epoch']}, test normalised reward {final['test_normalised']:.3f}, "
+                  f"{result.wall_s:.1f} s{state}; wrote {out}")
     return 0
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """Every run of a TOML spec; exit status 1 when a run failed (see summary.csv)."""
+    """Every run of a TOML spec; exit status 1 when a run failed or was held by another
+    process (see summary.csv)."""
     from protocolscope.sweep import run_sweep
 
     result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
                        address=args.address, checkpoint_every=args.checkpoint_every,
-                       tensorboard=args.tensorboard, quiet=args.quiet)
+                       tensorboard=args.tensorboard, quiet=args.quiet,
+                       checkpoint_seconds=args.checkpoint_seconds, force=args.force)
+    held = result.count("held") + result.count("stopped")
     print(f"wrote {result.summary_path}: {result.count('done')} done, "
-          f"{result.count('skipped')} skipped, {result.count('failed')} failed")
-    return 1 if result.count("failed") else 0
+          f"{result.count('skipped')} skipped, {result.count('failed')} failed"
+          + (f", {held} held by another process" if held else ""))
+    return 1 if result.count("failed") or held else 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from protocolscope.plot import plot_runs, save_figure
+    from protocolscope.storage import check_writable
 
+    check_writable(args.out)  # before reading every run
     plot = plot_runs(args.runs, metric=args.metric)
     save_figure(plot.figure, args.out)
     for path in plot.skipped:
@@ -156,7 +206,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     ckpt = load_checkpoint(args.checkpoint)
     result = evaluate(ckpt, episodes=args.episodes, seed=args.seed, split=args.split,
-                      channel=args.channel, recalibrate=args.recalibrate)
+                      channel=args.channel, recalibrate=args.recalibrate,
+                      bn_eval=args.bn_eval)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -164,7 +215,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_sample(args: argparse.Namespace) -> int:
     from protocolscope.checkpoint import load_checkpoint
     from protocolscope.episodes import sample_episodes
+    from protocolscope.storage import check_writable
 
+    check_writable(args.out)  # before sampling: a bad --out would lose the episodes
     ckpt = load_checkpoint(args.checkpoint)
     episodes = sample_episodes(ckpt, n_episodes=args.episodes, seed=args.seed,
                                channel=args.channel, split=args.split)
@@ -181,7 +234,10 @@ def cmd_capacity(args: argparse.Namespace) -> int:
         distinguishable_levels,
         plot_dru_density,
     )
+    from protocolscope.storage import atomic_save_figure, check_writable
 
+    if args.plot:
+        check_writable(args.plot)
     rows = []
     for sigma in args.sigma:
         levels = distinguishable_levels(sigma, eps=args.eps, m_range=args.m_range)
@@ -192,7 +248,7 @@ def cmd_capacity(args: argparse.Namespace) -> int:
               f"capacity {cap.capacity_bits:.3f} bits for |m| <= {args.m_range:g}")
     if args.plot:
         fig = plot_dru_density(sigmas=tuple(args.sigma), eps=args.eps)
-        fig.savefig(args.plot, dpi=120)
+        atomic_save_figure(fig, args.plot, dpi=120)
         print(f"wrote {args.plot}")
     if args.json:
         print(json.dumps(rows))
@@ -201,12 +257,18 @@ def cmd_capacity(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from protocolscope.bench import format_table, run_bench, write_json
+    from protocolscope.storage import check_writable
 
     for name in ("threads", "repeats"):
         if getattr(args, name) < 1:
             raise ProtocolscopeError(f"--{name} must be a positive integer")
+    if args.warmup < 0:
+        raise ProtocolscopeError("--warmup must be a non-negative integer")
+    if args.json:
+        check_writable(args.json)  # before the minutes of benchmarking
     result = run_bench(quick=args.quick, threads=args.threads, warmup=args.warmup,
-                       repeats=args.repeats)
+                       repeats=args.repeats,
+                       sections=tuple(args.sections) if args.sections else None)
     print(format_table(result))
     if args.json:
         write_json(result, args.json)
@@ -260,17 +322,25 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("rollout", help="random-policy rollout of each game (a baseline)")
     p.add_argument("games", nargs="*", metavar="GAME", help="games to roll out (default: all)")
     p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--mnist-dir", default=None, help="directory of MNIST IDX files")
     p.add_argument("--json", action="store_true", help="also print the results as JSON")
     p.set_defaults(func=cmd_rollout)
 
     p = sub.add_parser("train", help="train agents with DIAL, RIAL or NoComm")
     add_config_flags(p)
-    p.add_argument("--out", required=True, metavar="DIR", help="run directory")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="run directory (with --seeds: one DIR/seed-K per seed)")
+    p.add_argument("--seeds", type=seed_list, default=None, metavar="LIST",
+                   help="train a population, one run per seed, in one process: "
+                        "0-7 or 0,3,5 (docs/population.md)")
     p.add_argument("--resume", action="store_true", help="continue the run in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
+    p.add_argument("--checkpoint-seconds", type=float, default=120.0, metavar="S",
+                   help="also checkpoint at least every S seconds of wall time (default: 120)")
+    p.add_argument("--force", action="store_true",
+                   help="train even if the estimated peak memory exceeds the available memory")
     p.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                    help="also keep an inference-only checkpoint every N epochs in "
                         "DIR/snapshots/ (0: off)")
@@ -289,6 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, metavar="ADDR",
                    help="Ray cluster to use (auto, ray://HOST:10001); default: a local one")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
+    p.add_argument("--checkpoint-seconds", type=float, default=120.0, metavar="S",
+                   help="each run also checkpoints at least every S seconds (default: 120)")
+    p.add_argument("--force", action="store_true",
+                   help="start runs whose estimated peak memory exceeds the available memory")
     p.add_argument("--tensorboard", action="store_true",
                    help="each run also writes TensorBoard event files")
     p.add_argument("--quiet", action="store_true", help="report only failures")
@@ -303,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")
     add_rollout_flags(p)
+    p.add_argument("--bn-eval", choices=("running", "batch"), default=None,
+                   help="batch norm statistics at evaluation (default: the checkpoint's)")
     p.add_argument("--recalibrate", action="store_true",
                    help="re-estimate the message batch norm statistics on the discrete "
                         "channel first (DIAL; docs/learners.md)")
@@ -327,20 +403,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--json", metavar="FILE", default=None)
+    p.add_argument("--section", action="append", dest="sections",
+                   choices=("methods", "agents", "batch", "population"),
+                   help="run only this section (repeatable; default: all)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("analyze", help="protocol, figures and metrics of a checkpoint")
     p.add_argument("checkpoint", metavar="CKPT")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--no-causal", action="store_true", help="skip the intervention metrics")
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("demo", help="train switch n=3 with DIAL, then open its protocol up")
     p.add_argument("--out", default="demo_run", metavar="DIR")
     p.add_argument("--epochs", type=int, default=600)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in DIR")
     p.set_defaults(func=cmd_demo)
@@ -359,6 +438,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"protocolscope: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a write that no ProtocolscopeError caught: still one line
+        if args.debug:
+            raise
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"protocolscope: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("protocolscope: interrupted", file=sys.stderr)

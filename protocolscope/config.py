@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -135,7 +136,26 @@ class TrainConfig:
             self.sigma = DEFAULT_SIGMA.get(self.game, 2.0)
         self.validate()
 
+    def _check_numbers(self) -> None:
+        """Every int and float field holds a finite number.
+
+        Why first: NaN compares False with everything and infinity passes every lower
+        bound, so ``sigma = inf`` would pass ``sigma >= 0`` below and ``lr = nan`` would be
+        reported as "lr must be > 0"; and a config read from a checkpoint's JSON may hold
+        a NaN or a string where a number belongs.
+        """
+        for f in dataclasses.fields(self):
+            kind = str(f.type).split(" | ")[0]
+            value = getattr(self, f.name)
+            if kind not in ("int", "float") or (value is None and "None" in str(f.type)):
+                continue
+            require(isinstance(value, (int, float)) and not isinstance(value, bool),
+                    f"{f.name} must be a number, got {value!r}")
+            require(isinstance(value, int) or math.isfinite(value),
+                    f"{f.name} must be a finite number, got {value!r}")
+
     def validate(self) -> None:
+        self._check_numbers()
         require(self.game in GAMES, f"unknown game {self.game!r}; choose one of {', '.join(GAMES)}")
         require(self.method in METHODS,
                 f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
@@ -149,6 +169,11 @@ class TrainConfig:
         require(0 <= self.gamma <= 1, f"gamma must be in [0, 1], got {self.gamma!r}")
         require(self.lr > 0, f"lr must be > 0, got {self.lr!r}")
         require(0 <= self.momentum < 1, f"momentum must be in [0, 1), got {self.momentum!r}")
+        require(0 <= self.rms_alpha < 1, f"rms_alpha must be in [0, 1), got {self.rms_alpha!r}")
+        require(self.rms_eps > 0, f"rms_eps must be > 0, got {self.rms_eps!r}")
+        # torch seeds are 64-bit, and evaluation uses seed + EVAL_SEED_OFFSET
+        require(isinstance(self.seed, int) and 0 <= self.seed < 2**63,
+                f"seed must be an integer in [0, 2**63), got {self.seed!r}")
         require(self.grad_clip >= 0, f"grad_clip must be >= 0, got {self.grad_clip!r}")
         require(self.grad_clip_value >= 0,
                 f"grad_clip_value must be >= 0, got {self.grad_clip_value!r}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -32,6 +33,28 @@ def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
         gen = torch.Generator().manual_seed(seed)
         return rollout(net, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
                        noisy_channel=noisy_channel, split=split)
+
+
+def evaluate_members(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
+                     seeds: Sequence[int], split: str = "test") -> list[dict[str, float]]:
+    """:func:`evaluate_network` of every member of a population network at once:
+    member k plays ``episodes`` greedy episodes from its own generator ``seeds[k]``,
+    the episodes that the single run of that member evaluates on."""
+    check_rollout_request(episodes, "discrete")
+    was_training = net.training
+    net.eval()
+    try:
+        with torch.inference_mode():
+            gens = [torch.Generator().manual_seed(s) for s in seeds]
+            trace = rollout(net, game, episodes, gens, method=method, dru=dru, epsilon=0.0,
+                            noisy_channel=False, split=split)
+    finally:
+        net.train(was_training)
+    oracle = game.oracle_reward()
+    means = trace.episode_reward.view(len(seeds), episodes).mean(1).tolist()
+    return [{"mean_reward": m, "normalised_reward": m / oracle, "oracle_reward": oracle,
+             "episodes": episodes, "seed": s, "split": split, "channel": "discrete"}
+            for m, s in zip(means, seeds, strict=True)]
 
 
 def evaluate_network(

@@ -4,7 +4,8 @@
 (package version, git revision, command; a resumed run lists every sitting under
 ``segments``), ``out_dir/metrics.csv`` (one row per
 evaluation) and ``out_dir/checkpoint.pt`` (periodically and at the end, always
-atomically).  ``resume=True`` continues from the last checkpoint exactly.
+atomically).  ``resume=True`` continues from the last checkpoint exactly.  While it
+trains, the process holds the run directory's lock (:mod:`protocolscope.rundir`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ import json
 import math
 import os
 import sys
+import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,21 +27,49 @@ from typing import Any
 import torch
 
 import protocolscope
-from protocolscope.checkpoint import Checkpoint, read_checkpoint_file, save_checkpoint
+from protocolscope.checkpoint import (
+    Checkpoint,
+    checkpoint_config,
+    read_checkpoint_file,
+    save_checkpoint,
+)
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.evaluate import evaluate_network
+from protocolscope.evaluate import evaluate_members, evaluate_network
 from protocolscope.learner import Learner
-from protocolscope.storage import atomic_write_text, git_revision
+from protocolscope.memory import check_memory
+from protocolscope.population import PopulationLearner
+from protocolscope.rundir import RunLock, lock_run_dir
+from protocolscope.storage import append_line, atomic_write_text, git_revision, reason
 
 METRICS_FIELDS = ("epoch", "wall_s", "train_reward", "test_reward", "test_normalised", "loss")
 #: evaluation episodes come from their own generator, so evaluating never changes training
 EVAL_SEED_OFFSET = 1_000_003
 RUN_FILES = ("checkpoint.pt", "metrics.csv", "config.json")
+#: default bound on the wall time between two checkpoints: a crash loses at most this much
+CHECKPOINT_SECONDS = 120.0
+_clock = time.monotonic  # the checkpoint cadence's clock (a test may replace it)
+_stop = threading.Event()  # set by request_stop(), e.g. from a signal handler
+_active = [0]  # train() calls in progress in this process
 
 
 class TrainingDiverged(ProtocolscopeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+class TrainingStopped(ProtocolscopeError):
+    """:func:`request_stop` was called: the run checkpointed its last epoch and stopped."""
+
+
+def request_stop() -> None:
+    """Ask the running :func:`train` to checkpoint after its current epoch and stop with
+    :class:`TrainingStopped` (resumable).  Safe to call from a signal handler."""
+    _stop.set()
+
+
+def is_training() -> bool:
+    """Whether a :func:`train` call is in progress in this process."""
+    return _active[0] > 0
 
 
 @dataclass
@@ -64,10 +95,7 @@ def _metrics_line(row: dict[str, float]) -> str:
 
 
 def _append_line(path: Path, line: str) -> None:
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(line)
-        fh.flush()
-        os.fsync(fh.fileno())
+    append_line(path, line)  # one write, fsync'ed; a failed write leaves no torn line
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:
@@ -103,26 +131,60 @@ def _earlier_segments(out: Path) -> list[dict]:
     return [{k: old.get(k) for k in SEGMENT_FIELDS}]  # a run.json from before segments
 
 
-def _prepare_dir(out: Path, resume: bool, overwrite: bool) -> None:
+def _prepare_dir(out: Path, resume: bool, overwrite: bool,
+                 config: TrainConfig) -> tuple[RunLock, bool]:
+    """Create and lock ``out`` and check what it holds; returns (the lock, resume).
+
+    A ``resume`` of a directory that holds a run but no checkpoint yet (killed before
+    its first one) starts it over, with a notice: there is nothing to keep.
+    """
     require(not (resume and overwrite), "choose one of --resume and --overwrite")
-    if out.exists() and not out.is_dir():
+    try:
+        is_file = out.exists() and not out.is_dir()
+    except OSError:  # e.g. a name too long: mkdir below says so
+        is_file = False
+    if is_file:
         raise ProtocolscopeError(f"output path {out} exists and is not a directory")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ProtocolscopeError(f"cannot create output directory {out}: {err.strerror}") from None
+        raise ProtocolscopeError(f"cannot create output directory {out}: {reason(err)}") from None
     require(os.access(out, os.W_OK), f"output directory {out} is not writable")
-    existing = [f for f in RUN_FILES if (out / f).exists()]
-    if resume:
-        require((out / "checkpoint.pt").exists(), f"{out}: nothing to resume (no checkpoint.pt)")
-    elif existing and not overwrite:
-        raise ProtocolscopeError(
-            f"{out} already holds a run ({', '.join(existing)}); "
-            "use --resume to continue it or --overwrite to replace it"
-        )
-    elif overwrite:
-        for f in existing:
-            (out / f).unlink()
+    lock = lock_run_dir(out)  # before looking at the files: no one else changes them now
+    try:
+        existing = [f for f in RUN_FILES if (out / f).exists()]
+        if resume and not (out / "checkpoint.pt").exists():
+            require(existing, f"{out}: nothing to resume (no checkpoint.pt)")
+            _require_same_config(out, config)
+            print(f"protocolscope: notice: {out} has no checkpoint yet (stopped before its "
+                  "first one); starting it over", file=sys.stderr, flush=True)
+            resume, overwrite = False, True
+        elif not resume and existing and not overwrite:
+            raise ProtocolscopeError(
+                f"{out} already holds a run ({', '.join(existing)}); "
+                "use --resume to continue it or --overwrite to replace it"
+            )
+        if overwrite:
+            for f in existing:
+                try:
+                    (out / f).unlink()
+                except OSError as err:
+                    raise ProtocolscopeError(f"cannot remove {out / f}: {reason(err)}") from None
+    except BaseException:
+        lock.release()
+        raise
+    return lock, resume
+
+
+def _require_same_config(out: Path, config: TrainConfig) -> None:
+    """Refuse to resume ``out`` with another config than its ``config.json`` (if readable)."""
+    try:
+        saved = TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
+    except (OSError, ValueError, TypeError):
+        return  # unreadable or absent: nothing to compare with, and nothing to keep
+    require(dataclasses.replace(saved, epochs=config.epochs) == config,
+            f"{out}: --resume with a different config than the saved run "
+            "(only --epochs may change)")
 
 
 def _summary_writer_class() -> Any:
@@ -137,6 +199,13 @@ def _summary_writer_class() -> Any:
     return SummaryWriter
 
 
+def _open_summary_writer(summary_writer: Any, directory: Path, purge_step: int) -> Any:
+    try:
+        return summary_writer(str(directory), purge_step=purge_step)
+    except OSError as err:
+        raise ProtocolscopeError(f"cannot write {directory}: {reason(err)}") from None
+
+
 def train(
     config: TrainConfig,
     out_dir: str | Path | None = None,
@@ -148,6 +217,8 @@ def train(
     quiet: bool = False,
     progress: bool | None = None,
     tensorboard: bool = False,
+    checkpoint_seconds: float = CHECKPOINT_SECONDS,
+    force: bool = False,
 ) -> TrainResult:
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
 
@@ -158,58 +229,174 @@ def train(
     training.  ``progress`` shows a tqdm bar (default:
     only when stderr is a terminal and not ``quiet``).  ``tensorboard`` also logs the
     metrics.csv scalars to TensorBoard event files in ``out_dir/tensorboard``.
+
+    ``checkpoint_seconds`` also bounds the wall time between two checkpoints (a
+    checkpoint between evaluations carries the sums of the next row, so resuming from it
+    is exact).  The configuration's estimated peak memory
+    (:func:`protocolscope.memory.check_memory`) must fit in the memory available now,
+    unless ``force``.  :func:`request_stop` makes a running call checkpoint and raise
+    :class:`TrainingStopped`.
     """
-    config.validate()
+    outs = [Path(out_dir)] if out_dir is not None else [None]
+    return _train_runs([config], outs, resume, overwrite, checkpoint_every, snapshot_every,
+                       quiet, progress, tensorboard, checkpoint_seconds, force)[0]
+
+
+def member_dir(out_dir: str | Path, seed: int) -> Path:
+    """The run directory of the member of seed ``seed`` of a population in ``out_dir``."""
+    return Path(out_dir) / f"seed-{seed}"
+
+
+def train_population(
+    config: TrainConfig,
+    seeds: Sequence[int],
+    out_dir: str | Path | None = None,
+    **options: Any,
+) -> list[TrainResult]:
+    """Train ``config`` once per seed, as one population (docs/population.md).
+
+    Member k is the run of ``dataclasses.replace(config, seed=seeds[k])``; with
+    ``out_dir`` its files are those :func:`train` writes, in ``out_dir/seed-<seed>/``
+    (:func:`member_dir`), and its ``run.json`` names the population.  ``options`` are
+    those of :func:`train`.  A member whose loss becomes NaN or infinite is stopped and
+    reported (its result's ``extra["diverged"]``); the others go on.
+    """
+    seeds = list(seeds)
+    require(seeds and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                          for s in seeds), f"seeds must be non-negative integers, got {seeds!r}")
+    require(len(set(seeds)) == len(seeds), f"seeds repeat: {seeds!r}")
+    configs = [dataclasses.replace(config, seed=s) for s in seeds]
+    outs = ([member_dir(out_dir, s) for s in seeds] if out_dir is not None
+            else [None] * len(seeds))
+    defaults = dict(resume=False, overwrite=False, checkpoint_every=1000, snapshot_every=0,
+                    quiet=False, progress=None, tensorboard=False,
+                    checkpoint_seconds=CHECKPOINT_SECONDS, force=False)
+    unknown = sorted(set(options) - set(defaults))
+    require(not unknown, f"train_population() got an unknown option {unknown[:1]}")
+    o = {**defaults, **options}
+    return _train_runs(configs, outs, o["resume"], o["overwrite"], o["checkpoint_every"],
+                       o["snapshot_every"], o["quiet"], o["progress"], o["tensorboard"],
+                       o["checkpoint_seconds"], o["force"])
+
+
+def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
+                overwrite: bool, checkpoint_every: int, snapshot_every: int, quiet: bool,
+                progress: bool | None, tensorboard: bool, checkpoint_seconds: float,
+                force: bool) -> list[TrainResult]:
+    """Check the arguments, lock every run directory, then :func:`_train`."""
+    for config in configs:
+        config.validate()
     require(isinstance(checkpoint_every, int) and checkpoint_every > 0,
             f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     require(isinstance(snapshot_every, int) and snapshot_every >= 0,
             f"snapshot_every must be a non-negative integer, got {snapshot_every!r}")
-    require(not snapshot_every or out_dir is not None, "snapshots need an output directory")
-    out = Path(out_dir) if out_dir is not None else None
+    require(isinstance(checkpoint_seconds, (int, float))
+            and not isinstance(checkpoint_seconds, bool)
+            and math.isfinite(checkpoint_seconds) and checkpoint_seconds > 0,
+            f"checkpoint_seconds must be a finite number > 0, got {checkpoint_seconds!r}")
+    has_out = outs[0] is not None
+    require(not snapshot_every or has_out, "snapshots need an output directory")
     summary_writer = _summary_writer_class() if tensorboard else None
-    if out is not None:
-        _prepare_dir(out, resume, overwrite)
-    else:
-        require(not resume, "resume needs an output directory")
-        require(not tensorboard, "tensorboard needs an output directory")
+    check_memory(configs[0], force=force, members=len(configs))  # before anything is written
+    locks: list[RunLock] = []
+    resumes = []
+    try:
+        for config, out in zip(configs, outs, strict=True):
+            if out is not None:
+                lock, member_resume = _prepare_dir(out, resume, overwrite, config)
+                locks.append(lock)
+                resumes.append(member_resume)
+            else:
+                require(not resume, "resume needs an output directory")
+                require(not tensorboard, "tensorboard needs an output directory")
+                resumes.append(False)
+        require(len(set(resumes)) == 1,
+                "some members of the population have a checkpoint and some not: resume "
+                "or --overwrite them one by one")
+        _active[0] += 1
+        try:
+            return _train(configs, outs, resumes[0], checkpoint_every, snapshot_every, quiet,
+                          progress, summary_writer, float(checkpoint_seconds))
+        finally:
+            _active[0] -= 1
+    finally:
+        for lock in locks:
+            lock.release()
 
+
+def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
+           checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
+           summary_writer: Any, checkpoint_seconds: float) -> list[TrainResult]:
+    """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
+    locked.  One run trains with :class:`Learner`, several with
+    :class:`~protocolscope.population.PopulationLearner`; every list below has one entry
+    per run."""
+    config, size = configs[0], len(configs)
     torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)  # network initialisation
     game = config.make_game()
-    learner = Learner(config, game)
-    gen = torch.Generator().manual_seed(config.seed)
-    start_epoch, wall_before, history = 0, 0.0, []
+    if size == 1:
+        torch.manual_seed(config.seed)  # network initialisation
+        learner: Any = Learner(config, game)
+    else:
+        learner = PopulationLearner(configs, game)  # seeds each member's initialisation
+    gens = [torch.Generator().manual_seed(c.seed) for c in configs]
+    streams: Any = gens[0] if size == 1 else gens
+    start_epoch, wall_before = 0, 0.0
+    histories: list[list[dict[str, float]]] = [[] for _ in configs]
+    partials: list[Any] = [None] * size
+    population = ({"seeds": [c.seed for c in configs], "members": size}
+                  if size > 1 else None)
 
-    if out is not None and resume:
-        data = read_checkpoint_file(out / "checkpoint.pt")
-        saved = TrainConfig.from_dict(json.loads(data["config"]))
-        # a resumed run may be given more epochs; everything else must match
-        same = dataclasses.replace(saved, epochs=config.epochs) == config
-        require(same, f"{out}: --resume with a different config than the saved run "
-                      "(only --epochs may change)")
-        require(int(data["epoch"]) <= config.epochs,
-                f"{out}: the saved run is at epoch {data['epoch']}, past --epochs {config.epochs}")
-        require("optimizer" in data and "rng" in data,
-                f"{out / 'checkpoint.pt'}: an inference-only checkpoint cannot be resumed")
-        learner.net.load_state_dict(data["model"])
-        learner.target.load_state_dict(data["target"])
-        learner.optimizer.load_state_dict(data["optimizer"])
-        gen.set_state(data["rng"])
-        start_epoch, wall_before = int(data["epoch"]), float(data["wall_s"])
-        if (out / "metrics.csv").exists():
-            history = [r for r in read_metrics(out / "metrics.csv") if r["epoch"] <= start_epoch]
-    if out is not None:
-        atomic_write_text(out / "config.json", config.to_json() + "\n")
+    if resume:
+        datas, epochs = [], set()
+        for cfg, out in zip(configs, outs, strict=True):
+            data = read_checkpoint_file(out / "checkpoint.pt")
+            saved = checkpoint_config(data, out / "checkpoint.pt")
+            # a resumed run may be given more epochs; everything else must match
+            same = dataclasses.replace(saved, epochs=cfg.epochs) == cfg
+            require(same, f"{out}: --resume with a different config than the saved run "
+                          "(only --epochs may change)")
+            require(int(data["epoch"]) <= cfg.epochs,
+                    f"{out}: the saved run is at epoch {data['epoch']}, past --epochs "
+                    f"{cfg.epochs}")
+            require("optimizer" in data and "rng" in data,
+                    f"{out / 'checkpoint.pt'}: an inference-only checkpoint cannot be resumed")
+            datas.append(data)
+            epochs.add(int(data["epoch"]))
+        require(len(epochs) == 1, f"the members' checkpoints are at different epochs "
+                                  f"({', '.join(map(str, sorted(epochs)))}): resume them one "
+                                  "by one (each member directory is a run of its own)")
+        if size == 1:
+            learner.net.load_state_dict(datas[0]["model"])
+            learner.target.load_state_dict(datas[0]["target"])
+            learner.optimizer.load_state_dict(datas[0]["optimizer"])
+        else:
+            learner.load_members(datas)
+        for gen, data in zip(gens, datas, strict=True):
+            gen.set_state(data["rng"])
+        start_epoch = epochs.pop()
+        wall_before = max(float(d["wall_s"]) for d in datas)
+        partials = [d.get("partial") for d in datas]  # checkpoints between two evaluations
+        for k, out in enumerate(outs):
+            if (out / "metrics.csv").exists():
+                histories[k] = [r for r in read_metrics(out / "metrics.csv")
+                                if r["epoch"] <= start_epoch]
+    for cfg, out, history in zip(configs, outs, histories, strict=True):
+        if out is None:
+            continue
+        atomic_write_text(out / "config.json", cfg.to_json() + "\n")
         record = {
             "version": protocolscope.__version__,
             "git_revision": git_revision(),
             "command": sys.argv,
-            "seed": config.seed,
+            "seed": cfg.seed,
             "torch": torch.__version__,
             "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "resumed_from_epoch": start_epoch if resume else None,
             "data": game.data.source if hasattr(game, "data") else None,
         }
+        if population is not None:
+            record["population"] = population
         record["segments"] = _earlier_segments(out) if resume else []
         record["segments"].append({k: record[k] for k in SEGMENT_FIELDS})
         atomic_write_text(out / "run.json", json.dumps(record, indent=2) + "\n")
@@ -222,73 +409,149 @@ def train(
     if show:
         from tqdm import tqdm
 
-        bar = tqdm(total=config.epochs, initial=start_epoch, desc=f"{config.game}/{config.method}",
+        what = f"{config.game}/{config.method}" + (f" x{size}" if size > 1 else "")
+        bar = tqdm(total=config.epochs, initial=start_epoch, desc=what,
                    unit="ep", dynamic_ncols=True, leave=False)
-    eval_seed = config.seed + EVAL_SEED_OFFSET
+    eval_seeds = [c.seed + EVAL_SEED_OFFSET for c in configs]
     t0 = time.perf_counter()
-    loss_sum = torch.zeros(())
-    reward_sum = torch.zeros(())
+    loss_sum = torch.zeros(size)
+    reward_sum = torch.zeros(size)
     count = 0
-    ckpt_path = out / "checkpoint.pt" if out is not None else None
-    writer = None
+    if partials[0]:  # the sums since the last evaluation, as the interrupted run had them
+        loss_sum += torch.stack([torch.as_tensor(p["loss_sum"]).reshape(()) for p in partials])
+        reward_sum += torch.stack([torch.as_tensor(p["reward_sum"]).reshape(())
+                                   for p in partials])
+        count = int(partials[0]["count"])
+    ckpt_paths = [out / "checkpoint.pt" if out is not None else None for out in outs]
+    writers = [None] * size
     if summary_writer is not None:  # a resumed run drops the events logged after its checkpoint
-        writer = summary_writer(str(out / "tensorboard"), purge_step=start_epoch + 1)
+        writers = [_open_summary_writer(summary_writer, out / "tensorboard", start_epoch + 1)
+                   for out in outs]
+    alive = [True] * size  # False: the member diverged and was stopped
+    diverged: list[str | None] = [None] * size
+    last_save = _clock()
+
+    def member(k: int) -> tuple[Any, Any, Any]:
+        """(online, target, optimiser) of run k, as a single run's."""
+        if size == 1:
+            return learner.net, learner.target, learner.optimizer
+        return learner.member(k)
 
     def save(epoch: int, wall: float) -> None:
-        if ckpt_path is not None:
-            save_checkpoint(ckpt_path, config, learner.net, epoch, target=learner.target,
-                            optimizer=learner.optimizer, generator=gen, wall_s=wall)
+        nonlocal last_save
+        for k, path in enumerate(ckpt_paths):
+            if path is None or not alive[k]:
+                continue
+            net, target, optimizer = member(k)
+            save_checkpoint(path, configs[k], net, epoch, target=target, optimizer=optimizer,
+                            generator=gens[k], wall_s=wall,
+                            partial={"loss_sum": loss_sum[k].clone(),
+                                     "reward_sum": reward_sum[k].clone(), "count": count})
+        last_save = _clock()
+
+    def overdue() -> bool:
+        """A checkpoint is due by the clock, or because a stop was requested."""
+        return _stop.is_set() or _clock() - last_save >= checkpoint_seconds
 
     wall = wall_before
+    stopped_at = None
     for epoch in range(start_epoch, config.epochs):
         if epoch > 0 and epoch % config.target_update == 0:
             learner.sync_target()
-        loss, reward = learner.train_epoch(gen)
+        loss, reward = learner.train_epoch(streams)
         loss_sum += loss
         reward_sum += reward
         count += 1
         done = epoch + 1
         if done % config.eval_every and done != config.epochs:
+            if overdue():
+                wall = wall_before + time.perf_counter() - t0
+                save(done, wall)
+            if _stop.is_set():
+                stopped_at = done
+                break
             continue
-        mean_loss = float(loss_sum) / count
-        if not math.isfinite(mean_loss):
-            where = f"; the last good checkpoint is {ckpt_path}" if ckpt_path else ""
-            raise TrainingDiverged(
-                f"training diverged: loss is {mean_loss} at epoch {done}{where}"
-            )
-        ev = evaluate_network(learner.net, game, config.method, learner.dru,
-                              episodes=config.eval_episodes, seed=eval_seed)
+        mean_loss = [x / count for x in loss_sum.tolist()]
+        for k in range(size):
+            if alive[k] and not math.isfinite(mean_loss[k]):
+                where = f"; the last good checkpoint is {ckpt_paths[k]}" if ckpt_paths[k] else ""
+                message = f"training diverged: loss is {mean_loss[k]} at epoch {done}{where}"
+                if size == 1:
+                    raise TrainingDiverged(message)
+                alive[k], diverged[k] = False, message
+                learner.active[k] = False
+                print(f"protocolscope: warning: seed {configs[k].seed}: {message}; the other "
+                      "members go on", file=sys.stderr, flush=True)
+        if not any(alive):
+            raise TrainingDiverged(f"every member of the population diverged by epoch {done}")
+        if size == 1:
+            evs = [evaluate_network(learner.net, game, config.method, learner.dru,
+                                    episodes=config.eval_episodes, seed=eval_seeds[0])]
+        else:
+            evs = evaluate_members(learner.net, game, config.method, learner.dru,
+                                   episodes=config.eval_episodes, seeds=eval_seeds)
         wall = wall_before + time.perf_counter() - t0
-        row = {"epoch": done, "wall_s": wall, "train_reward": float(reward_sum) / count,
-               "test_reward": ev["mean_reward"], "test_normalised": ev["normalised_reward"],
-               "loss": mean_loss}
-        history.append(row)
+        rewards = [x / count for x in reward_sum.tolist()]
+        for k in range(size):
+            if not alive[k]:
+                continue
+            row = {"epoch": done, "wall_s": wall, "train_reward": rewards[k],
+                   "test_reward": evs[k]["mean_reward"],
+                   "test_normalised": evs[k]["normalised_reward"], "loss": mean_loss[k]}
+            histories[k].append(row)
+            out = outs[k]
+            if out is not None:
+                _append_line(out / "metrics.csv", _metrics_line(row))
+            if writers[k] is not None:
+                for key in METRICS_FIELDS[1:]:
+                    writers[k].add_scalar(key, row[key], done)
+                writers[k].flush()
         loss_sum.zero_()
         reward_sum.zero_()
         count = 0
-        if out is not None:
-            _append_line(out / "metrics.csv", _metrics_line(row))
-            if done % every == 0 or done == config.epochs:
+        if outs[0] is not None:
+            if done % every == 0 or done == config.epochs or overdue():
                 save(done, wall)
             if snapshot_every and done % snapshot_every == 0:
-                (out / "snapshots").mkdir(exist_ok=True)
-                save_checkpoint(out / "snapshots" / f"epoch{done:07d}.pt", config, learner.net,
-                                done, wall_s=wall)
-        if writer is not None:
-            for key in METRICS_FIELDS[1:]:
-                writer.add_scalar(key, row[key], done)
-            writer.flush()
+                for k, out in enumerate(outs):
+                    if not alive[k]:
+                        continue
+                    try:
+                        (out / "snapshots").mkdir(exist_ok=True)
+                    except OSError as err:
+                        raise ProtocolscopeError(
+                            f"cannot create {out / 'snapshots'}: {reason(err)}") from None
+                    save_checkpoint(out / "snapshots" / f"epoch{done:07d}.pt", configs[k],
+                                    member(k)[0], done, wall_s=wall)
         if bar is not None:
             bar.update(done - bar.n)
-            bar.set_postfix(test=f"{ev['normalised_reward']:.3f}", loss=f"{mean_loss:.3g}")
+            first = next(k for k in range(size) if alive[k])
+            bar.set_postfix(test=f"{evs[first]['normalised_reward']:.3f}",
+                            loss=f"{mean_loss[first]:.3g}")
+        if _stop.is_set():
+            stopped_at = done
+            break
     if bar is not None:
         bar.close()
-    if writer is not None:
-        writer.close()
-    learner.net.eval()
-    checkpoint = Checkpoint(path=ckpt_path or Path("<memory>"), config=config, game=game,
-                            net=learner.net, epoch=config.epochs,
-                            meta={"version": protocolscope.__version__,
-                                  "git_revision": git_revision(), "wall_s": wall})
-    return TrainResult(config=config, history=history, checkpoint_path=ckpt_path,
-                       checkpoint=checkpoint, wall_s=wall, extra={"learner": learner})
+    for writer in writers:
+        if writer is not None:
+            writer.close()
+    if stopped_at is not None:
+        _stop.clear()
+        where = (f"; {ckpt_paths[0].parent if size == 1 else 'each member directory'} holds "
+                 f"epoch {stopped_at}, continue with --resume" if ckpt_paths[0] is not None
+                 else "")
+        raise TrainingStopped(f"training stopped on request at epoch {stopped_at}{where}")
+    results = []
+    meta = {"version": protocolscope.__version__, "git_revision": git_revision(), "wall_s": wall}
+    for k in range(size):
+        net = member(k)[0].eval()
+        checkpoint = Checkpoint(path=ckpt_paths[k] or Path("<memory>"), config=configs[k],
+                                game=game, net=net, epoch=config.epochs, meta=dict(meta))
+        extra: dict[str, Any] = {"learner": learner}
+        if diverged[k]:
+            extra["diverged"] = diverged[k]
+        results.append(TrainResult(config=configs[k], history=histories[k],
+                                   checkpoint_path=ckpt_paths[k], checkpoint=checkpoint,
+                                   wall_s=wall, extra=extra))
+    return results

@@ -4,8 +4,10 @@ Each case here is a row of the table in docs/reliability.md.
 """
 
 import gzip
+import json
 
 import pytest
+import torch
 
 from protocolscope import TrainConfig, train
 from protocolscope.cli import main
@@ -27,6 +29,14 @@ def files(tmp_path_factory):
         (bad_mnist / (name + ".gz")).write_bytes(gzip.compress(b"\x00\x00\x08\x03garbage"))
     (root / "afile").write_text("x")
     (root / "bad_spec.toml").write_text('[base]\ngame = "parity"\nlearning_rate = 0.1\n')
+    (root / "good_spec.toml").write_text('[base]\ngame = "parity"\nepochs = 10\n')
+    (root / "nan_spec.toml").write_text('[base]\ngame = "parity"\n[grid]\nlr = [1e-3, nan]\n')
+    # a checkpoint whose config says sigma = NaN (json writes it as NaN), alone and in a run
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    ckpt["config"] = json.dumps({**json.loads(ckpt["config"]), "sigma": float("nan")})
+    torch.save(ckpt, root / "nan_config.pt")
+    (root / "nanrun").mkdir()
+    torch.save(ckpt, root / "nanrun" / "checkpoint.pt")
     return root
 
 
@@ -92,6 +102,44 @@ CASES = [
     ("rollout-zero", ["rollout", "parity", "--episodes", "0"], "episodes must be a positive"),
     ("rollout-unknown", ["rollout", "poker"], "unknown game 'poker'"),
     ("capacity-sigma-zero", ["capacity", "--sigma", "0"], "sigma must be > 0"),
+    ("capacity-sigma-inf", ["capacity", "--sigma", "inf"], "sigma must be a finite number"),
+    ("capacity-sigma-nan", ["capacity", "--sigma", "1", "nan"], "sigma must be a finite number"),
+    ("sigma-inf", ["train", "switch", "--sigma", "inf", "--out", "{root}/o50"],
+     "sigma must be a finite number, got inf"),
+    ("sigma-nan", ["train", "switch", "--sigma", "nan", "--out", "{root}/o51"],
+     "sigma must be a finite number, got nan"),
+    ("lr-nan", ["train", "switch", "--lr", "nan", "--out", "{root}/o52"],
+     "lr must be a finite number, got nan"),
+    ("rms-eps-zero", ["train", "switch", "--rms-eps", "0", "--out", "{root}/o53"],
+     "rms_eps must be > 0"),
+    ("checkpoint-seconds-inf", ["train", "parity", "--checkpoint-seconds", "inf", "--out",
+                                "{root}/o54"], "checkpoint_seconds must be a finite number > 0"),
+    ("zero-checkpoint-every", ["train", "parity", "--checkpoint-every", "0", "--out",
+                               "{root}/o55"], "checkpoint_every must be a positive integer"),
+    ("seed-too-big", ["evaluate", "{root}/run/checkpoint.pt", "--seed", "18446744073709551616"],
+     "--seed: must be an integer in [0, 2**63)"),
+    ("huge-batch", ["train", "switch", "--batch-size", "10000000", "--out", "{root}/o56"],
+     "GiB of memory"),
+    ("negative-warmup", ["bench", "--warmup", "-1"], "--warmup must be a non-negative integer"),
+    ("nan-checkpoint-config", ["evaluate", "{root}/nan_config.pt"],
+     "checkpoint config is not valid (sigma must be a finite number, got nan)"),
+    ("resume-nan-config", ["train", "parity", "--resume", "--out", "{root}/nanrun"],
+     "nanrun/checkpoint.pt: checkpoint config is not valid"),
+    ("sweep-nan", ["sweep", "{root}/nan_spec.toml", "--out", "{root}/sw3"],
+     "[grid] lr must be a finite number, got nan"),
+    ("sweep-workers-zero", ["sweep", "{root}/good_spec.toml", "--out", "{root}/sw4",
+                            "--workers", "0"], "workers must be a positive integer, got 0"),
+    ("sweep-checkpoint-seconds-nan", ["sweep", "{root}/good_spec.toml", "--out", "{root}/sw5",
+                                      "--checkpoint-seconds", "nan"],
+     "checkpoint_seconds must be a finite number > 0, got nan"),
+    ("plot-unwritable", ["plot", "{root}/run", "--out", "{root}/afile/f.png"],
+     "cannot write"),
+    ("capacity-plot-unwritable", ["capacity", "--plot", "{root}/afile/c.png"], "cannot write"),
+    ("bench-json-unwritable", ["bench", "--json", "{root}/afile/b.json"], "cannot write"),
+    ("analyze-unwritable", ["analyze", "{root}/run/checkpoint.pt", "--out", "{root}/afile/a"],
+     "cannot create output directory"),
+    ("sweep-unwritable", ["sweep", "{root}/good_spec.toml", "--out", "{root}/afile/sw"],
+     "cannot create sweep directory"),
     ("unknown-command", ["fly"], "invalid choice: 'fly'"),
     ("sweep-unknown-key", ["sweep", "{root}/bad_spec.toml", "--out", "{root}/sw"],
      "learning_rate"),

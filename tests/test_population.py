@@ -120,3 +120,78 @@ def test_population_members_must_share_the_config():
 
     with pytest.raises(ProtocolscopeError, match="differ only in their seed"):
         PopulationLearner([_config(seed=0), _config(seed=1, lr=1e-3)], _config().make_game())
+
+
+# ----------------------------------------------------------------- the training loop
+
+
+def _rows(path):
+    from protocolscope.train import read_metrics
+
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_metrics(path)]
+
+
+def test_train_population_writes_one_run_directory_per_member(tmp_path):
+    import json
+
+    from protocolscope.train import member_dir, train, train_population
+
+    cfg = _config(epochs=200, eval_every=50)
+    results = train_population(cfg, [0, 3], tmp_path / "pop", quiet=True)
+    assert [r.config.seed for r in results] == [0, 3]
+    single = train(dataclasses.replace(cfg, seed=3), tmp_path / "single", quiet=True)
+    out = member_dir(tmp_path / "pop", 3)
+    assert json.loads((out / "config.json").read_text())["seed"] == 3
+    run = json.loads((out / "run.json").read_text())
+    assert run["seed"] == 3 and run["population"] == {"seeds": [0, 3], "members": 2}
+    pop_rows, single_rows = _rows(out / "metrics.csv"), _rows(tmp_path / "single/metrics.csv")
+    assert [r["epoch"] for r in pop_rows] == [50, 100, 150, 200]
+    for a, b in zip(pop_rows, single_rows, strict=True):  # the same run, up to rounding
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-3)
+        assert a["test_normalised"] == pytest.approx(b["test_normalised"], abs=0.02)
+    # each member directory is a run of its own: evaluate and resume work on it
+    from protocolscope import evaluate, load_checkpoint
+
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt.config.seed == 3 and ckpt.net.spec.population == 1
+    assert evaluate(ckpt, episodes=64)["normalised_reward"] == pytest.approx(
+        results[1].history[-1]["test_normalised"], abs=0.2)
+
+
+def test_population_resume_is_exact(tmp_path):
+    from protocolscope.train import member_dir, train_population
+
+    cfg = _config(epochs=150, eval_every=50)
+    train_population(cfg, [1, 2], tmp_path / "whole", quiet=True)
+    train_population(dataclasses.replace(cfg, epochs=100), [1, 2], tmp_path / "split",
+                     quiet=True)
+    train_population(cfg, [1, 2], tmp_path / "split", quiet=True, resume=True)
+    for seed in (1, 2):
+        assert (_rows(member_dir(tmp_path / "split", seed) / "metrics.csv")
+                == _rows(member_dir(tmp_path / "whole", seed) / "metrics.csv"))
+
+
+def test_population_with_a_diverging_member_goes_on(tmp_path, monkeypatch, capsys):
+    from protocolscope.population import PopulationLearner
+    from protocolscope.train import member_dir, train_population
+
+    real = PopulationLearner.train_epoch
+    calls = [0]
+
+    def poisoned(self, generators):
+        losses, rewards = real(self, generators)
+        calls[0] += 1
+        if calls[0] > 60:  # member 1 diverges in the second evaluation window
+            losses = losses.clone()
+            losses[1] = float("nan")
+        return losses, rewards
+
+    monkeypatch.setattr(PopulationLearner, "train_epoch", poisoned)
+    results = train_population(_config(epochs=150, eval_every=50), [0, 1, 2], tmp_path / "p",
+                               quiet=True)
+    assert "diverged" in results[1].extra and "diverged" not in results[0].extra
+    assert "seed 1" in capsys.readouterr().err
+    assert [r["epoch"] for r in _rows(member_dir(tmp_path / "p", 1) / "metrics.csv")] == [50]
+    for seed in (0, 2):
+        rows = _rows(member_dir(tmp_path / "p", seed) / "metrics.csv")
+        assert [r["epoch"] for r in rows] == [50, 100, 150]
