@@ -24,8 +24,8 @@ import torch
 from torch import Tensor
 
 from protocolscope.cnet import CNet
-from protocolscope.errors import require
 from protocolscope.dru import DRU
+from protocolscope.errors import require
 from protocolscope.games.base import Game, GameBatch, concat_batches, sample_legal
 from protocolscope.streams import Generators, members, per_member
 
