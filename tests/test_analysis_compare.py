@@ -1,0 +1,118 @@
+"""Protocols across seeds: relabelling, agent matching, clustering, and the shipped -NS runs."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocolscope.analysis.compare import (
+    SenderCode,
+    cluster_protocols,
+    code_agreement,
+    compare_protocols,
+    compare_runs,
+)
+from protocolscope.episodes import Episodes
+from protocolscope.errors import ProtocolscopeError
+
+ROOT = Path(__file__).resolve().parent.parent
+TRAINED = ROOT / "trained"
+
+
+def _code(table: list[list[int]]) -> SenderCode:
+    counts = np.array(table)
+    return SenderCode(contexts=tuple((i,) for i in range(len(counts))),
+                      words=tuple(str(w) for w in range(counts.shape[1])), counts=counts,
+                      agent=0, features=())
+
+
+def test_code_agreement_known_values():
+    parity = _code([[10, 0], [0, 10], [10, 0], [0, 10]])  # context x -> x % 2
+    half = _code([[10, 0], [10, 0], [0, 10], [0, 10]])  # context x -> x // 2
+    flipped = _code([[0, 10], [10, 0], [0, 10], [10, 0]])
+    same = code_agreement(parity, flipped)
+    assert same.agreement == pytest.approx(1.0) and same.kappa == pytest.approx(1.0)
+    assert same.relabelling == {"0": "1", "1": "0"} and same.chance == pytest.approx(0.5)
+    other = code_agreement(parity, half)
+    assert other.agreement == pytest.approx(0.5) and other.kappa == pytest.approx(0.0)
+    noisy = _code([[9, 1], [1, 9], [9, 1], [1, 9]])  # 10 % of each context flipped
+    n = code_agreement(parity, noisy)
+    assert n.agreement == pytest.approx(0.9) and n.kappa == pytest.approx(0.8)
+    silent = _code([[10, 0]] * 4)
+    assert code_agreement(silent, silent).kappa == 1.0  # both say nothing, the same way
+    assert code_agreement(parity, silent).kappa == pytest.approx(0.0)
+    partial = SenderCode(contexts=((0,), (9,)), words=("0", "1"),
+                         counts=np.array([[10, 0], [0, 30]]), agent=0, features=())
+    p = code_agreement(parity, partial)
+    assert p.n_contexts == 1 and p.coverage == pytest.approx((10 / 40 + 10 / 40) / 2)
+
+
+def _colour_digit_record(senders=("parity", "colour"), flip=(0, 0), e=400, seed=0) -> Episodes:
+    """Two agents with a digit and a colour each; agent a sends senders[a] (xor flip[a])."""
+    rng = np.random.default_rng(seed)
+    digit, colour = rng.integers(0, 10, (e, 2)), rng.integers(0, 2, (e, 2))
+    messages = np.zeros((e, 2, 2, 1), dtype=int)
+    for a, what in enumerate(senders):
+        said = digit[:, a] % 2 if what == "parity" else colour[:, a]
+        messages[:, 0, a, 0] = said ^ flip[a]
+    routing = np.full((e, 2, 2), -1)
+    routing[:, 1, 0], routing[:, 1, 1] = 1, 0
+    return Episodes.from_arrays(messages, received_from=routing,
+                                features={"digit": digit, "colour": colour})
+
+
+def test_same_protocol_up_to_relabelling_and_agent_swap():
+    a = _colour_digit_record(("parity", "colour"))
+    b = _colour_digit_record(("colour", "parity"), flip=(1, 0), seed=1)
+    c = compare_protocols(a, b)
+    assert c.same and c.kappa == pytest.approx(1.0)
+    assert c.agent_map == {0: 1, 1: 0}
+    assert c.pairs[0].relabelling == {"0": "0", "1": "1"}
+    assert c.pairs[1].relabelling == {"0": "1", "1": "0"}  # b's agent 0 says 1 - colour
+    assert c.features == ("colour", "digit")
+    # matching agent i to agent i only, the swap is a different protocol
+    assert not compare_protocols(a, b, agents="same").same
+    shared = _colour_digit_record(("parity", "parity"), seed=2)
+    d = compare_protocols(a, shared)
+    assert not d.same and abs(d.kappa) < 0.2 and d.pairs[0].kappa > 0.99
+    assert d.to_dict()["same"] is False
+
+
+def test_cluster_hand_built_records():
+    records = {"ns0": _colour_digit_record(("parity", "colour")),
+               "shared0": _colour_digit_record(("parity", "parity"), seed=3),
+               "ns1": _colour_digit_record(("colour", "parity"), flip=(1, 1), seed=4),
+               "shared1": _colour_digit_record(("parity", "parity"), flip=(1, 0), seed=5)}
+    cl = cluster_protocols(records)
+    assert cl.labels.tolist() == [0, 1, 0, 1] and cl.n_protocols == 2
+    assert cl.groups() == [["ns0", "ns1"], ["shared0", "shared1"]]
+    assert "protocol 1: ns0, ns1" in cl.to_text()
+    assert cl.plot().axes  # draws
+
+
+def test_bad_arguments():
+    a = _colour_digit_record()
+    with pytest.raises(ProtocolscopeError, match="agents must be"):
+        compare_protocols(a, a, agents="best")
+    with pytest.raises(ProtocolscopeError, match="unknown feature"):
+        compare_protocols(a, a, features=("size",))
+
+
+NS = ("colourdigit_dialns", "colourdigit_dialnscopy", "colourdigit_rialns",
+      "colourdigit_rialnscopy")
+SHARED = ("colourdigit_dial", "colourdigit_rial")
+
+
+@pytest.mark.skipif(not all((TRAINED / n / "checkpoint.pt").exists() for n in NS + SHARED),
+                    reason="the Colour-Digit checkpoints are not in trained/")
+def test_shipped_colour_digit_runs_form_two_protocols():
+    """-NS: one agent sends its parity, the other its colour; shared: both the parity."""
+    names = SHARED + NS
+    cl = compare_runs([TRAINED / n for n in names], n_episodes=500)
+    assert cl.names == names
+    assert cl.groups() == [list(SHARED), list(NS)]
+    k = cl.kappa
+    assert k[:2, 2:].max() < 0.2 and k[2:, 2:].min() > 0.7 and k[0, 1] > 0.7
+    # rialns has its parity sender in agent 2's seat: matched across the swap
+    swap = cl.comparisons[names.index("colourdigit_dialns"), names.index("colourdigit_rialns")]
+    assert swap.agent_map == {0: 1, 1: 0} and swap.same
