@@ -1,0 +1,156 @@
+"""The plain batched baseline of a training epoch, timed beside the project's own.
+
+    python analysis/bench_plain.py [--game switch] [--agents 3] [--epochs 30] [--members 8]
+
+The baseline is what one would write by hand: a 2-layer ``nn.GRU`` stepped one step
+at a time, ``nn.Embedding`` lookups for the observation, the previous action and the
+agent index, batch norm and a linear layer on the incoming message, an MLP head; the
+target network runs alongside without gradients; the DRU adds noise and a logistic;
+the TD loss over (t, b, a) is backpropagated through the channel (DIAL) and one
+RMSprop step is taken.  Same B, T, sizes and episodes (the project's Switch game) as
+``Learner.train_epoch``.  Both are timed in this process, one thread, alternating,
+and the median milliseconds per epoch and their ratio are printed, with the population
+(``--members`` runs in one process) beside them.  Run it on a quiet machine: name the
+CPU (``lscpu``) beside any figure it prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import sys
+import time
+
+import torch
+from torch import nn
+
+from protocolscope.config import TrainConfig
+from protocolscope.dru import DRU
+from protocolscope.learner import Learner
+from protocolscope.population import PopulationLearner
+from protocolscope.rollout import epsilon_greedy
+
+
+class PlainCNet(nn.Module):
+    """The C-Net written plainly (shared parameters, discrete observations)."""
+
+    def __init__(self, n_obs: int, n_actions: int, n_agents: int, bits: int, hidden: int):
+        super().__init__()
+        self.obs = nn.Embedding(n_obs, hidden)
+        self.action = nn.Embedding(n_actions + 1, hidden)
+        self.agent = nn.Embedding(n_agents, hidden)
+        self.msg_bn = nn.BatchNorm1d(bits)
+        self.msg = nn.Linear(bits, hidden)
+        self.rnn = nn.GRU(hidden, hidden, num_layers=2)
+        self.head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(),
+                                  nn.Linear(hidden, n_actions + bits))
+        self.n_actions = n_actions
+
+    def forward(self, obs, incoming, prev_action, agents, h):
+        b, n = obs.shape
+        z = self.obs(obs) + self.action(prev_action) + self.agent(agents)
+        z = z + self.msg(self.msg_bn(incoming.reshape(b * n, -1))).view(b, n, -1)
+        out, h = self.rnn(z.reshape(1, b * n, -1), h)
+        y = self.head(out[0]).view(b, n, -1)
+        return y[..., : self.n_actions], y[..., self.n_actions:], h
+
+
+class PlainLearner:
+    """One DIAL epoch with :class:`PlainCNet`: the baseline of docs/performance.md."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = config
+        self.game = game = config.make_game()
+        self.net = PlainCNet(game.obs_size, game.n_actions, game.n_agents, game.message_bits,
+                             config.hidden)
+        self.target = PlainCNet(game.obs_size, game.n_actions, game.n_agents,
+                                game.message_bits, config.hidden)
+        self.target.load_state_dict(self.net.state_dict())
+        self.target.requires_grad_(False)
+        self.dru = DRU(config.sigma)
+        self.optimizer = torch.optim.RMSprop(self.net.parameters(), lr=config.lr, alpha=0.99,
+                                             eps=1e-8)
+
+    def train_epoch(self, gen: torch.Generator) -> torch.Tensor:
+        cfg, game = self.config, self.game
+        b, n = cfg.batch_size, game.n_agents
+        batch = game.reset(b, gen)
+        agents = torch.arange(n).expand(b, n)
+        prev = torch.full((b, n), game.n_actions, dtype=torch.long)
+        h = h_t = None
+        sent = None
+        qs, q_next, rewards, alive, terminal = [], [], [], [], []
+        for t in range(game.n_steps):
+            alive.append(~batch.done)
+            obs = game.observe(batch, t)
+            incoming = game.receive(batch, t, sent)
+            mask = game.action_mask(batch, t)
+            q, m, h = self.net(obs, incoming, prev, agents, h)
+            with torch.no_grad():
+                q_tgt, _, h_t = self.target(obs, incoming.detach(), prev, agents, h_t)
+                q_next.append(q_tgt.masked_fill(~mask, float("-inf")).amax(-1))
+            actions = epsilon_greedy(q.detach(), mask, cfg.epsilon, gen)
+            sent = self.dru(m, training=True, generator=gen)
+            r, term = game.step(batch, t, actions, (m.detach() > 0).float())
+            qs.append(q.gather(-1, actions.unsqueeze(-1)).squeeze(-1))
+            rewards.append(r)
+            terminal.append(term)
+            prev = actions
+        q_taken, target_max = torch.stack(qs), torch.stack(q_next)
+        bootstrap = torch.zeros_like(target_max)
+        bootstrap[:-1] = target_max[1:]
+        not_term = (~torch.stack(terminal)).unsqueeze(-1)
+        y = torch.stack(rewards).unsqueeze(-1) + cfg.gamma * not_term * bootstrap
+        loss = (((y - q_taken) * torch.stack(alive).unsqueeze(-1)) ** 2).sum() / (b * n)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        return loss.detach()
+
+
+def _time(step, epochs: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(epochs):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, default=3)
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--members", type=int, default=8, help="population size (0: none)")
+    args = parser.parse_args(argv)
+    if args.epochs < 1 or args.agents < 2 or args.members < 0:
+        parser.error("--epochs >= 1, --agents >= 2 and --members >= 0")
+    torch.set_num_threads(1)
+    config = TrainConfig(game="switch", n_agents=args.agents)
+    torch.manual_seed(0)
+    plain = PlainLearner(config)
+    ours = Learner(config, config.make_game())
+    g_plain, g_ours = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    plain_s = _time(lambda: float(plain.train_epoch(g_plain)), args.epochs)
+    ours_s = _time(lambda: float(ours.train_epoch(g_ours)[0]), args.epochs)
+    print(f"switch n={args.agents} DIAL, B={config.batch_size}, one thread:")
+    print(f"  plain nn.GRU baseline  {1000 * plain_s:8.2f} ms/epoch")
+    print(f"  protocolscope Learner  {1000 * ours_s:8.2f} ms/epoch  "
+          f"({plain_s / ours_s:.2f}x the baseline's speed)")
+    if args.members:
+        configs = [dataclasses.replace(config, seed=k) for k in range(args.members)]
+        pop = PopulationLearner(configs, config.make_game())
+        gens = [torch.Generator().manual_seed(k) for k in range(args.members)]
+        pop_s = _time(lambda: float(pop.train_epoch(gens)[0][0]), args.epochs)
+        print(f"  population of {args.members:<3}     {1000 * pop_s:8.2f} ms/epoch  "
+              f"({args.members * ours_s / pop_s:.2f}x the throughput of single runs, "
+              f"{args.members * plain_s / pop_s:.2f}x the baseline's)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
