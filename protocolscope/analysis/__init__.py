@@ -82,6 +82,13 @@ from protocolscope.analysis.switch_tree import (
     switch_features,
     three_prisoner_protocol,
 )
+from protocolscope.analysis.timeline import (
+    Timeline,
+    first_crossing,
+    formation_epoch,
+    protocol_timeline,
+    snapshot_timeline,
+)
 
 __all__ = [
     "Capacity",
@@ -101,6 +108,7 @@ __all__ = [
     "ProtocolMetrics",
     "SenderCode",
     "SwitchTree",
+    "Timeline",
     "activation_histogram",
     "bag_of_symbols_disentanglement",
     "bimodality",
@@ -125,7 +133,9 @@ __all__ = [
     "dru_density",
     "dru_log_density",
     "dru_support",
+    "first_crossing",
     "fit_switch_tree",
+    "formation_epoch",
     "instantaneous_coordination",
     "map_decoder_accuracy",
     "message_ablation",
@@ -140,8 +150,10 @@ __all__ = [
     "posdis_score",
     "positional_disentanglement",
     "protocol_metrics",
+    "protocol_timeline",
     "sender_code",
     "signalling_information",
+    "snapshot_timeline",
     "speaker_consistency",
     "switch_decisions",
     "switch_features",

@@ -328,7 +328,7 @@ def message_entropy(
     """
     samples = message_samples(episodes, agent, unit)
     labels = _row_labels(samples.messages)
-    return MetricResult(name="message_entropy", value=_entropy_bits(np.bincount(labels)),
+    return MetricResult(name="message_entropy", value=_entropy_bits(np.bincount(labels)) + 0.0,
                         baseline_mean=math.nan, baseline_std=math.nan, n_samples=samples.n,
                         upper_bound=_max_message_entropy(samples, episodes.vocab_size),
                         unit="bits", shuffled=np.zeros(0),
