@@ -178,7 +178,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
                        address=args.address, checkpoint_every=args.checkpoint_every,
                        tensorboard=args.tensorboard, quiet=args.quiet,
-                       checkpoint_seconds=args.checkpoint_seconds, force=args.force)
+                       checkpoint_seconds=args.checkpoint_seconds, force=args.force,
+                       population=args.population)
     held = result.count("held") + result.count("stopped")
     print(f"wrote {result.summary_path}: {result.count('done')} done, "
           f"{result.count('skipped')} skipped, {result.count('failed')} failed"
@@ -230,12 +231,15 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
 def cmd_capacity(args: argparse.Namespace) -> int:
     from protocolscope.analysis.channel import (
+        _check_sigma,
         channel_capacity,
         distinguishable_levels,
         plot_dru_density,
     )
     from protocolscope.storage import atomic_save_figure, check_writable
 
+    for sigma in args.sigma:  # every sigma, before any result is printed
+        _check_sigma(sigma)
     if args.plot:
         check_writable(args.plot)
     rows = []
@@ -365,6 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start runs whose estimated peak memory exceeds the available memory")
     p.add_argument("--tensorboard", action="store_true",
                    help="each run also writes TensorBoard event files")
+    p.add_argument("--no-population", dest="population", action="store_false",
+                   help="one run per worker; by default the runs that differ only in their "
+                        "seed train as one population (docs/population.md)")
     p.add_argument("--quiet", action="store_true", help="report only failures")
     p.set_defaults(func=cmd_sweep)
 

@@ -8,7 +8,10 @@ directory, named by its grid values (or the spec's ``name`` template).
 
 :func:`run_sweep` validates every run's config before it starts any, skips the
 finished runs, resumes the interrupted ones, reports a failing run without stopping
-the others and finally writes ``summary.csv`` (one row per run) atomically.
+the others and finally writes ``summary.csv`` (one row per run) atomically.  A run
+whose directory another live process holds (:mod:`protocolscope.rundir`) is reported
+``held`` and left alone.  Local workers stop when the driver dies, by any signal
+(:func:`_worker_init`), after checkpointing the run they train.
 """
 
 from __future__ import annotations
@@ -18,9 +21,12 @@ import dataclasses
 import io
 import itertools
 import json
+import math
 import os
 import re
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -122,6 +128,10 @@ def _coerce(key: str, value: Any, source: str, where: str) -> Any:
     ok = {"bool": isinstance(value, bool), "str": isinstance(value, str),
           "int": number and isinstance(value, int), "float": number}[kind]
     require(ok, f"{source}: {where} {key} must be {_KINDS[kind]}, got {value!r}")
+    # TOML has nan and inf literals; no field means anything by them (an exclude with nan
+    # would also match nothing, since nan != nan)
+    require(kind != "float" or math.isfinite(value),
+            f"{source}: {where} {key} must be a finite number, got {value!r}")
     return float(value) if kind == "float" else value
 
 
@@ -238,10 +248,12 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     """Skip, resume or train one run of a sweep (in a worker process or a Ray task).
 
     Never raises: a failure is returned as ``status == "failed"`` with a one-line
-    ``error``, and its traceback goes to ``error.txt`` in the run directory.  The result
-    carries the run's metrics summary, read where the run's files are.
+    ``error``, and its traceback goes to ``error.txt`` in the run directory; a run
+    directory that another live process holds is ``held``.  The result carries the
+    run's metrics summary, read where the run's files are.
     """
-    from protocolscope.train import train
+    from protocolscope.rundir import RunDirHeld
+    from protocolscope.train import TrainingStopped, train
 
     out = Path(task["out"])
     try:
@@ -251,8 +263,16 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         if action not in ("skip", "fail"):
             train(config, out, resume=action == "resume", overwrite=action == "overwrite",
                   checkpoint_every=task["checkpoint_every"], quiet=True, progress=False,
-                  tensorboard=task["tensorboard"])
+                  tensorboard=task["tensorboard"],
+                  checkpoint_seconds=task.get("checkpoint_seconds", 120.0),
+                  force=task.get("force", False))
             (out / _ERROR_FILE).unlink(missing_ok=True)
+    except RunDirHeld as err:  # another process trains it: not a failure of this run
+        status, error = "held", str(err)
+    except TrainingStopped as err:  # a signal asked this worker to stop: checkpointed
+        if _exit_status is not None:
+            os._exit(_exit_status)
+        status, error = "stopped", str(err)
     except Exception as err:  # reported in the summary, never raised: the others go on
         status, error = "failed", str(err)
         if not isinstance(err, ProtocolscopeError):
@@ -262,8 +282,106 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
                 atomic_write_text(out / _ERROR_FILE, traceback.format_exc())
             except ProtocolscopeError:
                 pass
+    if _exit_status is not None:  # a stop signal came in while this run finished
+        os._exit(_exit_status)
     return {"name": task["name"], "status": status, "error": _one_line(error) if error else "",
             **metrics_summary(out)}
+
+
+def run_population(task: dict[str, Any]) -> list[dict[str, Any]]:
+    """Train the runs of ``task["members"]`` (one config, several seeds) as one population
+    (docs/population.md); a result per member, as :func:`run_one` gives.
+
+    Members that are not all in one state (some finished, some to resume from other
+    epochs) are run one by one instead.  A member that diverges is reported as failed;
+    the others finish.
+    """
+    from protocolscope.rundir import RunDirHeld
+    from protocolscope.train import TrainingStopped, train_population
+
+    members = task["members"]
+    outs = [Path(m["out"]) for m in members]
+    try:
+        configs = [TrainConfig.from_dict(m["config"]) for m in members]
+        plans = [plan_run(c, o)[0] for c, o in zip(configs, outs, strict=True)]
+        starts = {"fresh", "overwrite"}
+        same_state = set(plans) <= starts or (
+            set(plans) == {"resume"} and len({_checkpoint_epoch(o) for o in outs}) == 1)
+    except Exception:  # noqa: BLE001 - run_one reports whatever this was, per member
+        same_state = False
+    if not same_state:
+        return [run_one(m) for m in members]
+    first = members[0]
+    errors: list[str] = [""] * len(members)
+    try:
+        results = train_population(
+            configs[0], [c.seed for c in configs], out_dirs=outs,
+            resume=plans[0] == "resume", overwrite="overwrite" in plans,
+            checkpoint_every=first["checkpoint_every"], quiet=True, progress=False,
+            tensorboard=first["tensorboard"],
+            checkpoint_seconds=first.get("checkpoint_seconds", 120.0),
+            force=first.get("force", False))
+        status = "done"
+        errors = [r.extra.get("diverged", "") for r in results]
+        for out in outs:
+            (out / _ERROR_FILE).unlink(missing_ok=True)
+    except RunDirHeld as err:
+        status, errors = "held", [str(err)] * len(members)
+    except TrainingStopped as err:
+        if _exit_status is not None:
+            os._exit(_exit_status)
+        status, errors = "stopped", [str(err)] * len(members)
+    except Exception as err:  # every member failed with it; the sweep goes on
+        message = str(err) if isinstance(err, ProtocolscopeError) else \
+            f"{type(err).__name__}: {err}"
+        status, errors = "failed", [message] * len(members)
+        for out in outs:
+            if out.is_dir():
+                try:
+                    atomic_write_text(out / _ERROR_FILE, traceback.format_exc())
+                except ProtocolscopeError:
+                    pass
+    if _exit_status is not None:
+        os._exit(_exit_status)
+    return [{"name": m["name"], "status": "failed" if (status == "done" and e) else status,
+             "error": _one_line(e) if e else "", **metrics_summary(o)}
+            for m, o, e in zip(members, outs, errors, strict=True)]
+
+
+def run_task(task: dict[str, Any]) -> list[dict[str, Any]]:
+    """One task of a sweep: a population (``"members"``) or a single run."""
+    return run_population(task) if "members" in task else [run_one(task)]
+
+
+def _checkpoint_epoch(out: Path) -> int | None:
+    from protocolscope.checkpoint import read_checkpoint_file
+
+    try:
+        return int(read_checkpoint_file(out / "checkpoint.pt")["epoch"])
+    except (ProtocolscopeError, KeyError, TypeError, ValueError):
+        return None
+
+
+def group_populations(tasks: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
+    """Tasks whose configs differ only in the seed become one population task each, in
+    the order of their first run; a group is split in halves while there are fewer tasks
+    than ``workers`` (an idle worker is worth more than a bigger population)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for task in tasks:
+        key = json.dumps({k: v for k, v in task["config"].items() if k != "seed"},
+                         sort_keys=True)
+        groups.setdefault(key, []).append(task)
+    chunks = list(groups.values())
+    while len(chunks) < workers and any(len(c) > 1 for c in chunks):
+        big = max(range(len(chunks)), key=lambda i: len(chunks[i]))
+        half = (len(chunks[big]) + 1) // 2
+        chunks[big:big + 1] = [chunks[big][:half], chunks[big][half:]]
+    return [c[0] if len(c) == 1 else {"name": "+".join(t["name"] for t in c), "members": c}
+            for c in chunks]
+
+
+def _task_runs(task: dict[str, Any]) -> list[dict[str, Any]]:
+    return task.get("members", [task])
 
 
 def _one_line(message: str) -> str:
@@ -316,6 +434,91 @@ def metrics_summary(out: Path) -> dict[str, Any]:
 
 # ----------------------------------------------------------------- backends
 
+#: Linux prctl option: the signal a process gets when its parent dies
+PR_SET_PDEATHSIG = 1
+#: seconds a signalled worker may take to finish its epoch and checkpoint
+STOP_GRACE_S = 10.0
+#: seconds between two looks of a worker's watchdog at the driver
+WATCH_INTERVAL_S = 1.0
+_exit_status: int | None = None  # set in a worker by a stop signal: exit with it
+
+
+def _process_start(pid: int) -> str | None:
+    """A process's start time (Linux /proc), None if there is no live such process.
+
+    With the pid it identifies a process: a dead driver's pid may be reused, and a
+    killed driver stays a zombie (still "alive" for ``os.kill(pid, 0)``) until reaped.
+    """
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
+    return None if fields[0] in ("Z", "X") else fields[19]
+
+
+def _driver_alive(pid: int, start: str | None) -> bool:
+    if start is not None:
+        return _process_start(pid) == start
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # exists, another user's
+    return True
+
+
+def _worker_init(driver_pid: int) -> None:
+    """Runs first in every local worker: make it stop when the driver dies, by any signal.
+
+    Why three parts: the driver may die by SIGKILL, which it cannot handle, so the
+    workers must notice by themselves.  (1) ``prctl(PR_SET_PDEATHSIG, SIGTERM)`` has the
+    kernel signal the worker when its parent dies; on Linux that parent is the
+    forkserver, which exits as soon as the driver is gone (it reads EOF on a pipe from
+    the driver).  (2) A watchdog thread polls the driver itself, so a worker whose parent
+    died before prctl, or on a platform without prctl, still stops within a second or
+    two.  (3) SIGTERM (and SIGINT: Ctrl-C reaches the workers too) asks the run to
+    checkpoint its current epoch (:func:`protocolscope.train.request_stop`), then the
+    worker exits; an idle worker exits at once.  Rerunning the sweep resumes the runs.
+    """
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _worker_signal)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the watchdog below still notices
+    start = _process_start(driver_pid) if sys.platform.startswith("linux") else None
+    if start is None and sys.platform.startswith("linux") and not _driver_alive(driver_pid,
+                                                                                 None):
+        os._exit(128 + signal.SIGTERM)  # the driver died before this worker started
+    threading.Thread(target=_watch_driver, args=(driver_pid, start), daemon=True,
+                     name="protocolscope-driver-watchdog").start()
+
+
+def _watch_driver(driver_pid: int, start: str | None) -> None:
+    while _driver_alive(driver_pid, start):
+        time.sleep(WATCH_INTERVAL_S)
+    os.kill(os.getpid(), signal.SIGTERM)  # the handler below, in the main thread
+
+
+def _worker_signal(signum: int, frame: Any) -> None:
+    global _exit_status
+    from protocolscope.train import is_training, request_stop
+
+    _exit_status = 128 + signum
+    if not is_training():
+        os._exit(_exit_status)  # nothing to save: between runs, or before the loop
+    request_stop()  # run_one exits once the run has checkpointed
+    # an epoch takes milliseconds to seconds; never outlive the driver by much more
+    timer = threading.Timer(STOP_GRACE_S, os._exit, args=(_exit_status,))
+    timer.daemon = True
+    timer.start()
+
 
 def _run_local(tasks: list[dict[str, Any]], workers: int,
                report: Callable[[dict[str, Any]], None]) -> None:
@@ -329,15 +532,18 @@ def _run_local(tasks: list[dict[str, Any]], workers: int,
         context.set_forkserver_preload(["protocolscope.sweep", "protocolscope.train"])
     else:  # macOS and Windows: spawn, their safe default
         context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                               initializer=_worker_init, initargs=(os.getpid(),))
     try:
-        futures = {pool.submit(run_one, task): task for task in tasks}
+        futures = {pool.submit(run_task, task): task for task in tasks}
         for future in as_completed(futures):
             try:
-                result = future.result()
+                results = future.result()
             except Exception as err:  # the worker process died (BrokenProcessPool) or similar
-                result = _failed(futures[future], f"worker process failed: {err}")
-            report(result)
+                results = [_failed(run, f"worker process failed: {err}")
+                           for run in _task_runs(futures[future])]
+            for result in results:
+                report(result)
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
@@ -361,22 +567,25 @@ def _run_ray(tasks: list[dict[str, Any]], workers: int, workers_given: bool,
             where = f" at {address}" if address else ""
             raise ProtocolscopeError(f"cannot start Ray{where}: {_one_line(str(err))}") from None
     try:
-        remote = ray.remote(run_one)
+        remote = ray.remote(run_task)
         queue, pending = list(tasks), {}
         limit = workers if workers_given or not address else len(tasks)
         while queue or pending:
             while queue and len(pending) < limit:
                 task = queue.pop(0)
-                ref = remote.options(num_cpus=task["config"]["threads"]).remote(task)
+                threads = _task_runs(task)[0]["config"]["threads"]
+                ref = remote.options(num_cpus=threads).remote(task)
                 pending[ref] = task
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
                 task = pending.pop(ref)
                 try:
-                    result = ray.get(ref)
+                    results = ray.get(ref)
                 except Exception as err:  # the task's worker died, or the cluster went away
-                    result = _failed(task, f"Ray task failed: {err}")
-                report(result)
+                    results = [_failed(run, f"Ray task failed: {err}")
+                               for run in _task_runs(task)]
+                for result in results:
+                    report(result)
     finally:
         if started:
             ray.shutdown()
@@ -407,10 +616,17 @@ def run_sweep(
     checkpoint_every: int = 1000,
     tensorboard: bool = False,
     quiet: bool = False,
+    checkpoint_seconds: float = 120.0,
+    force: bool = False,
+    population: bool = True,
 ) -> SweepResult:
     """Run every run of ``spec`` under ``out_dir``; write ``out_dir/summary.csv``.
 
-    Progress goes to stderr, one line per run (failures even when ``quiet``).
+    Progress goes to stderr, one line per run (failures and held runs even when
+    ``quiet``).  ``checkpoint_every``, ``checkpoint_seconds``, ``tensorboard`` and
+    ``force`` are passed to every run's :func:`protocolscope.train.train`.
+    ``population``: runs that differ only in their seed train as one population per
+    worker (:func:`group_populations`, docs/population.md); False: one run per worker.
     """
     spec = spec if isinstance(spec, SweepSpec) else load_spec(spec)
     require(backend in BACKENDS, f"unknown backend {backend!r}; choose one of "
@@ -419,6 +635,10 @@ def run_sweep(
             f"workers must be a positive integer, got {workers!r}")
     require(isinstance(checkpoint_every, int) and checkpoint_every > 0,
             f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
+    require(isinstance(checkpoint_seconds, (int, float))
+            and not isinstance(checkpoint_seconds, bool)
+            and math.isfinite(checkpoint_seconds) and checkpoint_seconds > 0,
+            f"checkpoint_seconds must be a finite number > 0, got {checkpoint_seconds!r}")
     require(address is None or backend == "ray", "--address is for the ray backend")
     if backend == "ray":
         try:
@@ -455,15 +675,21 @@ def run_sweep(
         resumed += action == "resume"
         tasks.append({"name": run.name, "config": run.config.to_dict(),
                       "out": str((out / run.name).absolute()),
-                      "checkpoint_every": checkpoint_every, "tensorboard": tensorboard})
+                      "checkpoint_every": checkpoint_every, "tensorboard": tensorboard,
+                      "checkpoint_seconds": float(checkpoint_seconds), "force": force})
     n_workers = workers or default_workers(spec)
+    n_runs = len(tasks)
+    if population:
+        tasks = group_populations(tasks, n_workers)
     if backend == "local":
         n_workers = min(n_workers, max(1, len(tasks)))
     where = (f"Ray at {address}" if address else f"local Ray, {n_workers} CPUs") \
         if backend == "ray" else f"{n_workers} local workers"
     skipped = sum(r["status"] == "skipped" for r in results.values())
+    pops = sum("members" in t for t in tasks)
+    grouped = f", as {pops} populations and {len(tasks) - pops} single runs" if pops else ""
     say(f"{len(spec.runs)} runs in {out}: {skipped} finished (skipped), {resumed} to resume, "
-        f"{len(tasks) - resumed} to start; {where}")
+        f"{n_runs - resumed} to start{grouped}; {where}")
 
     start = time.perf_counter()
     done_count = [0]
@@ -471,9 +697,11 @@ def run_sweep(
     def report(result: dict[str, Any]) -> None:
         done_count[0] += 1
         results[result["name"]] = result
-        head = f"[{done_count[0]}/{len(tasks)}]"
+        head = f"[{done_count[0]}/{n_runs}]"
         if result["status"] == "failed":
             say(f"{head} FAILED {result['name']}: {result['error']}", always=True)
+        elif result["status"] in ("held", "stopped"):
+            say(f"{head} {result['status']} {result['name']}: {result['error']}", always=True)
         else:
             say(f"{head} {result['status']} {result['name']}: epoch {result['final_epoch']}, "
                 f"test normalised {result['final_test_normalised']} "

@@ -251,13 +251,16 @@ def train_population(
     config: TrainConfig,
     seeds: Sequence[int],
     out_dir: str | Path | None = None,
+    *,
+    out_dirs: Sequence[str | Path] | None = None,
     **options: Any,
 ) -> list[TrainResult]:
     """Train ``config`` once per seed, as one population (docs/population.md).
 
     Member k is the run of ``dataclasses.replace(config, seed=seeds[k])``; with
     ``out_dir`` its files are those :func:`train` writes, in ``out_dir/seed-<seed>/``
-    (:func:`member_dir`), and its ``run.json`` names the population.  ``options`` are
+    (:func:`member_dir`), or in ``out_dirs[k]`` where those are given (a sweep's run
+    directories), and its ``run.json`` names the population.  ``options`` are
     those of :func:`train`.  A member whose loss becomes NaN or infinite is stopped and
     reported (its result's ``extra["diverged"]``); the others go on.
     """
@@ -266,8 +269,14 @@ def train_population(
                           for s in seeds), f"seeds must be non-negative integers, got {seeds!r}")
     require(len(set(seeds)) == len(seeds), f"seeds repeat: {seeds!r}")
     configs = [dataclasses.replace(config, seed=s) for s in seeds]
-    outs = ([member_dir(out_dir, s) for s in seeds] if out_dir is not None
-            else [None] * len(seeds))
+    require(out_dir is None or out_dirs is None, "give out_dir or out_dirs, not both")
+    if out_dirs is not None:
+        require(len(out_dirs) == len(seeds), "one out_dirs entry per seed")
+        outs: list[Path | None] = [Path(d) for d in out_dirs]
+    elif out_dir is not None:
+        outs = [member_dir(out_dir, s) for s in seeds]
+    else:
+        outs = [None] * len(seeds)
     defaults = dict(resume=False, overwrite=False, checkpoint_every=1000, snapshot_every=0,
                     quiet=False, progress=None, tensorboard=False,
                     checkpoint_seconds=CHECKPOINT_SECONDS, force=False)

@@ -195,3 +195,41 @@ def test_population_with_a_diverging_member_goes_on(tmp_path, monkeypatch, capsy
     for seed in (0, 2):
         rows = _rows(member_dir(tmp_path / "p", seed) / "metrics.csv")
         assert [r["epoch"] for r in rows] == [50, 100, 150]
+
+
+# ----------------------------------------------------------------- sweeps
+
+
+def test_group_populations_groups_by_config_less_seed_and_keeps_workers_busy():
+    from protocolscope.sweep import group_populations
+
+    def task(method, seed):
+        return {"name": f"{method}{seed}", "config": {"method": method, "seed": seed}}
+
+    tasks = [task(m, s) for m in ("dial", "rial") for s in range(4)]
+    grouped = group_populations(tasks, workers=2)
+    assert [[t["name"] for t in g["members"]] for g in grouped] == [
+        ["dial0", "dial1", "dial2", "dial3"], ["rial0", "rial1", "rial2", "rial3"]]
+    # one configuration and two workers: two populations of two, not one of four
+    halves = group_populations(tasks[:4], workers=2)
+    assert [len(g["members"]) for g in halves] == [2, 2]
+    # a lone run stays a single-run task
+    assert group_populations(tasks[:1], workers=1) == tasks[:1]
+
+
+def test_sweep_populations_give_the_runs_of_a_sweep_without(tmp_path):
+    from protocolscope.sweep import parse_spec, run_sweep
+
+    spec = parse_spec({"base": {"game": "parity", "epochs": 100, "eval_every": 50,
+                                "hidden": 16, "eval_episodes": 100},
+                       "grid": {"seed": [0, 1, 2]}})
+    grouped = run_sweep(spec, tmp_path / "pop", workers=1, quiet=True)
+    single = run_sweep(spec, tmp_path / "one", workers=1, quiet=True, population=False)
+    assert grouped.count("done") == single.count("done") == 3
+    for run in spec.runs:
+        a, b = (_rows(tmp_path / d / run.name / "metrics.csv") for d in ("pop", "one"))
+        assert [r["test_normalised"] for r in a] == [r["test_normalised"] for r in b]
+        assert [r["loss"] for r in a] == pytest.approx([r["loss"] for r in b], rel=1e-4)
+    # a second sweep finds every run finished
+    again = run_sweep(spec, tmp_path / "pop", workers=1, quiet=True)
+    assert again.count("skipped") == 3
