@@ -26,7 +26,7 @@ from protocolscope.checkpoint import Checkpoint
 from protocolscope.episodes import Episodes, sample_episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import evaluate
-from protocolscope.storage import atomic_write_text
+from protocolscope.storage import atomic_save_figure, atomic_write_text
 
 
 def _clean(value: Any) -> Any:
@@ -43,7 +43,7 @@ def _clean(value: Any) -> Any:
 
 
 def _save(fig: Any, path: Path) -> str:
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    atomic_save_figure(fig, path, dpi=120, bbox_inches="tight")
     return path.name
 
 
