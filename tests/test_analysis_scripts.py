@@ -10,7 +10,7 @@ import pytest
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
            "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
-           "channel_gap.py", "summary.py"]
+           "channel_gap.py", "summary.py", "mnist_original.py"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -21,7 +21,7 @@ def test_script_runs(script, tmp_path):
     done = subprocess.run(args, cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     if script in ("appc_channel.py", "appb_parity.py", "appc_sigma_sweep.py", "bench_scaling.py",
-                  "channel_gap.py"):
+                  "channel_gap.py", "mnist_original.py"):
         assert list(tmp_path.glob("*.png")), done.stdout
     if script == "summary.py":
         assert "| configuration |" in done.stdout
@@ -194,3 +194,27 @@ def test_summarise_compares_seeds_at_their_common_budget(monkeypatch):
     assert list(band.get_xdata()) == [100, 200, 300]
     assert list(tail.get_xdata()) == [300, 400, 500]
     assert list(tail.get_ydata()) == [0.7, 1.0, 1.0]
+
+
+def test_mnist_original_table_has_every_cell(tmp_path):
+    done = subprocess.run([sys.executable, str(ANALYSIS / "mnist_original.py"), "--out",
+                           str(tmp_path)], cwd=ANALYSIS, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    for cell in ("today's defaults", "--preset original", "--optimizer graves",
+                 "--bn-eval batch", "--message-relu"):
+        assert done.stdout.count(cell) >= 2, cell  # DIAL and RIAL rows
+    assert (tmp_path / "mnist_original.png").exists()
+    bad = subprocess.run([sys.executable, str(ANALYSIS / "mnist_original.py"), "--collect",
+                          str(tmp_path / "nowhere")], cwd=ANALYSIS, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "is not a directory" in bad.stderr
+
+
+def test_graves_steps_are_smaller_on_real_gradients():
+    done = subprocess.run([sys.executable, str(ANALYSIS / "graves_steps.py"), "--epochs", "3",
+                           "--game", "parity"], cwd=ANALYSIS, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    ratio = float(done.stdout.strip().splitlines()[-1].split("|")[3])
+    assert ratio < 0.1
