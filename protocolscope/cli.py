@@ -289,6 +289,38 @@ def cmd_analyze(args: argparse.Namespace) -> int:
                                  causal=not args.no_causal)
     print((Path(args.out) / "protocol.txt").read_text(), end="")
     print(f"wrote {', '.join(metrics['files'])} to {args.out}")
+    if not args.no_report:
+        from protocolscope.analysis.html_report import write_report
+
+        page = Path(args.out) / "report.html"
+        write_report(args.out, page, seed=args.seed)
+        print(f"report: {page} (open it in a browser)")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """One self-contained HTML page of a run, sweep, analysis directory or .npz record."""
+    from protocolscope.analysis.html_report import write_report
+
+    report = write_report(args.path, args.out, n_episodes=args.episodes, seed=args.seed,
+                          n_shuffles=args.shuffles, timeline_episodes=args.timeline_episodes)
+    print(f"wrote {args.out}: {report.kind} report, {len(report.sections)} sections "
+          f"({', '.join(report.sections)}), {report.n_images} figures")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Group runs, checkpoints or records by protocol (up to relabelling)."""
+    from protocolscope.analysis.compare import compare_runs
+
+    clusters = compare_runs(args.paths, n_episodes=args.episodes, seed=args.seed,
+                            agents=args.agents, threshold=args.threshold)
+    print(clusters.to_text())
+    if args.json:
+        names = list(clusters.names)
+        pairs = {f"{names[i]} ~ {names[j]}": c.to_dict()
+                 for (i, j), c in clusters.comparisons.items()}
+        print(json.dumps({"groups": clusters.groups(), "pairs": pairs}, indent=2))
     return 0
 
 
@@ -421,7 +453,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--no-causal", action="store_true", help="skip the intervention metrics")
+    p.add_argument("--no-report", action="store_true", help="do not write DIR/report.html")
     p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("report", help="one self-contained HTML page of a run, sweep or record")
+    p.add_argument("path", metavar="PATH",
+                   help="a run directory, a sweep directory, an analyze directory or an "
+                        "episodes .npz")
+    p.add_argument("--out", required=True, metavar="REPORT.html")
+    p.add_argument("--episodes", type=int, default=1000,
+                   help="greedy episodes sampled from each checkpoint")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shuffles", type=int, default=20, help="permutations per baseline")
+    p.add_argument("--timeline-episodes", type=int, default=300,
+                   help="episodes sampled from each snapshot of a run")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("compare", help="group runs or records by protocol, up to relabelling")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="run directories, checkpoints or episodes .npz of one game")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--agents", choices=("match", "same", "pool"), default="match",
+                   help="pair the senders of two runs to agree best (match), by index "
+                        "(same), or pool them (shared parameters)")
+    p.add_argument("--threshold", type=float, default=0.5,
+                   help="kappa from which two protocols count as the same")
+    p.add_argument("--json", action="store_true", help="also print every comparison as JSON")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("demo", help="train switch n=3 with DIAL, then open its protocol up")
     p.add_argument("--out", default="demo_run", metavar="DIR")

@@ -47,10 +47,16 @@ from protocolscope.analysis.compare import (
     compare_runs,
     sender_code,
 )
+from protocolscope.analysis.html_report import Report, build_report, write_report
 from protocolscope.analysis.information import (
     InformationResult,
     message_state_information,
     plugin_mutual_information,
+)
+from protocolscope.analysis.message_table import (
+    MessageTable,
+    message_table,
+    most_informative_feature,
 )
 from protocolscope.analysis.metrics import (
     MessageSamples,
@@ -102,10 +108,12 @@ __all__ = [
     "Levels",
     "MessageAblation",
     "MessageSamples",
+    "MessageTable",
     "MetricResult",
     "ProtocolClusters",
     "ProtocolComparison",
     "ProtocolMetrics",
+    "Report",
     "SenderCode",
     "SwitchTree",
     "Timeline",
@@ -113,6 +121,7 @@ __all__ = [
     "bag_of_symbols_disentanglement",
     "bimodality",
     "bosdis_score",
+    "build_report",
     "capacity_convergence",
     "causal_influence",
     "channel_capacity",
@@ -142,6 +151,8 @@ __all__ = [
     "message_entropy",
     "message_samples",
     "message_state_information",
+    "message_table",
+    "most_informative_feature",
     "mutual_information",
     "play_switch_policy",
     "plot_activation_histograms",
@@ -162,4 +173,5 @@ __all__ = [
     "topsim_score",
     "used_activations",
     "used_message_mask",
+    "write_report",
 ]
