@@ -4,8 +4,8 @@
 
 For each configuration: seeds, epochs, final normalised reward (mean of the last 5
 evaluations; mean +- sample std over seeds, ddof = 1), the fraction of seeds whose
-final reward is >= 0.95 ("formed a protocol"; "per seed": each seed's final value, in seed order), the
-median epoch at which 0.9 and 0.95 were first reached (a seed that never reached it
+final reward is >= 0.95 ("formed a protocol"; "per seed": each seed's final value, in
+seed order), the median epoch at which 0.9 and 0.95 were first reached (a seed that never reached it
 counts as later than all others, so "-" when half or more never did; in brackets, how
 many seeds did), the mean wall time per run, and the trend: the mean test reward over
 the last 20 % of the epochs minus the 20 % before (near 0: the curve has flattened).

@@ -139,7 +139,7 @@ def test_train_population_writes_one_run_directory_per_member(tmp_path):
     cfg = _config(epochs=200, eval_every=50)
     results = train_population(cfg, [0, 3], tmp_path / "pop", quiet=True)
     assert [r.config.seed for r in results] == [0, 3]
-    single = train(dataclasses.replace(cfg, seed=3), tmp_path / "single", quiet=True)
+    train(dataclasses.replace(cfg, seed=3), tmp_path / "single", quiet=True)
     out = member_dir(tmp_path / "pop", 3)
     assert json.loads((out / "config.json").read_text())["seed"] == 3
     run = json.loads((out / "run.json").read_text())
