@@ -389,8 +389,9 @@ class Episodes:
 
         Agent 0 (the speaker) sees ``features`` and sends ``messages`` at step 0; agent 1
         (the listener) receives them at step 1 and takes ``listener_actions``.  The record
-        has T = 2, n = 2; the speaker's action is 0 and the listener's step-0 message is
-        the symbol 0, and only the speaker's message is received.
+        has T = 2, n = 2; the speaker's action is 0, the listener's step-0 message is the
+        symbol 0 (nobody hears it), and the listener's features are -1: it does not see
+        them (use :meth:`from_arrays` for a listener that sees something).
 
         Parameters
         ----------
@@ -399,8 +400,7 @@ class Episodes:
         listener_actions : array_like, optional
             (E,) the listener's choice.
         features : mapping of str to array_like, optional
-            (E,) or (E, k) what the speaker sees (the meaning of its message); the
-            listener gets the same values (its target, say).
+            (E,) or (E, k) what the speaker sees (the meaning of its message).
         rewards : array_like, optional
             (E,) the reward of each episode.
         **kwargs
@@ -430,10 +430,10 @@ class Episodes:
             arr = np.asarray(value)
             require(arr.ndim in (1, 2) and arr.shape[0] == e,
                     f"feature {key!r} must be (E,) or (E, k) with E = {e}, got {arr.shape}")
-            feats[key] = np.broadcast_to(arr.reshape(e, 1, 1, -1),
-                                         (e, 2, 2, arr.reshape(e, -1).shape[1]))
-            if arr.ndim == 1:
-                feats[key] = feats[key][..., 0]
+            seen = np.full((e, 2, 2, arr.reshape(e, -1).shape[1]), -1, dtype=np.float64
+                           if arr.dtype.kind == "f" else np.int64)
+            seen[:, :, 0] = arr.reshape(e, 1, -1)
+            feats[key] = seen[..., 0] if arr.ndim == 1 else seen
         return cls.from_arrays(full, actions=actions, rewards=rewards, received_from=routing,
                                features=feats, **kwargs)
 

@@ -71,7 +71,8 @@ def test_switch_features_from_the_hidden_state():
 
 
 def _hand_record(e=40, seed=0) -> Episodes:
-    """Speaker 0 names its colour (0..2) with symbol colour + 1; listener 1 copies it."""
+    """Speaker 0 names its colour (0..2) with symbol colour + 1; listener 1 (who does not
+    see the colour: -1) copies it."""
     rng = np.random.default_rng(seed)
     colour = rng.integers(0, 3, e)
     messages = np.zeros((e, 2, 2), dtype=np.int64)
@@ -82,7 +83,7 @@ def _hand_record(e=40, seed=0) -> Episodes:
     routing[:, 1, 1] = 0
     return Episodes.from_arrays(messages, actions=actions, rewards=np.ones(e),
                                 received_from=routing, features={"colour": np.stack(
-                                    [colour, colour], axis=1)}, vocab_size=4)
+                                    [colour, np.full(e, -1)], axis=1)}, vocab_size=4)
 
 
 def test_from_arrays_fills_in_and_routes():

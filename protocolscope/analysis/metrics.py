@@ -651,13 +651,17 @@ def topsim_score(
     messages: ArrayLike,
     meaning_metric: str | Callable = "hamming",
     message_metric: str | Callable = "hamming",
+    unique: bool = True,
 ) -> float:
     """Topographic similarity: Spearman's rho between pairwise meaning and message distances.
 
     Brighton & Kirby (2006).  Over all pairs of samples ``i < j``, the rank correlation of
     ``d_meaning(i, j)`` and ``d_message(i, j)``; 1 when similar meanings always get similar
     messages (a compositional code with one position per attribute under Hamming
-    distances), about 0 for an arbitrary mapping.
+    distances), about 0 for an arbitrary mapping.  With ``unique`` (the default) each
+    distinct (meaning, message) pair counts once: the same meaning sent the same way many
+    times would otherwise add pairs at distance 0 in both spaces and push any
+    deterministic code towards a positive rho.
 
     Parameters
     ----------
@@ -668,13 +672,21 @@ def topsim_score(
     meaning_metric, message_metric : str or callable, default "hamming"
         Any ``scipy.spatial.distance.pdist`` metric; ``"edit"`` (messages) is the
         Levenshtein distance, :data:`PAD` symbols ignored.
+    unique : bool, default True
+        Count each distinct (meaning, message) pair once.
 
     Returns
     -------
     float
-        NaN when either distance is constant over the pairs.
+        NaN when either distance is constant over the pairs (or fewer than two remain).
     """
     m, s = _check_pair(meanings, messages)
+    if unique:
+        rows = np.unique(np.concatenate([m.astype(np.float64), s.astype(np.float64)], axis=1),
+                         axis=0)
+        m, s = rows[:, : m.shape[1]], rows[:, m.shape[1]:].astype(np.int64)
+        if len(m) < 2:
+            return math.nan
     dm, ds = _distances(m, meaning_metric), _distances(s, message_metric)
     if np.ptp(dm) == 0 or np.ptp(ds) == 0:
         return math.nan
@@ -879,6 +891,7 @@ def topographic_similarity(
     meaning_metric: str | Callable = "hamming",
     message_metric: str | Callable = "hamming",
     max_samples: int | None = 1000,
+    unique: bool = True,
     n_shuffles: int = 20,
     seed: int = 0,
 ) -> MetricResult:
@@ -896,6 +909,8 @@ def topographic_similarity(
     meaning_metric, message_metric : str or callable, default "hamming"
     max_samples : int or None, default 1000
         At most this many samples (a seeded random subset): the pairs grow as N**2.
+    unique : bool, default True
+        Count each distinct (meaning, message) pair once (:func:`topsim_score`).
     n_shuffles : int, default 20
     seed : int, default 0
 
@@ -907,9 +922,10 @@ def topographic_similarity(
     keep = _subsample(samples.n, max_samples, seed)
 
     def score(m: NDArray, s: NDArray) -> float:
-        return topsim_score(m, s, meaning_metric, message_metric)
+        return topsim_score(m, s, meaning_metric, message_metric, unique)
 
-    detail.update(meaning_metric=str(meaning_metric), message_metric=str(message_metric))
+    detail.update(meaning_metric=str(meaning_metric), message_metric=str(message_metric),
+                  unique=unique)
     return _score_with_baseline("topographic_similarity", score, meanings[keep],
                                 samples.messages[keep], n_shuffles, seed, detail)
 
@@ -1018,7 +1034,8 @@ def protocol_metrics(
     """Every metric of this module that applies to ``episodes``.
 
     * always: :func:`message_entropy` and :func:`distinct_messages` (per heard message);
-    * with actions: :func:`speaker_consistency`; with actions and ``received_from``:
+    * with actions: :func:`speaker_consistency` (when the speakers' actions vary); with
+      actions and ``received_from``:
       :func:`instantaneous_coordination`, and again given the listener's observed features
       (``Episodes.observed_features``);
     * one :func:`signalling_information` per feature that varies over the samples;
@@ -1049,7 +1066,11 @@ def protocol_metrics(
         skipped["speaker_consistency"] = "the record has no actions"
         skipped["instantaneous_coordination"] = "the record has no actions"
     else:
-        results["speaker_consistency"] = speaker_consistency(episodes, agent, **kw)
+        if np.unique(message_samples(episodes, agent, "step").actions).size > 1:
+            results["speaker_consistency"] = speaker_consistency(episodes, agent, **kw)
+        else:
+            skipped["speaker_consistency"] = ("the speakers take one action whenever they "
+                                              "speak: nothing to be consistent with")
         if episodes.received_from is None:
             skipped["instantaneous_coordination"] = "the record does not say who heard what"
         else:
@@ -1058,8 +1079,12 @@ def protocol_metrics(
     names = list(features) if features is not None else sorted(episodes.features)
     observed = [n for n in names if n in episodes.observed_features]
     if "instantaneous_coordination" in results and observed:
-        results["instantaneous_coordination[given listener features]"] = (
-            instantaneous_coordination(episodes, agent, given=observed, **kw))
+        key = "instantaneous_coordination[given listener features]"
+        _, _, seen = listening_samples(episodes, agent, given=observed)
+        if np.unique(seen, axis=0).shape[0] > 1:
+            results[key] = instantaneous_coordination(episodes, agent, given=observed, **kw)
+        else:
+            skipped[key] = "the listeners' observed features do not vary"
     if not names:
         skipped["signalling_information"] = "the record has no features"
         skipped["compositionality"] = "the record has no features"
