@@ -21,3 +21,5 @@ def test_notebook_executes():
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "fidelity" in text and "capacity" in text and "worth at most" in text
+    assert "topographic_similarity            1.000" in text  # the record built by hand
+    assert "protocol 2: colourdigit_dialns" in text  # shared and -NS: two protocols
