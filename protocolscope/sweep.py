@@ -12,6 +12,11 @@ the others and finally writes ``summary.csv`` (one row per run) atomically.  A r
 whose directory another live process holds (:mod:`protocolscope.rundir`) is reported
 ``held`` and left alone.  Local workers stop when the driver dies, by any signal
 (:func:`_worker_init`), after checkpointing the run they train.
+
+On Ray every run comes home: a task trains in a scratch directory of its node and
+ships the run's files to a mailbox actor on the driver's node as they change; the
+driver writes them into its own run directories.  A task whose worker or node dies is
+retried by Ray from the last checkpoint that reached the driver (:func:`_run_ray`).
 """
 
 from __future__ import annotations
@@ -550,8 +555,340 @@ def _run_local(tasks: list[dict[str, Any]], workers: int,
     pool.shutdown(wait=True)
 
 
+# ------------------------------------------------- Ray: runs that come home
+
+#: seconds between two looks of a Ray task at its run files: it ships what changed
+SYNC_SECONDS = 2.0
+#: times Ray runs a task again after its worker process or its node died
+RAY_MAX_RETRIES = 3
+#: the directory a Ray task trains in on its node (default: the node's temp directory)
+SCRATCH_ENV = "PROTOCOLSCOPE_SCRATCH"
+_CHECKPOINT = "checkpoint.pt"
+_METRICS = "metrics.csv"
+
+
+def _shippable(rel: str) -> bool:
+    """Whether a run directory's file travels: not its lock, nor a temporary file."""
+    name = rel.rsplit("/", 1)[-1]
+    return name != ".lock" and not (name.startswith(".") and name.endswith(".tmp"))
+
+
+def _run_paths(directory: Path) -> list[tuple[str, Path]]:
+    """(relative posix path, path) of a run directory's files, ``checkpoint.pt`` first."""
+    if not directory.is_dir():
+        return []
+    found = [(p.relative_to(directory).as_posix(), p) for p in directory.rglob("*")
+             if p.is_file() and not p.is_symlink()]
+    found = [(rel, p) for rel, p in found if _shippable(rel)]
+    return sorted(found, key=lambda item: (item[0] != _CHECKPOINT, item[0]))
+
+
+def read_run_files(directory: str | Path) -> dict[str, bytes]:
+    """A run directory's files as ``{relative path: bytes}`` (its lock and temporary
+    files left out), ``checkpoint.pt`` read first: every ``metrics.csv`` row up to its
+    epoch is then in the copy, so the copy resumes exactly."""
+    files = {}
+    for rel, path in _run_paths(Path(directory)):
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:  # replaced or removed since the listing
+            continue
+        files[rel] = _whole_lines(data) if rel == _METRICS else data
+    return files
+
+
+def _whole_lines(data: bytes) -> bytes:
+    """``metrics.csv`` up to its last complete line (a row being appended stays behind)."""
+    return data[:data.rfind(b"\n") + 1]
+
+
+def _safe_rel(rel: str) -> Path:
+    parts = Path(rel).parts
+    require(bool(parts) and not Path(rel).is_absolute() and ".." not in parts,
+            f"a Ray task sent a file outside its run directory: {rel!r}")
+    return Path(*parts)
+
+
+def write_run_files(directory: str | Path, files: dict[str, bytes],
+                    manifest: list[str] | None = None) -> None:
+    """Write files a Ray task shipped into ``directory``, each atomically, ``checkpoint.pt``
+    last (a crash in between leaves the old checkpoint with at least its metrics rows);
+    with ``manifest`` (the task's final list of files) remove the files not in it."""
+    from protocolscope.storage import atomic_write_bytes
+
+    directory = Path(directory)
+    for rel in sorted(files, key=lambda r: (r == _CHECKPOINT, r)):
+        path = directory / _safe_rel(rel)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ProtocolscopeError(f"cannot create {path.parent}: {err.strerror}") from None
+        atomic_write_bytes(path, files[rel])
+    if manifest is not None:
+        keep = set(manifest)
+        for rel, path in _run_paths(directory):
+            if rel not in keep:
+                path.unlink(missing_ok=True)
+
+
+class RunMailbox:
+    """The driver's end of the Ray backend, run as a Ray actor on the driver's node.
+
+    A task ``pull``\\ s a run's files (the driver ``seed``\\ ed them from its own copy;
+    a retry gets what the last attempt had shipped) with a new attempt number, trains in
+    a scratch directory of its node and ``push``\\ es the files that changed; the driver
+    ``drain``\\ s the pushes and writes them.  A push of an older attempt than the last
+    pull (a worker Ray gave up on, still running) is refused, so it can never overwrite
+    the retry's files.  A plain class: :func:`_run_ray` makes it an actor.
+    """
+
+    def __init__(self) -> None:
+        self._files: dict[str, dict[str, bytes]] = {}
+        self._attempts: dict[str, int] = {}
+        self._queue: list[tuple[str, dict[str, bytes], list[str] | None]] = []
+
+    def seed(self, name: str, files: dict[str, bytes]) -> None:
+        self._files[name] = dict(files)
+
+    def pull(self, name: str) -> tuple[int, dict[str, bytes]]:
+        attempt = self._attempts.get(name, 0) + 1
+        self._attempts[name] = attempt
+        return attempt, dict(self._files.get(name, {}))
+
+    def push(self, name: str, attempt: int, files: dict[str, bytes],
+             manifest: list[str] | None = None) -> bool:
+        if self._attempts.get(name) != attempt:
+            return False
+        current = self._files.setdefault(name, {})
+        current.update(files)
+        if manifest is not None:
+            for rel in set(current) - set(manifest):
+                del current[rel]
+        self._queue.append((name, files, manifest))
+        return True
+
+    def drain(self) -> list[tuple[str, dict[str, bytes], list[str] | None]]:
+        queue, self._queue = self._queue, []
+        return queue
+
+    def forget(self, name: str) -> None:
+        self._files.pop(name, None)  # the attempt number stays: a stale push stays refused
+
+
+class _Shipper:
+    """Ships a task's run files to the mailbox: those that changed since the last push,
+    every ``interval`` seconds on a thread, and at the end with the list of all files."""
+
+    def __init__(self, mailbox: Any, runs: list[tuple[str, int, Path]], interval: float):
+        self.mailbox, self.runs, self.interval = mailbox, runs, interval
+        self._sent: dict[tuple[str, str], tuple[int, int]] = {}
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True,
+                                        name="protocolscope-shipper")
+        self.refused = False
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._done.set()
+        self._thread.join()
+
+    def _loop(self) -> None:
+        while not self._done.wait(self.interval) and not self.refused:
+            try:
+                self.ship()
+            except Exception as err:  # noqa: BLE001 - the next look, or the final push, retries
+                print(f"protocolscope: warning: shipping run files failed: {_one_line(str(err))}",
+                      file=sys.stderr, flush=True)
+
+    def ship(self, final: bool = False) -> None:
+        import ray
+
+        from protocolscope.train import is_training, request_stop
+
+        for name, attempt, directory in self.runs:
+            files, marks = {}, {}
+            for rel, path in _run_paths(directory):  # checkpoint.pt first
+                try:
+                    st = path.stat()
+                    mark = (st.st_mtime_ns, st.st_size)
+                    if self._sent.get((name, rel)) == mark:
+                        continue  # the driver has it (the final list keeps it there)
+                    data = path.read_bytes()
+                except FileNotFoundError:
+                    continue
+                if rel == _METRICS:
+                    whole = _whole_lines(data)
+                    if len(whole) != len(data):
+                        mark = (-1, -1)  # a row was half appended: send it again next time
+                    data = whole
+                files[rel], marks[(name, rel)] = data, mark
+            if not files and not final:
+                continue
+            manifest = [rel for rel, _ in _run_paths(directory)] if final else None
+            if not ray.get(self.mailbox.push.remote(name, attempt, files, manifest)):
+                self.refused = True
+                if is_training():
+                    request_stop()  # a newer attempt of this run is training elsewhere
+                raise ProtocolscopeError(f"{name}: a newer attempt of this run took over")
+            self._sent.update(marks)
+
+
+def run_task_remote(task: dict[str, Any], mailbox: Any, sync_seconds: float
+                    ) -> list[dict[str, Any]]:
+    """A sweep task in a Ray worker: pull its runs' files from the driver, train them in a
+    scratch directory of this node (:data:`SCRATCH_ENV`), ship the files home as they
+    change and all of them at the end, then remove the scratch copies.
+
+    Each run trains in ``SCRATCH/protocolscope-<sweep key>/<run name>``, emptied first:
+    a retry resumes from what reached the driver, never from this node's disk.  Beside it,
+    ``<run name>.worker.json`` names the worker process (pid, host, node, attempt); the
+    copies of this sweep's attempts on this node whose process is gone are removed first.
+    """
+    import shutil
+    import socket
+
+    import ray
+
+    runs = _task_runs(task)
+    root = Path(os.environ.get(SCRATCH_ENV) or _temp_dir()) / f"protocolscope-{runs[0]['key']}"
+    try:
+        node = ray.get_runtime_context().get_node_id()
+    except Exception:  # noqa: BLE001 - only for worker.json
+        node = None
+    _clear_dead_attempts(root)
+    shipped = []
+    for run in runs:
+        local = root / run["name"]
+        shutil.rmtree(local, ignore_errors=True)
+        local.mkdir(parents=True, exist_ok=True)
+        attempt, files = ray.get(mailbox.pull.remote(run["name"]))
+        write_run_files(local, files)
+        atomic_write_text(root / f"{run['name']}.worker.json", json.dumps(
+            {"pid": os.getpid(), "host": socket.gethostname(), "node": node,
+             "attempt": attempt, "run": run["name"]}) + "\n")
+        run["out"] = str(local)
+        shipped.append((run["name"], attempt, local))
+    shipper = _Shipper(mailbox, shipped, sync_seconds)
+    shipper.start()
+    try:
+        results = run_task(task)
+    finally:
+        shipper.stop()
+    shipper.ship(final=True)
+    for name, _, local in shipped:
+        shutil.rmtree(local, ignore_errors=True)
+        (root / f"{name}.worker.json").unlink(missing_ok=True)
+    try:
+        root.rmdir()
+    except OSError:
+        pass  # another run of the sweep is still here
+    return results
+
+
+def _clear_dead_attempts(root: Path) -> None:
+    """Remove this sweep's scratch copies on this node whose worker process is gone (an
+    attempt that was killed; its run was retried from the driver's copy)."""
+    import shutil
+    import socket
+
+    for info_path in root.glob("*.worker.json"):
+        try:
+            info = json.loads(info_path.read_text())
+            pid, name = int(info["pid"]), str(info["run"])
+        except (OSError, ValueError, TypeError, KeyError):
+            continue
+        if info.get("host") != socket.gethostname() or _driver_alive(pid, None):
+            continue
+        if "/" not in name and name.strip(".") and name == Path(name).name:
+            shutil.rmtree(root / name, ignore_errors=True)
+        info_path.unlink(missing_ok=True)
+
+
+def _temp_dir() -> str:
+    import tempfile
+
+    return tempfile.gettempdir()
+
+
+def _remote_task(task: dict[str, Any], key: str) -> dict[str, Any]:
+    """A task as a Ray worker gets it: no driver path in it (``out`` is set there), the
+    sweep's scratch key in every run."""
+    def strip(run: dict[str, Any]) -> dict[str, Any]:
+        return {**run, "out": "", "key": key}
+
+    if "members" in task:
+        return {**task, "members": [strip(m) for m in task["members"]]}
+    return strip(task)
+
+
+def _sweep_key(out: Path) -> str:
+    import hashlib
+    import socket
+
+    text = f"{socket.gethostname()}:{out.absolute()}"
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def _claim(task: dict[str, Any], report: Callable[[dict[str, Any]], None]
+           ) -> tuple[dict[str, Any] | None, list[Any]]:
+    """Lock the run directories of ``task`` on the driver; a run another process holds is
+    reported ``held`` and left out.  Returns (the task of the rest or None, the locks)."""
+    from protocolscope.rundir import RunDirHeld, lock_run_dir
+
+    kept, locks = [], []
+    for run in _task_runs(task):
+        out = Path(run["out"])
+        try:
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                raise ProtocolscopeError(f"cannot create output directory {out}: "
+                                         f"{err.strerror}") from None
+            locks.append(lock_run_dir(out))
+            kept.append(run)
+        except RunDirHeld as err:
+            report({"name": run["name"], "status": "held", "error": _one_line(str(err)),
+                    **metrics_summary(out)})
+        except ProtocolscopeError as err:
+            report(_failed(run, str(err)))
+    if not kept:
+        return None, locks
+    if len(kept) == 1:
+        return kept[0], locks
+    return {"name": "+".join(r["name"] for r in kept), "members": kept}, locks
+
+
+def _mailbox_actor(ray: Any) -> Any:
+    """The :class:`RunMailbox` actor, pinned to the driver's node: it lives and dies with
+    the driver's node, never with a worker's.  (A soft affinity is not enough: Ray places
+    it elsewhere when the driver's node has no CPUs for tasks.)"""
+    options: dict[str, Any] = {"num_cpus": 0}
+    try:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        node = ray.get_runtime_context().get_node_id()
+        options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(node_id=node,
+                                                                        soft=False)
+    except Exception:  # noqa: BLE001 - e.g. Ray Client: any node will do
+        pass
+    return ray.remote(RunMailbox).options(**options).remote()
+
+
 def _run_ray(tasks: list[dict[str, Any]], workers: int, workers_given: bool,
-             address: str | None, report: Callable[[dict[str, Any]], None]) -> None:
+             address: str | None, report: Callable[[dict[str, Any]], None],
+             out: Path) -> None:
+    """Run ``tasks`` as Ray tasks whose files come home to ``out`` (docs/sweeps.md).
+
+    Per task: lock its run directories here (a run another process holds is ``held``),
+    ``seed`` the :class:`RunMailbox` with their files, send the task
+    (:func:`run_task_remote`, ``max_retries`` :data:`RAY_MAX_RETRIES`); about every
+    second write what the tasks shipped (:func:`write_run_files`); when a task is done,
+    write its last files, then report it.  Ray retries a task whose worker or node died;
+    the retry pulls the mailbox's copy, so it resumes from the last checkpoint that
+    reached the driver.
+    """
     try:
         import ray
     except ImportError:
@@ -566,27 +903,75 @@ def _run_ray(tasks: list[dict[str, Any]], workers: int, workers_given: bool,
         except Exception as err:
             where = f" at {address}" if address else ""
             raise ProtocolscopeError(f"cannot start Ray{where}: {_one_line(str(err))}") from None
+    mailbox = None
+    locks: dict[Any, list[Any]] = {}
+    pending: dict[Any, dict[str, Any]] = {}
     try:
-        remote = ray.remote(run_task)
-        queue, pending = list(tasks), {}
+        mailbox = _mailbox_actor(ray)
+        remote = ray.remote(run_task_remote)
+        key = _sweep_key(out)
+        sync = float(SYNC_SECONDS)
+        queue = list(tasks)
         limit = workers if workers_given or not address else len(tasks)
+        write_errors: dict[str, str] = {}
+
+        def deliver() -> None:
+            """Write what the tasks shipped since the last look, in the order it came."""
+            for name, files, manifest in ray.get(mailbox.drain.remote()):
+                try:
+                    write_run_files(out / name, files, manifest)
+                except ProtocolscopeError as err:
+                    write_errors[name] = str(err)
+                    print(f"protocolscope: warning: {name}: {err}", file=sys.stderr,
+                          flush=True)
+
         while queue or pending:
             while queue and len(pending) < limit:
-                task = queue.pop(0)
+                task, held = _claim(queue.pop(0), report)
+                if task is None:
+                    for lock in held:
+                        lock.release()
+                    continue
+                for run in _task_runs(task):
+                    files = read_run_files(run["out"])
+                    if files:
+                        ray.get(mailbox.seed.remote(run["name"], files))
                 threads = _task_runs(task)[0]["config"]["threads"]
-                ref = remote.options(num_cpus=threads).remote(task)
-                pending[ref] = task
-            ready, _ = ray.wait(list(pending), num_returns=1)
+                ref = remote.options(num_cpus=threads, max_retries=RAY_MAX_RETRIES).remote(
+                    _remote_task(task, key), mailbox, sync)
+                pending[ref], locks[ref] = task, held
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=min(sync, 1.0))
+            deliver()
             for ref in ready:
                 task = pending.pop(ref)
                 try:
                     results = ray.get(ref)
-                except Exception as err:  # the task's worker died, or the cluster went away
+                except Exception as err:  # retries spent, or the cluster went away
                     results = [_failed(run, f"Ray task failed: {err}")
                                for run in _task_runs(task)]
+                deliver()  # the task's last push came in before it returned
+                for lock in locks.pop(ref):
+                    lock.release()
                 for result in results:
+                    mailbox.forget.remote(result["name"])
+                    if result["name"] in write_errors:
+                        result = _failed({"name": result["name"], "out": str(
+                            out / result["name"])}, write_errors.pop(result["name"]))
                     report(result)
     finally:
+        for ref in pending:  # the driver stops early (Ctrl-C, an error): so do its tasks
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # noqa: BLE001 - finished meanwhile, or the cluster is gone
+                pass
+        for held in locks.values():
+            for lock in held:
+                lock.release()
+        if mailbox is not None and ray.is_initialized():
+            try:
+                ray.kill(mailbox)
+            except Exception:  # noqa: BLE001 - the cluster may be gone already
+                pass
         if started:
             ray.shutdown()
 
@@ -712,7 +1097,7 @@ def run_sweep(
         if backend == "local":
             _run_local(tasks, n_workers, report)
         else:
-            _run_ray(tasks, n_workers, workers is not None, address, report)
+            _run_ray(tasks, n_workers, workers is not None, address, report, out)
 
     rows = []
     for run in spec.runs:
