@@ -107,8 +107,9 @@ def rollout(
     else:
         batch = concat_batches([game.reset(batch_size, g, split=split) for g in generator])
     b, n, bits, n_act = batch.size, game.n_agents, game.message_bits, game.n_actions
-    require(members(generator) == net.spec.population,
-            f"{members(generator)} random streams for a population of {net.spec.population}")
+    population = getattr(getattr(net, "spec", None), "population", 1)  # a scripted net: 1
+    require(members(generator) == population,
+            f"{members(generator)} random streams for a population of {population}")
     h = h_target = None  # the zero state: the first step skips the recurrent matmuls
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
     prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
