@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import statistics
 import sys
-import time
 
 import torch
 from torch import nn
 
+from protocolscope.bench import median_epoch_seconds
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.learner import Learner
@@ -110,17 +109,6 @@ class PlainLearner:
         return loss.detach()
 
 
-def _time(step, epochs: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(epochs):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, default=3)
@@ -135,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     plain = PlainLearner(config)
     ours = Learner(config, config.make_game())
     g_plain, g_ours = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
-    plain_s = _time(lambda: float(plain.train_epoch(g_plain)), args.epochs)
-    ours_s = _time(lambda: float(ours.train_epoch(g_ours)[0]), args.epochs)
+    plain_s = median_epoch_seconds(lambda: float(plain.train_epoch(g_plain)), 3, args.epochs)
+    ours_s = median_epoch_seconds(lambda: float(ours.train_epoch(g_ours)[0]), 3, args.epochs)
     print(f"switch n={args.agents} DIAL, B={config.batch_size}, one thread:")
     print(f"  plain nn.GRU baseline  {1000 * plain_s:8.2f} ms/epoch")
     print(f"  protocolscope Learner  {1000 * ours_s:8.2f} ms/epoch  "
@@ -145,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         configs = [dataclasses.replace(config, seed=k) for k in range(args.members)]
         pop = PopulationLearner(configs, config.make_game())
         gens = [torch.Generator().manual_seed(k) for k in range(args.members)]
-        pop_s = _time(lambda: float(pop.train_epoch(gens)[0][0]), args.epochs)
+        pop_s = median_epoch_seconds(lambda: float(pop.train_epoch(gens)[0][0]), 3, args.epochs)
         print(f"  population of {args.members:<3}     {1000 * pop_s:8.2f} ms/epoch  "
               f"({args.members * ours_s / pop_s:.2f}x the throughput of single runs, "
               f"{args.members * plain_s / pop_s:.2f}x the baseline's)")

@@ -135,7 +135,8 @@ class PopulationRow:
     peak_gflops: float
 
 
-def _median_epoch_s(step, warmup: int, repeats: int) -> float:
+def median_epoch_seconds(step, warmup: int, repeats: int) -> float:
+    """Median wall seconds of ``repeats`` calls of ``step`` after ``warmup`` calls."""
     for _ in range(warmup):
         step()
     times = []
@@ -159,13 +160,13 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
     torch.manual_seed(config.seed)
     single = Learner(config, game)
     gen = torch.Generator().manual_seed(config.seed)
-    single_s = _median_epoch_s(lambda: float(single.train_epoch(gen)[0]), warmup, repeats)
+    single_s = median_epoch_seconds(lambda: float(single.train_epoch(gen)[0]), warmup, repeats)
     peak = peak_matmul_rate()
     rows = []
     for s in sizes:
         pop = PopulationLearner([dataclasses.replace(config, seed=k) for k in range(s)], game)
         gens = [torch.Generator().manual_seed(k) for k in range(s)]
-        sec = _median_epoch_s(lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0]),
+        sec = median_epoch_seconds(lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0]),
                               warmup, repeats)
         flops = s * epoch_flops(config)
         rows.append(PopulationRow(

@@ -1,4 +1,5 @@
 from protocolscope.bench import epoch_flops, format_table, run_bench
+import pytest
 from protocolscope.cli import main
 from protocolscope.config import TrainConfig
 
@@ -25,3 +26,16 @@ def test_quick_bench_runs(tmp_path, capsys):
     out = tmp_path / "b.json"
     assert main(["bench", "--quick", "--warmup", "1", "--repeats", "2", "--json", str(out)]) == 0
     assert out.exists()
+
+
+def test_population_section_measures_every_size_against_the_single_run():
+    from protocolscope.bench import format_table, run_bench
+
+    result = run_bench(quick=True, warmup=1, repeats=2, sections=("population",))
+    assert set(result["sections"]) == set()
+    rows = result["population"]
+    assert [r["members"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["ms_per_epoch"] > 0 and r["speedup"] > 0 and r["peak_gflops"] > 0
+        assert r["run_epochs_per_s"] == pytest.approx(r["members"] * 1000 / r["ms_per_epoch"])
+    assert "== population" in format_table(result)
