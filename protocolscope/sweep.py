@@ -655,16 +655,22 @@ class RunMailbox:
         self._attempts[name] = attempt
         return attempt, dict(self._files.get(name, {}))
 
-    def push(self, name: str, attempt: int, files: dict[str, bytes],
-             manifest: list[str] | None = None) -> bool:
-        if self._attempts.get(name) != attempt:
+    def push(self, attempts: dict[str, int], files: dict[str, dict[str, bytes]],
+             manifests: dict[str, list[str]] | None = None) -> bool:
+        """Take the files of a task's runs (``{run: {relative path: bytes}}``) as one
+        push: all of them, or none if any run has been pulled since by a newer attempt.
+        ``manifests`` (the final push) lists each run's files: the others are dropped."""
+        if any(self._attempts.get(name) != attempt for name, attempt in attempts.items()):
             return False
-        current = self._files.setdefault(name, {})
-        current.update(files)
-        if manifest is not None:
-            for rel in set(current) - set(manifest):
-                del current[rel]
-        self._queue.append((name, files, manifest))
+        for name in attempts:
+            current = self._files.setdefault(name, {})
+            current.update(files.get(name, {}))
+            manifest = None if manifests is None else manifests[name]
+            if manifest is not None:
+                for rel in set(current) - set(manifest):
+                    del current[rel]
+            if name in files or manifest is not None:
+                self._queue.append((name, files.get(name, {}), manifest))
         return True
 
     def drain(self) -> list[tuple[str, dict[str, bytes], list[str] | None]]:
@@ -676,12 +682,16 @@ class RunMailbox:
 
 
 class _Shipper:
-    """Ships a task's run files to the mailbox: those that changed since the last push,
-    every ``interval`` seconds on a thread, and at the end with the list of all files."""
+    """Ships a task's run files to the mailbox, in one push for all the task's runs: right
+    after every checkpoint (:data:`protocolscope.train.checkpoint_hooks`: every member's
+    ``checkpoint.pt`` is then written, so a population's members travel at one epoch),
+    the other files that changed every ``interval`` seconds on a thread, and at the end
+    whatever changed with the list of all files."""
 
     def __init__(self, mailbox: Any, runs: list[tuple[str, int, Path]], interval: float):
         self.mailbox, self.runs, self.interval = mailbox, runs, interval
         self._sent: dict[tuple[str, str], tuple[int, int]] = {}
+        self._lock = threading.Lock()
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True,
                                         name="protocolscope-shipper")
@@ -694,44 +704,59 @@ class _Shipper:
         self._done.set()
         self._thread.join()
 
+    def after_checkpoint(self) -> None:
+        self._try(checkpoints=True)
+
     def _loop(self) -> None:
         while not self._done.wait(self.interval) and not self.refused:
-            try:
-                self.ship()
-            except Exception as err:  # noqa: BLE001 - the next look, or the final push, retries
-                print(f"protocolscope: warning: shipping run files failed: {_one_line(str(err))}",
-                      file=sys.stderr, flush=True)
+            self._try(checkpoints=False)
 
-    def ship(self, final: bool = False) -> None:
+    def _try(self, checkpoints: bool) -> None:
+        try:
+            self.ship(checkpoints)
+        except Exception as err:  # noqa: BLE001 - the next push, or the final one, retries
+            print(f"protocolscope: warning: shipping run files failed: {_one_line(str(err))}",
+                  file=sys.stderr, flush=True)
+
+    def ship(self, checkpoints: bool, final: bool = False) -> None:
         import ray
 
         from protocolscope.train import is_training, request_stop
 
-        for name, attempt, directory in self.runs:
-            files, marks = {}, {}
-            for rel, path in _run_paths(directory):  # checkpoint.pt first
-                try:
-                    st = path.stat()
-                    mark = (st.st_mtime_ns, st.st_size)
-                    if self._sent.get((name, rel)) == mark:
-                        continue  # the driver has it (the final list keeps it there)
-                    data = path.read_bytes()
-                except FileNotFoundError:
-                    continue
-                if rel == _METRICS:
-                    whole = _whole_lines(data)
-                    if len(whole) != len(data):
-                        mark = (-1, -1)  # a row was half appended: send it again next time
-                    data = whole
-                files[rel], marks[(name, rel)] = data, mark
+        with self._lock:
+            if self.refused:
+                raise ProtocolscopeError("a newer attempt of this task took over")
+            files: dict[str, dict[str, bytes]] = {}
+            marks = {}
+            for name, _, directory in self.runs:
+                for rel, path in _run_paths(directory):  # checkpoint.pt first
+                    if rel == _CHECKPOINT and not checkpoints:
+                        continue  # only consistent with the others right after a checkpoint
+                    try:
+                        st = path.stat()
+                        mark = (st.st_mtime_ns, st.st_size)
+                        if self._sent.get((name, rel)) == mark:
+                            continue  # the driver has it (the final list keeps it there)
+                        data = path.read_bytes()
+                    except FileNotFoundError:
+                        continue
+                    if rel == _METRICS:
+                        whole = _whole_lines(data)
+                        if len(whole) != len(data):
+                            mark = (-1, -1)  # a row was half appended: send it again
+                        data = whole
+                    files.setdefault(name, {})[rel] = data
+                    marks[(name, rel)] = mark
             if not files and not final:
-                continue
-            manifest = [rel for rel, _ in _run_paths(directory)] if final else None
-            if not ray.get(self.mailbox.push.remote(name, attempt, files, manifest)):
+                return
+            manifests = ({name: [rel for rel, _ in _run_paths(d)] for name, _, d in self.runs}
+                         if final else None)
+            attempts = {name: attempt for name, attempt, _ in self.runs}
+            if not ray.get(self.mailbox.push.remote(attempts, files, manifests)):
                 self.refused = True
                 if is_training():
-                    request_stop()  # a newer attempt of this run is training elsewhere
-                raise ProtocolscopeError(f"{name}: a newer attempt of this run took over")
+                    request_stop()  # a newer attempt of this task is training elsewhere
+                raise ProtocolscopeError("a newer attempt of this task took over")
             self._sent.update(marks)
 
 
@@ -739,7 +764,7 @@ def run_task_remote(task: dict[str, Any], mailbox: Any, sync_seconds: float
                     ) -> list[dict[str, Any]]:
     """A sweep task in a Ray worker: pull its runs' files from the driver, train them in a
     scratch directory of this node (:data:`SCRATCH_ENV`), ship the files home as they
-    change and all of them at the end, then remove the scratch copies.
+    change (:class:`_Shipper`) and the rest at the end, then remove the scratch copies.
 
     Each run trains in ``SCRATCH/protocolscope-<sweep key>/<run name>``, emptied first:
     a retry resumes from what reached the driver, never from this node's disk.  Beside it,
@@ -770,13 +795,17 @@ def run_task_remote(task: dict[str, Any], mailbox: Any, sync_seconds: float
              "attempt": attempt, "run": run["name"]}) + "\n")
         run["out"] = str(local)
         shipped.append((run["name"], attempt, local))
+    from protocolscope.train import checkpoint_hooks
+
     shipper = _Shipper(mailbox, shipped, sync_seconds)
     shipper.start()
+    checkpoint_hooks.append(shipper.after_checkpoint)
     try:
         results = run_task(task)
     finally:
+        checkpoint_hooks.remove(shipper.after_checkpoint)
         shipper.stop()
-    shipper.ship(final=True)
+    shipper.ship(checkpoints=True, final=True)
     for name, _, local in shipped:
         shutil.rmtree(local, ignore_errors=True)
         (root / f"{name}.worker.json").unlink(missing_ok=True)

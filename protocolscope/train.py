@@ -19,7 +19,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,9 @@ CHECKPOINT_SECONDS = 120.0
 _clock = time.monotonic  # the checkpoint cadence's clock (a test may replace it)
 _stop = threading.Event()  # set by request_stop(), e.g. from a signal handler
 _active = [0]  # train() calls in progress in this process
+#: callables run after every checkpoint, once each member's checkpoint.pt is written (a
+#: Ray sweep ships the run's files home from there: protocolscope.sweep.run_task_remote)
+checkpoint_hooks: list[Callable[[], None]] = []
 
 
 class TrainingDiverged(ProtocolscopeError):
@@ -457,6 +460,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                             partial={"loss_sum": loss_sum[k].clone(),
                                      "reward_sum": reward_sum[k].clone(), "count": count})
         last_save = _clock()
+        for hook in checkpoint_hooks:
+            hook()
 
     def overdue() -> bool:
         """A checkpoint is due by the clock, or because a stop was requested."""

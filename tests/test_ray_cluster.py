@@ -57,13 +57,27 @@ def test_the_mailbox_refuses_a_push_of_a_superseded_attempt():
     box.seed("r", {"checkpoint.pt": b"old", "metrics.csv": b"h\n"})
     first, files = box.pull("r")
     assert files == {"checkpoint.pt": b"old", "metrics.csv": b"h\n"}
-    assert box.push("r", first, {"checkpoint.pt": b"one"})
+    assert box.push({"r": first}, {"r": {"checkpoint.pt": b"one"}})
     second, files = box.pull("r")  # a retry gets what the first attempt shipped
     assert files["checkpoint.pt"] == b"one" and second == first + 1
-    assert not box.push("r", first, {"checkpoint.pt": b"stale"})  # the lost worker, late
-    assert box.push("r", second, {"metrics.csv": b"h\n1\n"}, manifest=["metrics.csv"])
+    assert not box.push({"r": first}, {"r": {"checkpoint.pt": b"stale"}})  # the lost worker
+    assert box.push({"r": second}, {"r": {"metrics.csv": b"h\n1\n"}},
+                    manifests={"r": ["metrics.csv"]})
     assert box.pull("r")[1] == {"metrics.csv": b"h\n1\n"}  # the final list prunes
     assert [name for name, _, _ in box.drain()] == ["r", "r"] and box.drain() == []
+
+
+def test_a_population_push_is_taken_whole_or_not_at_all():
+    box = RunMailbox()
+    a, _ = box.pull("s0")
+    b, _ = box.pull("s1")
+    both = {"s0": {"checkpoint.pt": b"e10"}, "s1": {"checkpoint.pt": b"e10"}}
+    assert box.push({"s0": a, "s1": b}, both)
+    box.pull("s1")  # a newer attempt of the task took member s1: the old one is refused
+    assert not box.push({"s0": a, "s1": b}, {"s0": {"checkpoint.pt": b"e20"},
+                                             "s1": {"checkpoint.pt": b"e20"}})
+    assert box.pull("s0")[1] == {"checkpoint.pt": b"e10"}  # s0 not taken alone either
+    assert [(name, files) for name, files, _ in box.drain()] == list(both.items())
 
 
 def test_run_files_travel_whole_and_the_checkpoint_is_written_last(tmp_path, monkeypatch):
@@ -193,6 +207,10 @@ def test_killed_ray_workers_lose_no_run_and_the_runs_come_home(cluster, tmp_path
     lost_epoch, (lost_node, lost_worker) = _wait_for_a_shipped_checkpoint(
         cluster, out, SINGLE, deadline)
     cluster.remove_node(lost_node, allow_graceful=False)
+    try:  # a lost machine's processes die at once (here a worker outlives its raylet a bit)
+        os.kill(lost_worker["pid"], signal.SIGKILL)
+    except ProcessLookupError:
+        pass
     shutil.rmtree(cluster.scratch.pop(lost_node))
     # fault 2: SIGKILL the population's worker process
     killed_epoch, (pop_node, pop_worker) = _wait_for_a_shipped_checkpoint(
@@ -223,13 +241,19 @@ def test_killed_ray_workers_lose_no_run_and_the_runs_come_home(cluster, tmp_path
         assert not files - {"config.json", "run.json", "metrics.csv", "checkpoint.pt",
                             ".lock"}, files
         assert _driver_epoch(out, name) == EPOCHS
-    # the retries resumed from the checkpoints that had reached the driver
+    # the retries resumed from the checkpoints that had reached the driver, the
+    # population's members from one epoch, as one population again
+    resumed = {}
     for name, epoch in [(POPULATION[0], killed_epoch), (POPULATION[1], killed_epoch),
                         (SINGLE, lost_epoch)]:
-        segments = json.loads((out / name / "run.json").read_text())["segments"]
+        record = json.loads((out / name / "run.json").read_text())
+        segments = record["segments"]
         assert len(segments) == 2, (name, segments)
         assert segments[0]["resumed_from_epoch"] is None
         assert segments[1]["resumed_from_epoch"] >= epoch > 0, (name, segments, epoch)
+        assert ("population" in record) == (name in POPULATION), record
+        resumed[name] = segments[1]["resumed_from_epoch"]
+    assert resumed[POPULATION[0]] == resumed[POPULATION[1]], resumed
     # every attempt trained in its node's scratch directory; Ray ran each task a second
     # time, the lost node's on another node; a finished run leaves no copy on its node
     assert pop_worker["attempt"] == 1 and lost_worker["attempt"] == 1
