@@ -776,6 +776,8 @@ def run_task_remote(task: dict[str, Any], mailbox: Any, sync_seconds: float
 
     import ray
 
+    from protocolscope.train import checkpoint_hooks
+
     runs = _task_runs(task)
     root = Path(os.environ.get(SCRATCH_ENV) or _temp_dir()) / f"protocolscope-{runs[0]['key']}"
     try:
@@ -795,8 +797,6 @@ def run_task_remote(task: dict[str, Any], mailbox: Any, sync_seconds: float
              "attempt": attempt, "run": run["name"]}) + "\n")
         run["out"] = str(local)
         shipped.append((run["name"], attempt, local))
-    from protocolscope.train import checkpoint_hooks
-
     shipper = _Shipper(mailbox, shipped, sync_seconds)
     shipper.start()
     checkpoint_hooks.append(shipper.after_checkpoint)
