@@ -1,5 +1,6 @@
-from protocolscope.bench import epoch_flops, format_table, run_bench
 import pytest
+
+from protocolscope.bench import epoch_flops, format_table, run_bench
 from protocolscope.cli import main
 from protocolscope.config import TrainConfig
 
