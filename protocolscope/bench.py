@@ -148,9 +148,14 @@ def median_epoch_seconds(step, warmup: int, repeats: int) -> float:
 
 
 def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 3,
-                     repeats: int = 10) -> list[PopulationRow]:
+                     repeats: int = 10, rounds: int = 3) -> list[PopulationRow]:
     """Throughput of populations of ``sizes`` members of ``config`` (seeds 0..S-1),
-    against today's single run and the FLOP bound, all measured in this call."""
+    against today's single run and the FLOP bound, all measured in this call.
+
+    Each size is timed in ``rounds`` rounds that alternate the single run and the
+    population (``repeats`` epochs each); the speedup is the median of the rounds'
+    ratios, so a machine whose speed drifts moves both sides of each ratio alike.
+    """
     import dataclasses
 
     from protocolscope.population import PopulationLearner
@@ -160,20 +165,29 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
     torch.manual_seed(config.seed)
     single = Learner(config, game)
     gen = torch.Generator().manual_seed(config.seed)
-    single_s = median_epoch_seconds(lambda: float(single.train_epoch(gen)[0]), warmup, repeats)
+
+    def single_epoch() -> None:
+        float(single.train_epoch(gen)[0])
+
     peak = peak_matmul_rate()
     rows = []
     for s in sizes:
         pop = PopulationLearner([dataclasses.replace(config, seed=k) for k in range(s)], game)
         gens = [torch.Generator().manual_seed(k) for k in range(s)]
-        sec = median_epoch_seconds(lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0]),
-                              warmup, repeats)
+        secs, ratios = [], []
+        for r in range(rounds):
+            one = median_epoch_seconds(single_epoch, warmup if r == 0 else 1, repeats)
+            sec = median_epoch_seconds(lambda pop=pop, gens=gens: float(
+                pop.train_epoch(gens)[0][0]), warmup if r == 0 else 1, repeats)
+            secs.append(sec)
+            ratios.append(s * one / sec)
+        sec = statistics.median(secs)
         flops = s * epoch_flops(config)
         rows.append(PopulationRow(
             game=config.game, n_agents=game.n_agents, members=s, ms_per_epoch=1000 * sec,
-            run_epochs_per_s=s / sec, speedup=s * single_s / sec, gflop_per_epoch=flops / 1e9,
-            flop_bound_ms=1000 * flops / peak, ratio_to_bound=sec * peak / flops,
-            peak_gflops=peak / 1e9))
+            run_epochs_per_s=s / sec, speedup=statistics.median(ratios),
+            gflop_per_epoch=flops / 1e9, flop_bound_ms=1000 * flops / peak,
+            ratio_to_bound=sec * peak / flops, peak_gflops=peak / 1e9))
     return rows
 
 
@@ -222,7 +236,9 @@ def run_bench(quick: bool = False, threads: int = 1, warmup: int = 5,
         rows = []
         for cfg in population_suite(quick):
             cfg.threads = threads
-            rows += [asdict(r) for r in bench_population(cfg, sizes, repeats=max(2, repeats // 2))]
+            rows += [asdict(r) for r in bench_population(
+                cfg, sizes, warmup=warmup, repeats=max(2, repeats // 2),
+                rounds=1 if quick else 3)]
         out["population"] = rows
     return out
 
