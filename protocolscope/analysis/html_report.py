@@ -182,10 +182,14 @@ def _curve_figure(curves: dict[str, dict[str, np.ndarray]]) -> Any:
     ax = fig.add_subplot()
     for name, curve in curves.items():
         (line,) = ax.plot(curve["epoch"], curve["test_normalised"], label=f"{name} test")
-        if "train_reward" in curve:
-            ax.plot(curve["epoch"], curve["train_reward"], color=line.get_color(), alpha=0.4,
-                    ls="--", label=f"{name} train reward")
-    ax.set(xlabel="epoch", ylabel="reward (test: normalised by the oracle)")
+        if "train_reward" in curve and "test_reward" in curve:
+            # metrics.csv normalises only the test column: its ratio gives the oracle
+            ok = np.abs(curve["test_normalised"]) > 1e-9
+            oracle = (float(np.median(curve["test_reward"][ok] / curve["test_normalised"][ok]))
+                      if ok.any() else 1.0)
+            ax.plot(curve["epoch"], curve["train_reward"] / oracle, color=line.get_color(),
+                    alpha=0.4, ls="--", label=f"{name} train (noisy channel, exploring)")
+    ax.set(xlabel="epoch", ylabel="reward / oracle")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     return fig
