@@ -1,0 +1,83 @@
+"""The folded C-Net against a textbook one on the same weights: z is materialised (the
+sum of the lookups, TaskNet and MsgNet), then projected by the first GRU's W_ih.
+Same outputs and same gradients, over two steps (so the recurrent path counts too)."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from protocolscope.config import TrainConfig
+from protocolscope.learner import build_network
+
+
+def _textbook(net, obs, incoming, prev_action, h, prev_message, step):
+    spec, off = net.spec, net.lookup_offsets
+    g, hidden = spec.groups, spec.hidden
+    table = net.lookup.view(g, net.vocab, hidden)
+    b, n = prev_action.shape
+
+    def rows(index):  # (B, n) indices into one table block -> (G, R, H), per group
+        idx = net.to_groups(index)
+        return torch.stack([table[k][idx[k]] for k in range(g)])
+
+    agents = torch.arange(n).expand(b, n)
+    z = rows(prev_action + off["action"]) + rows(agents + off["agent"])
+    if spec.obs_kind == "discrete":
+        z = z + rows(obs + off["obs"])
+    else:
+        z = z + net.embed_task(obs)
+    if spec.own_message_input:
+        z = z + rows(prev_message + off["own_message"])
+    if spec.listens:
+        z = z + net.msg_fc(net.msg_bn(net.to_groups(incoming), step))
+    gi = torch.bmm(z, net.gru1.w_ih) + net.gru1.b_ih  # the textbook input projection
+    h1 = net.gru1.from_input_gates(gi, None if h is None else h[0])
+    h2 = net.gru2(h1, None if h is None else h[1])
+    out = net.from_groups(net.out_fc2(F.relu(net.out_fc1(h2))), b)
+    return out[..., : spec.n_actions], out[..., spec.n_actions:], (h1, h2)
+
+
+@pytest.mark.parametrize("game,method,share", [
+    ("switch", "dial", True), ("switch", "dial", False), ("switch", "rial", True),
+    ("multi-step", "dial", True), ("colour-digit", "rial", False),
+])
+def test_folded_cnet_equals_the_textbook_one(game, method, share):
+    cfg = TrainConfig(game=game, method=method, share_parameters=share, hidden=16)
+    g = cfg.make_game()
+    torch.manual_seed(0)
+    net = build_network(cfg, g).double().eval()
+    with torch.no_grad():  # batch norm statistics that are not the identity
+        for module in net.modules():
+            for name in ("running_mean", "running_var"):
+                if hasattr(module, name) and isinstance(getattr(module, name), torch.Tensor):
+                    getattr(module, name).uniform_(0.5, 1.5)
+    gen = torch.Generator().manual_seed(1)
+    batch = g.reset(4, gen)
+    b, n, bits = 4, g.n_agents, g.message_bits
+    obs = g.observe(batch, 0)
+    obs = obs.double() if obs.is_floating_point() else obs
+    inputs = [(torch.rand(b, n, bits, generator=gen, dtype=torch.float64),
+               torch.randint(0, g.n_actions + 1, (b, n), generator=gen),
+               torch.randint(0, 2**bits + 1, (b, n), generator=gen)) for _ in range(2)]
+
+    def run(forward):
+        net.zero_grad()
+        h, total = None, 0.0
+        outs = []
+        for step, (incoming, prev, prev_m) in enumerate(inputs):
+            q, m, h = forward(obs, incoming, prev, h, prev_m, step)
+            outs.append(torch.cat([q, m], -1))
+            total = total + (outs[-1] * torch.linspace(0.5, 1.5, outs[-1].shape[-1],
+                                                        dtype=torch.float64)).sum()
+        total.backward()
+        return torch.stack(outs), {k: p.grad.clone() for k, p in net.named_parameters()
+                                   if p.grad is not None}
+
+    folded_out, folded_grads = run(
+        lambda o, i, p, h, pm, s: net(o, i, p, h, pm if method == "rial" else None, step=s))
+    book_out, book_grads = run(
+        lambda o, i, p, h, pm, s: _textbook(net, o, i, p, h, pm, s))
+    torch.testing.assert_close(folded_out, book_out)
+    assert folded_grads.keys() == book_grads.keys()
+    for name, grad in folded_grads.items():
+        torch.testing.assert_close(grad, book_grads[name], msg=name)
