@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from protocolscope.analysis.metrics import _check_agent, _sent_mask
+from protocolscope.analysis.metrics import _check_agent, _sent_mask, heard_mask
 from protocolscope.episodes import Episodes, load_episodes
 from protocolscope.errors import require
 
@@ -98,13 +98,7 @@ def sender_code(
     unknown = [n for n in names if n not in episodes.features]
     require(not unknown, f"unknown feature {unknown[0] if unknown else ''!r}; these episodes "
                          f"have {', '.join(sorted(episodes.features)) or 'none'}")
-    mask = _sent_mask(episodes).copy()
-    if agent is not None:
-        keep = np.zeros(episodes.n_agents, dtype=bool)
-        keep[agent] = True
-        mask &= keep[None, None, :]
-    require(bool(mask.any()), "these episodes hold no message that is heard"
-            + ("" if agent is None else f" from agent {agent}"))
+    mask = heard_mask(episodes, agent)
     e, t, a = np.nonzero(mask)
     parts = [t[:, None]]
     parts += [np.asarray(episodes.features[n])[e, t, a].reshape(len(e), -1) for n in names]

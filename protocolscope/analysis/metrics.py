@@ -152,6 +152,19 @@ def _sent_mask(episodes: Episodes) -> NDArray[np.bool_]:
     return np.broadcast_to(np.asarray(episodes.alive, bool)[:, :, None], episodes.actions.shape)
 
 
+def heard_mask(episodes: Episodes, agent: int | None = None) -> NDArray[np.bool_]:
+    """(E, T, n) bool: the messages that are heard, from ``agent`` only when given;
+    refused when there is none."""
+    mask = _sent_mask(episodes).copy()
+    if agent is not None:
+        keep = np.zeros(episodes.n_agents, dtype=bool)
+        keep[agent] = True
+        mask &= keep[None, None, :]
+    require(bool(mask.any()), "these episodes hold no message that is heard"
+            + ("" if agent is None else f" from agent {agent}"))
+    return mask
+
+
 def resolve_unit(episodes: Episodes, unit: str = "auto", agent: int | None = None) -> str:
     """``"step"`` or ``"episode"``: what one sample of a compositionality metric is.
 
@@ -202,13 +215,7 @@ def message_samples(
     """
     _check_agent(episodes, agent)
     unit = resolve_unit(episodes, unit, agent)
-    mask = _sent_mask(episodes).copy()
-    if agent is not None:
-        keep = np.zeros(episodes.n_agents, dtype=bool)
-        keep[agent] = True
-        mask &= keep[None, None, :]
-    require(bool(mask.any()), "these episodes hold no message that is heard"
-            + ("" if agent is None else f" from agent {agent}"))
+    mask = heard_mask(episodes, agent)
     msgs = np.asarray(episodes.messages).astype(np.int64)
     if unit == "step":
         e, t, a = np.nonzero(mask)
