@@ -66,21 +66,43 @@ def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float)
     return td_errors_sq(q_taken, target_max, trace, gamma).sum()
 
 
-def td_loss(trace: Trace, gamma: float, avg_q: bool = False) -> Tensor:
-    """The loss of one batch: environment head, plus the message head for RIAL.
+def bootstrap_maxima(trace: Trace, avg_q: bool = False) -> tuple[Tensor, Tensor | None]:
+    """The target maxima each head bootstraps on: (environment, message or None).
 
     ``avg_q`` (RIAL): both heads bootstrap on the mean of the two target maxima,
     ``(max_u' Q_u^- + max_m' Q_m^-) / 2``, as the original code's ``model_avg_q``.
     """
-    b, n = trace.q_taken.shape[1:]
-    if trace.qm_taken is None:
-        return td_error_sq(trace.q_taken, trace.target_max, trace, gamma) / (b * n)
     env_max, msg_max = trace.target_max, trace.qm_target_max
-    if avg_q:
+    if avg_q and msg_max is not None:
         env_max = msg_max = (env_max + msg_max) / 2
+    return env_max, msg_max
+
+
+def td_loss(trace: Trace, gamma: float, avg_q: bool = False) -> Tensor:
+    """The loss of one batch: environment head, plus the message head for RIAL
+    (``avg_q``: :func:`bootstrap_maxima`)."""
+    b, n = trace.q_taken.shape[1:]
+    env_max, msg_max = bootstrap_maxima(trace, avg_q)
     loss = td_error_sq(trace.q_taken, env_max, trace, gamma)
-    loss = loss + td_error_sq(trace.qm_taken, msg_max, trace, gamma)
+    if trace.qm_taken is not None:
+        loss = loss + td_error_sq(trace.qm_taken, msg_max, trace, gamma)
     return loss / (b * n)
+
+
+def apply_update(config: TrainConfig, optimizer: torch.optim.Optimizer, loss: Tensor,
+                 params: list[torch.nn.Parameter], clip_norm) -> None:
+    """Backpropagate ``loss`` (times ``loss_scale``), clip, take one optimiser step.
+
+    ``clip_norm(params, max_norm)`` clips the global gradient norm: one run's, or each
+    population member's (:func:`protocolscope.population.clip_per_member`).
+    """
+    optimizer.zero_grad(set_to_none=True)
+    (loss * config.loss_scale if config.loss_scale != 1 else loss).backward()
+    if config.grad_clip > 0:
+        clip_norm(params, config.grad_clip)
+    if config.grad_clip_value > 0:  # the original: clamp(-10, 10) after dividing by n*B
+        torch.nn.utils.clip_grad_value_(params, config.grad_clip_value, foreach=True)
+    optimizer.step()
 
 
 def make_optimizer(config: TrainConfig, params) -> torch.optim.Optimizer:
@@ -116,14 +138,8 @@ class Learner:
             noisy_channel=True, target=self.target, target_messages=cfg.target_messages,
         )
         loss = td_loss(trace, cfg.gamma, avg_q=cfg.rial_avg_q)
-        self.optimizer.zero_grad(set_to_none=True)
-        (loss * cfg.loss_scale if cfg.loss_scale != 1 else loss).backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip, foreach=True)
-        if cfg.grad_clip_value > 0:  # the original: clamp(-10, 10) after dividing by n*B
-            torch.nn.utils.clip_grad_value_(self.net.parameters(), cfg.grad_clip_value,
-                                            foreach=True)
-        self.optimizer.step()
+        apply_update(cfg, self.optimizer, loss, list(self.net.parameters()),
+                     lambda ps, norm: torch.nn.utils.clip_grad_norm_(ps, norm, foreach=True))
         return loss.detach(), trace.episode_reward.mean()
 
     def sync_target(self) -> None:

@@ -35,7 +35,13 @@ from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
-from protocolscope.learner import build_network, make_optimizer, td_errors_sq
+from protocolscope.learner import (
+    apply_update,
+    bootstrap_maxima,
+    build_network,
+    make_optimizer,
+    td_errors_sq,
+)
 from protocolscope.rollout import Trace, rollout
 
 
@@ -127,9 +133,7 @@ def td_loss_per_member(trace: Trace, gamma: float, members: int,
                        avg_q: bool = False) -> Tensor:
     """(S,) losses: each member's :func:`protocolscope.learner.td_loss` on its rows."""
     t, rows, n = trace.q_taken.shape
-    env_max, msg_max = trace.target_max, trace.qm_target_max
-    if trace.qm_taken is not None and avg_q:
-        env_max = msg_max = (env_max + msg_max) / 2
+    env_max, msg_max = bootstrap_maxima(trace, avg_q)
     sq = td_errors_sq(trace.q_taken, env_max, trace, gamma)
     if trace.qm_taken is not None:
         sq = sq + td_errors_sq(trace.qm_taken, msg_max, trace, gamma)
@@ -188,14 +192,8 @@ class PopulationLearner:
         losses = td_loss_per_member(trace, cfg.gamma, self.size, avg_q=cfg.rial_avg_q)
         # a diverged member leaves the loss: where() gives it an exact zero gradient
         total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
-        self.optimizer.zero_grad(set_to_none=True)
-        (total * cfg.loss_scale if cfg.loss_scale != 1 else total).backward()
-        params = list(self.net.parameters())
-        if cfg.grad_clip > 0:
-            clip_per_member(params, self.size, cfg.grad_clip)
-        if cfg.grad_clip_value > 0:
-            torch.nn.utils.clip_grad_value_(params, cfg.grad_clip_value, foreach=True)
-        self.optimizer.step()
+        apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
+                     lambda ps, norm: clip_per_member(ps, self.size, norm))
         rewards = trace.episode_reward.view(self.size, -1).mean(1)
         return losses.detach(), rewards
 
