@@ -26,13 +26,23 @@ def check_rollout_request(episodes: int, channel: str) -> None:
             f"channel must be 'discrete' or 'training', got {channel!r}")
 
 
-def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int, seed: int,
-                    split: str, noisy_channel: bool) -> Trace:
-    """One batch of ``episodes`` greedy episodes (epsilon = 0), without autograd."""
+def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
+                    seed: int | Sequence[int], split: str, noisy_channel: bool) -> Trace:
+    """One batch of ``episodes`` greedy episodes (epsilon = 0), without autograd; a
+    sequence of seeds plays ``episodes`` per member of a population network."""
     with torch.inference_mode():
-        gen = torch.Generator().manual_seed(seed)
+        gen: torch.Generator | list[torch.Generator] = (
+            torch.Generator().manual_seed(seed) if isinstance(seed, int)
+            else [torch.Generator().manual_seed(s) for s in seed])
         return rollout(net, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
                        noisy_channel=noisy_channel, split=split)
+
+
+def _reward_record(mean: float, game: Game, episodes: int, seed: int, split: str,
+                   channel: str) -> dict[str, Any]:
+    oracle = game.oracle_reward()
+    return {"mean_reward": mean, "normalised_reward": mean / oracle, "oracle_reward": oracle,
+            "episodes": episodes, "seed": seed, "split": split, "channel": channel}
 
 
 def evaluate_members(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
@@ -44,16 +54,12 @@ def evaluate_members(net: CNet, game: Game, method: str, dru: DRU, episodes: int
     was_training = net.training
     net.eval()
     try:
-        with torch.inference_mode():
-            gens = [torch.Generator().manual_seed(s) for s in seeds]
-            trace = rollout(net, game, episodes, gens, method=method, dru=dru, epsilon=0.0,
-                            noisy_channel=False, split=split)
+        trace = _greedy_rollout(net, game, method, dru, episodes, list(seeds), split,
+                                noisy_channel=False)
     finally:
         net.train(was_training)
-    oracle = game.oracle_reward()
     means = trace.episode_reward.view(len(seeds), episodes).mean(1).tolist()
-    return [{"mean_reward": m, "normalised_reward": m / oracle, "oracle_reward": oracle,
-             "episodes": episodes, "seed": s, "split": split, "channel": "discrete"}
+    return [_reward_record(m, game, episodes, s, split, "discrete")
             for m, s in zip(means, seeds, strict=True)]
 
 
@@ -81,9 +87,7 @@ def evaluate_network(
         mean = float(trace.episode_reward.mean())
     finally:
         net.train(was_training)
-    oracle = game.oracle_reward()
-    return {"mean_reward": mean, "normalised_reward": mean / oracle, "oracle_reward": oracle,
-            "episodes": episodes, "seed": seed, "split": split, "channel": channel}
+    return _reward_record(mean, game, episodes, seed, split, channel)
 
 
 def recalibrate_message_norm(
