@@ -249,48 +249,73 @@ def _run_name(template: str | None, values: dict[str, Any], effective: dict[str,
 # ------------------------------------------------------------------ one run
 
 
-def run_one(task: dict[str, Any]) -> dict[str, Any]:
-    """Skip, resume or train one run of a sweep (in a worker process or a Ray task).
-
-    Never raises: a failure is returned as ``status == "failed"`` with a one-line
-    ``error``, and its traceback goes to ``error.txt`` in the run directory; a run
-    directory that another live process holds is ``held``.  The result carries the
-    run's metrics summary, read where the run's files are.
-    """
+def _guarded(work: Callable[[], tuple[str, list[str]]],
+             outs: list[Path]) -> tuple[str, list[str]]:
+    """Run ``work`` (it trains and returns a status and one error per run, "" for none)
+    so that nothing is raised: a run directory another live process holds is
+    ``held``, a stop request ``stopped``, anything else ``failed`` with its traceback in
+    each run's ``error.txt``.  A worker whose stop signal came in meanwhile exits."""
     from protocolscope.rundir import RunDirHeld
-    from protocolscope.train import TrainingStopped, train
+    from protocolscope.train import TrainingStopped
 
-    out = Path(task["out"])
     try:
-        config = TrainConfig.from_dict(task["config"])
-        action, error = plan_run(config, out)
-        status = {"skip": "skipped", "fail": "failed"}.get(action, "done")
-        if action not in ("skip", "fail"):
-            train(config, out, resume=action == "resume", overwrite=action == "overwrite",
-                  checkpoint_every=task["checkpoint_every"], quiet=True, progress=False,
-                  tensorboard=task["tensorboard"],
-                  checkpoint_seconds=task.get("checkpoint_seconds", 120.0),
-                  force=task.get("force", False))
-            (out / _ERROR_FILE).unlink(missing_ok=True)
+        status, errors = work()
     except RunDirHeld as err:  # another process trains it: not a failure of this run
-        status, error = "held", str(err)
+        status, errors = "held", [str(err)] * len(outs)
     except TrainingStopped as err:  # a signal asked this worker to stop: checkpointed
         if _exit_status is not None:
             os._exit(_exit_status)
-        status, error = "stopped", str(err)
+        status, errors = "stopped", [str(err)] * len(outs)
     except Exception as err:  # reported in the summary, never raised: the others go on
-        status, error = "failed", str(err)
-        if not isinstance(err, ProtocolscopeError):
-            error = f"{type(err).__name__}: {err}"
-        if out.is_dir():
-            try:
-                atomic_write_text(out / _ERROR_FILE, traceback.format_exc())
-            except ProtocolscopeError:
-                pass
+        message = str(err) if isinstance(err, ProtocolscopeError) else \
+            f"{type(err).__name__}: {err}"
+        status, errors = "failed", [message] * len(outs)
+        for out in outs:
+            if out.is_dir():
+                try:
+                    atomic_write_text(out / _ERROR_FILE, traceback.format_exc())
+                except ProtocolscopeError:
+                    pass
     if _exit_status is not None:  # a stop signal came in while this run finished
         os._exit(_exit_status)
-    return {"name": task["name"], "status": status, "error": _one_line(error) if error else "",
-            **metrics_summary(out)}
+    return status, errors
+
+
+def _run_result(task: dict[str, Any], status: str, error: str) -> dict[str, Any]:
+    """A run's line of the sweep: a finished run with an error (it diverged) failed."""
+    return {"name": task["name"], "status": "failed" if (status == "done" and error) else status,
+            "error": _one_line(error) if error else "", **metrics_summary(Path(task["out"]))}
+
+
+def _train_options(task: dict[str, Any]) -> dict[str, Any]:
+    return dict(checkpoint_every=task["checkpoint_every"], quiet=True, progress=False,
+                tensorboard=task["tensorboard"],
+                checkpoint_seconds=task.get("checkpoint_seconds", 120.0),
+                force=task.get("force", False))
+
+
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    """Skip, resume or train one run of a sweep (in a worker process or a Ray task).
+
+    Never raises (:func:`_guarded`).  The result carries the run's metrics summary, read
+    where the run's files are.
+    """
+    from protocolscope.train import train
+
+    out = Path(task["out"])
+
+    def work() -> tuple[str, list[str]]:
+        config = TrainConfig.from_dict(task["config"])
+        action, error = plan_run(config, out)
+        if action in ("skip", "fail"):
+            return {"skip": "skipped", "fail": "failed"}[action], [error]
+        train(config, out, resume=action == "resume", overwrite=action == "overwrite",
+              **_train_options(task))
+        (out / _ERROR_FILE).unlink(missing_ok=True)
+        return "done", [""]
+
+    status, errors = _guarded(work, [out])
+    return _run_result(task, status, errors[0])
 
 
 def run_population(task: dict[str, Any]) -> list[dict[str, Any]]:
@@ -301,8 +326,7 @@ def run_population(task: dict[str, Any]) -> list[dict[str, Any]]:
     epochs) are run one by one instead.  A member that diverges is reported as failed;
     the others finish.
     """
-    from protocolscope.rundir import RunDirHeld
-    from protocolscope.train import TrainingStopped, train_population
+    from protocolscope.train import train_population
 
     members = task["members"]
     outs = [Path(m["out"]) for m in members]
@@ -316,41 +340,18 @@ def run_population(task: dict[str, Any]) -> list[dict[str, Any]]:
         same_state = False
     if not same_state:
         return [run_one(m) for m in members]
-    first = members[0]
-    errors: list[str] = [""] * len(members)
-    try:
+
+    def work() -> tuple[str, list[str]]:
         results = train_population(
             configs[0], [c.seed for c in configs], out_dirs=outs,
             resume=plans[0] == "resume", overwrite="overwrite" in plans,
-            checkpoint_every=first["checkpoint_every"], quiet=True, progress=False,
-            tensorboard=first["tensorboard"],
-            checkpoint_seconds=first.get("checkpoint_seconds", 120.0),
-            force=first.get("force", False))
-        status = "done"
-        errors = [r.extra.get("diverged", "") for r in results]
+            **_train_options(members[0]))
         for out in outs:
             (out / _ERROR_FILE).unlink(missing_ok=True)
-    except RunDirHeld as err:
-        status, errors = "held", [str(err)] * len(members)
-    except TrainingStopped as err:
-        if _exit_status is not None:
-            os._exit(_exit_status)
-        status, errors = "stopped", [str(err)] * len(members)
-    except Exception as err:  # every member failed with it; the sweep goes on
-        message = str(err) if isinstance(err, ProtocolscopeError) else \
-            f"{type(err).__name__}: {err}"
-        status, errors = "failed", [message] * len(members)
-        for out in outs:
-            if out.is_dir():
-                try:
-                    atomic_write_text(out / _ERROR_FILE, traceback.format_exc())
-                except ProtocolscopeError:
-                    pass
-    if _exit_status is not None:
-        os._exit(_exit_status)
-    return [{"name": m["name"], "status": "failed" if (status == "done" and e) else status,
-             "error": _one_line(e) if e else "", **metrics_summary(o)}
-            for m, o, e in zip(members, outs, errors, strict=True)]
+        return "done", [r.extra.get("diverged", "") for r in results]
+
+    status, errors = _guarded(work, outs)
+    return [_run_result(m, status, e) for m, e in zip(members, errors, strict=True)]
 
 
 def run_task(task: dict[str, Any]) -> list[dict[str, Any]]:
