@@ -45,13 +45,17 @@ from protocolscope.learner import (
 from protocolscope.rollout import Trace, rollout
 
 
+def _group_axis(full_shape: torch.Size, single_shape: torch.Size) -> int | None:
+    """The one dimension where a stacked tensor's shape differs from a member's (the
+    group axis); None for a tensor that is not per group (a counter)."""
+    return next((d for d, (a, b) in enumerate(zip(full_shape, single_shape, strict=True))
+                 if a != b), None)
+
+
 def _member_slice(full: Tensor, single_shape: torch.Size, k: int) -> Tensor:
-    """Member k's part of a stacked tensor: the one dimension where the shapes differ
-    (the group axis) narrowed to member k's block; the whole tensor where none does."""
-    for d, size in enumerate(single_shape):
-        if full.shape[d] != size:
-            return full.narrow(d, k * size, size)
-    return full
+    """Member k's part of a stacked tensor (the whole tensor where it is not per group)."""
+    d = _group_axis(full.shape, single_shape)
+    return full if d is None else full.narrow(d, k * single_shape[d], single_shape[d])
 
 
 def stack_networks(nets: Sequence[CNet]) -> CNet:
@@ -63,15 +67,12 @@ def stack_networks(nets: Sequence[CNet]) -> CNet:
         pop = CNet(dataclasses.replace(spec, population=len(nets)))
     single = nets[0].state_dict()
     states = [n.state_dict() for n in nets]
+    full_shapes = pop.state_dict()
     stacked = {}
     for name, template in single.items():
-        full_shape = pop.state_dict()[name].shape
-        if full_shape == template.shape:  # not per group (a counter): member 0's
-            stacked[name] = template.clone()
-            continue
-        d = next(i for i, (a, b) in enumerate(zip(full_shape, template.shape, strict=True))
-                 if a != b)
-        stacked[name] = torch.cat([s[name] for s in states], dim=d)
+        d = _group_axis(full_shapes[name].shape, template.shape)
+        stacked[name] = (template.clone() if d is None  # not per group: member 0's
+                         else torch.cat([s[name] for s in states], dim=d))
     pop.load_state_dict(stacked, assign=True)
     return pop.train(nets[0].training)
 
@@ -111,8 +112,8 @@ def stack_optimizer_states(states: Sequence[dict[str, Any]], pop: CNet) -> dict[
         full = params[idx].shape
         stacked[idx] = {}
         for key, v in entry.items():
-            if isinstance(v, Tensor) and v.dim() > 0:
-                d = next(i for i, (a, b) in enumerate(zip(full, v.shape, strict=True)) if a != b)
+            d = _group_axis(full, v.shape) if isinstance(v, Tensor) and v.dim() > 0 else None
+            if d is not None:
                 stacked[idx][key] = torch.cat([s["state"][idx][key] for s in states], dim=d)
             else:
                 stacked[idx][key] = v
