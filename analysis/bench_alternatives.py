@@ -13,6 +13,9 @@ epochs and prints the median milliseconds per epoch.  Variants:
   forward; also prints the time of the first (compiling) epochs.
 * ``fused_rz``: one sigmoid over the GRU's r and z gates instead of two.
 * ``matmul``: ``torch.matmul`` instead of ``addmm`` + ``squeeze`` in shared mode.
+* ``hand_backward``: the GRU cell as one ``autograd.Function`` whose backward is
+  derived by hand (one graph node per cell and step instead of ~12; forward ops
+  unchanged, so outputs are bit-identical).
 
 ``--profile`` prints the ``torch.profiler`` table (self CPU time by op) of the eager
 code over 20 epochs.  Run it on a quiet machine: the variants differ by a few percent.
@@ -32,7 +35,7 @@ import protocolscope.cnet as cnet
 from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
 
-VARIANTS = ("eager", "manual_bn", "compile", "fused_rz", "matmul")
+VARIANTS = ("eager", "manual_bn", "compile", "fused_rz", "matmul", "hand_backward")
 
 
 def _manual_batch_norm(self, x, step):
@@ -64,6 +67,43 @@ def _matmul_affine(bias, x, weight):
     return torch.baddbmm(bias, x, weight)
 
 
+class _HandGRU(torch.autograd.Function):
+    """GRU cell (gates r, z, n) from its input gates ``gi``; the backward by hand."""
+
+    @staticmethod
+    def forward(ctx, gi, h, w_hh, b_hh):
+        gh = b_hh if h is None else cnet.group_affine(b_hh, h, w_hh)
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        ctx.first = h is None
+        ctx.save_for_backward(r, z, n, h_n, *(() if h is None else (h, w_hh)))
+        return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
+
+    @staticmethod
+    def backward(ctx, d_new):
+        r, z, n, h_n, *rest = ctx.saved_tensors
+        dn = d_new * (1 - z)
+        dz = d_new * -n if ctx.first else d_new * (rest[0] - n)
+        da_n = torch.ops.aten.tanh_backward(dn, n)
+        da_r = torch.ops.aten.sigmoid_backward(da_n * h_n, r)
+        da_z = torch.ops.aten.sigmoid_backward(dz, z)
+        d_gi = torch.cat((da_r, da_z, da_n), dim=-1)
+        d_gh = torch.cat((da_r, da_z, da_n * r), dim=-1)
+        d_b = d_gh.sum(dim=-2, keepdim=True)
+        if ctx.first:
+            return d_gi, None, None, d_b
+        h, w_hh = rest
+        d_h = torch.baddbmm(d_new * z, d_gh, w_hh.transpose(1, 2))
+        return d_gi, d_h, torch.bmm(h.transpose(1, 2), d_gh), d_b
+
+
+def _hand_backward(self, gi, h):
+    return _HandGRU.apply(gi, h, self.w_hh, self.b_hh)
+
+
 def _patch(variant: str) -> None:
     if variant in ("manual_bn", "compile"):
         cnet.StepBatchNorm.forward = _manual_batch_norm
@@ -71,6 +111,8 @@ def _patch(variant: str) -> None:
         cnet.GroupGRUCell.from_input_gates = _fused_rz
     elif variant == "matmul":
         cnet.group_affine = _matmul_affine
+    elif variant == "hand_backward":
+        cnet.GroupGRUCell.from_input_gates = _hand_backward
 
 
 def time_variant(variant: str, epochs: int) -> None:
