@@ -9,11 +9,7 @@ returns ``{"action": int, "message": bits}``.  It runs the checkpoint's C-Net on
 batch of one agent row (:meth:`CNet.for_agent` and ``forward(agents=)``); batch
 norm is in eval mode, so that row computes what it computes inside the batched
 evaluator, and play is greedy exactly as in :func:`protocolscope.rollout.rollout`
-with ``epsilon=0`` and the discrete channel:
-
-- DIAL sends ``1{m > threshold}``;
-- RIAL sends the bits of ``argmax Q_m`` (and feeds that index back next step);
-- NoComm sends zeros.
+with ``epsilon=0`` and the discrete channel (:meth:`protocolscope.methods.Method.greedy`).
 
 :func:`play_decentralised` drives the PettingZoo environment with these agents
 (tests/test_pettingzoo.py checks it step by step against the batched rollout).
@@ -28,7 +24,7 @@ import torch
 
 from protocolscope.cnet import CNet
 from protocolscope.errors import require
-from protocolscope.rollout import index_to_bits
+from protocolscope.methods import get_method
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
@@ -44,13 +40,12 @@ class AgentPolicy:
     """
 
     def __init__(self, net: CNet, agent: int, method: str, threshold: float = 0.0) -> None:
-        require(method in ("dial", "rial", "nocomm"), f"unknown method {method!r}")
+        self.method = get_method(method, net.spec.message_bits)
         require(net.spec.bn_eval == "running",
                 "bn_eval='batch' normalises each agent by the other episodes of its batch; "
                 "a decentralised agent alone needs a network with bn_eval='running'")
         self.agent = agent
         self.name = f"agent_{agent}"
-        self.method = method
         self.threshold = float(threshold)
         self.net = net.eval().for_agent(agent)  # eval: batch norm on running statistics
         self.spec = net.spec
@@ -63,8 +58,7 @@ class AgentPolicy:
         zeros = torch.zeros(1, 1, spec.hidden)
         self._h = (zeros, zeros)
         self._prev_action = torch.full((1, 1), spec.n_actions, dtype=torch.long)
-        self._prev_message = (torch.full((1, 1), 2**spec.message_bits, dtype=torch.long)
-                              if spec.own_message_input else None)
+        self._prev_message = self.method.initial_message_input(1, 1)
         self._task: torch.Tensor | None = None
         self.q_values: np.ndarray | None = None
 
@@ -90,22 +84,16 @@ class AgentPolicy:
                                     self._prev_message, self._task, step=step,
                                     agents=self._column)
             action = q.masked_fill(~legal, float("-inf")).argmax(dim=-1)
-            if self.method == "dial":
-                bits = (m_out > self.threshold).float()
-            elif self.method == "rial":
-                index = m_out.argmax(dim=-1)
-                bits = index_to_bits(index, spec.message_bits)
-                self._prev_message = index
-            else:
-                bits = torch.zeros(1, 1, spec.message_bits)
-        self._prev_action = action
+            sent = self.method.greedy(m_out, self.threshold)
+        self._prev_action, self._prev_message = action, sent.message_input
         self.q_values = q[0, 0].numpy().copy()
-        return {"action": int(action), "message": bits[0, 0].numpy().astype(np.int8)}
+        return {"action": int(action),
+                "message": sent.discrete[0, 0].numpy().astype(np.int8)}
 
     __call__ = act
 
     def __repr__(self) -> str:
-        return f"AgentPolicy({self.name}, method={self.method!r})"
+        return f"AgentPolicy({self.name}, method={self.method.name!r})"
 
 
 def decentralised_agents(checkpoint: Checkpoint) -> list[AgentPolicy]:

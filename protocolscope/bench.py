@@ -28,6 +28,7 @@ import torch
 
 from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
+from protocolscope.methods import get_method
 
 
 @dataclass
@@ -52,8 +53,7 @@ def epoch_flops(config: TrainConfig) -> float:
     """Matmul FLOPs of one training epoch, from the network's shapes."""
     game = config.make_game()
     rows, h = config.batch_size * game.n_agents, config.hidden
-    outputs = {"dial": game.message_bits, "rial": 2**game.message_bits, "nocomm": 0}
-    out = game.n_actions + outputs[config.method]
+    out = game.n_actions + get_method(config.method, game.message_bits).message_outputs
     recurrent = 2 * (2 * rows * h * 3 * h)  # h @ w_hh of both GRU layers
     step = recurrent + 2 * rows * h * 3 * h + 2 * rows * h * h + 2 * rows * h * out
     per_episode = 0.0

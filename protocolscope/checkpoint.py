@@ -13,6 +13,9 @@ code.  Layout (format version 1)::
     partial           sums of loss and reward since the last evaluation, and their count
                       (resume; absent in files from before it, which are at an evaluation)
     wall_s            training wall time so far
+    best              the best validation evaluation so far: epoch, valid_reward,
+                      valid_normalised (in best.pt: the one it was chosen at; absent
+                      without validation and in files from before it)
     version, git_revision, saved_at
 """
 
@@ -27,12 +30,13 @@ from typing import Any
 
 import torch
 
-import protocolscope
 from protocolscope.cnet import CNet
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import Game
+from protocolscope.network import build_network
 from protocolscope.storage import atomic_torch_save, git_revision
+from protocolscope.version import __version__
 
 FORMAT = "protocolscope-checkpoint"
 FORMAT_VERSION = 1
@@ -41,7 +45,11 @@ SUPPORTED_VERSIONS = (1,)
 
 @dataclass
 class Checkpoint:
-    """A loaded checkpoint: its config, its game and its network, ready to evaluate."""
+    """A loaded checkpoint: its config, its game and its network (in eval mode).
+
+    A plain record: :func:`protocolscope.evaluate.evaluate` evaluates one and
+    :func:`protocolscope.agents.decentralised_agents` splits it into agents.
+    """
 
     path: Path
     config: TrainConfig
@@ -50,17 +58,6 @@ class Checkpoint:
     epoch: int
     meta: dict[str, Any] = field(default_factory=dict)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
-
-    def evaluate(self, episodes: int = 1000, seed: int = 0, **kwargs: Any) -> dict[str, Any]:
-        from protocolscope.evaluate import evaluate
-
-        return evaluate(self, episodes=episodes, seed=seed, **kwargs)
-
-    def agents(self) -> list[protocolscope.agents.AgentPolicy]:
-        """One policy per agent, each acting alone (:mod:`protocolscope.agents`)."""
-        from protocolscope.agents import decentralised_agents
-
-        return decentralised_agents(self)
 
 
 def save_checkpoint(
@@ -74,11 +71,13 @@ def save_checkpoint(
     generator: torch.Generator | None = None,
     wall_s: float = 0.0,
     partial: dict[str, Any] | None = None,
+    best: dict[str, Any] | None = None,
 ) -> None:
     """Write a checkpoint atomically; without target/optimizer/generator it is inference-only.
 
     ``partial`` holds the training loop's sums since its last evaluation (a checkpoint
-    taken between two evaluations), so that a resumed run logs the same next row.
+    taken between two evaluations), so that a resumed run logs the same next row;
+    ``best`` the validation record (module docstring).
     """
     data: dict[str, Any] = {
         "format": FORMAT,
@@ -87,7 +86,7 @@ def save_checkpoint(
         "model": net.state_dict(),
         "epoch": int(epoch),
         "wall_s": float(wall_s),
-        "version": protocolscope.__version__,
+        "version": __version__,
         "git_revision": git_revision(),
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -99,6 +98,8 @@ def save_checkpoint(
         data["rng"] = generator.get_state()
     if partial is not None:
         data["partial"] = partial
+    if best is not None:
+        data["best"] = dict(best)
     atomic_torch_save(path, data)
 
 
@@ -152,8 +153,6 @@ def checkpoint_config(data: dict[str, Any], path: str | Path) -> TrainConfig:
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Load a checkpoint for evaluation and analysis (network in eval mode)."""
-    from protocolscope.learner import build_network
-
     path = Path(path)
     data = read_checkpoint_file(path)
     config = checkpoint_config(data, path)
@@ -168,6 +167,6 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             f"{path}: weights do not match the checkpoint's config ({detail[:160]})"
         ) from None
     net.eval()
-    meta = {k: data.get(k) for k in ("version", "git_revision", "saved_at", "wall_s")}
+    meta = {k: data.get(k) for k in ("version", "git_revision", "saved_at", "wall_s", "best")}
     return Checkpoint(path=path, config=config, game=game, net=net,
                       epoch=int(data["epoch"]), meta=meta, raw=data)

@@ -195,7 +195,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     plot = plot_runs(args.runs, metric=args.metric)
     save_figure(plot.figure, args.out)
     for path in plot.skipped:
-        print(f"skipped {path}: no evaluation yet", file=sys.stderr)
+        print(f"skipped {path}: no {args.metric} value yet", file=sys.stderr)
     groups = "; ".join(f"{g.label} ({len(g.runs)})" for g in plot.groups)
     print(f"wrote {args.out}: {len(plot.groups)} groups: {groups}")
     return 0
@@ -411,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run or sweep directories")
     p.add_argument("--out", required=True, metavar="FIG.png")
     p.add_argument("--metric", default="test_normalised",
-                   choices=("train_reward", "test_reward", "test_normalised", "loss", "wall_s"))
+                   choices=("train_reward", "test_reward", "test_normalised", "loss", "wall_s",
+                            "valid_reward", "valid_normalised"))
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")

@@ -10,8 +10,8 @@ from typing import Any
 
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import GAMES, Game, make_game
+from protocolscope.methods import METHODS
 
-METHODS = ("dial", "rial", "nocomm")
 NS_INITS = ("independent", "copy")
 OPTIMIZERS = ("rmsprop", "graves")
 BN_EVALS = ("running", "batch")
@@ -80,6 +80,8 @@ FIELD_HELP = {
     "target_update": "epochs between target network resets",
     "eval_every": "epochs between greedy test evaluations",
     "eval_episodes": "episodes per test evaluation",
+    "valid_episodes": "episodes per validation evaluation, which picks best.pt (default: "
+                      "eval_episodes; 0: no validation and no best.pt)",
     "seed": "seed of initialisation, episodes, exploration and channel noise",
     "threads": "torch intra-op threads",
     "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights, "
@@ -128,6 +130,7 @@ class TrainConfig:
     # evaluation and bookkeeping
     eval_every: int = 100
     eval_episodes: int = 1000
+    valid_episodes: int | None = None  # None: eval_episodes; 0: no validation, no best.pt
     seed: int = 0
     threads: int = 1
 
@@ -164,6 +167,10 @@ class TrainConfig:
             value = getattr(self, name)
             require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
                     f"{name} must be a positive integer, got {value!r}")
+        require(self.valid_episodes is None or (
+            isinstance(self.valid_episodes, int) and not isinstance(self.valid_episodes, bool)
+            and self.valid_episodes >= 0),
+            f"valid_episodes must be a non-negative integer, got {self.valid_episodes!r}")
         require(self.sigma >= 0, f"sigma must be >= 0, got {self.sigma!r}")
         require(0 <= self.epsilon <= 1, f"epsilon must be in [0, 1], got {self.epsilon!r}")
         require(0 <= self.gamma <= 1, f"gamma must be in [0, 1], got {self.gamma!r}")
@@ -198,6 +205,11 @@ class TrainConfig:
             require(bits <= 8,
                     f"rial needs 2**message_bits Q-values: message_bits <= 8, got {bits}")
         self.make_game()  # validates the game options
+
+    @property
+    def validation_episodes(self) -> int:
+        """Episodes per validation evaluation (0: none); ``valid_episodes`` resolved."""
+        return self.eval_episodes if self.valid_episodes is None else self.valid_episodes
 
     def game_options(self) -> dict[str, Any]:
         """The options of :func:`make_game` that this config sets."""

@@ -12,6 +12,7 @@ from protocolscope.cnet import CNet
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
+from protocolscope.methods import get_method
 from protocolscope.rollout import Trace, rollout
 
 if TYPE_CHECKING:
@@ -115,7 +116,7 @@ def recalibrate_message_norm(
     require(net.spec.bn_eval == "running",
             "recalibrate re-estimates running statistics, which bn_eval='batch' never uses")
     calibrated = copy.deepcopy(net).eval()
-    if method != "dial" or not calibrated.spec.listens:
+    if not get_method(method, game.message_bits).differentiable:
         return calibrated
     norm = calibrated.msg_bn
     norm.train()  # batch statistics, and running statistics := those (momentum 1)

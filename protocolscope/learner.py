@@ -19,36 +19,12 @@ import copy
 import torch
 from torch import Tensor
 
-from protocolscope.cnet import CNet, CNetSpec
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.games import Game
+from protocolscope.network import build_network
 from protocolscope.optim import Graves
 from protocolscope.rollout import Trace, rollout
-
-
-def build_network(config: TrainConfig, game: Game) -> CNet:
-    """The C-Net that ``config.method`` needs for ``game``."""
-    outputs = {"dial": game.message_bits, "rial": 2**game.message_bits, "nocomm": 0}
-    spec = CNetSpec(
-        n_agents=game.n_agents,
-        n_actions=game.n_actions,
-        message_bits=game.message_bits,
-        message_outputs=outputs[config.method],
-        obs_kind=game.obs_kind,
-        obs_size=game.obs_size,
-        obs_shape=tuple(game.obs_shape),
-        hidden=config.hidden,
-        n_steps=game.n_steps,
-        share_parameters=config.share_parameters,
-        identical_init=config.ns_init == "copy",
-        message_relu=config.message_relu,
-        input_bn=config.input_bn,
-        bn_eval=config.bn_eval,
-        listens=config.method != "nocomm",
-        own_message_input=config.method == "rial",
-    )
-    return CNet(spec)
 
 
 def td_errors_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:

@@ -65,7 +65,7 @@ def parameter_count(config: TrainConfig) -> int:
     """Parameters of the C-Net of ``config``, counted without allocating them."""
     import torch
 
-    from protocolscope.learner import build_network
+    from protocolscope.network import build_network
 
     game = config.make_game()
     h = config.hidden
@@ -92,7 +92,7 @@ def estimate_memory(config: TrainConfig) -> MemoryEstimate:
     """Estimated peak memory of training ``config`` (see the constants above)."""
     game = config.make_game()
     t, b, n, h = game.n_steps, config.batch_size, game.n_agents, config.hidden
-    e = config.eval_episodes
+    e = max(config.eval_episodes, config.validation_episodes)  # one after the other
     params = parameter_count(config)
     state = PARAMETER_COPIES * params * FLOAT
     train = ACTIVATION_FLOATS * t * b * n * h * FLOAT

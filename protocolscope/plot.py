@@ -24,7 +24,7 @@ from protocolscope.train import METRICS_FIELDS, read_metrics
 
 METRICS = METRICS_FIELDS[1:]
 #: config fields that do not make two runs different configurations
-IGNORED_FIELDS = ("seed", "threads")
+IGNORED_FIELDS = ("seed", "threads", "valid_episodes")  # validation changes no training
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class CurveGroup:
 class Plot:
     figure: Any
     groups: tuple[CurveGroup, ...]
-    skipped: tuple[Path, ...]  # run directories without any evaluation yet
+    skipped: tuple[Path, ...]  # run directories without any value of the metric yet
 
 
 def _is_run(path: Path) -> bool:
@@ -119,9 +119,12 @@ def plot_runs(paths: Iterable[str | Path], metric: str = "test_normalised") -> P
 
     require(metric in METRICS, f"unknown metric {metric!r}; choose one of {', '.join(METRICS)}")
     runs = [load_run(p) for p in expand_run_dirs(paths)]
-    skipped = tuple(run.path for run in runs if not run.rows)
-    runs = [run for run in runs if run.rows]
-    require(runs, "none of the runs has evaluated yet (every metrics.csv is empty)")
+    # a run from before validation (or with valid_episodes = 0) has no valid_* values
+    skipped = tuple(run.path for run in runs if not any(metric in r for r in run.rows))
+    runs = [RunCurve(run.path, run.config, [r for r in run.rows if metric in r])
+            for run in runs if run.path not in skipped]
+    require(runs, f"none of the runs has a {metric} value yet (no evaluation in any "
+                  "metrics.csv, or none with that column)")
     groups = group_runs(runs, metric)
     fig = Figure(figsize=(7, 4.5), layout="constrained")
     ax = fig.add_subplot()

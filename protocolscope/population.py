@@ -35,13 +35,8 @@ from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
-from protocolscope.learner import (
-    apply_update,
-    bootstrap_maxima,
-    build_network,
-    make_optimizer,
-    td_errors_sq,
-)
+from protocolscope.learner import apply_update, bootstrap_maxima, make_optimizer, td_errors_sq
+from protocolscope.network import build_network
 from protocolscope.rollout import Trace, rollout
 
 

@@ -2,15 +2,10 @@
 evaluation and episode sampling.
 
 All agents of all ``B`` episodes go through the network in one call per step.
-What is sent on the channel depends on the method:
-
-- DIAL: the real-valued message output ``m`` goes through the DRU: noisy logistic
-  when ``noisy_channel`` (training), ``1{m > threshold}`` otherwise (execution).
-  The receivers' inputs are a differentiable function of ``m``, so the TD loss of
-  a receiver backpropagates into the sender.
-- RIAL: a message index is chosen epsilon-greedily from the message Q-values and
-  sent as its ``message_bits`` binary digits (no gradient through the channel).
-- NoComm: nothing is sent; incoming messages are zeros and ignored.
+What is sent on the channel depends on the method
+(:mod:`protocolscope.methods`): DIAL's goes through the DRU, noisy when
+``noisy_channel`` (training); RIAL's is an epsilon-greedy message index sent as bits;
+NoComm sends zeros.
 
 Episodes that have ended are masked (``alive``), not removed.
 """
@@ -26,8 +21,9 @@ from torch import Tensor
 from protocolscope.cnet import CNet
 from protocolscope.dru import DRU
 from protocolscope.errors import require
-from protocolscope.games.base import Game, GameBatch, concat_batches, sample_legal
-from protocolscope.streams import Generators, members, per_member
+from protocolscope.games.base import Game, GameBatch, concat_batches
+from protocolscope.methods import epsilon_greedy, get_method
+from protocolscope.streams import Generators, members
 
 
 @dataclass
@@ -48,28 +44,6 @@ class Trace:
     def episode_reward(self) -> Tensor:
         """(B,) total reward of each episode."""
         return self.rewards.sum(dim=0)
-
-
-def epsilon_greedy(q: Tensor, mask: Tensor | None, epsilon: float,
-                   generator: Generators) -> Tensor:
-    """Greedy legal action with probability 1 - epsilon, else a uniform legal one."""
-    if mask is not None:
-        q = q.masked_fill(~mask, float("-inf"))
-    greedy = q.argmax(dim=-1)
-    if epsilon <= 0:
-        return greedy
-    if mask is None:
-        mask = torch.ones_like(q, dtype=torch.bool)
-    random = per_member(generator, mask, lambda g, x: sample_legal(x, g))
-    explore = per_member(generator, greedy, lambda g, x: torch.rand(x.shape, generator=g))
-    explore = explore < epsilon
-    return torch.where(explore, random, greedy)
-
-
-def index_to_bits(index: Tensor, bits: int) -> Tensor:
-    """Message indices (...) -> their binary digits (..., bits) as floats, bit 0 first."""
-    shifts = torch.arange(bits)
-    return ((index.unsqueeze(-1) >> shifts) & 1).float()
 
 
 def rollout(
@@ -106,16 +80,17 @@ def rollout(
         batch = game.reset(batch_size, generator, split=split)
     else:
         batch = concat_batches([game.reset(batch_size, g, split=split) for g in generator])
-    b, n, bits, n_act = batch.size, game.n_agents, game.message_bits, game.n_actions
+    b, n, n_act = batch.size, game.n_agents, game.n_actions
+    channel = get_method(method, game.message_bits)
     population = getattr(getattr(net, "spec", None), "population", 1)  # a scripted net: 1
     require(members(generator) == population,
             f"{members(generator)} random streams for a population of {population}")
     h = h_target = None  # the zero state: the first step skips the recurrent matmuls
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
-    prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
+    prev_message = channel.initial_message_input(b, n)
     sent: Tensor | None = None
     sent_target: Tensor | None = None  # DIAL with target_messages="own"
-    own_target = target_messages == "own" and method == "dial"
+    own_target = target_messages == "own" and channel.differentiable
     task = task_target = None  # image embeddings, computed once per episode
     embed_once = game.static_observation and game.obs_kind == "image"
     cols: dict[str, list[Tensor]] = {
@@ -142,22 +117,19 @@ def rollout(
                 q_t, m_t, h_target = target(obs, incoming_t, prev_action, h_target,
                                             prev_message, task_target, step=t)
                 if own_target:
-                    sent_target = dru(m_t, training=noisy_channel, generator=generator)
+                    sent_target = channel.send(m_t, dru=dru, epsilon=epsilon,
+                                               noisy_channel=noisy_channel,
+                                               generator=generator).channel
                 cols["target_max"].append(q_t.masked_fill(~mask, float("-inf")).amax(-1))
-                if method == "rial":
-                    cols["qm_target_max"].append(m_t.amax(-1))
+                qm_max = channel.message_target_max(m_t)
+                if qm_max is not None:
+                    cols["qm_target_max"].append(qm_max)
         actions = epsilon_greedy(q.detach(), mask, epsilon, generator)
-        if method == "dial":
-            sent = dru(m_out, training=noisy_channel, generator=generator)
-            discrete = (m_out.detach() > dru.threshold).float()
-            raw = m_out.detach()
-        elif method == "rial":
-            message = epsilon_greedy(m_out.detach(), None, epsilon, generator)
-            sent = discrete = raw = index_to_bits(message, bits)
-            cols["qm_taken"].append(m_out.gather(-1, message.unsqueeze(-1)).squeeze(-1))
-            prev_message = message
-        else:
-            sent = discrete = raw = torch.zeros(b, n, bits)
+        out = channel.send(m_out, dru=dru, epsilon=epsilon, noisy_channel=noisy_channel,
+                           generator=generator)
+        sent, discrete, raw, prev_message = out.channel, out.discrete, out.raw, out.message_input
+        if out.q_taken is not None:
+            cols["qm_taken"].append(out.q_taken)
         reward, terminal = game.step(batch, t, actions, discrete)
         cols["rewards"].append(reward)
         cols["alive"].append(alive)

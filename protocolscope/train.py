@@ -26,7 +26,6 @@ from typing import Any
 
 import torch
 
-import protocolscope
 from protocolscope.checkpoint import (
     Checkpoint,
     checkpoint_config,
@@ -42,10 +41,18 @@ from protocolscope.population import PopulationLearner
 from protocolscope.rundir import RunLock, lock_run_dir
 from protocolscope.storage import append_line, atomic_write_text, git_revision, reason
 
-METRICS_FIELDS = ("epoch", "wall_s", "train_reward", "test_reward", "test_normalised", "loss")
+#: every row has these; a metrics.csv from before validation has only these
+REQUIRED_METRICS = ("epoch", "wall_s", "train_reward", "test_reward", "test_normalised", "loss")
+#: empty in a row without validation (``valid_episodes = 0``), absent from older files
+OPTIONAL_METRICS = ("valid_reward", "valid_normalised")
+METRICS_FIELDS = REQUIRED_METRICS + OPTIONAL_METRICS
 #: evaluation episodes come from their own generator, so evaluating never changes training
 EVAL_SEED_OFFSET = 1_000_003
-RUN_FILES = ("checkpoint.pt", "metrics.csv", "config.json")
+#: validation episodes too: another generator, on the training split (docs/rundir.md)
+VALID_SEED_OFFSET = 2_000_029
+VALID_SPLIT = "train"
+RUN_FILES = ("checkpoint.pt", "metrics.csv", "config.json")  # "holds a run"
+BEST_FILE = "best.pt"  # removed by --overwrite with the files above
 #: default bound on the wall time between two checkpoints: a crash loses at most this much
 CHECKPOINT_SECONDS = 120.0
 _clock = time.monotonic  # the checkpoint cadence's clock (a test may replace it)
@@ -92,7 +99,7 @@ class TrainResult:
 def _metrics_line(row: dict[str, float]) -> str:
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow(
-        [row["epoch"]] + [f"{row[k]:.9g}" for k in METRICS_FIELDS[1:]]
+        [row["epoch"]] + [f"{row[k]:.9g}" if k in row else "" for k in METRICS_FIELDS[1:]]
     )
     return buf.getvalue()
 
@@ -102,15 +109,22 @@ def _append_line(path: Path, line: str) -> None:
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:
-    """Rows of a ``metrics.csv``; a torn last line (a crash mid-write) is dropped."""
+    """Rows of a ``metrics.csv``; a torn last line (a crash mid-write) is dropped.
+
+    A row has every :data:`REQUIRED_METRICS` key, and the :data:`OPTIONAL_METRICS` keys
+    that its file has and its line fills.
+    """
     rows = []
     with open(path, encoding="utf-8") as fh:
         for rec in csv.DictReader(fh):
             try:
-                row = {k: float(rec[k]) for k in METRICS_FIELDS}
+                row = {k: float(rec[k]) for k in REQUIRED_METRICS}
+                row.update({k: float(rec[k]) for k in OPTIONAL_METRICS if rec.get(k)})
             except (TypeError, ValueError, KeyError):
                 continue
             row["epoch"] = int(row["epoch"])
+            if any(k in rec and rec[k] is None for k in OPTIONAL_METRICS):
+                continue  # torn within the optional columns
             rows.append(row)
     return rows
 
@@ -168,7 +182,7 @@ def _prepare_dir(out: Path, resume: bool, overwrite: bool,
                 "use --resume to continue it or --overwrite to replace it"
             )
         if overwrite:
-            for f in existing:
+            for f in existing + [BEST_FILE] * (out / BEST_FILE).exists():
                 try:
                     (out / f).unlink()
                 except OSError as err:
@@ -337,6 +351,23 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: boo
 
 
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
+def _evaluate(learner: Any, game: Any, method: str, episodes: int, seeds: list[int],
+              split: str) -> list[dict[str, Any]] | None:
+    """Greedy evaluation of every run (one record each) on ``split``; None for 0 episodes."""
+    if not episodes:
+        return None
+    if len(seeds) == 1:
+        return [evaluate_network(learner.net, game, method, learner.dru, episodes=episodes,
+                                 seed=seeds[0], split=split)]
+    return evaluate_members(learner.net, game, method, learner.dru, episodes=episodes,
+                            seeds=seeds, split=split)
+
+
+def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
+    """Whether ``row``'s validation beats ``best`` (strictly: the first of equals stays)."""
+    return best is None or row["valid_normalised"] > best["valid_normalised"]
+
+
            checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
            summary_writer: Any, checkpoint_seconds: float) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
@@ -357,6 +388,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
     histories: list[list[dict[str, float]]] = [[] for _ in configs]
     partials: list[Any] = [None] * size
     population = ({"seeds": [c.seed for c in configs], "members": size}
+    bests: list[dict[str, Any] | None] = [None] * size  # the best validation so far
                   if size > 1 else None)
 
     if resume:
@@ -390,6 +422,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
         wall_before = max(float(d["wall_s"]) for d in datas)
         partials = [d.get("partial") for d in datas]  # checkpoints between two evaluations
         for k, out in enumerate(outs):
+        bests = [d.get("best") for d in datas]
             if (out / "metrics.csv").exists():
                 histories[k] = [r for r in read_metrics(out / "metrics.csv")
                                 if r["epoch"] <= start_epoch]
@@ -426,6 +459,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                    unit="ep", dynamic_ncols=True, leave=False)
     eval_seeds = [c.seed + EVAL_SEED_OFFSET for c in configs]
     t0 = time.perf_counter()
+    valid_seeds = [c.seed + VALID_SEED_OFFSET for c in configs]
     loss_sum = torch.zeros(size)
     reward_sum = torch.zeros(size)
     count = 0
@@ -458,7 +492,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
             save_checkpoint(path, configs[k], net, epoch, target=target, optimizer=optimizer,
                             generator=gens[k], wall_s=wall,
                             partial={"loss_sum": loss_sum[k].clone(),
-                                     "reward_sum": reward_sum[k].clone(), "count": count})
+                                     "reward_sum": reward_sum[k].clone(), "count": count},
+                            best=bests[k])
         last_save = _clock()
         for hook in checkpoint_hooks:
             hook()
@@ -498,12 +533,9 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                       "members go on", file=sys.stderr, flush=True)
         if not any(alive):
             raise TrainingDiverged(f"every member of the population diverged by epoch {done}")
-        if size == 1:
-            evs = [evaluate_network(learner.net, game, config.method, learner.dru,
-                                    episodes=config.eval_episodes, seed=eval_seeds[0])]
-        else:
-            evs = evaluate_members(learner.net, game, config.method, learner.dru,
-                                   episodes=config.eval_episodes, seeds=eval_seeds)
+        evs = _evaluate(learner, game, config.method, config.eval_episodes, eval_seeds, "test")
+        valids = _evaluate(learner, game, config.method, config.validation_episodes,
+                           valid_seeds, VALID_SPLIT)
         wall = wall_before + time.perf_counter() - t0
         rewards = [x / count for x in reward_sum.tolist()]
         for k in range(size):
@@ -513,12 +545,21 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                    "test_reward": evs[k]["mean_reward"],
                    "test_normalised": evs[k]["normalised_reward"], "loss": mean_loss[k]}
             histories[k].append(row)
+            if valids is not None:
+                row.update(valid_reward=valids[k]["mean_reward"],
+                           valid_normalised=valids[k]["normalised_reward"])
             out = outs[k]
             if out is not None:
                 _append_line(out / "metrics.csv", _metrics_line(row))
             if writers[k] is not None:
+            if valids is not None and _improves(row, bests[k]):
+                bests[k] = {key: row[key] for key in ("epoch",) + OPTIONAL_METRICS}
+                if out is not None:  # before the checkpoint that records it
+                    save_checkpoint(out / BEST_FILE, configs[k], member(k)[0], done,
+                                    wall_s=wall, best=bests[k])
                 for key in METRICS_FIELDS[1:]:
-                    writers[k].add_scalar(key, row[key], done)
+                    if key in row:
+                        writers[k].add_scalar(key, row[key], done)
                 writers[k].flush()
         loss_sum.zero_()
         reward_sum.zero_()
@@ -566,6 +607,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
         if diverged[k]:
             extra["diverged"] = diverged[k]
         results.append(TrainResult(config=configs[k], history=histories[k],
+        if bests[k] is not None:
+            extra["best"] = bests[k]
                                    checkpoint_path=ckpt_paths[k], checkpoint=checkpoint,
                                    wall_s=wall, extra=extra))
     return results

@@ -28,8 +28,9 @@ from protocolscope.analysis.causal import (
 )
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import build_network
-from protocolscope.rollout import index_to_bits, rollout
+from protocolscope.methods import index_to_bits
+from protocolscope.network import build_network
+from protocolscope.rollout import rollout
 
 # --- scripted networks and checkpoints ----------------------------------------------------------
 

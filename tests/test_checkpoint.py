@@ -30,7 +30,8 @@ def test_run_writes_its_files(run_dir):
     assert meta["version"] == protocolscope.__version__
     assert meta["seed"] == 0 and "git_revision" in meta
     lines = (run_dir / "metrics.csv").read_text().splitlines()
-    assert lines[0] == "epoch,wall_s,train_reward,test_reward,test_normalised,loss"
+    assert lines[0] == ("epoch,wall_s,train_reward,test_reward,test_normalised,loss,"
+                        "valid_reward,valid_normalised")
     assert [int(line.split(",")[0]) for line in lines[1:]] == [10, 20, 30]
 
 

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from protocolscope.config import TrainConfig
-from protocolscope.learner import build_network
+from protocolscope.network import build_network
 
 
 def _textbook(net, obs, incoming, prev_action, h, prev_message, step):

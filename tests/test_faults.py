@@ -366,7 +366,8 @@ def test_checkpoints_are_at_most_checkpoint_seconds_apart(tmp_path, monkeypatch)
     real_save = train_module.save_checkpoint
 
     def save(path, config, net, epoch, **kwargs):
-        saved.append(epoch)
+        if Path(path).name == "checkpoint.pt":  # not best.pt
+            saved.append(epoch)
         real_save(path, config, net, epoch, **kwargs)
 
     monkeypatch.setattr(train_module, "save_checkpoint", save)

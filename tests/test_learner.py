@@ -5,8 +5,10 @@ import torch
 
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner, build_network, td_loss
-from protocolscope.rollout import Trace, index_to_bits, rollout
+from protocolscope.learner import Learner, td_loss
+from protocolscope.methods import index_to_bits
+from protocolscope.network import build_network
+from protocolscope.rollout import Trace, rollout
 from protocolscope.train import train
 
 

@@ -11,7 +11,8 @@ from protocolscope.cli import main
 from protocolscope.config import PRESETS, TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import recalibrate_message_norm
-from protocolscope.learner import Learner, build_network, td_loss
+from protocolscope.learner import Learner, td_loss
+from protocolscope.network import build_network
 from protocolscope.optim import Graves
 from protocolscope.rollout import Trace, rollout
 from protocolscope.sweep import parse_spec

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from protocolscope.config import TrainConfig
-from protocolscope.learner import Learner, build_network
+from protocolscope.learner import Learner
+from protocolscope.network import build_network
 from protocolscope.population import (
     PopulationLearner,
     clip_per_member,

@@ -43,7 +43,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     ckpt = load_checkpoint(crashed / "checkpoint.pt")  # the last complete checkpoint loads
     assert 100 <= ckpt.epoch <= 600
     lines = (crashed / "metrics.csv").read_text().splitlines()
-    assert all(line.count(",") == 5 for line in lines)  # no torn line
+    assert all(line.count(",") == 7 for line in lines)  # no torn line
     subprocess.run(_cli("train", *ARGS, "--out", str(crashed), "--quiet", "--resume"),
                    check=True)
     assert _without_wall(read_metrics(crashed / "metrics.csv")) == _without_wall(

@@ -32,7 +32,8 @@ from torch import Tensor
 
 from protocolscope.dru import DRU
 from protocolscope.errors import require
-from protocolscope.rollout import index_to_bits, rollout
+from protocolscope.methods import get_method, index_to_bits
+from protocolscope.rollout import rollout
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
@@ -245,7 +246,7 @@ def _influence(
     require(bits <= MAX_BITS,
             f"causal influence enumerates all 2**message_bits messages: message_bits must be "
             f"<= {MAX_BITS}, got {bits}")
-    method, dru = cfg.method, DRU(cfg.sigma, cfg.threshold)
+    method = get_method(cfg.method, bits)
     k = 2**bits
     values = index_to_bits(torch.arange(k), bits)  # (K, bits)
     b, n, n_act, steps = n_episodes, game.n_agents, game.n_actions, game.n_steps
@@ -255,7 +256,7 @@ def _influence(
     batch = game.reset(b, gen, split=SPLIT)
     h = net.initial_state(b)
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
-    prev_message = torch.full((b, n), 2**bits, dtype=torch.long) if method == "rial" else None
+    prev_message = method.initial_message_input(b, n)
     sent: Tensor | None = None
     task = task_cf = None
     total_reward = torch.zeros(b)
@@ -292,13 +293,8 @@ def _influence(
         # the factual step, exactly as protocolscope.rollout plays it
         q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task, step=t)
         actions = q.masked_fill(~mask, float("-inf")).argmax(dim=-1)
-        if method == "dial":
-            sent = dru(m_out, training=False)
-        elif method == "rial":
-            prev_message = m_out.argmax(dim=-1)
-            sent = index_to_bits(prev_message, bits)
-        else:
-            sent = torch.zeros(b, n, bits)
+        out = method.greedy(m_out, cfg.threshold)
+        sent, prev_message = out.channel, out.message_input
         reward, _ = game.step(batch, t, actions, sent)
         total_reward += reward
         prev_action = actions
