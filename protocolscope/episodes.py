@@ -16,8 +16,11 @@ as bits (RIAL has no real-valued message); for NoComm zeros.
 receives at step ``t`` (-1: nothing); a message sent at step ``t`` is received at step
 ``t + 1``.  ``features[name]`` is an (E, T, n) or (E, T, n, k) array: what agent ``a``
 knows or is at step ``t`` (its digit, its colour, whether it is in the room), the
-candidate meanings of its messages.  For the four built-in games both are derived from
-the hidden state when a record does not hold them (:func:`builtin_views`).
+candidate meanings of its messages.  Both come from the game's own description
+(:class:`~protocolscope.games.base.Game`: ``heard``, recorded by the rollout, and
+``features``; ``meta`` keeps its ``feature_specs`` and ``state_specs``), so no code here
+names a game; a record that does not hold them gets them from the game it names, when
+that game is registered (:func:`derived_views`).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from __future__ import annotations
 import io
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +40,7 @@ import protocolscope
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import check_rollout_request
+from protocolscope.games import GAMES, Game, make_game
 from protocolscope.rollout import rollout
 from protocolscope.storage import atomic_write_bytes
 
@@ -47,8 +51,6 @@ ARRAYS = ("actions", "messages", "messages_raw", "received", "q_values", "reward
 EPISODES_FORMAT = "protocolscope-episodes"
 #: the ``.npz`` schema version that :meth:`Episodes.save` writes (1: no routing, no features)
 EPISODES_FORMAT_VERSION = 2
-#: features of the built-in games that no agent observes (hidden state)
-HIDDEN_FEATURES = {"switch": ("n_visited",)}
 #: arrays :meth:`Episodes.from_arrays` can fill in when a record does not give them
 OPTIONAL_ARRAYS = ("actions", "rewards", "alive", "messages_raw", "received", "q_values",
                    "received_from")
@@ -59,10 +61,11 @@ class Episodes:
     """Recorded episodes (see the module docstring for each array).
 
     Greedy episodes of a checkpoint (:func:`sample_episodes`), a scripted policy's, or any
-    other trainer's (:meth:`from_arrays`).  ``features`` and ``received_from`` are derived
-    for the built-in games when left empty (:func:`builtin_views`); a record of another
-    game that gives no ``received_from`` has none, and the analyses that need to know who
-    heard what (listening, used messages) say so.
+    other trainer's (:meth:`from_arrays`).  ``features`` and ``received_from`` left empty
+    are derived from the hidden state by the registered game the record names
+    (:func:`derived_views`); a record of another game that gives no ``received_from`` has
+    none, and the analyses that need to know who heard what (listening, used messages)
+    say so.
     """
 
     game: str
@@ -82,7 +85,7 @@ class Episodes:
 
     def __post_init__(self) -> None:
         if not self.features or self.received_from is None:
-            features, routing = builtin_views(self)
+            features, routing = derived_views(self)
             if not self.features:
                 self.features = features
             if self.received_from is None:
@@ -117,9 +120,28 @@ class Episodes:
     @property
     def observed_features(self) -> tuple[str, ...]:
         """The features an agent itself observes: all but the hidden ones
-        (``meta["hidden_features"]``; for the switch riddle ``n_visited``)."""
-        hidden = set(self.meta.get("hidden_features", HIDDEN_FEATURES.get(self.game, ())))
-        return tuple(sorted(k for k in self.features if k not in hidden))
+        (``meta["hidden_features"]``, else those the registered game marks
+        ``observed=False``: for the switch riddle ``n_visited``)."""
+        hidden = self.meta.get("hidden_features")
+        if hidden is None:
+            game = registered_game(self)
+            hidden = [] if game is None else [s.name for s in game.feature_specs()
+                                              if not s.observed]
+        return tuple(sorted(k for k in self.features if k not in set(hidden)))
+
+    @property
+    def meaning(self) -> str | None:
+        """The feature a protocol of this game should carry: the first of the game's
+        ``feature_specs`` that the record holds (``meta["feature_specs"]``, else the
+        registered game's); else the first feature by name; None without features."""
+        specs = self.meta.get("feature_specs")
+        if specs is None:
+            game = registered_game(self)
+            names = [] if game is None else [s.name for s in game.feature_specs()]
+        else:
+            names = [s["name"] for s in specs]
+        names = [n for n in names if n in self.features] or sorted(self.features)
+        return names[0] if names else None
 
     @property
     def missing(self) -> tuple[str, ...]:
@@ -265,8 +287,10 @@ class Episodes:
             L) what each agent received (default: from ``received_from``, else zeros) and
             (E, T, n, U) action values (default: none, U = 0).
         game, method : str
-            Names of the game and the learner (``"external"``).  Naming a built-in game
-            (``"switch"`` ...) asks for its game-specific analyses too.
+            Names of the game and the learner (``"external"``).  Naming a registered game
+            (``protocolscope games``) derives ``features`` and ``received_from`` from
+            ``state`` where they are not given (:func:`derived_views`) and asks for its
+            game-specific analyses too.
         game_options, meta : mapping, optional
             Kept in the record (and in the ``.npz`` header).  ``meta["hidden_features"]``
             names the features no agent observes (:attr:`observed_features`).
@@ -465,59 +489,60 @@ def _from_plain_arrays(arrays: dict[str, np.ndarray], path: Path) -> Episodes:
         raise ProtocolscopeError(f"{path}: {err}") from None
 
 
-def builtin_views(episodes: Episodes) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
-    """``features`` and ``received_from`` of a built-in game, from its hidden state.
+def registered_game(episodes: Episodes) -> Game | None:
+    """The game a record names, built with its options, if that game is registered
+    (:func:`protocolscope.games.register`); else None."""
+    if episodes.game not in GAMES:
+        return None
+    try:
+        return make_game(episodes.game, **episodes.game_options)
+    except (ProtocolscopeError, TypeError):
+        return None
 
-    * ``switch``: ``in_room`` (0/1), ``day`` (``t + 1``), ``visited_before`` (the agent was
-      in the room on an earlier day) and ``n_visited`` (distinct prisoners in the room so
-      far, today included; hidden from all); the agent in the room on day ``t >= 1``
-      receives the bulb left by day ``t - 1``'s;
-    * ``multi-step``, ``colour-digit``: ``digit``, ``parity`` (and ``colour``) of each
-      agent; each receives the other's previous-step message;
-    * ``parity``: ``bit``, each agent's ``s^a``; agent 1 receives agent 0's message at
-      step 1.
 
-    Anything else (another game, or a hand-built record without the state) gives
-    ``({}, None)`` for what cannot be derived.
+def derived_views(episodes: Episodes) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """``features`` and ``received_from`` of a record, from its hidden state.
+
+    The registered game the record names derives them (``Game.features`` and
+    ``Game.received_from``; for the paper's games docs/games.md lists them).  A record of
+    a game that is not registered, or without the state they need, gives ``({}, None)``
+    for what cannot be derived.
     """
-    e, t, n = episodes.actions.shape
-    alive = np.asarray(episodes.alive, dtype=bool)
-    routing = np.full((e, t, n), -1, dtype=np.int64)
-    feats: dict[str, np.ndarray] = {}
-    state = episodes.state
-    if episodes.game == "switch" and "in_room" in state:
-        room = np.asarray(state["in_room"])
-        room = room.argmax(axis=-1) if room.ndim == 3 else room
-        if room.shape != (e, t):
-            return {}, None
-        room = room.astype(np.int64)
-        onehot = room[..., None] == np.arange(n)
-        seen = np.maximum.accumulate(onehot, axis=1)
-        before = np.concatenate([np.zeros((e, 1, n), bool), seen[:, :-1]], axis=1)
-        feats = {"in_room": onehot.astype(np.int64),
-                 "day": np.broadcast_to(np.arange(1, t + 1)[None, :, None], (e, t, n)),
-                 "visited_before": before.astype(np.int64),
-                 "n_visited": np.broadcast_to(seen.sum(axis=2)[..., None], (e, t, n))}
-        rows, days = np.nonzero(alive[:, 1:])
-        routing[rows, days + 1, room[rows, days + 1]] = room[rows, days]
-    elif episodes.game in ("multi-step", "colour-digit") and n == 2:
-        if "digits" in state and np.asarray(state["digits"]).shape == (e, 2):
-            digits = np.asarray(state["digits"]).astype(np.int64)
-            feats["digit"] = np.broadcast_to(digits[:, None, :], (e, t, n))
-            feats["parity"] = feats["digit"] % 2
-        if "colours" in state and np.asarray(state["colours"]).shape == (e, 2):
-            colours = np.asarray(state["colours"]).astype(np.int64)
-            feats["colour"] = np.broadcast_to(colours[:, None, :], (e, t, n))
-        routing[:, 1:, 0], routing[:, 1:, 1] = 1, 0
-    elif episodes.game == "parity" and n == 2 and t >= 2:
-        if "bits" in state and np.asarray(state["bits"]).shape == (e, 2):
-            bits = np.asarray(state["bits"]).astype(np.int64)
-            feats["bit"] = np.broadcast_to(bits[:, None, :], (e, t, n))
-        routing[:, 1, 1] = 0
-    else:
+    game = registered_game(episodes)
+    if game is None:
         return {}, None
-    routing = np.where(alive[:, :, None], routing, -1)
-    return feats, routing
+    alive = np.asarray(episodes.alive, dtype=bool)
+    state = episodes.state
+    features = game.features(state, episodes.actions.shape)
+    routing = game.received_from(state, alive, episodes.n_agents)
+    return features, None if routing is None else np.where(alive[:, :, None], routing, -1)
+
+
+def routing_from_heard(heard: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """(E, T, n) ``received_from`` of an (E, T, n, n) ``heard`` record (``Game.heard``).
+
+    The record keeps one sender per receiver and step; a game in which an agent hears
+    several senders at once is refused (docs/extending.md).
+    """
+    counts = heard.sum(axis=-1)
+    require(bool((counts <= 1).all()),
+            "an agent hears several senders at one step; an episode record keeps one sender "
+            "per receiver (Episodes.received_from)")
+    routing = np.where(counts > 0, heard.argmax(axis=-1), -1)
+    return np.where(alive[:, :, None], routing, -1).astype(np.int64)
+
+
+def describe_game(game: Game) -> dict[str, Any]:
+    """The game's description as a record's ``meta`` keeps it (plain JSON values):
+    ``feature_specs``, ``state_specs`` and ``hidden_features``."""
+    features = game.feature_specs()
+    return {"feature_specs": [_plain_spec(s) for s in features],
+            "state_specs": [_plain_spec(s) for s in game.state_specs()],
+            "hidden_features": [s.name for s in features if not s.observed]}
+
+
+def _plain_spec(spec: Any) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(spec).items()}
 
 
 def load_episodes(path: str | Path, n_episodes: int = 1000, seed: int = 0) -> Episodes:
@@ -536,16 +561,6 @@ def load_episodes(path: str | Path, n_episodes: int = 1000, seed: int = 0) -> Ep
     if path.suffix == ".npz":
         return Episodes.load(path)
     return sample_episodes(load_checkpoint(path), n_episodes=n_episodes, seed=seed)
-
-
-def _hidden_state(game_name: str, state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    if game_name == "switch":
-        return {"in_room": state["room"].numpy(), "visited": state["visited"].numpy()}
-    out = {}
-    for key in ("digits", "colours", "image_index", "bits"):
-        if key in state:
-            out[key] = state[key].numpy()
-    return out
 
 
 def sample_episodes(
@@ -574,6 +589,8 @@ def sample_episodes(
 
     alive = episode_major(trace.alive)
     mask3 = alive[:, :, None]
+    state = {k: v.numpy() for k, v in game.record_state(trace.batch).items()}
+    observations = episode_major(rec["observations"]) if "observations" in rec else None
     return Episodes(
         game=cfg.game,
         game_options=game.config(),
@@ -585,9 +602,11 @@ def sample_episodes(
         q_values=episode_major(rec["q_values"]).astype(np.float32) * mask3[..., None],
         rewards=episode_major(trace.rewards).astype(np.float32),
         alive=alive,
-        state=_hidden_state(cfg.game, trace.batch.state),
+        state=state,
+        features=game.features(state, alive.shape + (game.n_agents,), observations),
+        received_from=routing_from_heard(episode_major(rec["heard"]), alive),
         meta={"seed": seed, "channel": channel, "split": split,
               "checkpoint": str(checkpoint.path), "epoch": checkpoint.epoch,
               "sigma": cfg.sigma, "version": protocolscope.__version__,
-              "oracle_reward": game.oracle_reward()},
+              "oracle_reward": game.oracle_reward(), **describe_game(game)},
     )

@@ -96,7 +96,7 @@ def rollout(
     cols: dict[str, list[Tensor]] = {
         k: [] for k in ("rewards", "alive", "terminal", "q_taken", "target_max", "qm_taken",
                         "qm_target_max", "actions", "messages", "messages_raw", "q_values",
-                        "received")
+                        "received", "heard", "observations")
     }
     for t in range(game.n_steps):
         alive = ~batch.done
@@ -104,6 +104,10 @@ def rollout(
         incoming = game.receive(batch, t, sent)
         if channel_hook is not None:
             incoming = channel_hook(t, incoming)
+        if record:  # before step: a game's state may move on in step
+            cols["heard"].append(game.heard(batch, t))
+            if game.obs_kind == "discrete":
+                cols["observations"].append(obs)
         mask = game.action_mask(batch, t)
         if embed_once and t == 0:
             task = net.task_gates(obs)
@@ -157,6 +161,7 @@ def rollout(
         qm_target_max=stacked("qm_target_max"),
     )
     if record:
-        names = ("actions", "messages", "messages_raw", "q_values", "received")
-        trace.records = {k: stacked(k) for k in names}
+        names = ("actions", "messages", "messages_raw", "q_values", "received", "heard",
+                 "observations")
+        trace.records = {k: stacked(k) for k in names if cols[k]}
     return trace

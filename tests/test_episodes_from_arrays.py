@@ -7,13 +7,7 @@ import pytest
 import torch
 
 from protocolscope.analysis.activations import used_message_mask
-from protocolscope.episodes import (
-    ARRAYS,
-    EPISODES_FORMAT_VERSION,
-    Episodes,
-    _hidden_state,
-    builtin_views,
-)
+from protocolscope.episodes import ARRAYS, EPISODES_FORMAT_VERSION, Episodes, derived_views
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import make_game
 
@@ -32,6 +26,10 @@ def _probe_routing(game, batch) -> np.ndarray:
     return routing
 
 
+def _record_state(game, batch) -> dict[str, np.ndarray]:
+    return {k: v.numpy() for k, v in game.record_state(batch).items()}
+
+
 @pytest.mark.parametrize("name", ["switch", "multi-step", "colour-digit", "parity"])
 def test_builtin_routing_matches_the_game_engine(name):
     game = make_game(name)
@@ -45,7 +43,7 @@ def test_builtin_routing_matches_the_game_engine(name):
         received=np.zeros((e, t, n, game.message_bits), dtype=np.float32),
         q_values=np.zeros((e, t, n, game.n_actions), dtype=np.float32),
         rewards=np.zeros((e, t), dtype=np.float32), alive=np.ones((e, t), dtype=bool),
-        state=_hidden_state(name, batch.state))
+        state=_record_state(game, batch))
     assert np.array_equal(episodes.received_from, _probe_routing(game, batch))
     # the generic used-message mask agrees with the game-specific one
     assert np.array_equal(episodes.used_messages(), used_message_mask(episodes))
@@ -177,7 +175,7 @@ def test_version_1_files_still_load(tmp_path):
     """A file written before schema 2 (no routing, no features) gets both derived."""
     game = make_game("colour-digit")
     batch = game.reset(8, torch.Generator().manual_seed(0), split="test")
-    state = _hidden_state("colour-digit", batch.state)
+    state = _record_state(game, batch)
     arrays = {"actions": np.zeros((8, 2, 2), dtype=np.int64),
               "messages": np.zeros((8, 2, 2, 1), dtype=np.uint8),
               "messages_raw": np.zeros((8, 2, 2, 1), dtype=np.float32),
@@ -191,4 +189,23 @@ def test_version_1_files_still_load(tmp_path):
     ep = Episodes.load(tmp_path / "v1.npz")
     assert np.array_equal(ep.features["digit"][:, 0], state["digits"])
     assert ep.received_from[:, 1].tolist() == [[1, 0]] * 8
-    assert builtin_views(ep)[1].shape == (8, 2, 2)
+    assert derived_views(ep)[1].shape == (8, 2, 2)
+
+
+@pytest.mark.parametrize("name", ["switch", "multi-step", "colour-digit", "parity"])
+def test_recorded_views_match_the_derived_ones(name):
+    """What the rollout records (Game.heard, Game.features of the recorded state) equals
+    what the game derives from the hidden state alone (old files, hand-built records)."""
+    from protocolscope import TrainConfig, train
+    from protocolscope.episodes import sample_episodes
+
+    cfg = TrainConfig(game=name, hidden=8, batch_size=4, epochs=1, eval_every=1,
+                      eval_episodes=4)
+    ep = sample_episodes(train(cfg, quiet=True).checkpoint, n_episodes=64, seed=2)
+    features, routing = derived_views(ep)
+    assert np.array_equal(ep.received_from, routing)
+    assert sorted(ep.features) == sorted(features)
+    for key, value in features.items():
+        assert np.array_equal(ep.features[key], value), key
+    specs = [s["name"] for s in ep.meta["feature_specs"]]
+    assert set(specs) == set(ep.features) and ep.meaning == specs[0]

@@ -18,7 +18,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from sklearn.mixture import GaussianMixture
 
-from protocolscope.analysis.switch_tree import room_of
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -32,31 +31,16 @@ _MAX_FIT_VALUES = 50_000
 def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
     """(E, T, n) bool: agent ``a``'s message of step ``t`` is received by some agent.
 
-    * ``switch``: only the bulb left by the agent in the room on day ``t`` is seen, by the
-      next day's visitor, so it counts when day ``t + 1`` happens;
-    * ``multi-step``, ``colour-digit``: both agents' messages of steps ``0 .. T-2``;
-    * ``parity``: agent 1's (index 0) message of step 1 (index 0).
+    The record's routing says it (:meth:`Episodes.used_messages`): in the switch riddle only
+    the bulb left by the agent in the room, when the next day happens; in the MNIST games
+    both agents' messages of steps ``0 .. T-2``.
 
     Raises
     ------
     ProtocolscopeError
-        For a game this function does not know.
+        For a record that does not say who heard what (no ``received_from``).
     """
-    episodes.require_game("switch", "multi-step", "colour-digit", "parity")
-    e, t, n = episodes.actions.shape
-    alive = np.asarray(episodes.alive, dtype=bool)
-    mask = np.zeros((e, t, n), dtype=bool)
-    if t < 2:
-        return mask
-    if episodes.game == "switch":
-        room = room_of(episodes)
-        rows, days = np.nonzero(alive[:, 1:])  # day t + 1 happened
-        mask[rows, days, room[rows, days]] = True
-    elif episodes.game in ("multi-step", "colour-digit"):
-        mask[:, :-1, :] = alive[:, 1:, None]
-    else:  # parity
-        mask[:, 0, 0] = alive[:, 1]
-    return mask
+    return episodes.used_messages()
 
 
 def used_activations(episodes: Episodes) -> NDArray[np.float64]:

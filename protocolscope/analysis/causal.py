@@ -159,17 +159,9 @@ class MessageAblation:
 
 
 def receiving_agents(game: Game, batch: GameBatch, t: int) -> Tensor:
-    """(B, n) bool: which agents receive a message at step ``t``.
-
-    An agent receives when what :meth:`Game.receive` gives it depends on what was sent: the
-    routing is probed with all-ones and all-zeros messages and compared.  This needs no
-    knowledge of the game (switch: the agent in the room, ``t >= 1``; the MNIST games: both
-    agents, ``t >= 1``; parity: agent 2 at ``t = 1``).
-    """
-    shape = (batch.size, game.n_agents, game.message_bits)
-    ones = game.receive(batch, t, torch.ones(shape))
-    zeros = game.receive(batch, t, torch.zeros(shape))
-    return (ones != zeros).any(dim=-1)
+    """(B, n) bool: which agents receive a message at step ``t``: those that hear some
+    sender (:meth:`Game.heard`, the game's own description of its routing)."""
+    return game.heard(batch, t).any(dim=-1)
 
 
 def _check_common(n_episodes: int, seed: int) -> None:

@@ -455,3 +455,44 @@ def colour_digit_value(sent0: str, sent1: str) -> float:
             rows = (info == key).all(dim=1)
             actions[rows, agent] = int(value[rows].sum(0).argmax())
     return float(colour_digit_reward(actions, colours, digits).mean()) / ORACLE_REWARD
+
+
+def mnist_protocol_view(episodes: Episodes) -> tuple[list[str], dict, dict]:
+    """The MNIST games' view in ``protocolscope analyze``: each agent's digit code table
+    and, in Colour-Digit, the parity/colour verdicts; as (text lines, metrics, figures)."""
+    lines: list[str] = []
+    metrics: dict = {}
+    figures: dict = {}
+    for agent in range(episodes.n_agents):
+        code = digit_code_table(episodes, agent=agent)
+        lines += [f"Agent {agent + 1}: P(bit = 1 | digit, step) "
+                  f"(decoding accuracy {code.decoding_accuracy:.3f}, held-out "
+                  f"{code.held_out_accuracy:.3f}, chance {code.chance:.3f})",
+                  "digit  " + "  ".join(code.column_labels())]
+        for digit, row in enumerate(code.table):
+            lines.append(f"{digit:>5}  " + "  ".join(f"{p:4.2f}" for p in row))
+        lines.append("")
+        metrics[f"digit_code_agent{agent + 1}"] = {
+            "decoding_accuracy": code.decoding_accuracy,
+            "held_out_accuracy": code.held_out_accuracy, "chance": code.chance,
+            "table": code.table.tolist()}
+        figures[f"code_agent{agent + 1}.png"] = code.plot()
+    if episodes.game == "colour-digit":
+        protos = [colour_digit_protocol(episodes, agent=a) for a in (0, 1)]
+        for proto in protos:
+            lines.append(f"Colour-digit protocol of agent {proto.agent + 1}: {proto.verdict} "
+                         f"(parity decoded {proto.parity_accuracy:.3f}, colour "
+                         f"{proto.colour_accuracy:.3f})")
+            metrics[f"colour_digit_protocol_agent{proto.agent + 1}"] = {
+                "verdict": proto.verdict, "parity_accuracy": proto.parity_accuracy,
+                "colour_accuracy": proto.colour_accuracy}
+            figures[f"colour_digit_protocol_agent{proto.agent + 1}.png"] = proto.plot()
+        value = colour_digit_value(protos[0].verdict, protos[1].verdict)
+        lines.append(f"These two protocols are worth at most {value:.2f} of the oracle's "
+                     "reward (1.00: both send their parity)")
+        metrics["colour_digit_value"] = value
+    return lines, metrics, figures
+
+
+#: the paper-specific protocol views of this module, by game (``protocolscope analyze``)
+PROTOCOL_VIEWS = {name: mnist_protocol_view for name in MNIST_GAMES}

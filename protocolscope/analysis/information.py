@@ -1,13 +1,14 @@
 """How much a sender's messages say about its private state, in bits.
 
 :func:`message_state_information` estimates the mutual information between what a sender
-sends (its discrete message sequence, as one code word) and a part of its private state
-(its digit, its colour, its bit, or in the switch riddle how many prisoners have visited),
+sends (its discrete message, or its code word over an episode) and one of its features (the
+game's ``feature_specs``: its digit, its colour, its bit, how many prisoners have visited),
 with the plug-in estimator, and compares it with the same estimate after the messages are
 shuffled across samples.  The plug-in estimate is biased upwards in small samples, by about
 ``(K_messages - 1)(K_states - 1) / (2 N ln 2)`` bits for independent variables; the shuffled
 baseline measures that bias directly, so ``mi_bits - baseline_mean_bits`` is what the
-messages carry beyond it.
+messages carry beyond it.  It reads only the record (:class:`Episodes`): which messages are
+heard (``received_from``) and the senders' ``features``; no game is named here.
 """
 
 from __future__ import annotations
@@ -18,36 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from protocolscope.analysis.activations import used_message_mask
-from protocolscope.analysis.codes import code_words, received_messages
-from protocolscope.analysis.switch_tree import room_of, switch_features
+from protocolscope.analysis.metrics import heard_mask, message_samples
+from protocolscope.analysis.plugin import _entropy_bits, _labels, _mi_from_labels
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
-
-#: the states each game offers; the first is what ``state="auto"`` picks
-STATES = {
-    "multi-step": ("digit", "parity"),
-    "colour-digit": ("digit", "colour", "parity"),
-    "parity": ("bit",),
-    "switch": ("n_visited", "visited_before"),
-}
-
-
-def _labels(x: ArrayLike) -> NDArray[np.int64]:
-    _, inverse = np.unique(np.asarray(x).reshape(-1), return_inverse=True)
-    return inverse.reshape(-1).astype(np.int64)
-
-
-def _entropy_bits(counts: NDArray) -> float:
-    p = counts[counts > 0] / counts.sum()
-    return float(-(p * np.log2(p)).sum())
-
-
-def _mi_from_labels(x: NDArray[np.int64], y: NDArray[np.int64], ny: int) -> float:
-    joint = np.bincount(x * ny + y, minlength=(int(x.max()) + 1) * ny)
-    hx = _entropy_bits(np.bincount(x))
-    hy = _entropy_bits(np.bincount(y, minlength=ny))
-    return max(hx + hy - _entropy_bits(joint), 0.0)
 
 
 def plugin_mutual_information(x: ArrayLike, y: ArrayLike) -> float:
@@ -90,7 +65,7 @@ class InformationResult:
     message_entropy_bits : float
         ``H(message)``.
     n_samples : int
-        Samples: episodes, or (switch) the days whose bulb is seen.
+        Samples: heard messages, or (episode code words) senders and episodes.
     n_messages, n_states : int
         Distinct messages (code words) and states observed.
     state : str
@@ -116,7 +91,7 @@ class InformationResult:
 
 
 def message_state_samples(
-    episodes: Episodes, state: str = "auto", agent: int = 0
+    episodes: Episodes, state: str = "auto", agent: int | str | None = "auto"
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], str]:
     """The paired (message, state) samples behind :func:`message_state_information`.
 
@@ -127,77 +102,61 @@ def message_state_samples(
     state : str
         The state used (``"auto"`` resolved).
     """
-    require(episodes.game in STATES,
-            f"message-state information knows games {', '.join(STATES)}, "
-            f"not {episodes.game!r}")
-    options = STATES[episodes.game]
+    require(bool(episodes.features), "these episodes have no features to measure the "
+                                     "messages against (Episodes.features is empty)")
     if state == "auto":
-        state = options[0]
-    require(state in options,
-            f"state for {episodes.game!r} must be 'auto' or one of {options}, got {state!r}")
-    if episodes.game == "switch":
-        return (*_switch_samples(episodes, state), state)
-    if episodes.game == "parity":
-        require(agent == 0, f"in the parity game only agent 0 sends a message, got agent={agent!r}")
-        require("bits" in episodes.state, "these parity episodes lack the hidden state 'bits'")
-        require(bool(np.all(episodes.alive[:, 1])), "some parity episodes ended early")
-        message = np.asarray(episodes.messages[:, 0, 0, :] > 0, dtype=np.uint8)
-        return code_words(message), np.asarray(episodes.state["bits"])[:, 0].astype(np.int64), state
-    message = code_words(received_messages(episodes, agent))  # checks the agent
-    key = "colours" if state == "colour" else "digits"
-    require(key in episodes.state, f"these {episodes.game} episodes lack the hidden state {key!r}")
-    values = np.asarray(episodes.state[key])[:, agent].astype(np.int64)
-    if state == "parity":
-        values = values % 2
-    return message, values, state
+        state = episodes.meaning
+    require(state in episodes.features,
+            f"state must be 'auto' or a feature of these {episodes.game} episodes "
+            f"({', '.join(sorted(episodes.features))}), got {state!r}")
+    samples = message_samples(episodes, _sender(episodes, agent), unit="auto")
+    values = samples.features[state].reshape(samples.n, -1)
+    return _row_codes(samples.messages), _row_codes(values), state
 
 
-def _switch_samples(episodes: Episodes, state: str) -> tuple[NDArray, NDArray]:
-    """Bulb left by the agent in the room on each day whose bulb is seen, and its state."""
-    room = room_of(episodes)
-    used = used_message_mask(episodes).any(axis=2)  # (E, T): the bulb of day t is seen
-    require(bool(used.any()), "these switch episodes contain no bulb that is seen")
-    idx = room[..., None]
-    left = np.take_along_axis(episodes.messages[..., 0], idx, axis=2)[..., 0] > 0
-    if state == "n_visited":  # distinct prisoners in the room so far, today included
-        onehot = room[..., None] == np.arange(episodes.n_agents)
-        values = np.maximum.accumulate(onehot, axis=1).sum(axis=2)
-    else:
-        seen = np.take_along_axis(episodes.received[..., 0], idx, axis=2)[..., 0]
-        values = switch_features(room, seen, episodes.n_agents)["visited_before"]
-    return left[used].astype(np.int64), np.asarray(values)[used].astype(np.int64)
+def _sender(episodes: Episodes, agent: int | str | None) -> int | None:
+    """``"auto"``: every sender pooled when at most one message is heard per step (the
+    speaker of the step), else the first sender that is heard."""
+    if agent != "auto":
+        return agent  # type: ignore[return-value]
+    mask = heard_mask(episodes)
+    if mask.sum(axis=2).max() <= 1:
+        return None
+    return int(np.flatnonzero(mask.any(axis=(0, 1)))[0])
+
+
+def _row_codes(x: NDArray) -> NDArray[np.int64]:
+    """One label per row (a row of several symbols is one code word)."""
+    _, labels = np.unique(x.reshape(len(x), -1), axis=0, return_inverse=True)
+    return labels.reshape(-1).astype(np.int64)
 
 
 def message_state_information(
     episodes: Episodes,
     state: str = "auto",
-    agent: int = 0,
+    agent: int | str | None = "auto",
     n_shuffles: int = 20,
     seed: int = 0,
 ) -> InformationResult:
     """Mutual information between a sender's messages and its private state, with a baseline.
 
-    Samples, message and state per game:
-
-    * ``multi-step``, ``colour-digit``: one sample per episode; the message is ``agent``'s
-      code word over the received steps ``0 .. T-2`` (all bits); the state is its
-      ``"digit"`` (the default), its digit's ``"parity"``, or (colour-digit) its
-      ``"colour"``;
-    * ``parity``: one sample per episode; agent 0's bit message and its ``"bit"`` ``s^1``;
-    * ``switch``: one sample per day whose bulb is seen (the next day happens); the message
-      is the bulb the agent in the room leaves, the state ``"n_visited"`` (the default:
-      how many distinct prisoners have been in the room, today included; hidden from every
-      agent) or ``"visited_before"`` (whether the sender had been in the room before).
-      ``agent`` is ignored: the sender is whoever is in the room.
+    The samples are the heard messages (``Episodes.received_from``), as
+    :func:`~protocolscope.analysis.metrics.message_samples` gives them with ``unit="auto"``:
+    one per heard message and its sender's feature at that step, or, for a sender heard at
+    several steps of an episode whose features do not change in it (Multi-Step MNIST), one
+    code word over the episode.
 
     Parameters
     ----------
     episodes : Episodes
-        Episodes of ``multi-step``, ``colour-digit``, ``parity`` or ``switch``.
+        Any record with features and routing.
     state : str, default "auto"
-        Which state (see above); ``"auto"`` is the game's first.
-    agent : int, default 0
-        The sender in the two-agent games.
+        A feature of the sender (``Episodes.features``); ``"auto"`` is the game's meaning
+        (:attr:`Episodes.meaning`: the first of its ``feature_specs``).
+    agent : int, None or "auto", default "auto"
+        The sender; None pools every sender; ``"auto"`` pools them when at most one
+        message is heard per step (the speaker of the step), else takes the first sender
+        that is heard.
     n_shuffles : int, default 20
         Random permutations of the messages for the baseline (0: no baseline).
     seed : int, default 0

@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.distance import pdist
 from scipy.stats import spearmanr
 
-from protocolscope.analysis.information import _entropy_bits, _labels, _mi_from_labels
+from protocolscope.analysis.plugin import _entropy_bits, _labels, _mi_from_labels
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 

@@ -4,9 +4,10 @@
 that suits the game, and writes into ``out_dir``:
 
 * ``episodes.npz``: the sampled :class:`~protocolscope.episodes.Episodes`;
-* ``protocol.txt``: the protocol as text (switch: the decision tree; MNIST games:
-  the code table and its decoding accuracy; colour-digit: the parity/colour verdict;
-  parity: what agent 1 sends for each bit);
+* ``protocol.txt``: the protocol as text: the game's own view where it has one
+  (:func:`protocol_views`: the switch decision tree; the MNIST code tables and the
+  colour-digit verdict), else ``P(message | meaning)`` of the heard messages (the
+  parity game, a registered game);
 * ``*.png``: the figures (tree or code heatmap, message activations, the DRU
   channel at the run's sigma);
 * ``metrics.json``: evaluation, protocol fidelity or decoding accuracy, mutual
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -47,67 +49,46 @@ def _save(fig: Any, path: Path) -> str:
     return path.name
 
 
-def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str, Any]]:
-    """(text, metrics, figures) describing the protocol in ``episodes``."""
-    from protocolscope.analysis.codes import (
-        colour_digit_protocol,
-        colour_digit_value,
-        digit_code_table,
-    )
-    from protocolscope.analysis.information import message_state_information
-    from protocolscope.analysis.switch_tree import fit_switch_tree
+def protocol_views() -> dict[str, Callable[[Episodes], tuple[list[str], dict, dict]]]:
+    """The paper-specific protocol views, by game: the switch tree, the MNIST code tables."""
+    from protocolscope.analysis import codes, switch_tree
 
-    metrics: dict[str, Any] = {}
-    figures: dict[str, Any] = {}
-    lines: list[str] = []
+    return {**switch_tree.PROTOCOL_VIEWS, **codes.PROTOCOL_VIEWS}
+
+
+def message_table_view(episodes: Episodes, feature: str) -> tuple[list[str], dict, dict]:
+    """The view of a game without its own: ``P(message | feature)`` of the heard messages,
+    every sender pooled (:func:`~protocolscope.analysis.message_table.message_table`)."""
+    from protocolscope.analysis.message_table import message_table
+
+    tab = message_table(episodes, feature, unit="auto")
+    width = max(len(w) for w in tab.words)
+    lines = [f"P(message | {feature}) of the heard messages, all senders:",
+             f"{feature:>8}  " + "  ".join(f"{w:>{width}}" for w in tab.words) + "      n"]
+    for value, row, count in zip(tab.values, tab.probabilities, tab.counts.sum(axis=1),
+                                 strict=True):
+        lines.append(f"{value:>8}  " + "  ".join(f"{p:>{width}.2f}" for p in row)
+                     + f"  {int(count):5d}")
+    metrics = {"message_table": {"feature": feature, "values": list(tab.values),
+                                 "messages": list(tab.words), "counts": tab.counts.tolist()}}
+    return lines, metrics, {"messages.png": tab.plot()}
+
+
+def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str, Any]]:
+    """(text, metrics, figures) describing the protocol in ``episodes``: the game's own view
+    (:func:`protocol_views`) or the message table of its meaning, and the message-state
+    information."""
+    from protocolscope.analysis.information import message_state_information
+
     info = message_state_information(episodes)
-    metrics["mutual_information"] = {
+    metrics: dict[str, Any] = {"mutual_information": {
         "state": info.state, "bits": info.mi_bits, "baseline_mean_bits": info.baseline_mean_bits,
         "baseline_std_bits": info.baseline_std_bits, "state_entropy_bits": info.state_entropy_bits,
-    }
-    if episodes.game == "switch":
-        tree = fit_switch_tree(episodes)
-        lines += [f"Decision tree of the agent in the room (fidelity {tree.fidelity:.3f} "
-                  f"on {tree.n_held_out} held-out decisions):", "", tree.text]
-        metrics["tree"] = {"fidelity": tree.fidelity, "n_decisions": tree.n_decisions,
-                           "depth": int(tree.tree.get_depth()),
-                           "leaves": int(tree.tree.get_n_leaves())}
-        figures["tree.png"] = tree.plot()
-    elif episodes.game in ("multi-step", "colour-digit"):
-        for agent in range(episodes.n_agents):
-            code = digit_code_table(episodes, agent=agent)
-            lines += [f"Agent {agent + 1}: P(bit = 1 | digit, step) "
-                      f"(decoding accuracy {code.decoding_accuracy:.3f}, held-out "
-                      f"{code.held_out_accuracy:.3f}, chance {code.chance:.3f})",
-                      "digit  " + "  ".join(code.column_labels())]
-            for digit, row in enumerate(code.table):
-                lines.append(f"{digit:>5}  " + "  ".join(f"{p:4.2f}" for p in row))
-            lines.append("")
-            metrics[f"digit_code_agent{agent + 1}"] = {
-                "decoding_accuracy": code.decoding_accuracy,
-                "held_out_accuracy": code.held_out_accuracy, "chance": code.chance,
-                "table": code.table.tolist()}
-            figures[f"code_agent{agent + 1}.png"] = code.plot()
-        if episodes.game == "colour-digit":
-            protos = [colour_digit_protocol(episodes, agent=a) for a in (0, 1)]
-            for proto in protos:
-                lines.append(f"Colour-digit protocol of agent {proto.agent + 1}: {proto.verdict} "
-                             f"(parity decoded {proto.parity_accuracy:.3f}, colour "
-                             f"{proto.colour_accuracy:.3f})")
-                metrics[f"colour_digit_protocol_agent{proto.agent + 1}"] = {
-                    "verdict": proto.verdict, "parity_accuracy": proto.parity_accuracy,
-                    "colour_accuracy": proto.colour_accuracy}
-                figures[f"colour_digit_protocol_agent{proto.agent + 1}.png"] = proto.plot()
-            value = colour_digit_value(protos[0].verdict, protos[1].verdict)
-            lines.append(f"These two protocols are worth at most {value:.2f} of the oracle's "
-                         "reward (1.00: both send their parity)")
-            metrics["colour_digit_value"] = value
-    elif episodes.game == "parity":
-        sent = episodes.messages[:, 0, 0, 0]
-        bit = episodes.state["bits"][:, 0]
-        for b in (0, 1):
-            p_one = float(sent[bit == b].mean()) if (bit == b).any() else float("nan")
-            lines.append(f"agent 1 sees s1 = {b}: sends 1 with probability {p_one:.3f}")
+    }}
+    view = protocol_views().get(episodes.game)
+    lines, extra, figures = (view(episodes) if view is not None
+                             else message_table_view(episodes, info.state))
+    metrics.update(extra)
     lines.append(f"Mutual information message ~ {info.state}: {info.mi_bits:.3f} bits "
                  f"(shuffled baseline {info.baseline_mean_bits:.3f} +- "
                  f"{info.baseline_std_bits:.3f}; state entropy {info.state_entropy_bits:.3f})")

@@ -447,3 +447,19 @@ def play_switch_policy(
         meta={"seed": seed, "policy": getattr(policy, "__name__", repr(policy)),
               "oracle_reward": game.oracle_reward()},
     )
+
+
+def switch_protocol_view(episodes: Episodes) -> tuple[list[str], dict, dict]:
+    """The switch riddle's view in ``protocolscope analyze``: the decision tree, as
+    (text lines, metrics, figures)."""
+    tree = fit_switch_tree(episodes)
+    lines = [f"Decision tree of the agent in the room (fidelity {tree.fidelity:.3f} "
+             f"on {tree.n_held_out} held-out decisions):", "", tree.text]
+    metrics = {"tree": {"fidelity": tree.fidelity, "n_decisions": tree.n_decisions,
+                        "depth": int(tree.tree.get_depth()),
+                        "leaves": int(tree.tree.get_n_leaves())}}
+    return lines, metrics, {"tree.png": tree.plot()}
+
+
+#: the paper-specific protocol views of this module, by game (``protocolscope analyze``)
+PROTOCOL_VIEWS = {"switch": switch_protocol_view}

@@ -21,9 +21,11 @@ masks their later steps out of the loss.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -49,8 +51,47 @@ class OptionSpec:
     help: str
 
 
+@dataclass(frozen=True)
+class StateSpec:
+    """One entry of the hidden state that an episode record keeps (``Episodes.state``).
+
+    ``shape`` is per episode, after the leading episode axis; an entry with ``per_step``
+    starts with the step axis (its value on each step, as the switch riddle's room).
+    ``n_values`` is the number of distinct values of a ``discrete`` entry, when known.
+    """
+
+    name: str
+    shape: tuple[int, ...]
+    discrete: bool = True
+    n_values: int | None = None
+    per_step: bool = False
+    help: str = ""
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """One feature of each agent at each step (``Episodes.features``, (E, T, n)).
+
+    What agent ``a`` knows or is at step ``t`` (its digit, its colour, whether it is in the
+    room): the candidate meanings of its messages.  ``observed=False`` marks a feature no
+    agent observes (the switch riddle's number of distinct visitors so far).
+    """
+
+    name: str
+    observed: bool = True
+    discrete: bool = True
+    n_values: int | None = None
+    help: str = ""
+
+
 class Game(ABC):
-    """Rules of a cooperative communication game, applied to a batch of episodes."""
+    """Rules of a cooperative communication game, applied to a batch of episodes.
+
+    Besides the rules, a game describes itself to the analyses (docs/extending.md): its
+    hidden state (:meth:`state_specs`, :meth:`record_state`), each agent's features
+    (:meth:`feature_specs`, :meth:`features`) and who hears whom (:meth:`heard`).  Every
+    one of those has a default that works for a game that defines only the rules.
+    """
 
     name: ClassVar[str]
     description: ClassVar[str]
@@ -102,6 +143,86 @@ class Game(ABC):
     @abstractmethod
     def oracle_reward(self) -> float:
         """Expected total episode reward of the best policy that sees the true state."""
+
+    # ------------------------------------------------------- descriptions for analysis
+    def heard(self, batch: GameBatch, t: int) -> Tensor:
+        """(B, n, n) bool: ``heard[b, r, s]``, receiver ``r`` gets sender ``s``'s message
+        of step ``t - 1`` at step ``t``.
+
+        The default finds it from :meth:`receive`, which is linear in what was sent: each
+        sender in turn sends all ones, everyone else zeros, and a receiver hears it when
+        what it gets differs from what it gets when nobody sends anything (``n + 1`` calls
+        of ``receive``).  A game may override it with its routing rule.
+        """
+        b, n, bits = batch.size, self.n_agents, self.message_bits
+        silent = self.receive(batch, t, torch.zeros(b, n, bits))
+        probes = []
+        for sender in range(n):  # n calls, each over the whole batch
+            sent = torch.zeros(b, n, bits)
+            sent[:, sender] = 1.0
+            probes.append((self.receive(batch, t, sent) != silent).any(dim=-1))
+        return torch.stack(probes, dim=-1)
+
+    def record_state(self, batch: GameBatch) -> dict[str, Tensor]:
+        """The hidden state an episode record keeps, each entry batch-first.
+
+        The default keeps every batch-first tensor of ``batch.state`` but ``"messages"``
+        (the record holds the messages itself).  A state that changes over the episode is
+        kept as its trajectory, (B, T, ...), as the switch riddle keeps its room.
+        """
+        return {k: v for k, v in batch.state.items()
+                if k != "messages" and v.dim() >= 1 and v.shape[0] == batch.size}
+
+    def state_specs(self) -> tuple[StateSpec, ...]:
+        """What :meth:`record_state` holds.  The default reads it off a one-episode batch."""
+        state = self.record_state(self.reset(1, torch.Generator().manual_seed(0), "test"))
+        return tuple(StateSpec(k, tuple(v.shape[1:]), discrete=not v.is_floating_point())
+                     for k, v in state.items())
+
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        """The features :meth:`features` gives; the first is the meaning a protocol of this
+        game should carry (``message_state_information``'s default).  The default: a game
+        with discrete observations describes each agent by its ``"observation"``."""
+        if self.obs_kind != "discrete":
+            return ()
+        return (FeatureSpec("observation", n_values=self.obs_size or None,
+                            help="what the agent observes at the step"),)
+
+    def features(
+        self,
+        state: Mapping[str, np.ndarray],
+        shape: tuple[int, int, int],
+        observations: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Each agent's features, (E, T, n) or (E, T, n, k) arrays, from a record.
+
+        Parameters
+        ----------
+        state : mapping of str to numpy.ndarray
+            The record's hidden state (:meth:`record_state`, as numpy arrays).
+        shape : (int, int, int)
+            The record's (episodes E, steps T, agents n).
+        observations : numpy.ndarray, optional
+            (E, T, n) the discrete observations, when the record was played (a rollout
+            records them; an older file or a hand-built record has none).
+
+        Returns
+        -------
+        dict of str to numpy.ndarray
+            One array per name of :meth:`feature_specs` that the record allows (empty when
+            it holds too little: a feature is left out, never guessed).
+        """
+        if self.obs_kind != "discrete" or observations is None:
+            return {}
+        return {"observation": np.asarray(observations)}
+
+    def received_from(
+        self, state: Mapping[str, np.ndarray], alive: np.ndarray, n_agents: int
+    ) -> np.ndarray | None:
+        """(E, T, n) the sender each agent hears at each step (-1: none), from the hidden
+        state alone, for records made without a rollout (files of schema 1, hand-built
+        ones); None when the state does not say.  Rollouts record :meth:`heard` instead."""
+        return None
 
     # ------------------------------------------------------------------ helpers
     def _new_batch(self, batch_size: int, generator: torch.Generator, split: str) -> GameBatch:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from protocolscope.games.base import GameBatch, OptionSpec
+from protocolscope.games.base import FeatureSpec, GameBatch, OptionSpec, StateSpec
 from protocolscope.games.mnist_game import TwoAgentMnistGame
 
 #: expected episode reward of the oracle (module docstring)
@@ -81,3 +81,11 @@ class ColourDigit(TwoAgentMnistGame):
 
     def oracle_reward(self) -> float:
         return ORACLE_REWARD
+
+    def state_specs(self) -> tuple[StateSpec, ...]:
+        return (*super().state_specs(),
+                StateSpec("colours", (2,), n_values=2, help="each agent's colour"))
+
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        return (*super().feature_specs(),
+                FeatureSpec("colour", n_values=2, help="the agent's colour"))

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
+import numpy as np
 import torch
 from torch import Tensor
 
 from protocolscope.errors import require
-from protocolscope.games.base import Game, GameBatch, swap_two_agents
+from protocolscope.games.base import FeatureSpec, Game, GameBatch, StateSpec, swap_two_agents
 from protocolscope.mnist import MNIST, load_mnist
 
 
@@ -70,3 +73,42 @@ class TwoAgentMnistGame(Game):
     @staticmethod
     def _split(batch: GameBatch) -> str:
         return "test" if bool(batch.state["split_is_test"]) else "train"
+
+    # ------------------------------------------------------- descriptions for analysis
+    def state_specs(self) -> tuple[StateSpec, ...]:
+        return (StateSpec("image_index", (2,), discrete=True,
+                          help="each agent's MNIST image in its split"),
+                StateSpec("digits", (2,), n_values=10, help="each agent's digit"))
+
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        return (FeatureSpec("digit", n_values=10, help="the agent's digit"),
+                FeatureSpec("parity", n_values=2, help="its digit's parity"))
+
+    def features(
+        self,
+        state: Mapping[str, np.ndarray],
+        shape: tuple[int, int, int],
+        observations: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        e, t, n = shape
+        feats: dict[str, np.ndarray] = {}
+        if n != 2:
+            return feats
+        for key, name in (("digits", "digit"), ("colours", "colour")):
+            value = np.asarray(state.get(key, np.zeros((0,))))
+            if value.shape == (e, 2):
+                feats[name] = np.broadcast_to(value.astype(np.int64)[:, None, :], (e, t, n))
+            if name == "digit" and name in feats:
+                feats["parity"] = feats["digit"] % 2
+        return feats
+
+    def received_from(
+        self, state: Mapping[str, np.ndarray], alive: np.ndarray, n_agents: int
+    ) -> np.ndarray | None:
+        """Each agent hears the other's previous-step message."""
+        e, t = alive.shape
+        if n_agents != 2:
+            return None
+        routing = np.full((e, t, 2), -1, dtype=np.int64)
+        routing[:, 1:, 0], routing[:, 1:, 1] = 1, 0
+        return np.where(alive[:, :, None], routing, -1)

@@ -9,10 +9,13 @@ The oracle gets 1; without communication the best expected reward is 0.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
+import numpy as np
 import torch
 from torch import Tensor
 
-from protocolscope.games.base import Game, GameBatch
+from protocolscope.games.base import FeatureSpec, Game, GameBatch, StateSpec
 
 
 class Parity(Game):
@@ -66,3 +69,33 @@ class Parity(Game):
 
     def oracle_reward(self) -> float:
         return 1.0
+
+    # ------------------------------------------------------- descriptions for analysis
+    def state_specs(self) -> tuple[StateSpec, ...]:
+        return (StateSpec("bits", (2,), n_values=2, help="s^1 and s^2"),)
+
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        return (FeatureSpec("bit", n_values=2, help="the agent's own bit s^a"),)
+
+    def features(
+        self,
+        state: Mapping[str, np.ndarray],
+        shape: tuple[int, int, int],
+        observations: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        e, t, n = shape
+        bits = np.asarray(state.get("bits", np.zeros((0,))))
+        if n != 2 or bits.shape != (e, 2):
+            return {}
+        return {"bit": np.broadcast_to(bits.astype(np.int64)[:, None, :], (e, t, n))}
+
+    def received_from(
+        self, state: Mapping[str, np.ndarray], alive: np.ndarray, n_agents: int
+    ) -> np.ndarray | None:
+        """Agent 1 (index 1) hears agent 0's message at step 1."""
+        e, t = alive.shape
+        if n_agents != 2 or t < 2:
+            return None
+        routing = np.full((e, t, 2), -1, dtype=np.int64)
+        routing[:, 1, 1] = 0
+        return np.where(alive[:, :, None], routing, -1)

@@ -12,13 +12,15 @@ is said, -1 if not, 0 otherwise.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from math import comb
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from protocolscope.errors import require
-from protocolscope.games.base import Game, GameBatch, OptionSpec
+from protocolscope.games.base import FeatureSpec, Game, GameBatch, OptionSpec, StateSpec
 
 NONE, TELL = 0, 1
 
@@ -92,3 +94,63 @@ class Switch(Game):
         """P(every agent is in the room at least once in T days), by inclusion-exclusion."""
         n, steps = self.n_agents, self.n_steps
         return float(sum((-1) ** k * comb(n, k) * ((n - k) / n) ** steps for k in range(n + 1)))
+
+    # ------------------------------------------------------- descriptions for analysis
+    def record_state(self, batch: GameBatch) -> dict[str, Tensor]:
+        """``in_room``: (B, T) who is in the room each day; ``visited``: (B, T, n)."""
+        return {"in_room": batch.state["room"], "visited": batch.state["visited"]}
+
+    def state_specs(self) -> tuple[StateSpec, ...]:
+        n, steps = self.n_agents, self.n_steps
+        return (StateSpec("in_room", (steps,), n_values=n, per_step=True,
+                          help="the prisoner in the room each day"),
+                StateSpec("visited", (steps, n), n_values=2, per_step=True,
+                          help="who has been in the room so far, today included"))
+
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        return (FeatureSpec("n_visited", observed=False, n_values=self.n_agents,
+                            help="distinct prisoners in the room so far, today included"),
+                FeatureSpec("visited_before", n_values=2,
+                            help="the agent was in the room on an earlier day"),
+                FeatureSpec("in_room", n_values=2, help="the agent is in the room today"),
+                FeatureSpec("day", n_values=self.n_steps, help="the day, 1-based"))
+
+    def features(
+        self,
+        state: Mapping[str, np.ndarray],
+        shape: tuple[int, int, int],
+        observations: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        room = _room(state, shape)
+        if room is None:
+            return {}
+        e, t, n = shape
+        onehot = room[..., None] == np.arange(n)
+        seen = np.maximum.accumulate(onehot, axis=1)
+        before = np.concatenate([np.zeros((e, 1, n), bool), seen[:, :-1]], axis=1)
+        return {"in_room": onehot.astype(np.int64),
+                "day": np.broadcast_to(np.arange(1, t + 1)[None, :, None], (e, t, n)),
+                "visited_before": before.astype(np.int64),
+                "n_visited": np.broadcast_to(seen.sum(axis=2)[..., None], (e, t, n))}
+
+    def received_from(
+        self, state: Mapping[str, np.ndarray], alive: np.ndarray, n_agents: int
+    ) -> np.ndarray | None:
+        """The agent in the room on day ``t >= 1`` hears the bulb left by day ``t - 1``'s."""
+        e, t = alive.shape
+        room = _room(state, (e, t, n_agents))
+        if room is None:
+            return None
+        routing = np.full((e, t, n_agents), -1, dtype=np.int64)
+        rows, days = np.nonzero(alive[:, 1:])
+        routing[rows, days + 1, room[rows, days + 1]] = room[rows, days]
+        return routing
+
+
+def _room(state: Mapping[str, np.ndarray], shape: tuple[int, int, int]) -> np.ndarray | None:
+    """(E, T) the prisoner in the room each day, from ``in_room`` (indices or one-hot)."""
+    if "in_room" not in state:
+        return None
+    room = np.asarray(state["in_room"])
+    room = room.argmax(axis=-1) if room.ndim == 3 else room
+    return room.astype(np.int64) if room.shape == shape[:2] else None
