@@ -122,10 +122,10 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
                 row.update({k: float(rec[k]) for k in OPTIONAL_METRICS if rec.get(k)})
             except (TypeError, ValueError, KeyError):
                 continue
-            row["epoch"] = int(row["epoch"])
             if any(k in rec and rec[k] is None for k in OPTIONAL_METRICS):
                 continue  # torn within the optional columns
             rows.append(row)
+            row["epoch"] = int(row["epoch"])
     return rows
 
 
@@ -350,7 +350,6 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: boo
             lock.release()
 
 
-def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
 def _evaluate(learner: Any, game: Any, method: str, episodes: int, seeds: list[int],
               split: str) -> list[dict[str, Any]] | None:
     """Greedy evaluation of every run (one record each) on ``split``; None for 0 episodes."""
@@ -369,6 +368,7 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
 
 
            checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
+def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
            summary_writer: Any, checkpoint_seconds: float) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
     locked.  One run trains with :class:`Learner`, several with
@@ -387,9 +387,9 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
     start_epoch, wall_before = 0, 0.0
     histories: list[list[dict[str, float]]] = [[] for _ in configs]
     partials: list[Any] = [None] * size
-    population = ({"seeds": [c.seed for c in configs], "members": size}
     bests: list[dict[str, Any] | None] = [None] * size  # the best validation so far
                   if size > 1 else None)
+    population = ({"seeds": [c.seed for c in configs], "members": size}
 
     if resume:
         datas, epochs = [], set()
@@ -421,9 +421,9 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
         start_epoch = epochs.pop()
         wall_before = max(float(d["wall_s"]) for d in datas)
         partials = [d.get("partial") for d in datas]  # checkpoints between two evaluations
-        for k, out in enumerate(outs):
         bests = [d.get("best") for d in datas]
             if (out / "metrics.csv").exists():
+        for k, out in enumerate(outs):
                 histories[k] = [r for r in read_metrics(out / "metrics.csv")
                                 if r["epoch"] <= start_epoch]
     for cfg, out, history in zip(configs, outs, histories, strict=True):
@@ -458,9 +458,9 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
         bar = tqdm(total=config.epochs, initial=start_epoch, desc=what,
                    unit="ep", dynamic_ncols=True, leave=False)
     eval_seeds = [c.seed + EVAL_SEED_OFFSET for c in configs]
-    t0 = time.perf_counter()
     valid_seeds = [c.seed + VALID_SEED_OFFSET for c in configs]
     loss_sum = torch.zeros(size)
+    t0 = time.perf_counter()
     reward_sum = torch.zeros(size)
     count = 0
     if partials[0]:  # the sums since the last evaluation, as the interrupted run had them
@@ -544,20 +544,20 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
             row = {"epoch": done, "wall_s": wall, "train_reward": rewards[k],
                    "test_reward": evs[k]["mean_reward"],
                    "test_normalised": evs[k]["normalised_reward"], "loss": mean_loss[k]}
-            histories[k].append(row)
             if valids is not None:
                 row.update(valid_reward=valids[k]["mean_reward"],
                            valid_normalised=valids[k]["normalised_reward"])
             out = outs[k]
+            histories[k].append(row)
             if out is not None:
                 _append_line(out / "metrics.csv", _metrics_line(row))
-            if writers[k] is not None:
             if valids is not None and _improves(row, bests[k]):
                 bests[k] = {key: row[key] for key in ("epoch",) + OPTIONAL_METRICS}
                 if out is not None:  # before the checkpoint that records it
                     save_checkpoint(out / BEST_FILE, configs[k], member(k)[0], done,
                                     wall_s=wall, best=bests[k])
                 for key in METRICS_FIELDS[1:]:
+            if writers[k] is not None:
                     if key in row:
                         writers[k].add_scalar(key, row[key], done)
                 writers[k].flush()
@@ -606,9 +606,9 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
         extra: dict[str, Any] = {"learner": learner}
         if diverged[k]:
             extra["diverged"] = diverged[k]
-        results.append(TrainResult(config=configs[k], history=histories[k],
         if bests[k] is not None:
             extra["best"] = bests[k]
                                    checkpoint_path=ckpt_paths[k], checkpoint=checkpoint,
+        results.append(TrainResult(config=configs[k], history=histories[k],
                                    wall_s=wall, extra=extra))
     return results

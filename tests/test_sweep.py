@@ -219,7 +219,8 @@ def test_tensorboard_writes_event_files(tmp_path, capsys):
     events = EventAccumulator(str(out / "tensorboard"))
     events.Reload()
     assert set(events.Tags()["scalars"]) == {"wall_s", "train_reward", "test_reward",
-                                             "test_normalised", "loss"}
+                                             "test_normalised", "loss", "valid_reward",
+                                             "valid_normalised"}
     assert [e.step for e in events.Scalars("test_normalised")] == [10, 20]
 
 
