@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+import protocolscope
 from protocolscope.checkpoint import (
     Checkpoint,
     checkpoint_config,
@@ -124,8 +125,8 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
                 continue
             if any(k in rec and rec[k] is None for k in OPTIONAL_METRICS):
                 continue  # torn within the optional columns
-            rows.append(row)
             row["epoch"] = int(row["epoch"])
+            rows.append(row)
     return rows
 
 
@@ -367,8 +368,8 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
     return best is None or row["valid_normalised"] > best["valid_normalised"]
 
 
-           checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
+           checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
            summary_writer: Any, checkpoint_seconds: float) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
     locked.  One run trains with :class:`Learner`, several with
@@ -388,8 +389,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
     histories: list[list[dict[str, float]]] = [[] for _ in configs]
     partials: list[Any] = [None] * size
     bests: list[dict[str, Any] | None] = [None] * size  # the best validation so far
-                  if size > 1 else None)
     population = ({"seeds": [c.seed for c in configs], "members": size}
+                  if size > 1 else None)
 
     if resume:
         datas, epochs = [], set()
@@ -422,8 +423,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
         wall_before = max(float(d["wall_s"]) for d in datas)
         partials = [d.get("partial") for d in datas]  # checkpoints between two evaluations
         bests = [d.get("best") for d in datas]
-            if (out / "metrics.csv").exists():
         for k, out in enumerate(outs):
+            if (out / "metrics.csv").exists():
                 histories[k] = [r for r in read_metrics(out / "metrics.csv")
                                 if r["epoch"] <= start_epoch]
     for cfg, out, history in zip(configs, outs, histories, strict=True):
@@ -459,8 +460,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                    unit="ep", dynamic_ncols=True, leave=False)
     eval_seeds = [c.seed + EVAL_SEED_OFFSET for c in configs]
     valid_seeds = [c.seed + VALID_SEED_OFFSET for c in configs]
-    loss_sum = torch.zeros(size)
     t0 = time.perf_counter()
+    loss_sum = torch.zeros(size)
     reward_sum = torch.zeros(size)
     count = 0
     if partials[0]:  # the sums since the last evaluation, as the interrupted run had them
@@ -547,8 +548,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
             if valids is not None:
                 row.update(valid_reward=valids[k]["mean_reward"],
                            valid_normalised=valids[k]["normalised_reward"])
-            out = outs[k]
             histories[k].append(row)
+            out = outs[k]
             if out is not None:
                 _append_line(out / "metrics.csv", _metrics_line(row))
             if valids is not None and _improves(row, bests[k]):
@@ -556,8 +557,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                 if out is not None:  # before the checkpoint that records it
                     save_checkpoint(out / BEST_FILE, configs[k], member(k)[0], done,
                                     wall_s=wall, best=bests[k])
-                for key in METRICS_FIELDS[1:]:
             if writers[k] is not None:
+                for key in METRICS_FIELDS[1:]:
                     if key in row:
                         writers[k].add_scalar(key, row[key], done)
                 writers[k].flush()
@@ -608,7 +609,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
             extra["diverged"] = diverged[k]
         if bests[k] is not None:
             extra["best"] = bests[k]
-                                   checkpoint_path=ckpt_paths[k], checkpoint=checkpoint,
         results.append(TrainResult(config=configs[k], history=histories[k],
+                                   checkpoint_path=ckpt_paths[k], checkpoint=checkpoint,
                                    wall_s=wall, extra=extra))
     return results
