@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("protocolscope")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0.0.0+unknown"
-
+from protocolscope.agents import decentralised_agents
 from protocolscope.checkpoint import Checkpoint, load_checkpoint
 from protocolscope.config import TrainConfig
 from protocolscope.episodes import Episodes, sample_episodes
@@ -17,6 +11,7 @@ from protocolscope.evaluate import evaluate
 from protocolscope.games import GAMES, Game, make_game
 from protocolscope.mnist import load_mnist
 from protocolscope.train import TrainResult, train
+from protocolscope.version import __version__
 
 __all__ = [
     "GAMES",
@@ -27,6 +22,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "__version__",
+    "decentralised_agents",
     "evaluate",
     "load_checkpoint",
     "load_mnist",

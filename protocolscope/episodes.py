@@ -36,13 +36,13 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
-import protocolscope
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import check_rollout_request
 from protocolscope.games import GAMES, Game, make_game
 from protocolscope.rollout import rollout
 from protocolscope.storage import atomic_write_bytes
+from protocolscope.version import __version__
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
@@ -607,6 +607,6 @@ def sample_episodes(
         received_from=routing_from_heard(episode_major(rec["heard"]), alive),
         meta={"seed": seed, "channel": channel, "split": split,
               "checkpoint": str(checkpoint.path), "epoch": checkpoint.epoch,
-              "sigma": cfg.sigma, "version": protocolscope.__version__,
+              "sigma": cfg.sigma, "version": __version__,
               "oracle_reward": game.oracle_reward(), **describe_game(game)},
     )

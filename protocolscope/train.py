@@ -26,7 +26,6 @@ from typing import Any
 
 import torch
 
-import protocolscope
 from protocolscope.checkpoint import (
     Checkpoint,
     checkpoint_config,
@@ -41,6 +40,7 @@ from protocolscope.memory import check_memory
 from protocolscope.population import PopulationLearner
 from protocolscope.rundir import RunLock, lock_run_dir
 from protocolscope.storage import append_line, atomic_write_text, git_revision, reason
+from protocolscope.version import __version__
 
 #: every row has these; a metrics.csv from before validation has only these
 REQUIRED_METRICS = ("epoch", "wall_s", "train_reward", "test_reward", "test_normalised", "loss")
@@ -432,7 +432,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
             continue
         atomic_write_text(out / "config.json", cfg.to_json() + "\n")
         record = {
-            "version": protocolscope.__version__,
+            "version": __version__,
             "git_revision": git_revision(),
             "command": sys.argv,
             "seed": cfg.seed,
@@ -599,7 +599,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
                  else "")
         raise TrainingStopped(f"training stopped on request at epoch {stopped_at}{where}")
     results = []
-    meta = {"version": protocolscope.__version__, "git_revision": git_revision(), "wall_s": wall}
+    meta = {"version": __version__, "git_revision": git_revision(), "wall_s": wall}
     for k in range(size):
         net = member(k)[0].eval()
         checkpoint = Checkpoint(path=ckpt_paths[k] or Path("<memory>"), config=configs[k],

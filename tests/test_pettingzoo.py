@@ -19,7 +19,7 @@ pytest.importorskip("pettingzoo")
 from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 
 import protocolscope  # noqa: E402
-from protocolscope.agents import AgentPolicy, play_decentralised  # noqa: E402
+from protocolscope.agents import AgentPolicy, decentralised_agents, play_decentralised  # noqa: E402
 from protocolscope.dru import DRU  # noqa: E402
 from protocolscope.errors import ProtocolscopeError  # noqa: E402
 from protocolscope.pettingzoo_env import parallel_env  # noqa: E402
@@ -180,7 +180,7 @@ def test_decentralised_agents_replay_the_batched_rollout_exactly(checkpoints, ke
     ckpt = checkpoints[key]
     cfg, game, net = ckpt.config, ckpt.game, ckpt.net
     env = parallel_env(cfg.game, split="test", **game.config())
-    agents = ckpt.agents()
+    agents = decentralised_agents(ckpt)
     assert [p.name for p in agents] == env.possible_agents
     n_episodes, seed = 25, 100
     for i in range(n_episodes):

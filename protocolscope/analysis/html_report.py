@@ -157,7 +157,7 @@ def pre(text: str) -> str:
 
 def render_page(title: str, sections: Sequence[Section], subtitle: str = "") -> str:
     """The whole page: inline style, a table of contents, the sections; no script."""
-    import protocolscope
+    from protocolscope.version import __version__
 
     toc = "".join(f'<li><a href="#{s.anchor}">{esc(s.title)}</a></li>' for s in sections)
     body = "".join(f'<section id="{s.anchor}"><h2>{esc(s.title)}</h2>{s.body}</section>'
@@ -166,7 +166,7 @@ def render_page(title: str, sections: Sequence[Section], subtitle: str = "") -> 
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{esc(title)}</title><style>{_STYLE}</style></head><body>"
             f"<h1>{esc(title)}</h1>{sub}<nav><ul>{toc}</ul></nav>{body}"
-            f'<p class="note">protocolscope {esc(protocolscope.__version__)}; '
+            f'<p class="note">protocolscope {esc(__version__)}; '
             "figures are embedded, nothing is loaded from elsewhere.</p></body></html>\n")
 
 
