@@ -16,6 +16,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import protocolscope
 from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainConfig
@@ -90,8 +91,11 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
                    default=argparse.SUPPRESS, help="one network per agent (the paper's -NS)")
     types = {"int": int, "float": float, "str": str, "int | None": int,
              "float | None": float, "str | None": str}
+    p.add_argument("--game-param", dest="game_params", type=game_param, action="append",
+                   default=argparse.SUPPRESS, metavar="NAME=VALUE",
+                   help=FIELD_HELP["game_params"])
     for f in dataclasses.fields(TrainConfig):
-        if f.name in ("game", "method", "share_parameters"):
+        if f.name in ("game", "method", "share_parameters", "game_params"):
             continue
         flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
         text = FIELD_HELP.get(f.name, "") + ("" if f.default is None
@@ -116,9 +120,22 @@ def add_rollout_flags(p: argparse.ArgumentParser) -> None:
                    help="DIAL channel: thresholded (execution) or noisy (training)")
 
 
+def game_param(text: str) -> tuple[str, Any]:
+    """argparse type of ``--game-param``: ``NAME=VALUE``, VALUE read as JSON, else a string."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"a game option is NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), json.loads(value)
+    except ValueError:
+        return name.strip(), value
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     names = [f.name for f in dataclasses.fields(TrainConfig)]
     given = {name: getattr(args, name) for name in names if hasattr(args, name)}
+    if "game_params" in given:
+        given["game_params"] = dict(given["game_params"])
     if args.preset is not None:
         return TrainConfig.from_preset(args.preset, **given)
     return TrainConfig(**given)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.games import GAMES, Game, make_game
+from protocolscope.games import Game, game_class, make_game
 from protocolscope.methods import METHODS
 
 NS_INITS = ("independent", "copy")
@@ -50,6 +50,8 @@ FIELD_HELP = {
     "n_steps": "steps per episode (default: the game's, e.g. 4n-6 for switch)",
     "message_bits": "bits per message (MNIST games; default 1)",
     "mnist_dir": "directory of MNIST IDX files (default: the embedded 5,000 digits)",
+    "game_params": "NAME=VALUE: an option of the game that has no flag of its own (lewis: "
+                   "n_objects=8; VALUE is read as JSON, else as a string); repeatable",
     "epochs": "training epochs; one epoch is one batch of parallel episodes",
     "batch_size": "parallel episodes per epoch (B)",
     "hidden": "hidden size of every C-Net layer",
@@ -102,6 +104,8 @@ class TrainConfig:
     n_steps: int | None = None
     message_bits: int | None = None
     mnist_dir: str | None = None
+    #: the game's other options, by name (a registered game's own: lewis's n_objects)
+    game_params: dict[str, Any] = field(default_factory=dict)
     # learning
     epochs: int = 5000
     batch_size: int = 32
@@ -159,7 +163,7 @@ class TrainConfig:
 
     def validate(self) -> None:
         self._check_numbers()
-        require(self.game in GAMES, f"unknown game {self.game!r}; choose one of {', '.join(GAMES)}")
+        game_class(self.game)  # an unknown game: one line saying how to register one
         require(self.method in METHODS,
                 f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
         for name in ("epochs", "batch_size", "hidden", "target_update", "eval_every",
@@ -213,7 +217,13 @@ class TrainConfig:
 
     def game_options(self) -> dict[str, Any]:
         """The options of :func:`make_game` that this config sets."""
-        known = {spec.name for spec in GAMES[self.game].options}
+        known = {spec.name for spec in game_class(self.game).options}
+        require(isinstance(self.game_params, dict),
+                f"game_params must be a table of options, got {self.game_params!r}")
+        fields = ("n_agents", "n_steps", "message_bits", "mnist_dir")
+        twice = sorted(set(self.game_params) & set(fields))
+        require(not twice, f"game_params: set {twice[0] if twice else ''} with its own "
+                           "field (flag), not in game_params")
         options = {
             "n_agents": self.n_agents,
             "n_steps": self.n_steps,
@@ -221,6 +231,7 @@ class TrainConfig:
             "mnist_dir": self.mnist_dir,
         }
         given = {k: v for k, v in options.items() if v is not None}
+        given.update(self.game_params)
         unknown = sorted(set(given) - known)
         if unknown:
             raise ProtocolscopeError(f"game {self.game!r} has no option {unknown[0]!r}")

@@ -16,7 +16,7 @@ from protocolscope.errors import ProtocolscopeError
 from protocolscope.mnist import ENV_VAR
 
 ROOT = Path(__file__).resolve().parents[1]
-GAME_NAMES = ["switch", "colour-digit", "multi-step", "parity"]
+GAME_NAMES = ["switch", "colour-digit", "multi-step", "parity", "lewis"]
 
 
 SUBPROCESS_ARGS = {
@@ -96,7 +96,10 @@ def test_rollout_is_seeded(capsys):
     ("argv", "message"),
     [
         (["rollout", "nope"], "protocolscope: error: unknown game 'nope'; choose one of "
-                              "switch, colour-digit, multi-step, parity"),
+                              "switch, colour-digit, multi-step, parity, lewis (a game from "
+                              "outside protocolscope must be registered first: "
+                              "protocolscope.games.register or an entry point of group "
+                              "'protocolscope.games', docs/extending.md)"),
         (["rollout", "parity", "--episodes", "0"],
          "protocolscope: error: episodes must be a positive integer, got 0"),
         (["rollout", "colour-digit", "--mnist-dir", "/no/such/mnist", "--episodes", "5"],

@@ -17,7 +17,7 @@ from protocolscope import GAMES, ProtocolscopeError, make_game
 from protocolscope.games.base import sample_legal
 from protocolscope.games.colour_digit import colour_digit_reward
 
-ALL_GAMES = ("switch", "colour-digit", "multi-step", "parity")
+ALL_GAMES = ("switch", "colour-digit", "multi-step", "parity", "lewis")
 
 
 def gen(seed: int = 0) -> torch.Generator:
@@ -543,7 +543,8 @@ def test_parity_without_communication_gets_zero():
 
 
 # ================================================================= every game
-SMALL = {"switch": {}, "colour-digit": {}, "multi-step": {"n_steps": 3}, "parity": {}}
+SMALL = {"switch": {}, "colour-digit": {}, "multi-step": {"n_steps": 3}, "parity": {},
+         "lewis": {}}
 
 
 @pytest.mark.parametrize("name", ALL_GAMES)
@@ -607,7 +608,7 @@ def test_config_rebuilds_the_game(name):
     assert GAMES[name] is type(game)
 
 
-def test_registry_lists_all_four_games():
+def test_registry_lists_every_builtin_game():
     assert tuple(GAMES) == ALL_GAMES
 
 

@@ -25,7 +25,7 @@ from protocolscope.errors import ProtocolscopeError  # noqa: E402
 from protocolscope.pettingzoo_env import parallel_env  # noqa: E402
 from protocolscope.rollout import rollout  # noqa: E402
 
-GAME_NAMES = ("switch", "colour-digit", "multi-step", "parity")
+GAME_NAMES = ("switch", "colour-digit", "multi-step", "parity", "lewis")
 
 
 def random_episode(env, seed):
