@@ -17,10 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.errors import require
+from protocolscope.rundir import (
+    METRICS_FIELDS,
+    METRICS_FILE,
+    expand_run_dirs,
+    read_config,
+    read_metrics,
+)
 from protocolscope.storage import atomic_save_figure
 from protocolscope.sweep import format_value
-from protocolscope.train import METRICS_FIELDS, read_metrics
 
 METRICS = METRICS_FIELDS[1:]
 #: config fields that do not make two runs different configurations
@@ -56,34 +62,11 @@ class Plot:
     skipped: tuple[Path, ...]  # run directories without any value of the metric yet
 
 
-def _is_run(path: Path) -> bool:
-    return (path / "metrics.csv").is_file() and (path / "config.json").is_file()
-
-
-def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
-    """Run directories: each path itself, or a sweep directory's run subdirectories."""
-    out = []
-    for path in map(Path, paths):
-        if _is_run(path):
-            out.append(path)
-            continue
-        require(path.is_dir(), f"{path}: no such run or sweep directory")
-        runs = sorted(p for p in path.iterdir() if p.is_dir() and _is_run(p))
-        require(runs, f"{path}: not a run directory (no metrics.csv and config.json) "
-                      "and no run directories in it")
-        out.extend(runs)
-    require(out, "no run directories given")
-    return out
-
-
 def load_run(path: str | Path) -> RunCurve:
+    """A run directory's config (as saved) and ``metrics.csv`` rows."""
     path = Path(path)
-    try:
-        config = json.loads((path / "config.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
-        raise ProtocolscopeError(f"{path / 'config.json'}: not a readable config ({err})") from None
-    require(isinstance(config, dict), f"{path / 'config.json'}: not a config")
-    return RunCurve(path=path, config=config, rows=read_metrics(path / "metrics.csv"))
+    return RunCurve(path=path, config=read_config(path),
+                    rows=read_metrics(path / METRICS_FILE))
 
 
 def group_runs(runs: list[RunCurve], metric: str = "test_normalised") -> list[CurveGroup]:

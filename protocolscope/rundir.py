@@ -1,4 +1,11 @@
-"""The run directory: who may write it.
+"""The run directory: its format, and who may write it (docs/rundir.md).
+
+This module owns every file of a run directory: creating, refusing and resuming one
+(:func:`open_run_dir`, :func:`plan` for a sweep), the config check of a resume, the
+``run.json`` record of every sitting (:func:`start_files`), ``metrics.csv``
+(:func:`read_metrics`, :func:`append_metrics`), the checkpoint, ``best.pt`` and
+snapshot paths, and the TensorBoard sink.  The training loop, the sweeps, ``plot``
+and the analysis scripts call it instead of knowing the file names.
 
 A live process that trains, resumes or overwrites a run directory holds its lock,
 ``DIR/.lock``: an exclusive ``fcntl.flock`` on that file.  A second process that tries
@@ -15,15 +22,21 @@ because deleting a lock file races with a process that has just opened it.
 
 from __future__ import annotations
 
+import csv
+import dataclasses
+import io
 import json
 import os
 import socket
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
-from protocolscope.errors import ProtocolscopeError
-from protocolscope.storage import reason
+from protocolscope.config import TrainConfig
+from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.storage import append_line, atomic_write_text, reason
 
 LOCK_FILE = ".lock"
 
@@ -95,3 +108,301 @@ def lock_run_dir(directory: str | Path) -> RunLock:
     except OSError:
         pass
     return RunLock(directory, fd)
+
+
+# ----------------------------------------------------------------- the format (docs/rundir.md)
+
+CONFIG_FILE = "config.json"
+RECORD_FILE = "run.json"
+METRICS_FILE = "metrics.csv"
+CHECKPOINT_FILE = "checkpoint.pt"
+BEST_FILE = "best.pt"
+SNAPSHOT_DIR = "snapshots"
+TENSORBOARD_DIR = "tensorboard"
+#: a directory with any of these holds a run
+RUN_FILES = (CHECKPOINT_FILE, METRICS_FILE, CONFIG_FILE)
+#: every row has these; a metrics.csv from before validation has only these
+REQUIRED_METRICS = ("epoch", "wall_s", "train_reward", "test_reward", "test_normalised", "loss")
+#: empty in a row without validation (``valid_episodes = 0``), absent from older files
+OPTIONAL_METRICS = ("valid_reward", "valid_normalised")
+METRICS_FIELDS = REQUIRED_METRICS + OPTIONAL_METRICS
+#: what ``run.json`` keeps of every sitting of a run (its ``segments``, oldest first)
+SEGMENT_FIELDS = ("version", "git_revision", "command", "torch", "started_at",
+                  "resumed_from_epoch")
+
+
+def member_dir(out_dir: str | Path, seed: int) -> Path:
+    """The run directory of the member of seed ``seed`` of a population in ``out_dir``."""
+    return Path(out_dir) / f"seed-{seed}"
+
+
+def snapshot_path(directory: Path, epoch: int) -> Path:
+    """``DIR/snapshots/epoch<NNNNNNN>.pt``, its folder created."""
+    folder = Path(directory) / SNAPSHOT_DIR
+    try:
+        folder.mkdir(exist_ok=True)
+    except OSError as err:
+        raise ProtocolscopeError(f"cannot create {folder}: {reason(err)}") from None
+    return folder / f"epoch{epoch:07d}.pt"
+
+
+def is_run(path: Path) -> bool:
+    """Whether ``path`` is a run directory that can be read (metrics.csv and config.json)."""
+    return (path / METRICS_FILE).is_file() and (path / CONFIG_FILE).is_file()
+
+
+def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
+    """Run directories: each path itself, or a sweep directory's run subdirectories."""
+    out = []
+    for path in map(Path, paths):
+        if is_run(path):
+            out.append(path)
+            continue
+        require(path.is_dir(), f"{path}: no such run or sweep directory")
+        runs = sorted(p for p in path.iterdir() if p.is_dir() and is_run(p))
+        require(runs, f"{path}: not a run directory (no metrics.csv and config.json) "
+                      "and no run directories in it")
+        out.extend(runs)
+    require(out, "no run directories given")
+    return out
+
+
+def read_config(directory: str | Path) -> dict[str, Any]:
+    """The fields of ``DIR/config.json`` as saved (not validated: plots read old runs)."""
+    path = Path(directory) / CONFIG_FILE
+    try:
+        config = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise ProtocolscopeError(f"{path}: not a readable config ({err})") from None
+    require(isinstance(config, dict), f"{path}: not a config")
+    return config
+
+
+def read_record(directory: str | Path) -> dict[str, Any]:
+    """``DIR/run.json`` (an empty dict if absent or unreadable)."""
+    try:
+        record = json.loads((Path(directory) / RECORD_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def segments(record: dict[str, Any]) -> list[dict[str, Any]]:
+    """The sittings of a ``run.json`` record, oldest first (one for a file from before
+    segments)."""
+    found = record.get("segments")
+    if isinstance(found, list):
+        return [seg for seg in found if isinstance(seg, dict)]
+    return [{k: record.get(k) for k in SEGMENT_FIELDS}] if record else []
+
+
+# ----------------------------------------------------------------- metrics.csv
+
+
+def metrics_line(row: dict[str, float]) -> str:
+    """One ``metrics.csv`` line; an absent optional value is left empty."""
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerow(
+        [row["epoch"]] + [f"{row[k]:.9g}" if k in row else "" for k in METRICS_FIELDS[1:]])
+    return buf.getvalue()
+
+
+def write_metrics(directory: Path, rows: list[dict[str, float]]) -> None:
+    """``DIR/metrics.csv`` with its header and ``rows``, atomically."""
+    atomic_write_text(directory / METRICS_FILE, ",".join(METRICS_FIELDS) + "\n"
+                      + "".join(metrics_line(r) for r in rows))
+
+
+def append_metrics(directory: Path, row: dict[str, float]) -> None:
+    """One row more: one write, fsync'ed; a failed write leaves no torn line."""
+    append_line(directory / METRICS_FILE, metrics_line(row))
+
+
+def read_metrics(path: str | Path) -> list[dict[str, float]]:
+    """Rows of a ``metrics.csv``; a torn last line (a crash mid-write) is dropped.
+
+    A row has every :data:`REQUIRED_METRICS` key, and the :data:`OPTIONAL_METRICS` keys
+    that its file has and its line fills.
+    """
+    rows = []
+    with open(path, encoding="utf-8") as fh:
+        for rec in csv.DictReader(fh):
+            try:
+                row = {k: float(rec[k]) for k in REQUIRED_METRICS}
+                row.update({k: float(rec[k]) for k in OPTIONAL_METRICS if rec.get(k)})
+            except (TypeError, ValueError, KeyError):
+                continue
+            if any(k in rec and rec[k] is None for k in OPTIONAL_METRICS):
+                continue  # torn within the optional columns
+            row["epoch"] = int(row["epoch"])
+            rows.append(row)
+    return rows
+
+
+# ----------------------------------------------------------------- create, refuse, resume
+
+
+def changed_fields(saved: TrainConfig, config: TrainConfig) -> list[str]:
+    """The config fields in which ``config`` differs from a saved run's, less ``epochs``
+    (the one field a resume may change)."""
+    return [f.name for f in dataclasses.fields(TrainConfig)
+            if f.name != "epochs" and getattr(saved, f.name) != getattr(config, f.name)]
+
+
+def _different(out: Path) -> str:
+    return f"{out}: --resume with a different config than the saved run (only --epochs may change)"
+
+
+def require_same_config(out: Path, config: TrainConfig) -> None:
+    """Refuse to resume ``out`` with another config than its ``config.json`` (if readable)."""
+    try:
+        saved = TrainConfig.from_dict(json.loads((out / CONFIG_FILE).read_text()))
+    except (OSError, ValueError, TypeError):
+        return  # unreadable or absent: nothing to compare with, and nothing to keep
+    require(not changed_fields(saved, config), _different(out))
+
+
+def resumable_checkpoint(out: Path, config: TrainConfig) -> dict[str, Any]:
+    """The raw ``DIR/checkpoint.pt`` of a run that ``config`` may resume, or one line why
+    not (another config, past ``epochs``, inference-only)."""
+    from protocolscope.checkpoint import checkpoint_config, read_checkpoint_file
+
+    path = out / CHECKPOINT_FILE
+    data = read_checkpoint_file(path)
+    require(not changed_fields(checkpoint_config(data, path), config), _different(out))
+    require(int(data["epoch"]) <= config.epochs,
+            f"{out}: the saved run is at epoch {data['epoch']}, past --epochs {config.epochs}")
+    require("optimizer" in data and "rng" in data,
+            f"{path}: an inference-only checkpoint cannot be resumed")
+    return data
+
+
+def open_run_dir(out: Path, resume: bool, overwrite: bool,
+                 config: TrainConfig) -> tuple[RunLock, bool]:
+    """Create and lock ``out`` and check what it holds; returns (the lock, resume).
+
+    Without ``resume`` or ``overwrite`` a directory that holds a run is refused;
+    ``overwrite`` removes the run's files (and ``best.pt``).  A ``resume`` of a directory
+    that holds a run but no checkpoint yet (killed before its first one) starts it over,
+    with a notice: there is nothing to keep.
+    """
+    require(not (resume and overwrite), "choose one of --resume and --overwrite")
+    try:
+        is_file = out.exists() and not out.is_dir()
+    except OSError:  # e.g. a name too long: mkdir below says so
+        is_file = False
+    if is_file:
+        raise ProtocolscopeError(f"output path {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ProtocolscopeError(f"cannot create output directory {out}: {reason(err)}") from None
+    require(os.access(out, os.W_OK), f"output directory {out} is not writable")
+    lock = lock_run_dir(out)  # before looking at the files: no one else changes them now
+    try:
+        existing = [f for f in RUN_FILES if (out / f).exists()]
+        if resume and not (out / CHECKPOINT_FILE).exists():
+            require(existing, f"{out}: nothing to resume (no checkpoint.pt)")
+            require_same_config(out, config)
+            print(f"protocolscope: notice: {out} has no checkpoint yet (stopped before its "
+                  "first one); starting it over", file=sys.stderr, flush=True)
+            resume, overwrite = False, True
+        elif not resume and existing and not overwrite:
+            raise ProtocolscopeError(
+                f"{out} already holds a run ({', '.join(existing)}); "
+                "use --resume to continue it or --overwrite to replace it"
+            )
+        if overwrite:
+            for f in existing + [BEST_FILE]:
+                try:
+                    (out / f).unlink(missing_ok=True)
+                except OSError as err:
+                    raise ProtocolscopeError(f"cannot remove {out / f}: {reason(err)}") from None
+    except BaseException:
+        lock.release()
+        raise
+    return lock, resume
+
+
+def plan(config: TrainConfig, out: Path) -> tuple[str, str]:
+    """What a sweep does with a run directory, as (action, error): ``skip`` (finished),
+    ``resume``, ``overwrite`` (started but no checkpoint yet: nothing to keep), ``fresh``
+    or ``fail`` (unreadable, or another config)."""
+    from protocolscope.checkpoint import read_checkpoint_file
+
+    ckpt = out / CHECKPOINT_FILE
+    if not ckpt.exists():
+        started = any((out / f).exists() for f in RUN_FILES)
+        return ("overwrite" if started else "fresh"), ""
+    try:
+        data = read_checkpoint_file(ckpt)
+        saved = TrainConfig.from_dict(json.loads(data["config"]))
+    except (ProtocolscopeError, ValueError, TypeError) as err:
+        return "fail", " ".join(str(err).split()) or "unknown error"
+    changed = changed_fields(saved, config)
+    if changed:
+        f = changed[0]
+        return "fail", (f"{out} holds a run with a different config ({f}: saved "
+                        f"{getattr(saved, f)!r}, spec {getattr(config, f)!r}); "
+                        "move it away or change the spec")
+    return ("skip" if int(data["epoch"]) == config.epochs else "resume"), ""
+
+
+def start_files(out: Path, config: TrainConfig, *, resumed_from: int | None,
+                history: list[dict[str, float]], extra: dict[str, Any]) -> None:
+    """Write ``config.json``, ``run.json`` (this sitting appended to the earlier ones of a
+    resumed run; ``extra`` adds keys such as ``data`` and ``population``) and
+    ``metrics.csv`` (its header and ``history``) at the start of a sitting."""
+    import torch
+
+    from protocolscope.storage import git_revision
+    from protocolscope.version import __version__
+
+    atomic_write_text(out / CONFIG_FILE, config.to_json() + "\n")
+    record = {
+        "version": __version__,
+        "git_revision": git_revision(),
+        "command": sys.argv,
+        "seed": config.seed,
+        "torch": torch.__version__,
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "resumed_from_epoch": resumed_from,
+        **extra,
+    }
+    record["segments"] = segments(read_record(out)) if resumed_from is not None else []
+    record["segments"].append({k: record[k] for k in SEGMENT_FIELDS})
+    atomic_write_text(out / RECORD_FILE, json.dumps(record, indent=2) + "\n")
+    write_metrics(out, history)
+
+
+# ----------------------------------------------------------------- log sinks
+
+
+def summary_writer_class() -> Any:
+    """``torch.utils.tensorboard.SummaryWriter``, or a one-line error saying what to install."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ProtocolscopeError(
+            'tensorboard logging needs the tensorboard package: '
+            'pip install "protocolscope[tensorboard]"'
+        ) from None
+    return SummaryWriter
+
+
+def open_summary_writer(summary_writer: Any, out: Path, purge_step: int) -> Any:
+    """A TensorBoard writer of ``DIR/tensorboard``; ``purge_step`` drops the events a
+    resumed run logged after its checkpoint."""
+    directory = out / TENSORBOARD_DIR
+    try:
+        return summary_writer(str(directory), purge_step=purge_step)
+    except OSError as err:
+        raise ProtocolscopeError(f"cannot write {directory}: {reason(err)}") from None
+
+
+def log_scalars(writer: Any, row: dict[str, float]) -> None:
+    """A ``metrics.csv`` row's values as TensorBoard scalars at its epoch."""
+    for key in METRICS_FIELDS[1:]:
+        if key in row:
+            writer.add_scalar(key, row[key], row["epoch"])
+    writer.flush()

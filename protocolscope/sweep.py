@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from protocolscope import rundir
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.storage import atomic_write_text
@@ -363,7 +364,7 @@ def _checkpoint_epoch(out: Path) -> int | None:
     from protocolscope.checkpoint import read_checkpoint_file
 
     try:
-        return int(read_checkpoint_file(out / "checkpoint.pt")["epoch"])
+        return int(read_checkpoint_file(out / rundir.CHECKPOINT_FILE)["epoch"])
     except (ProtocolscopeError, KeyError, TypeError, ValueError):
         return None
 
@@ -395,36 +396,16 @@ def _one_line(message: str) -> str:
 
 
 def plan_run(config: TrainConfig, out: Path) -> tuple[str, str]:
-    """(action, error) for a run directory: ``skip`` (finished), ``resume``, ``overwrite``
-    (started but no checkpoint yet: nothing to keep), ``fresh`` or ``fail``."""
-    from protocolscope.checkpoint import read_checkpoint_file
-    from protocolscope.train import RUN_FILES
+    """(action, error) for a run directory: :func:`protocolscope.rundir.plan`."""
+    from protocolscope.rundir import plan
 
-    ckpt = out / "checkpoint.pt"
-    if not ckpt.exists():
-        started = any((out / f).exists() for f in RUN_FILES)
-        return ("overwrite" if started else "fresh"), ""
-    try:
-        data = read_checkpoint_file(ckpt)
-        saved = TrainConfig.from_dict(json.loads(data["config"]))
-    except (ProtocolscopeError, ValueError, TypeError) as err:
-        return "fail", _one_line(str(err))
-    changed = [f for f in FIELD_TYPES if f not in ("epochs", "preset")
-               and getattr(saved, f) != getattr(config, f)]
-    if changed:
-        f = changed[0]
-        return "fail", (f"{out} holds a run with a different config ({f}: saved "
-                        f"{getattr(saved, f)!r}, spec {getattr(config, f)!r}); "
-                        "move it away or change the spec")
-    if int(data["epoch"]) == config.epochs:
-        return "skip", ""
-    return "resume", ""
+    return plan(config, out)
 
 
 def metrics_summary(out: Path) -> dict[str, Any]:
-    from protocolscope.train import read_metrics
+    from protocolscope.rundir import METRICS_FILE, read_metrics
 
-    path = out / "metrics.csv"
+    path = out / METRICS_FILE
     try:
         rows = read_metrics(path) if path.is_file() else []
     except OSError:
@@ -564,8 +545,8 @@ SYNC_SECONDS = 2.0
 RAY_MAX_RETRIES = 3
 #: the directory a Ray task trains in on its node (default: the node's temp directory)
 SCRATCH_ENV = "PROTOCOLSCOPE_SCRATCH"
-_CHECKPOINT = "checkpoint.pt"
-_METRICS = "metrics.csv"
+_CHECKPOINT = rundir.CHECKPOINT_FILE
+_METRICS = rundir.METRICS_FILE
 
 
 def _shippable(rel: str) -> bool:
@@ -1061,9 +1042,9 @@ def run_sweep(
         except ImportError:
             raise ProtocolscopeError(RAY_MISSING) from None
     if tensorboard:
-        from protocolscope.train import _summary_writer_class
+        from protocolscope.rundir import summary_writer_class
 
-        _summary_writer_class()  # fail now, not in every run
+        summary_writer_class()  # fail now, not in every run
     out = Path(out_dir)
     require(not out.exists() or out.is_dir(), f"sweep directory {out} is not a directory")
     try:

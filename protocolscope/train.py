@@ -1,21 +1,17 @@
-"""The training loop: CleanRL-style, one readable function.
+"""The training loop: CleanRL-style, one readable function (:func:`_train`).
 
-``train(config, out_dir)`` writes ``out_dir/config.json``, ``out_dir/run.json``
-(package version, git revision, command; a resumed run lists every sitting under
-``segments``), ``out_dir/metrics.csv`` (one row per
-evaluation) and ``out_dir/checkpoint.pt`` (periodically and at the end, always
-atomically).  ``resume=True`` continues from the last checkpoint exactly.  While it
-trains, the process holds the run directory's lock (:mod:`protocolscope.rundir`).
+``train(config, out_dir)`` trains and writes the run directory that
+:mod:`protocolscope.rundir` defines (docs/rundir.md): ``config.json``, ``run.json``,
+``metrics.csv`` (one row per evaluation), ``checkpoint.pt`` (periodically and at the
+end, always atomically) and ``best.pt`` (the best validation so far).  ``resume=True``
+continues from the last checkpoint exactly.  While it trains, the process holds the run
+directory's lock.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import json
 import math
-import os
 import sys
 import threading
 import time
@@ -26,34 +22,30 @@ from typing import Any
 
 import torch
 
-from protocolscope.checkpoint import (
-    Checkpoint,
-    checkpoint_config,
-    read_checkpoint_file,
-    save_checkpoint,
-)
+from protocolscope import rundir
+from protocolscope.checkpoint import Checkpoint, save_checkpoint
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import evaluate_members, evaluate_network
 from protocolscope.learner import Learner
 from protocolscope.memory import check_memory
 from protocolscope.population import PopulationLearner
-from protocolscope.rundir import RunLock, lock_run_dir
-from protocolscope.storage import append_line, atomic_write_text, git_revision, reason
+from protocolscope.rundir import (  # noqa: F401 - also importable from here, as before
+    METRICS_FIELDS,
+    RUN_FILES,
+    RunLock,
+    lock_run_dir,
+    member_dir,
+    read_metrics,
+)
+from protocolscope.storage import git_revision
 from protocolscope.version import __version__
 
-#: every row has these; a metrics.csv from before validation has only these
-REQUIRED_METRICS = ("epoch", "wall_s", "train_reward", "test_reward", "test_normalised", "loss")
-#: empty in a row without validation (``valid_episodes = 0``), absent from older files
-OPTIONAL_METRICS = ("valid_reward", "valid_normalised")
-METRICS_FIELDS = REQUIRED_METRICS + OPTIONAL_METRICS
 #: evaluation episodes come from their own generator, so evaluating never changes training
 EVAL_SEED_OFFSET = 1_000_003
 #: validation episodes too: another generator, on the training split (docs/rundir.md)
 VALID_SEED_OFFSET = 2_000_029
 VALID_SPLIT = "train"
-RUN_FILES = ("checkpoint.pt", "metrics.csv", "config.json")  # "holds a run"
-BEST_FILE = "best.pt"  # removed by --overwrite with the files above
 #: default bound on the wall time between two checkpoints: a crash loses at most this much
 CHECKPOINT_SECONDS = 120.0
 _clock = time.monotonic  # the checkpoint cadence's clock (a test may replace it)
@@ -97,133 +89,6 @@ class TrainResult:
         return self.history[-1] if self.history else {}
 
 
-def _metrics_line(row: dict[str, float]) -> str:
-    buf = io.StringIO()
-    csv.writer(buf, lineterminator="\n").writerow(
-        [row["epoch"]] + [f"{row[k]:.9g}" if k in row else "" for k in METRICS_FIELDS[1:]]
-    )
-    return buf.getvalue()
-
-
-def _append_line(path: Path, line: str) -> None:
-    append_line(path, line)  # one write, fsync'ed; a failed write leaves no torn line
-
-
-def read_metrics(path: str | Path) -> list[dict[str, float]]:
-    """Rows of a ``metrics.csv``; a torn last line (a crash mid-write) is dropped.
-
-    A row has every :data:`REQUIRED_METRICS` key, and the :data:`OPTIONAL_METRICS` keys
-    that its file has and its line fills.
-    """
-    rows = []
-    with open(path, encoding="utf-8") as fh:
-        for rec in csv.DictReader(fh):
-            try:
-                row = {k: float(rec[k]) for k in REQUIRED_METRICS}
-                row.update({k: float(rec[k]) for k in OPTIONAL_METRICS if rec.get(k)})
-            except (TypeError, ValueError, KeyError):
-                continue
-            if any(k in rec and rec[k] is None for k in OPTIONAL_METRICS):
-                continue  # torn within the optional columns
-            row["epoch"] = int(row["epoch"])
-            rows.append(row)
-    return rows
-
-
-#: what ``run.json`` keeps of every sitting of a run (its ``segments``, oldest first)
-SEGMENT_FIELDS = ("version", "git_revision", "command", "torch", "started_at",
-                  "resumed_from_epoch")
-
-
-def _earlier_segments(out: Path) -> list[dict]:
-    """The sittings recorded in ``out/run.json`` before this resume (none if unreadable)."""
-    try:
-        old = json.loads((out / "run.json").read_text())
-    except (OSError, ValueError):
-        return []
-    if not isinstance(old, dict):
-        return []
-    segments = old.get("segments")
-    if isinstance(segments, list):
-        return [seg for seg in segments if isinstance(seg, dict)]
-    return [{k: old.get(k) for k in SEGMENT_FIELDS}]  # a run.json from before segments
-
-
-def _prepare_dir(out: Path, resume: bool, overwrite: bool,
-                 config: TrainConfig) -> tuple[RunLock, bool]:
-    """Create and lock ``out`` and check what it holds; returns (the lock, resume).
-
-    A ``resume`` of a directory that holds a run but no checkpoint yet (killed before
-    its first one) starts it over, with a notice: there is nothing to keep.
-    """
-    require(not (resume and overwrite), "choose one of --resume and --overwrite")
-    try:
-        is_file = out.exists() and not out.is_dir()
-    except OSError:  # e.g. a name too long: mkdir below says so
-        is_file = False
-    if is_file:
-        raise ProtocolscopeError(f"output path {out} exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ProtocolscopeError(f"cannot create output directory {out}: {reason(err)}") from None
-    require(os.access(out, os.W_OK), f"output directory {out} is not writable")
-    lock = lock_run_dir(out)  # before looking at the files: no one else changes them now
-    try:
-        existing = [f for f in RUN_FILES if (out / f).exists()]
-        if resume and not (out / "checkpoint.pt").exists():
-            require(existing, f"{out}: nothing to resume (no checkpoint.pt)")
-            _require_same_config(out, config)
-            print(f"protocolscope: notice: {out} has no checkpoint yet (stopped before its "
-                  "first one); starting it over", file=sys.stderr, flush=True)
-            resume, overwrite = False, True
-        elif not resume and existing and not overwrite:
-            raise ProtocolscopeError(
-                f"{out} already holds a run ({', '.join(existing)}); "
-                "use --resume to continue it or --overwrite to replace it"
-            )
-        if overwrite:
-            for f in existing + [BEST_FILE] * (out / BEST_FILE).exists():
-                try:
-                    (out / f).unlink()
-                except OSError as err:
-                    raise ProtocolscopeError(f"cannot remove {out / f}: {reason(err)}") from None
-    except BaseException:
-        lock.release()
-        raise
-    return lock, resume
-
-
-def _require_same_config(out: Path, config: TrainConfig) -> None:
-    """Refuse to resume ``out`` with another config than its ``config.json`` (if readable)."""
-    try:
-        saved = TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
-    except (OSError, ValueError, TypeError):
-        return  # unreadable or absent: nothing to compare with, and nothing to keep
-    require(dataclasses.replace(saved, epochs=config.epochs) == config,
-            f"{out}: --resume with a different config than the saved run "
-            "(only --epochs may change)")
-
-
-def _summary_writer_class() -> Any:
-    """``torch.utils.tensorboard.SummaryWriter``, or a one-line error saying what to install."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise ProtocolscopeError(
-            'tensorboard logging needs the tensorboard package: '
-            'pip install "protocolscope[tensorboard]"'
-        ) from None
-    return SummaryWriter
-
-
-def _open_summary_writer(summary_writer: Any, directory: Path, purge_step: int) -> Any:
-    try:
-        return summary_writer(str(directory), purge_step=purge_step)
-    except OSError as err:
-        raise ProtocolscopeError(f"cannot write {directory}: {reason(err)}") from None
-
-
 def train(
     config: TrainConfig,
     out_dir: str | Path | None = None,
@@ -260,11 +125,6 @@ def train(
                        quiet, progress, tensorboard, checkpoint_seconds, force)[0]
 
 
-def member_dir(out_dir: str | Path, seed: int) -> Path:
-    """The run directory of the member of seed ``seed`` of a population in ``out_dir``."""
-    return Path(out_dir) / f"seed-{seed}"
-
-
 def train_population(
     config: TrainConfig,
     seeds: Sequence[int],
@@ -277,8 +137,8 @@ def train_population(
 
     Member k is the run of ``dataclasses.replace(config, seed=seeds[k])``; with
     ``out_dir`` its files are those :func:`train` writes, in ``out_dir/seed-<seed>/``
-    (:func:`member_dir`), or in ``out_dirs[k]`` where those are given (a sweep's run
-    directories), and its ``run.json`` names the population.  ``options`` are
+    (:func:`~protocolscope.rundir.member_dir`), or in ``out_dirs[k]`` where those are
+    given (a sweep's run directories), and its ``run.json`` names the population.  ``options`` are
     those of :func:`train`.  A member whose loss becomes NaN or infinite is stopped and
     reported (its result's ``extra["diverged"]``); the others go on.
     """
@@ -323,14 +183,14 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: boo
             f"checkpoint_seconds must be a finite number > 0, got {checkpoint_seconds!r}")
     has_out = outs[0] is not None
     require(not snapshot_every or has_out, "snapshots need an output directory")
-    summary_writer = _summary_writer_class() if tensorboard else None
+    summary_writer = rundir.summary_writer_class() if tensorboard else None
     check_memory(configs[0], force=force, members=len(configs))  # before anything is written
     locks: list[RunLock] = []
     resumes = []
     try:
         for config, out in zip(configs, outs, strict=True):
             if out is not None:
-                lock, member_resume = _prepare_dir(out, resume, overwrite, config)
+                lock, member_resume = rundir.open_run_dir(out, resume, overwrite, config)
                 locks.append(lock)
                 resumes.append(member_resume)
             else:
@@ -368,248 +228,301 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
     return best is None or row["valid_normalised"] > best["valid_normalised"]
 
 
+
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
            checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
            summary_writer: Any, checkpoint_seconds: float) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
-    locked.  One run trains with :class:`Learner`, several with
-    :class:`~protocolscope.population.PopulationLearner`; every list below has one entry
-    per run."""
-    config, size = configs[0], len(configs)
+    locked: an epoch of the algorithm, every ``eval_every`` epochs an evaluation that is
+    logged, and a checkpoint when one is due.  The run directories' files are
+    :mod:`protocolscope.rundir`'s."""
+    config = configs[0]
     torch.set_num_threads(config.threads)
+    runs = _start(configs, outs, resume)
+    every = max(1, math.ceil(checkpoint_every / config.eval_every)) * config.eval_every
+    bar = _progress_bar(config, len(configs), runs.epoch, quiet, progress)
+    writers = [rundir.open_summary_writer(summary_writer, out, runs.epoch + 1)
+               if summary_writer is not None else None for out in outs]
+    t0, last_save, stopped_at = time.perf_counter(), _clock(), None
+
+    def wall() -> float:
+        return runs.wall_before + time.perf_counter() - t0
+
+    for epoch in range(runs.epoch, config.epochs):
+        if epoch > 0 and epoch % config.target_update == 0:
+            runs.learner.sync_target()
+        runs.tally.add(*runs.learner.train_epoch(runs.streams))
+        done = epoch + 1
+        if done % config.eval_every == 0 or done == config.epochs:
+            rows = _evaluation(runs, done, wall)
+            _log(runs, rows, writers, snapshot_every, bar)
+        overdue = _stop.is_set() or _clock() - last_save >= checkpoint_seconds
+        if outs[0] is not None and (done % every == 0 or done == config.epochs or overdue):
+            _checkpoint(runs, done, wall())
+            last_save = _clock()
+        if _stop.is_set():
+            stopped_at = done
+            break
+    for sink in [bar, *writers]:
+        if sink is not None:
+            sink.close()
+    if stopped_at is not None:
+        _stop.clear()
+        raise TrainingStopped(f"training stopped on request at epoch {stopped_at}"
+                              + _where(outs, stopped_at))
+    return _results(runs)
+
+
+@dataclass
+class _Tally:
+    """The sums of every run's TD loss and training reward since the last evaluation."""
+
+    loss: torch.Tensor
+    reward: torch.Tensor
+    count: int = 0
+
+    @classmethod
+    def resumed(cls, size: int, partials: list[Any]) -> _Tally:
+        """Zero sums, or those that checkpoints between two evaluations carry."""
+        tally = cls(torch.zeros(size), torch.zeros(size))
+        if partials[0]:  # the sums since the last evaluation, as the interrupted run had them
+            tally.loss += torch.stack([torch.as_tensor(p["loss_sum"]).reshape(())
+                                       for p in partials])
+            tally.reward += torch.stack([torch.as_tensor(p["reward_sum"]).reshape(())
+                                         for p in partials])
+            tally.count = int(partials[0]["count"])
+        return tally
+
+    def add(self, loss: Any, reward: Any) -> None:
+        self.loss += loss
+        self.reward += reward
+        self.count += 1
+
+    def means(self) -> tuple[list[float], list[float]]:
+        return ([x / self.count for x in self.loss.tolist()],
+                [x / self.count for x in self.reward.tolist()])
+
+    def reset(self) -> None:
+        self.loss.zero_()
+        self.reward.zero_()
+        self.count = 0
+
+    def partial(self, k: int) -> dict[str, Any]:
+        return {"loss_sum": self.loss[k].clone(), "reward_sum": self.reward[k].clone(),
+                "count": self.count}
+
+
+@dataclass
+class _Runs:
+    """The S runs being trained: one learner (:class:`Learner`, or a
+    :class:`~protocolscope.population.PopulationLearner` for S > 1) and, per run, its
+    generator, run directory (or None), history, best validation and state."""
+
+    configs: list[TrainConfig]
+    outs: list[Path | None]
+    game: Any
+    learner: Any
+    gens: list[torch.Generator]
+    epoch: int = 0  # epochs trained before this sitting
+    wall_before: float = 0.0
+    wall: float | None = None  # training wall time at the last evaluation or checkpoint
+    tally: _Tally | None = None
+    histories: list[list[dict[str, float]]] = field(default_factory=list)
+    bests: list[dict[str, Any] | None] = field(default_factory=list)
+    alive: list[bool] = field(default_factory=list)  # False: diverged, stopped
+    diverged: list[str | None] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        size = len(self.configs)
+        self.histories = [[] for _ in range(size)]
+        self.bests, self.alive, self.diverged = [None] * size, [True] * size, [None] * size
+
+    @property
+    def size(self) -> int:
+        return len(self.configs)
+
+    @property
+    def streams(self) -> Any:
+        return self.gens[0] if self.size == 1 else self.gens
+
+    def member(self, k: int) -> tuple[Any, Any, Any]:
+        """(online, target, optimiser) of run k, as a single run's."""
+        if self.size == 1:
+            return self.learner.net, self.learner.target, self.learner.optimizer
+        return self.learner.member(k)
+
+
+def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) -> _Runs:
+    """Every run's network and generator (restored from its checkpoint with ``resume``),
+    and its run directory's files for this sitting."""
+    config, size = configs[0], len(configs)
     game = config.make_game()
     if size == 1:
         torch.manual_seed(config.seed)  # network initialisation
         learner: Any = Learner(config, game)
     else:
         learner = PopulationLearner(configs, game)  # seeds each member's initialisation
-    gens = [torch.Generator().manual_seed(c.seed) for c in configs]
-    streams: Any = gens[0] if size == 1 else gens
-    start_epoch, wall_before = 0, 0.0
-    histories: list[list[dict[str, float]]] = [[] for _ in configs]
-    partials: list[Any] = [None] * size
-    bests: list[dict[str, Any] | None] = [None] * size  # the best validation so far
-    population = ({"seeds": [c.seed for c in configs], "members": size}
-                  if size > 1 else None)
+    runs = _Runs(configs, outs, game, learner,
+                 [torch.Generator().manual_seed(c.seed) for c in configs])
+    partials = _restore(runs) if resume else [None] * size
+    runs.tally, runs.wall = _Tally.resumed(size, partials), runs.wall_before
+    extra: dict[str, Any] = {"data": game.data.source if hasattr(game, "data") else None}
+    if size > 1:
+        extra["population"] = {"seeds": [c.seed for c in configs], "members": size}
+    for cfg, out, history in zip(configs, outs, runs.histories, strict=True):
+        if out is not None:
+            rundir.start_files(out, cfg, resumed_from=runs.epoch if resume else None,
+                               history=history, extra=extra)
+    return runs
 
-    if resume:
-        datas, epochs = [], set()
-        for cfg, out in zip(configs, outs, strict=True):
-            data = read_checkpoint_file(out / "checkpoint.pt")
-            saved = checkpoint_config(data, out / "checkpoint.pt")
-            # a resumed run may be given more epochs; everything else must match
-            same = dataclasses.replace(saved, epochs=cfg.epochs) == cfg
-            require(same, f"{out}: --resume with a different config than the saved run "
-                          "(only --epochs may change)")
-            require(int(data["epoch"]) <= cfg.epochs,
-                    f"{out}: the saved run is at epoch {data['epoch']}, past --epochs "
-                    f"{cfg.epochs}")
-            require("optimizer" in data and "rng" in data,
-                    f"{out / 'checkpoint.pt'}: an inference-only checkpoint cannot be resumed")
-            datas.append(data)
-            epochs.add(int(data["epoch"]))
-        require(len(epochs) == 1, f"the members' checkpoints are at different epochs "
-                                  f"({', '.join(map(str, sorted(epochs)))}): resume them one "
-                                  "by one (each member directory is a run of its own)")
-        if size == 1:
-            learner.net.load_state_dict(datas[0]["model"])
-            learner.target.load_state_dict(datas[0]["target"])
-            learner.optimizer.load_state_dict(datas[0]["optimizer"])
-        else:
-            learner.load_members(datas)
-        for gen, data in zip(gens, datas, strict=True):
-            gen.set_state(data["rng"])
-        start_epoch = epochs.pop()
-        wall_before = max(float(d["wall_s"]) for d in datas)
-        partials = [d.get("partial") for d in datas]  # checkpoints between two evaluations
-        bests = [d.get("best") for d in datas]
-        for k, out in enumerate(outs):
-            if (out / "metrics.csv").exists():
-                histories[k] = [r for r in read_metrics(out / "metrics.csv")
-                                if r["epoch"] <= start_epoch]
-    for cfg, out, history in zip(configs, outs, histories, strict=True):
-        if out is None:
+
+def _restore(runs: _Runs) -> list[Any]:
+    """Load every run's checkpoint (all at one epoch) into the learner and generators and
+    its ``metrics.csv`` rows up to it; returns the checkpoints' ``partial`` sums."""
+    datas = [rundir.resumable_checkpoint(out, cfg)
+             for cfg, out in zip(runs.configs, runs.outs, strict=True)]
+    epochs = {int(d["epoch"]) for d in datas}
+    require(len(epochs) == 1, f"the members' checkpoints are at different epochs "
+                              f"({', '.join(map(str, sorted(epochs)))}): resume them one "
+                              "by one (each member directory is a run of its own)")
+    if runs.size == 1:
+        runs.learner.net.load_state_dict(datas[0]["model"])
+        runs.learner.target.load_state_dict(datas[0]["target"])
+        runs.learner.optimizer.load_state_dict(datas[0]["optimizer"])
+    else:
+        runs.learner.load_members(datas)
+    for gen, data in zip(runs.gens, datas, strict=True):
+        gen.set_state(data["rng"])
+    runs.epoch = epochs.pop()
+    runs.wall_before = max(float(d["wall_s"]) for d in datas)
+    runs.bests = [d.get("best") for d in datas]
+    for k, out in enumerate(runs.outs):
+        if (out / rundir.METRICS_FILE).exists():
+            runs.histories[k] = [r for r in read_metrics(out / rundir.METRICS_FILE)
+                                 if r["epoch"] <= runs.epoch]
+    return [d.get("partial") for d in datas]
+
+
+def _evaluation(runs: _Runs, done: int, wall: Callable[[], float]) -> list[dict | None]:
+    """Every run's row of ``metrics.csv`` after epoch ``done`` (None for a stopped run):
+    the means since the last row, the test and the validation evaluation.  A run whose
+    loss is no longer finite is stopped first (raised for a single run)."""
+    config = runs.configs[0]
+    mean_loss, rewards = runs.tally.means()
+    _stop_diverged(runs, mean_loss, done)
+    evs = _evaluate(runs.learner, runs.game, config.method, config.eval_episodes,
+                    [c.seed + EVAL_SEED_OFFSET for c in runs.configs], "test")
+    valids = _evaluate(runs.learner, runs.game, config.method, config.validation_episodes,
+                       [c.seed + VALID_SEED_OFFSET for c in runs.configs], VALID_SPLIT)
+    runs.wall = wall()
+    rows: list[dict | None] = []
+    for k in range(runs.size):
+        row = {"epoch": done, "wall_s": runs.wall, "train_reward": rewards[k],
+               "test_reward": evs[k]["mean_reward"],
+               "test_normalised": evs[k]["normalised_reward"], "loss": mean_loss[k]}
+        if valids is not None:
+            row.update(valid_reward=valids[k]["mean_reward"],
+                       valid_normalised=valids[k]["normalised_reward"])
+        rows.append(row if runs.alive[k] else None)
+    runs.tally.reset()
+    return rows
+
+
+def _stop_diverged(runs: _Runs, mean_loss: list[float], done: int) -> None:
+    """Stop every run whose mean loss is NaN or infinite; raise when none is left."""
+    for k in range(runs.size):
+        if runs.alive[k] and not math.isfinite(mean_loss[k]):
+            out = runs.outs[k]
+            where = (f"; the last good checkpoint is {out / rundir.CHECKPOINT_FILE}"
+                     if out is not None else "")
+            message = f"training diverged: loss is {mean_loss[k]} at epoch {done}{where}"
+            if runs.size == 1:
+                raise TrainingDiverged(message)
+            runs.alive[k], runs.diverged[k] = False, message
+            runs.learner.active[k] = False
+            print(f"protocolscope: warning: seed {runs.configs[k].seed}: {message}; the other "
+                  "members go on", file=sys.stderr, flush=True)
+    if not any(runs.alive):
+        raise TrainingDiverged(f"every member of the population diverged by epoch {done}")
+
+
+def _log(runs: _Runs, rows: list[dict | None], writers: list[Any], snapshot_every: int,
+         bar: Any) -> None:
+    """Each row into its history, ``metrics.csv`` and TensorBoard; ``best.pt`` where the
+    validation improved and a snapshot where one is due; the progress bar."""
+    for k, row in enumerate(rows):
+        if row is None:
             continue
-        atomic_write_text(out / "config.json", cfg.to_json() + "\n")
-        record = {
-            "version": __version__,
-            "git_revision": git_revision(),
-            "command": sys.argv,
-            "seed": cfg.seed,
-            "torch": torch.__version__,
-            "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "resumed_from_epoch": start_epoch if resume else None,
-            "data": game.data.source if hasattr(game, "data") else None,
-        }
-        if population is not None:
-            record["population"] = population
-        record["segments"] = _earlier_segments(out) if resume else []
-        record["segments"].append({k: record[k] for k in SEGMENT_FIELDS})
-        atomic_write_text(out / "run.json", json.dumps(record, indent=2) + "\n")
-        header = ",".join(METRICS_FIELDS) + "\n"
-        atomic_write_text(out / "metrics.csv", header + "".join(_metrics_line(r) for r in history))
-
-    every = max(1, math.ceil(checkpoint_every / config.eval_every)) * config.eval_every
-    show = (not quiet and sys.stderr.isatty()) if progress is None else progress
-    bar = None
-    if show:
-        from tqdm import tqdm
-
-        what = f"{config.game}/{config.method}" + (f" x{size}" if size > 1 else "")
-        bar = tqdm(total=config.epochs, initial=start_epoch, desc=what,
-                   unit="ep", dynamic_ncols=True, leave=False)
-    eval_seeds = [c.seed + EVAL_SEED_OFFSET for c in configs]
-    valid_seeds = [c.seed + VALID_SEED_OFFSET for c in configs]
-    t0 = time.perf_counter()
-    loss_sum = torch.zeros(size)
-    reward_sum = torch.zeros(size)
-    count = 0
-    if partials[0]:  # the sums since the last evaluation, as the interrupted run had them
-        loss_sum += torch.stack([torch.as_tensor(p["loss_sum"]).reshape(()) for p in partials])
-        reward_sum += torch.stack([torch.as_tensor(p["reward_sum"]).reshape(())
-                                   for p in partials])
-        count = int(partials[0]["count"])
-    ckpt_paths = [out / "checkpoint.pt" if out is not None else None for out in outs]
-    writers = [None] * size
-    if summary_writer is not None:  # a resumed run drops the events logged after its checkpoint
-        writers = [_open_summary_writer(summary_writer, out / "tensorboard", start_epoch + 1)
-                   for out in outs]
-    alive = [True] * size  # False: the member diverged and was stopped
-    diverged: list[str | None] = [None] * size
-    last_save = _clock()
-
-    def member(k: int) -> tuple[Any, Any, Any]:
-        """(online, target, optimiser) of run k, as a single run's."""
-        if size == 1:
-            return learner.net, learner.target, learner.optimizer
-        return learner.member(k)
-
-    def save(epoch: int, wall: float) -> None:
-        nonlocal last_save
-        for k, path in enumerate(ckpt_paths):
-            if path is None or not alive[k]:
-                continue
-            net, target, optimizer = member(k)
-            save_checkpoint(path, configs[k], net, epoch, target=target, optimizer=optimizer,
-                            generator=gens[k], wall_s=wall,
-                            partial={"loss_sum": loss_sum[k].clone(),
-                                     "reward_sum": reward_sum[k].clone(), "count": count},
-                            best=bests[k])
-        last_save = _clock()
-        for hook in checkpoint_hooks:
-            hook()
-
-    def overdue() -> bool:
-        """A checkpoint is due by the clock, or because a stop was requested."""
-        return _stop.is_set() or _clock() - last_save >= checkpoint_seconds
-
-    wall = wall_before
-    stopped_at = None
-    for epoch in range(start_epoch, config.epochs):
-        if epoch > 0 and epoch % config.target_update == 0:
-            learner.sync_target()
-        loss, reward = learner.train_epoch(streams)
-        loss_sum += loss
-        reward_sum += reward
-        count += 1
-        done = epoch + 1
-        if done % config.eval_every and done != config.epochs:
-            if overdue():
-                wall = wall_before + time.perf_counter() - t0
-                save(done, wall)
-            if _stop.is_set():
-                stopped_at = done
-                break
-            continue
-        mean_loss = [x / count for x in loss_sum.tolist()]
-        for k in range(size):
-            if alive[k] and not math.isfinite(mean_loss[k]):
-                where = f"; the last good checkpoint is {ckpt_paths[k]}" if ckpt_paths[k] else ""
-                message = f"training diverged: loss is {mean_loss[k]} at epoch {done}{where}"
-                if size == 1:
-                    raise TrainingDiverged(message)
-                alive[k], diverged[k] = False, message
-                learner.active[k] = False
-                print(f"protocolscope: warning: seed {configs[k].seed}: {message}; the other "
-                      "members go on", file=sys.stderr, flush=True)
-        if not any(alive):
-            raise TrainingDiverged(f"every member of the population diverged by epoch {done}")
-        evs = _evaluate(learner, game, config.method, config.eval_episodes, eval_seeds, "test")
-        valids = _evaluate(learner, game, config.method, config.validation_episodes,
-                           valid_seeds, VALID_SPLIT)
-        wall = wall_before + time.perf_counter() - t0
-        rewards = [x / count for x in reward_sum.tolist()]
-        for k in range(size):
-            if not alive[k]:
-                continue
-            row = {"epoch": done, "wall_s": wall, "train_reward": rewards[k],
-                   "test_reward": evs[k]["mean_reward"],
-                   "test_normalised": evs[k]["normalised_reward"], "loss": mean_loss[k]}
-            if valids is not None:
-                row.update(valid_reward=valids[k]["mean_reward"],
-                           valid_normalised=valids[k]["normalised_reward"])
-            histories[k].append(row)
-            out = outs[k]
-            if out is not None:
-                _append_line(out / "metrics.csv", _metrics_line(row))
-            if valids is not None and _improves(row, bests[k]):
-                bests[k] = {key: row[key] for key in ("epoch",) + OPTIONAL_METRICS}
-                if out is not None:  # before the checkpoint that records it
-                    save_checkpoint(out / BEST_FILE, configs[k], member(k)[0], done,
-                                    wall_s=wall, best=bests[k])
-            if writers[k] is not None:
-                for key in METRICS_FIELDS[1:]:
-                    if key in row:
-                        writers[k].add_scalar(key, row[key], done)
-                writers[k].flush()
-        loss_sum.zero_()
-        reward_sum.zero_()
-        count = 0
-        if outs[0] is not None:
-            if done % every == 0 or done == config.epochs or overdue():
-                save(done, wall)
-            if snapshot_every and done % snapshot_every == 0:
-                for k, out in enumerate(outs):
-                    if not alive[k]:
-                        continue
-                    try:
-                        (out / "snapshots").mkdir(exist_ok=True)
-                    except OSError as err:
-                        raise ProtocolscopeError(
-                            f"cannot create {out / 'snapshots'}: {reason(err)}") from None
-                    save_checkpoint(out / "snapshots" / f"epoch{done:07d}.pt", configs[k],
-                                    member(k)[0], done, wall_s=wall)
-        if bar is not None:
-            bar.update(done - bar.n)
-            first = next(k for k in range(size) if alive[k])
-            bar.set_postfix(test=f"{evs[first]['normalised_reward']:.3f}",
-                            loss=f"{mean_loss[first]:.3g}")
-        if _stop.is_set():
-            stopped_at = done
-            break
+        runs.histories[k].append(row)
+        out, net, epoch = runs.outs[k], runs.member(k)[0], row["epoch"]
+        if out is not None:
+            rundir.append_metrics(out, row)
+        if "valid_normalised" in row and _improves(row, runs.bests[k]):
+            runs.bests[k] = {key: row[key] for key in ("epoch", *rundir.OPTIONAL_METRICS)}
+            if out is not None:  # before the checkpoint that records it
+                save_checkpoint(out / rundir.BEST_FILE, runs.configs[k], net, epoch,
+                                wall_s=row["wall_s"], best=runs.bests[k])
+        if writers[k] is not None:
+            rundir.log_scalars(writers[k], row)
+        if out is not None and snapshot_every and epoch % snapshot_every == 0:
+            save_checkpoint(rundir.snapshot_path(out, epoch), runs.configs[k], net, epoch,
+                            wall_s=row["wall_s"])
     if bar is not None:
-        bar.close()
-    for writer in writers:
-        if writer is not None:
-            writer.close()
-    if stopped_at is not None:
-        _stop.clear()
-        where = (f"; {ckpt_paths[0].parent if size == 1 else 'each member directory'} holds "
-                 f"epoch {stopped_at}, continue with --resume" if ckpt_paths[0] is not None
-                 else "")
-        raise TrainingStopped(f"training stopped on request at epoch {stopped_at}{where}")
+        first = next(row for row in rows if row is not None)
+        bar.update(first["epoch"] - bar.n)
+        bar.set_postfix(test=f"{first['test_normalised']:.3f}", loss=f"{first['loss']:.3g}")
+
+
+def _checkpoint(runs: _Runs, done: int, wall: float) -> None:
+    """Every live run's ``checkpoint.pt`` at epoch ``done``, then :data:`checkpoint_hooks`."""
+    runs.wall = wall
+    for k, out in enumerate(runs.outs):
+        if out is None or not runs.alive[k]:
+            continue
+        net, target, optimizer = runs.member(k)
+        save_checkpoint(out / rundir.CHECKPOINT_FILE, runs.configs[k], net, done,
+                        target=target, optimizer=optimizer, generator=runs.gens[k],
+                        wall_s=wall, partial=runs.tally.partial(k), best=runs.bests[k])
+    for hook in checkpoint_hooks:
+        hook()
+
+
+def _progress_bar(config: TrainConfig, size: int, start: int, quiet: bool,
+                  progress: bool | None) -> Any:
+    """A tqdm bar (default: only when stderr is a terminal and not ``quiet``), or None."""
+    show = (not quiet and sys.stderr.isatty()) if progress is None else progress
+    if not show:
+        return None
+    from tqdm import tqdm
+
+    what = f"{config.game}/{config.method}" + (f" x{size}" if size > 1 else "")
+    return tqdm(total=config.epochs, initial=start, desc=what, unit="ep",
+                dynamic_ncols=True, leave=False)
+
+
+def _where(outs: list[Path | None], epoch: int) -> str:
+    """Where a stopped run can be continued from, for its message."""
+    if outs[0] is None:
+        return ""
+    where = outs[0] if len(outs) == 1 else "each member directory"
+    return f"; {where} holds epoch {epoch}, continue with --resume"
+
+
+def _results(runs: _Runs) -> list[TrainResult]:
+    """One :class:`TrainResult` per run, its network in eval mode."""
+    meta = {"version": __version__, "git_revision": git_revision(), "wall_s": runs.wall}
     results = []
-    meta = {"version": __version__, "git_revision": git_revision(), "wall_s": wall}
-    for k in range(size):
-        net = member(k)[0].eval()
-        checkpoint = Checkpoint(path=ckpt_paths[k] or Path("<memory>"), config=configs[k],
-                                game=game, net=net, epoch=config.epochs, meta=dict(meta))
-        extra: dict[str, Any] = {"learner": learner}
-        if diverged[k]:
-            extra["diverged"] = diverged[k]
-        if bests[k] is not None:
-            extra["best"] = bests[k]
-        results.append(TrainResult(config=configs[k], history=histories[k],
-                                   checkpoint_path=ckpt_paths[k], checkpoint=checkpoint,
-                                   wall_s=wall, extra=extra))
+    for k, (config, out) in enumerate(zip(runs.configs, runs.outs, strict=True)):
+        path = out / rundir.CHECKPOINT_FILE if out is not None else None
+        checkpoint = Checkpoint(path=path or Path("<memory>"), config=config, game=runs.game,
+                                net=runs.member(k)[0].eval(), epoch=config.epochs,
+                                meta=dict(meta))
+        extra: dict[str, Any] = {"learner": runs.learner}
+        if runs.diverged[k]:
+            extra["diverged"] = runs.diverged[k]
+        if runs.bests[k] is not None:
+            extra["best"] = runs.bests[k]
+        results.append(TrainResult(config=config, history=runs.histories[k],
+                                   checkpoint_path=path, checkpoint=checkpoint,
+                                   wall_s=runs.wall, extra=extra))
     return results

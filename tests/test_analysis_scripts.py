@@ -84,6 +84,8 @@ def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypa
     assert export_run.main([str(run), "tiny"]) == 0
     assert (tmp_path / "results" / "tiny_s0.csv").read_text() == (run / "metrics.csv").read_text()
     assert load_checkpoint(tmp_path / "trained" / "tiny" / "checkpoint.pt").epoch == 20
+    assert (load_checkpoint(tmp_path / "trained" / "tiny" / "best.pt").epoch
+            == load_checkpoint(run / "best.pt").epoch)
     commands = (tmp_path / "trained" / "tiny" / "command.txt").read_text().splitlines()
     assert len(commands) == 2 and all(c.split()[0] == "protocolscope" for c in commands)
     assert export_run.main([str(tmp_path / "nowhere"), "x"]) == 2

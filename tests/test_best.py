@@ -10,13 +10,8 @@ import torch
 from protocolscope import TrainConfig, evaluate, load_checkpoint, train
 from protocolscope.checkpoint import read_checkpoint_file
 from protocolscope.cli import main
-from protocolscope.train import (
-    EVAL_SEED_OFFSET,
-    REQUIRED_METRICS,
-    VALID_SEED_OFFSET,
-    read_metrics,
-    train_population,
-)
+from protocolscope.rundir import REQUIRED_METRICS, read_metrics
+from protocolscope.train import EVAL_SEED_OFFSET, VALID_SEED_OFFSET, train_population
 
 CFG = TrainConfig(game="switch", hidden=32, epochs=300, eval_every=25, eval_episodes=100)
 

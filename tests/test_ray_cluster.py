@@ -237,9 +237,9 @@ def test_killed_ray_workers_lose_no_run_and_the_runs_come_home(cluster, tmp_path
     # every run's files are in the driver's directory, whole, as a finished run leaves them
     for name in [*POPULATION, SINGLE]:
         files = {p.name for p in (out / name).iterdir()}
-        assert {"config.json", "run.json", "metrics.csv", "checkpoint.pt"} <= files
+        assert {"config.json", "run.json", "metrics.csv", "checkpoint.pt", "best.pt"} <= files
         assert not files - {"config.json", "run.json", "metrics.csv", "checkpoint.pt",
-                            ".lock"}, files
+                            "best.pt", ".lock"}, files
         assert _driver_epoch(out, name) == EPOCHS
     # the retries resumed from the checkpoints that had reached the driver, the
     # population's members from one epoch, as one population again
