@@ -23,3 +23,4 @@ def test_notebook_executes():
     assert "fidelity" in text and "capacity" in text and "worth at most" in text
     assert "topographic_similarity            1.000" in text  # the record built by hand
     assert "protocol 2: colourdigit_dialns" in text  # shared and -NS: two protocols
+    assert "I(message; object) = 2.000 bits" in text  # the Lewis game, one file

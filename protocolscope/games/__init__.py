@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import inspect
 import os
+import sys
 from collections.abc import Iterator, Mapping
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -35,7 +37,13 @@ BUILTIN = (Switch, ColourDigit, MultiStep, Parity, Lewis)
 
 
 def _identity(cls: type) -> str:
-    return f"{cls.__module__}.{cls.__qualname__}"
+    """A class's name and source file: the same game imported twice (as a module and as a
+    file of PROTOCOLSCOPE_GAMES) is one game."""
+    try:
+        where = str(Path(inspect.getfile(cls)).resolve())
+    except (TypeError, OSError):
+        where = cls.__module__
+    return f"{cls.__qualname__} in {where}"
 
 
 class GameRegistry(Mapping[str, type[Game]]):
@@ -106,10 +114,12 @@ def _import_games(item: str) -> None:
         if item.endswith(".py"):
             path = Path(item)
             require(path.is_file(), f"{GAMES_VARIABLE}: {item}: no such file")
-            spec = importlib.util.spec_from_file_location(f"protocolscope_games_{path.stem}",
-                                                          path)
+            name = f"protocolscope_games_{path.stem}"
+            spec = importlib.util.spec_from_file_location(name, path)
             assert spec is not None and spec.loader is not None
-            spec.loader.exec_module(importlib.util.module_from_spec(spec))
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module
+            spec.loader.exec_module(module)
         else:
             importlib.import_module(item)
     except ProtocolscopeError:
