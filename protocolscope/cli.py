@@ -118,6 +118,7 @@ def add_rollout_flags(p: argparse.ArgumentParser) -> None:
                    help="MNIST digits: held-out (test, default) or training")
     p.add_argument("--channel", choices=("discrete", "training"), default="discrete",
                    help="DIAL channel: thresholded (execution) or noisy (training)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default: cpu)")
 
 
 def game_param(text: str) -> tuple[str, Any]:
@@ -225,7 +226,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     ckpt = load_checkpoint(args.checkpoint)
     result = evaluate(ckpt, episodes=args.episodes, seed=args.seed, split=args.split,
                       channel=args.channel, recalibrate=args.recalibrate,
-                      bn_eval=args.bn_eval)
+                      bn_eval=args.bn_eval, device=args.device)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -238,7 +239,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
     check_writable(args.out)  # before sampling: a bad --out would lose the episodes
     ckpt = load_checkpoint(args.checkpoint)
     episodes = sample_episodes(ckpt, n_episodes=args.episodes, seed=args.seed,
-                               channel=args.channel, split=args.split)
+                               channel=args.channel, split=args.split, device=args.device)
     episodes.save(args.out)
     mean = float(episodes.episode_reward.mean())
     print(f"wrote {episodes.n_episodes} episodes to {args.out} "

@@ -295,11 +295,11 @@ class CNet(nn.Module):
         return (zeros, zeros)
 
     def _agents(self, batch_size: int) -> Tensor:
-        if batch_size not in self._agent_index:
-            self._agent_index[batch_size] = (
-                torch.arange(self.spec.n_agents).expand(batch_size, -1).contiguous()
-            )
-        return self._agent_index[batch_size]
+        index = self._agent_index.get(batch_size)
+        if index is None or index.device != self.lookup.device:  # a copy moved by .to()
+            index = torch.arange(self.spec.n_agents, device=self.lookup.device)
+            index = self._agent_index[batch_size] = index.expand(batch_size, -1).contiguous()
+        return index
 
     def set_bn_eval(self, mode: str) -> CNet:
         """Evaluate batch norm with ``"running"`` or ``"batch"`` statistics from now on
@@ -401,7 +401,7 @@ class CNet(nn.Module):
         idx = self.to_groups(torch.stack(columns, dim=-1))  # (G, R, k)
         g, rows, _ = idx.shape
         if g > 1:
-            idx = idx + (torch.arange(g) * self.vocab).view(g, 1, 1)
+            idx = idx + (torch.arange(g, device=idx.device) * self.vocab).view(g, 1, 1)
         w_ih, bias = self.gru1.w_ih, self.gru1.b_ih  # (G, H, 3H), (G, 1, 3H)
         table = group_mm(self.lookup.view(g, self.vocab, spec.hidden), w_ih)
         gi = F.embedding_bag(idx.reshape(g * rows, -1), table.view(g * self.vocab, -1),

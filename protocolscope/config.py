@@ -8,6 +8,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from protocolscope.device import check_device_name
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
 from protocolscope.methods import METHODS
@@ -86,6 +87,8 @@ FIELD_HELP = {
                       "eval_episodes; 0: no validation and no best.pt)",
     "seed": "seed of initialisation, episodes, exploration and channel noise",
     "threads": "torch intra-op threads",
+    "device": "cpu, cuda or cuda:N: where training, evaluation and sampling run "
+              "(docs/performance.md); checkpoints always load on the CPU",
     "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights, "
                "'copy' starts all agents from one draw (the original code)",
 }
@@ -137,6 +140,7 @@ class TrainConfig:
     valid_episodes: int | None = None  # None: eval_episodes; 0: no validation, no best.pt
     seed: int = 0
     threads: int = 1
+    device: str = "cpu"  # part of the config: a CUDA run draws from CUDA generators
 
     def __post_init__(self) -> None:
         if self.sigma is None:
@@ -176,6 +180,7 @@ class TrainConfig:
             and self.valid_episodes >= 0),
             f"valid_episodes must be a non-negative integer, got {self.valid_episodes!r}")
         require(self.sigma >= 0, f"sigma must be >= 0, got {self.sigma!r}")
+        check_device_name(self.device)
         require(0 <= self.epsilon <= 1, f"epsilon must be in [0, 1], got {self.epsilon!r}")
         require(0 <= self.gamma <= 1, f"gamma must be in [0, 1], got {self.gamma!r}")
         require(self.lr > 0, f"lr must be > 0, got {self.lr!r}")

@@ -25,6 +25,7 @@ that game is registered (:func:`derived_views`).
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 from collections.abc import Mapping
@@ -36,6 +37,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from protocolscope.device import generator, module_device, on_device, resolve
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import check_rollout_request
@@ -569,27 +571,33 @@ def sample_episodes(
     seed: int = 0,
     channel: str = "discrete",
     split: str = "test",
+    device: str = "cpu",
 ) -> Episodes:
     """Roll ``checkpoint``'s policy out greedily and record everything.
 
     ``channel="discrete"`` is execution (DIAL messages thresholded); ``"training"``
     uses the noisy DRU.  ``split`` picks the MNIST digits (held-out by default).
+    ``device`` runs the rollout there (on a copy of the network); the episodes come
+    back as NumPy arrays either way.
     """
     check_rollout_request(n_episodes, channel)
     cfg, game, net = checkpoint.config, checkpoint.game, checkpoint.net
+    target = resolve(device)
+    if target != module_device(net):
+        net = copy.deepcopy(net).to(target)
     net.eval()
-    with torch.inference_mode():
-        trace = rollout(net, game, n_episodes, torch.Generator().manual_seed(seed),
+    with torch.inference_mode(), on_device(target):
+        trace = rollout(net, game, n_episodes, generator(seed),
                         method=cfg.method, dru=DRU(cfg.sigma, cfg.threshold), epsilon=0.0,
                         noisy_channel=channel == "training", split=split, record=True)
     rec = trace.records
 
     def episode_major(x: torch.Tensor) -> np.ndarray:
-        return x.transpose(0, 1).contiguous().numpy()
+        return x.transpose(0, 1).contiguous().cpu().numpy()
 
     alive = episode_major(trace.alive)
     mask3 = alive[:, :, None]
-    state = {k: v.numpy() for k, v in game.record_state(trace.batch).items()}
+    state = {k: v.cpu().numpy() for k, v in game.record_state(trace.batch).items()}
     observations = episode_major(rec["observations"]) if "observations" in rec else None
     return Episodes(
         game=cfg.game,

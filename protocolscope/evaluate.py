@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from protocolscope.cnet import CNet
+from protocolscope.device import generator, module_device, on_device, resolve
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
@@ -31,10 +32,9 @@ def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
                     seed: int | Sequence[int], split: str, noisy_channel: bool) -> Trace:
     """One batch of ``episodes`` greedy episodes (epsilon = 0), without autograd; a
     sequence of seeds plays ``episodes`` per member of a population network."""
-    with torch.inference_mode():
+    with torch.inference_mode(), on_device(module_device(net)):  # where the net lives
         gen: torch.Generator | list[torch.Generator] = (
-            torch.Generator().manual_seed(seed) if isinstance(seed, int)
-            else [torch.Generator().manual_seed(s) for s in seed])
+            generator(seed) if isinstance(seed, int) else [generator(s) for s in seed])
         return rollout(net, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
                        noisy_channel=noisy_channel, split=split)
 
@@ -134,8 +134,11 @@ def evaluate(
     channel: str = "discrete",
     recalibrate: bool = False,
     bn_eval: str | None = None,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Evaluate a loaded checkpoint (see :func:`protocolscope.load_checkpoint`).
+
+    ``device`` ("cpu", "cuda") runs the evaluation there, on a copy of the network.
 
     ``bn_eval`` ("running" or "batch") overrides the checkpoint's batch norm
     statistics at evaluation (``TrainConfig.bn_eval``) for this call only.
@@ -152,6 +155,9 @@ def evaluate(
             "recalibrate re-estimates the statistics of the discrete channel: use it with "
             "channel='discrete'")
     net = checkpoint.net
+    target = resolve(device)
+    if target != module_device(net):
+        net = copy.deepcopy(net).to(target)
     if bn_eval is not None and bn_eval != net.spec.bn_eval:
         net = copy.deepcopy(net).set_bn_eval(bn_eval)
     if recalibrate:
