@@ -100,7 +100,21 @@ def save_checkpoint(
         data["partial"] = partial
     if best is not None:
         data["best"] = dict(best)
-    atomic_torch_save(path, data)
+    atomic_torch_save(path, _on_cpu(data))
+
+
+def _on_cpu(obj: Any) -> Any:
+    """``obj`` with every tensor on the CPU (a CUDA run's file loads anywhere)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        out = type(obj)((k, _on_cpu(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # a state_dict's module versions
+            out._metadata = obj._metadata
+        return out
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_on_cpu(v) for v in obj)
+    return obj
 
 
 def read_checkpoint_file(path: str | Path) -> dict[str, Any]:

@@ -25,6 +25,7 @@ import torch
 from protocolscope import rundir
 from protocolscope.checkpoint import Checkpoint, save_checkpoint
 from protocolscope.config import TrainConfig
+from protocolscope.device import generator, on_device, resolve
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import evaluate_members, evaluate_network
 from protocolscope.learner import Learner
@@ -173,6 +174,7 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: boo
     """Check the arguments, lock every run directory, then :func:`_train`."""
     for config in configs:
         config.validate()
+    device = resolve(configs[0].device)  # a missing CUDA device: before anything is written
     require(isinstance(checkpoint_every, int) and checkpoint_every > 0,
             f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     require(isinstance(snapshot_every, int) and snapshot_every >= 0,
@@ -202,8 +204,9 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: boo
                 "or --overwrite them one by one")
         _active[0] += 1
         try:
-            return _train(configs, outs, resumes[0], checkpoint_every, snapshot_every, quiet,
-                          progress, summary_writer, float(checkpoint_seconds))
+            with on_device(device):  # every tensor of the runs is created there
+                return _train(configs, outs, resumes[0], checkpoint_every, snapshot_every,
+                              quiet, progress, summary_writer, float(checkpoint_seconds))
         finally:
             _active[0] -= 1
     finally:
@@ -287,9 +290,9 @@ class _Tally:
         tally = cls(torch.zeros(size), torch.zeros(size))
         if partials[0]:  # the sums since the last evaluation, as the interrupted run had them
             tally.loss += torch.stack([torch.as_tensor(p["loss_sum"]).reshape(())
-                                       for p in partials])
+                                       for p in partials]).to(tally.loss.device)
             tally.reward += torch.stack([torch.as_tensor(p["reward_sum"]).reshape(())
-                                         for p in partials])
+                                         for p in partials]).to(tally.reward.device)
             tally.count = int(partials[0]["count"])
         return tally
 
@@ -363,7 +366,7 @@ def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) ->
     else:
         learner = PopulationLearner(configs, game)  # seeds each member's initialisation
     runs = _Runs(configs, outs, game, learner,
-                 [torch.Generator().manual_seed(c.seed) for c in configs])
+                 [generator(c.seed) for c in configs])
     partials = _restore(runs) if resume else [None] * size
     runs.tally, runs.wall = _Tally.resumed(size, partials), runs.wall_before
     extra: dict[str, Any] = {"data": game.data.source if hasattr(game, "data") else None}
