@@ -3,13 +3,15 @@
     python analysis/appb_parity.py [--out DIR]
 """
 
-from common import figure_args, load_results, new_figure
+from common import figure_args, load_results, need, new_figure
+
+OUTPUTS = ("appb_parity.png",)
 
 
 def main() -> None:
     args = figure_args(__doc__.splitlines()[0])
     results = load_results("parity_")
-    if not results:
+    if not need(args, OUTPUTS[0], bool(results), "results/parity_*_s*.csv curves"):
         return
     fig, axes = new_figure(ncols=2, width=4.5)
     for ax, method in zip(axes, ("dial", "rial"), strict=True):

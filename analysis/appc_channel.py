@@ -8,6 +8,8 @@ from common import figure_args, new_figure
 
 from protocolscope.analysis import channel_capacity, distinguishable_levels, plot_dru_density
 
+OUTPUTS = ("appc_dru_density.png", "appc_capacity.png")  # no inputs: computed
+
 
 def main() -> None:
     args = figure_args(__doc__.splitlines()[0])

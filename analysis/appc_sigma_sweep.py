@@ -48,6 +48,7 @@ from common import (
     evaluate_args,
     evaluate_into,
     load_results,
+    need,
     new_figure,
 )
 
@@ -59,6 +60,7 @@ STEPS = (2, 3, 4, 5)
 _CELL = re.compile(r"^appc_steps(?P<steps>\d+)_sigma(?P<sigma>[0-9.]+)$")
 ALIASES = {"multistep_dial": (5, 0.5), "multistep_dialsigma1": (5, 1.0)}
 FINAL_EVAL = RESULTS / "appc_final_eval.csv"
+OUTPUTS = ("appc_sigma_sweep.png",)
 EVAL_FIELDS = ("run", "steps", "sigma", "seed", "epoch", "episodes", "train_discrete",
                "train_noisy", "test_discrete")
 
@@ -136,8 +138,7 @@ def main() -> int:
         return 2
     final = read_final_eval()
     cells = collect()
-    if not cells:
-        print(f"no Appendix C runs under {RESULTS}")
+    if not need(args, OUTPUTS[0], bool(cells), f"Appendix C curves under {RESULTS}"):
         return 0
     print("| steps | sigma | runs | epochs | ceiling | train (noisy) | test (discrete) "
           "| test / train | test / ceiling | training digits: discrete / noisy |")

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import json
 
-from common import RESULTS, figure_args, new_figure
+from common import RESULTS, figure_args, need, new_figure
+
+OUTPUTS = ("bench_scaling.png",)
 
 
 def main() -> None:
@@ -22,8 +24,7 @@ def main() -> None:
         path = RESULTS / f"bench_threads{threads}.json"
         if path.exists():
             runs[threads] = json.loads(path.read_text())["sections"]
-    if not runs:
-        print(f"no benchmark JSON under {RESULTS}")
+    if not need(args, OUTPUTS[0], bool(runs), f"benchmark JSON under {RESULTS}"):
         return
     fig, (ax_n, ax_b) = new_figure(ncols=2, width=4.5)
     for threads, sections in runs.items():

@@ -25,13 +25,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS, evaluate_args, evaluate_into, new_figure
+from common import RESULTS, evaluate_args, evaluate_into, need, new_figure
 
 import protocolscope
 from protocolscope.analysis import used_message_mask
 from protocolscope.errors import ProtocolscopeError
 
 OUT_CSV = RESULTS / "channel_gap.csv"
+OUTPUTS = ("channel_gap.png",)
 FIELDS = ("run", "game", "seed", "epoch", "episodes", "discrete", "noisy", "near_threshold")
 NEAR = 1.0  # |m - threshold| below this counts as near the threshold
 
@@ -72,8 +73,8 @@ def main() -> int:
                          2000)
     if not evaluate_into("channel_gap", evaluate_runs, args, OUT_CSV, FIELDS):
         return 2
-    if not OUT_CSV.exists():
-        print(f"no {OUT_CSV}; run with --evaluate RUNS_DIR first")
+    if not need(args, OUTPUTS[0], OUT_CSV.exists(),
+                f"{OUT_CSV} (run with --evaluate RUNS_DIR first)"):
         return 0
     rows = read_rows()
     print("| run | epoch | discretised | noisy | noisy - discretised "

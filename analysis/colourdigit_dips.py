@@ -39,6 +39,7 @@ from common import (
     RESULTS,
     evaluate_args,
     evaluate_into,
+    need,
     new_figure,
     read_curve,
 )
@@ -48,6 +49,7 @@ from protocolscope.analysis import colour_digit_protocol
 from protocolscope.errors import ProtocolscopeError
 
 OUT_CSV = RESULTS / "colourdigit_dips.csv"
+OUTPUTS = ("colourdigit_dips.png",)
 CELLS = tuple((c, p) for c in (0, 1) for p in (0, 1))  # (colour, parity 0 even / 1 odd)
 M_FIELDS = tuple(f"m_colour{c}_{'odd' if p else 'even'}" for c, p in CELLS)
 FIELDS = ("epoch", "train_reward", "test_discrete", "test_noisy", "test_recalibrated",
@@ -111,8 +113,8 @@ def main() -> int:
                          "results/colourdigit_dips.csv", 1000)
     if not evaluate_into("colourdigit_dips", evaluate_snapshots, args, OUT_CSV, FIELDS):
         return 2
-    if not OUT_CSV.exists():
-        print(f"no {OUT_CSV}; run with --evaluate RUN_DIR first")
+    if not need(args, OUTPUTS[0], OUT_CSV.exists(),
+                f"{OUT_CSV} (run with --evaluate RUN_DIR first)"):
         return 0
     curve = read_curve(OUT_CSV)
     low = dips(curve)

@@ -152,7 +152,25 @@ def _figure_parser(description: str):
 
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--out", type=Path, default=FIGURES, help="where to write the PNGs")
+    parser.add_argument("--allow-missing", action="store_true",
+                        help="skip an output whose input is missing (saying which) instead "
+                             "of failing")
     return parser
+
+
+def need(args, output: str, present: bool, what: str) -> bool:
+    """Whether to write ``output`` (one of the script's ``OUTPUTS``): True when its input
+    ``what`` is ``present``.  Otherwise, with ``--allow-missing``, one line saying that
+    it is skipped and False; without it, one line ``SCRIPT: error: ...`` and exit status 2."""
+    if present:
+        return True
+    script = Path(sys.argv[0]).stem
+    if getattr(args, "allow_missing", False):
+        print(f"{script}: skipped {output}: no {what}", file=sys.stderr)
+        return False
+    print(f"{script}: error: no {what} for {output} (--allow-missing skips it)",
+          file=sys.stderr)
+    raise SystemExit(2)
 
 
 def figure_args(description: str):
@@ -198,7 +216,8 @@ METHOD_STYLE = {
 
 
 def plot_methods(ax, prefix: str, title: str) -> list[str]:
-    """Bands for ``<prefix>_<method>`` of every method with results; returns those drawn."""
+    """Bands for ``<prefix>_<method>`` of every method with results; returns those drawn
+    (the figure's input is missing when none is)."""
     results = load_results(prefix + "_")
     drawn = []
     for method, style in METHOD_STYLE.items():

@@ -3,10 +3,12 @@
     python analysis/fig3_switch.py [--out DIR]
 """
 
-from common import figure_args, new_figure, plot_methods, trained
+from common import figure_args, need, new_figure, plot_methods, trained
 
 from protocolscope import sample_episodes
 from protocolscope.analysis import fit_switch_tree
+
+OUTPUTS = ("fig3a_switch3.png", "fig3b_switch4.png", "fig3c_tree_n3.png", "fig3c_tree_n4.png")
 
 
 def main() -> None:
@@ -15,12 +17,12 @@ def main() -> None:
                                 ("switch4", "fig3b_switch4.png", "Switch, n = 4")):
         fig, (ax,) = new_figure()
         drawn = plot_methods(ax, prefix, title)
-        if drawn:
+        if need(args, name, bool(drawn), f"results/{prefix}_*_s*.csv curves"):
             fig.savefig(args.out / name, dpi=120)
             print(f"wrote {args.out / name} ({', '.join(drawn)})")
     for n, name in ((3, "fig3c_tree_n3.png"), (4, "fig3c_tree_n4.png")):
         ckpt = trained(f"switch{n}_dial")
-        if ckpt is None:
+        if not need(args, name, ckpt is not None, f"trained/switch{n}_dial checkpoint"):
             continue
         tree = fit_switch_tree(sample_episodes(ckpt, n_episodes=1000, seed=0))
         fig, (ax,) = new_figure(width=9, height=5)

@@ -8,10 +8,14 @@ at best (``colour_digit_value``) and the normalised reward of those episodes, an
 both agents' tables of the DIAL-NS checkpoint (fig4e).
 """
 
-from common import TRAINED, figure_args, new_figure, plot_methods, trained
+from common import TRAINED, figure_args, need, new_figure, plot_methods, trained
 
 from protocolscope import sample_episodes
 from protocolscope.analysis import colour_digit_protocol, colour_digit_value, digit_code_table
+
+OUTPUTS = ("fig4a_multistep.png", "fig4b_colourdigit.png", "fig4c_multistep_code.png",
+           "fig4c_multistep_code_s1.png", "fig4d_colourdigit_protocol.png",
+           "fig4e_colourdigit_ns_protocols.png")
 
 
 def main() -> None:
@@ -20,13 +24,13 @@ def main() -> None:
                                 ("colourdigit", "fig4b_colourdigit.png", "Colour-Digit MNIST")):
         fig, (ax,) = new_figure()
         drawn = plot_methods(ax, prefix, title)
-        if drawn:
+        if need(args, name, bool(drawn), f"results/{prefix}_*_s*.csv curves"):
             fig.savefig(args.out / name, dpi=120)
             print(f"wrote {args.out / name} ({', '.join(drawn)})")
     for run, name in (("multistep_dial", "fig4c_multistep_code.png"),
                       ("multistep_dial_s1", "fig4c_multistep_code_s1.png")):
         ckpt = trained(run)
-        if ckpt is None:
+        if not need(args, name, ckpt is not None, f"trained/{run} checkpoint"):
             continue
         code = digit_code_table(sample_episodes(ckpt, n_episodes=1000, seed=0), agent=0)
         fig, (ax,) = new_figure(width=5, height=4.5)
@@ -36,17 +40,18 @@ def main() -> None:
         print(f"wrote {name}: decoding accuracy {code.decoding_accuracy:.3f} "
               f"(held-out {code.held_out_accuracy:.3f}, chance {code.chance:.3f})")
     ckpt = trained("colourdigit_dial")
-    if ckpt is not None:
+    if need(args, "fig4d_colourdigit_protocol.png", ckpt is not None,
+            "trained/colourdigit_dial checkpoint"):
         proto = colour_digit_protocol(sample_episodes(ckpt, n_episodes=1000, seed=0))
         fig, (ax,) = new_figure(width=5, height=3.5)
         proto.plot(ax=ax)
         fig.savefig(args.out / "fig4d_colourdigit_protocol.png", dpi=120)
         print(f"wrote fig4d_colourdigit_protocol.png: {proto.verdict} (parity "
               f"{proto.parity_accuracy:.3f}, colour {proto.colour_accuracy:.3f})")
-    colour_digit_agents(args.out)
+    colour_digit_agents(args)
 
 
-def colour_digit_agents(out) -> None:
+def colour_digit_agents(args) -> None:
     """Each Colour-Digit checkpoint's two protocols, their value, and fig4e (DIAL-NS)."""
     print("| checkpoint | agent 0 sends (parity / colour accuracy) | agent 1 sends "
           "| best reward of that pair | reward of these episodes (+- s.e.) |")
@@ -68,9 +73,10 @@ def colour_digit_agents(out) -> None:
             for ax, proto in zip(axes, protos, strict=True):
                 proto.plot(ax=ax)
                 ax.set_title(f"{run}, agent {proto.agent}: {proto.verdict}", fontsize=10)
-            fig.savefig(out / "fig4e_colourdigit_ns_protocols.png", dpi=120)
+            fig.savefig(args.out / "fig4e_colourdigit_ns_protocols.png", dpi=120)
             drawn = True
-    if drawn:
+    if need(args, "fig4e_colourdigit_ns_protocols.png", drawn,
+            "trained/colourdigit_dialns checkpoint"):
         print("wrote fig4e_colourdigit_ns_protocols.png")
 
 

@@ -3,18 +3,21 @@
     python analysis/fig5_histograms.py [--out DIR]
 """
 
-from common import figure_args, trained
+from common import figure_args, need, trained
 
 from protocolscope import sample_episodes
 from protocolscope.analysis import activation_histogram, bimodality, plot_activation_histograms
+
+OUTPUTS = ("fig5_histograms.png",)
+NAMES = {"switch3_dial": "sigma = 2", "switch3_dialsigma0": "sigma = 0"}
 
 
 def main() -> None:
     args = figure_args(__doc__.splitlines()[0])
     runs = {}
-    for name, label in (("switch3_dial", "sigma = 2"), ("switch3_dialsigma0", "sigma = 0")):
+    for name, label in NAMES.items():
         ckpt = trained(name)
-        if ckpt is not None:
+        if need(args, OUTPUTS[0], ckpt is not None, f"trained/{name} checkpoint"):
             runs[label] = sample_episodes(ckpt, n_episodes=1000, seed=0)
     if not runs:
         return

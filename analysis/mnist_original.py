@@ -53,6 +53,7 @@ CELLS = {
     "msgrelu": "--message-relu",
 }
 METHODS = ("dial", "rial")
+OUTPUTS = ("mnist_original.png",)  # always strict: no results is a one-line error
 
 
 def cell_of(config: dict) -> str | None:

@@ -36,6 +36,8 @@ from common import (
     truncate,
 )
 
+OUTPUTS = ()  # the tables go to stdout; no curves is a one-line error
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="The summary tables of docs/results.md.")

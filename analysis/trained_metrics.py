@@ -8,6 +8,7 @@ message entropy, the information the messages carry about the feature they say m
 coordination of the listeners, plain and given their own observed features.
 """
 
+import sys
 from pathlib import Path
 
 from protocolscope.analysis import (
@@ -19,12 +20,17 @@ from protocolscope.analysis import (
 from protocolscope.episodes import load_episodes
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"
+OUTPUTS = ()  # the table goes to stdout; a missing checkpoint is a one-line error
 RUNS = [("parity_dial", [0]), ("switch3_dial", [None]), ("switch3_dialsigma0", [None]),
         ("colourdigit_dial", [0, 1]), ("colourdigit_dialns", [0, 1]),
         ("multistep_dial_s1", [0, 1])]
 
 
-def main() -> None:
+def main() -> int:
+    missing = [name for name, _ in RUNS if not (TRAINED / name / "checkpoint.pt").is_file()]
+    if missing:
+        print(f"trained_metrics: error: no trained/{missing[0]}/checkpoint.pt", file=sys.stderr)
+        return 2
     for name, senders in RUNS:
         ep = load_episodes(TRAINED / name, n_episodes=1000, seed=0)
         unit = "episode" if name.startswith("multistep") else "step"  # the 4-step code word
@@ -38,7 +44,8 @@ def main() -> None:
                   f"I(m;{f})={sig.value:.3f} ({sig.baseline_mean:.3f}) of "
                   f"{sig.upper_bound:.3f}  IC={ic.value:.3f} ({ic.baseline_mean:.3f})  "
                   f"IC|obs={icg.value:.3f} ({icg.baseline_mean:.3f})")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

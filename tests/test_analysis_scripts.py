@@ -1,5 +1,6 @@
-"""Every analysis/ script runs on the committed results and writes its figures."""
+"""Every analysis/ script runs on the committed results and writes every output it declares."""
 
+import importlib
 import subprocess
 import sys
 from pathlib import Path
@@ -8,23 +9,63 @@ import numpy as np
 import pytest
 
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
+#: the scripts that write a figure or a table, each declaring its OUTPUTS
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
            "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
-           "channel_gap.py", "summary.py", "mnist_original.py"]
+           "channel_gap.py", "summary.py", "mnist_original.py", "trained_metrics.py"]
+STDOUT_ONLY = ("summary.py", "trained_metrics.py")  # tables on stdout, no --out
+
+
+def _module(name, monkeypatch):
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    return importlib.import_module(name.removesuffix(".py"))
+
+
+def test_every_figure_script_is_listed_and_declares_its_outputs():
+    writers = {p.name for p in ANALYSIS.glob("*.py")
+               if p.name not in ("common.py", "export_run.py")
+               and any(w in p.read_text() for w in ("savefig", "write_rows"))}
+    assert writers <= set(SCRIPTS)
+    for script in SCRIPTS:
+        assert "\nOUTPUTS = " in (ANALYSIS / script).read_text(), script
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_script_runs(script, tmp_path):
+def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
+    outputs = _module(script, monkeypatch).OUTPUTS
     args = [sys.executable, str(ANALYSIS / script)]
-    if script != "summary.py":
+    if script not in STDOUT_ONLY:
         args += ["--out", str(tmp_path)]
     done = subprocess.run(args, cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    if script in ("appc_channel.py", "appb_parity.py", "appc_sigma_sweep.py", "bench_scaling.py",
-                  "channel_gap.py", "mnist_original.py"):
-        assert list(tmp_path.glob("*.png")), done.stdout
+    assert "skipped" not in done.stderr
+    for name in outputs:
+        assert (tmp_path / name).is_file() and (tmp_path / name).stat().st_size > 0, name
+    assert outputs or done.stdout.strip()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(outputs)
     if script == "summary.py":
         assert "| configuration |" in done.stdout
+
+
+def test_a_missing_input_is_one_line_unless_allowed(tmp_path, monkeypatch, capsys):
+    fig5 = _module("fig5_histograms.py", monkeypatch)
+    import common
+
+    monkeypatch.setattr(common, "TRAINED", tmp_path / "nothing")
+    monkeypatch.setattr(sys, "argv", ["fig5_histograms.py", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as exc:
+        fig5.main()
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "fig5_histograms: error: no trained/switch3_dial checkpoint for fig5_histograms.png "
+        "(--allow-missing skips it)"]
+    monkeypatch.setattr(sys, "argv", ["fig5_histograms.py", "--out", str(tmp_path),
+                                      "--allow-missing"])
+    fig5.main()
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"fig5_histograms: skipped fig5_histograms.png: no trained/{name} checkpoint"
+                   for name in fig5.NAMES]
+    assert not list(tmp_path.glob("*.png"))
 
 
 def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
