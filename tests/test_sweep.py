@@ -1,6 +1,7 @@
 """Sweeps (local pool and Ray), skipping and resuming, failures, plots and TensorBoard."""
 
 import csv
+import dataclasses
 import json
 import re
 import sys
@@ -10,7 +11,7 @@ import pytest
 
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
-from protocolscope.sweep import load_spec, run_one, run_sweep
+from protocolscope.sweep import group_populations, load_spec, run_one, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -30,7 +31,8 @@ NAMES = ["method=dial,seed=0", "method=dial,seed=1", "method=rial,seed=0", "meth
 #: the shipped reproduction specs and their run counts
 SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.toml": 15,
            "fig4b_colourdigit.toml": 17, "fig5_sigma.toml": 6, "appc_sigma_sweep.toml": 20,
-           "mnist_original_multistep.toml": 24, "mnist_original_colourdigit.toml": 24}
+           "mnist_original_multistep.toml": 24, "mnist_original_colourdigit.toml": 24,
+           "fig3b_switch4_50k.toml": 6}
 
 
 def _summary(path):
@@ -171,6 +173,16 @@ def test_shipped_specs_parse(name, count):
     spec = load_spec(ROOT / "analysis" / "sweeps" / name)
     assert len(spec.runs) == count
     assert len({run.name for run in spec.runs}) == count
+
+
+def test_fig3b_at_50k_trains_two_populations_of_three_seeds():
+    spec = load_spec(ROOT / "analysis" / "sweeps" / "fig3b_switch4_50k.toml")
+    assert {(r.config.method, r.config.seed) for r in spec.runs} == {
+        (m, s) for m in ("dial", "rial") for s in (0, 1, 2)}
+    assert {(r.config.epochs, r.config.n_agents) for r in spec.runs} == {(50000, 4)}
+    tasks = [{"name": r.name, "config": dataclasses.asdict(r.config)} for r in spec.runs]
+    groups = group_populations(tasks, workers=2)
+    assert sorted(len(g["members"]) for g in groups) == [3, 3]
 
 
 def test_every_shipped_spec_is_tested():
