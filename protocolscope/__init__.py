@@ -8,9 +8,9 @@ from protocolscope.config import TrainConfig
 from protocolscope.episodes import Episodes, sample_episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import evaluate
-from protocolscope.games import GAMES, Game, make_game
+from protocolscope.games import GAMES, Game, make_game, register
 from protocolscope.mnist import load_mnist
-from protocolscope.train import TrainResult, train
+from protocolscope.train import TrainResult, train, train_population
 from protocolscope.version import __version__
 
 __all__ = [
@@ -27,8 +27,10 @@ __all__ = [
     "load_checkpoint",
     "load_mnist",
     "make_game",
+    "register",
     "sample_episodes",
     "train",
+    "train_population",
 ]
 
 
