@@ -54,14 +54,17 @@ SPEC_KEYS = ("name", "description", "base", "grid", "exclude", "include")
 SUMMARY_FIELDS = ("status", "final_epoch", "final_test_normalised", "best_test_normalised",
                   "wall_s", "error")
 RAY_MISSING = 'the ray backend needs Ray: pip install "protocolscope[ray]"'
-#: TrainConfig field -> its TOML type ("int", "float", "str" or "bool"; None is never given)
-FIELD_TYPES = {f.name: str(f.type).split(" | ")[0] for f in dataclasses.fields(TrainConfig)}
+#: TrainConfig field -> its TOML type ("int", "float", "str", "bool" or "dict", a table
+#: such as ``game_params = {n_objects = 8}``; None is never given)
+FIELD_TYPES = {f.name: str(f.type).split(" | ")[0].split("[")[0]
+               for f in dataclasses.fields(TrainConfig)}
 FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 # ``preset`` is no field but a spec key: TrainConfig.from_dict applies it, fields win
 FIELD_TYPES["preset"], FIELD_DEFAULTS["preset"] = "str", None
 _UNSAFE = re.compile(r"[^A-Za-z0-9._,=+-]")
 _ERROR_FILE = "error.txt"
-_KINDS = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false"}
+_KINDS = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false",
+          "dict": "a table"}
 
 
 @dataclass(frozen=True)
@@ -95,13 +98,16 @@ class SweepResult:
 
 
 def format_value(value: Any) -> str:
-    """A config value as a spec writes it: ``true``, ``0.5``, ``2`` (for 2.0), ``dial``."""
+    """A config value as a spec writes it: ``true``, ``0.5``, ``2`` (for 2.0), ``dial``;
+    a table as ``key=value`` pairs joined by ``+``."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):
         return str(int(value)) if value.is_integer() else repr(value)
     if value is None:
         return "none"
+    if isinstance(value, dict):  # game_params: n_objects=8+message_bits=3
+        return "+".join(f"{k}={format_value(v)}" for k, v in value.items())
     return str(value)
 
 
@@ -132,7 +138,8 @@ def _coerce(key: str, value: Any, source: str, where: str) -> Any:
     kind = FIELD_TYPES[key]
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
     ok = {"bool": isinstance(value, bool), "str": isinstance(value, str),
-          "int": number and isinstance(value, int), "float": number}[kind]
+          "int": number and isinstance(value, int), "float": number,
+          "dict": isinstance(value, dict)}[kind]
     require(ok, f"{source}: {where} {key} must be {_KINDS[kind]}, got {value!r}")
     # TOML has nan and inf literals; no field means anything by them (an exclude with nan
     # would also match nothing, since nan != nan)

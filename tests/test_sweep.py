@@ -11,6 +11,7 @@ import pytest
 
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
+from protocolscope.errors import ProtocolscopeError
 from protocolscope.sweep import group_populations, load_spec, run_one, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,6 +167,20 @@ def test_bad_spec_is_one_line_before_any_run(tmp_path, capsys, case, text, fragm
     assert err.startswith(f"protocolscope: error: {spec}: "), err
     assert fragment in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_game_params_is_a_table_in_a_spec(tmp_path):
+    spec = load_spec(_write(tmp_path / "lewis.toml", """
+[base]
+game = "lewis"
+[grid]
+game_params = [{n_objects = 2}, {n_objects = 8, message_bits = 3}]
+"""))
+    assert [r.name for r in spec.runs] == ["game_params=n_objects=2",
+                                           "game_params=n_objects=8+message_bits=3"]
+    assert spec.runs[1].config.make_game().n_objects == 8
+    with pytest.raises(ProtocolscopeError, match="game_params must be a table, got 2"):
+        load_spec(_write(tmp_path / "bad.toml", "[base]\ngame = 'lewis'\ngame_params = 2\n"))
 
 
 @pytest.mark.parametrize("name,count", sorted(SHIPPED.items()))
