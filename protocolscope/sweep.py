@@ -106,7 +106,7 @@ def format_value(value: Any) -> str:
         return str(int(value)) if value.is_integer() else repr(value)
     if value is None:
         return "none"
-    if isinstance(value, dict):  # game_params: n_objects=8+message_bits=3
+    if isinstance(value, dict):  # game_params: n_objects=8, or a=1+b=2 for two options
         return "+".join(f"{k}={format_value(v)}" for k, v in value.items())
     return str(value)
 

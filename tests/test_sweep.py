@@ -174,10 +174,10 @@ def test_game_params_is_a_table_in_a_spec(tmp_path):
 [base]
 game = "lewis"
 [grid]
-game_params = [{n_objects = 2}, {n_objects = 8, message_bits = 3}]
+game_params = [{n_objects = 2}, {n_objects = 8}]
 """))
     assert [r.name for r in spec.runs] == ["game_params=n_objects=2",
-                                           "game_params=n_objects=8+message_bits=3"]
+                                           "game_params=n_objects=8"]
     assert spec.runs[1].config.make_game().n_objects == 8
     with pytest.raises(ProtocolscopeError, match="game_params must be a table, got 2"):
         load_spec(_write(tmp_path / "bad.toml", "[base]\ngame = 'lewis'\ngame_params = 2\n"))
