@@ -512,7 +512,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    try:  # the parser lists the registered games: a broken PROTOCOLSCOPE_GAMES fails here
+        parser = build_parser()
+    except ProtocolscopeError as err:
+        if "--debug" in (sys.argv[1:] if argv is None else argv):
+            raise
+        print(f"protocolscope: error: {err}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -251,3 +251,17 @@ def test_heard_agrees_with_the_routing_from_the_state(name):
     heard = torch.stack([game.heard(batch, t) for t in range(game.n_steps)], dim=1).numpy()
     from_heard = np.where(heard.any(-1), heard.argmax(-1), -1)
     assert np.array_equal(routing, from_heard)
+
+
+def test_a_broken_games_variable_is_one_line_every_time(tmp_path, monkeypatch, capsys):
+    broken = tmp_path / "broken_game.py"
+    broken.write_text("raise RuntimeError('boom')\n")
+    monkeypatch.setenv("PROTOCOLSCOPE_GAMES", str(broken))
+    monkeypatch.setattr(GAMES, "_entry_points_read", False)
+    for _ in range(2):  # the registry does not forget the failure after the first try
+        assert main(["games"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "does not import (RuntimeError: boom)" in err[0]
+    monkeypatch.setenv("PROTOCOLSCOPE_GAMES", "")
+    monkeypatch.setattr(GAMES, "_entry_points_read", False)
+    assert "lewis" in list(GAMES)

@@ -75,7 +75,14 @@ class GameRegistry(Mapping[str, type[Game]]):
     def _read_entry_points(self) -> None:
         if self._entry_points_read:
             return
-        self._entry_points_read = True
+        self._entry_points_read = True  # first: a plug-in that reads GAMES must not recurse
+        try:
+            self._load_plugins()
+        except BaseException:
+            self._entry_points_read = False  # the next use reports the broken plug-in again
+            raise
+
+    def _load_plugins(self) -> None:
         for point in entry_points(group=ENTRY_POINT_GROUP):
             try:
                 cls = point.load()
