@@ -242,15 +242,30 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
 # ----------------------------------------------------------------- create, refuse, resume
 
 
+#: fields that only choose the game's options: equal when they build the same game
+#: (``--game-param n_objects=4`` is Lewis' default, and so the same run as no flag)
+_GAME_FIELDS = ("n_agents", "n_steps", "message_bits", "game_params")
+
+
 def changed_fields(saved: TrainConfig, config: TrainConfig) -> list[str]:
     """The config fields in which ``config`` differs from a saved run's, less ``epochs``
     (the one field a resume may change)."""
-    return [f.name for f in dataclasses.fields(TrainConfig)
-            if f.name != "epochs" and getattr(saved, f.name) != getattr(config, f.name)]
+    changed = [f.name for f in dataclasses.fields(TrainConfig)
+               if f.name != "epochs" and getattr(saved, f.name) != getattr(config, f.name)]
+    if any(name in _GAME_FIELDS for name in changed) and saved.game == config.game:
+        try:
+            same_game = saved.make_game().config() == config.make_game().config()
+        except ProtocolscopeError:
+            same_game = False
+        if same_game:
+            changed = [name for name in changed if name not in _GAME_FIELDS]
+    return changed
 
 
-def _different(out: Path) -> str:
-    return f"{out}: --resume with a different config than the saved run (only --epochs may change)"
+def _different(out: Path, saved: TrainConfig, config: TrainConfig) -> str:
+    f = changed_fields(saved, config)[0]
+    return (f"{out}: --resume with a different config than the saved run ({f}: saved "
+            f"{getattr(saved, f)!r}, now {getattr(config, f)!r}; only --epochs may change)")
 
 
 def require_same_config(out: Path, config: TrainConfig) -> None:
@@ -259,7 +274,8 @@ def require_same_config(out: Path, config: TrainConfig) -> None:
         saved = TrainConfig.from_dict(json.loads((out / CONFIG_FILE).read_text()))
     except (OSError, ValueError, TypeError):
         return  # unreadable or absent: nothing to compare with, and nothing to keep
-    require(not changed_fields(saved, config), _different(out))
+    if changed_fields(saved, config):
+        raise ProtocolscopeError(_different(out, saved, config))
 
 
 def resumable_checkpoint(out: Path, config: TrainConfig) -> dict[str, Any]:
@@ -269,7 +285,9 @@ def resumable_checkpoint(out: Path, config: TrainConfig) -> dict[str, Any]:
 
     path = out / CHECKPOINT_FILE
     data = read_checkpoint_file(path)
-    require(not changed_fields(checkpoint_config(data, path), config), _different(out))
+    saved = checkpoint_config(data, path)
+    if changed_fields(saved, config):
+        raise ProtocolscopeError(_different(out, saved, config))
     require(int(data["epoch"]) <= config.epochs,
             f"{out}: the saved run is at epoch {data['epoch']}, past --epochs {config.epochs}")
     require("optimizer" in data and "rng" in data,

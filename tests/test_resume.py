@@ -60,7 +60,8 @@ def test_resume_with_more_epochs_matches_a_longer_run(tmp_path):
     assert _without_wall(read_metrics(tmp_path / "part" / "metrics.csv")) == _without_wall(
         read_metrics(tmp_path / "full" / "metrics.csv"))
     other = TrainConfig(**{**cfg.to_dict(), "lr": 1e-3})
-    with pytest.raises(ProtocolscopeError, match="different config"):
+    with pytest.raises(ProtocolscopeError, match=r"different config .*\(lr: saved 0.0005, now "
+                                                 r"0.001; only --epochs may change\)"):
         train(other, tmp_path / "part", resume=True, quiet=True)
     # run.json keeps both sittings: what produced epochs 0-30 and what produced 30-60
     meta = json.loads((tmp_path / "part" / "run.json").read_text())
@@ -91,3 +92,15 @@ def test_overwrite_replaces_a_run(tmp_path):
     train(cfg, tmp_path / "r", quiet=True)
     train(cfg, tmp_path / "r", overwrite=True, quiet=True)
     assert len(read_metrics(Path(tmp_path / "r" / "metrics.csv"))) == 1
+
+
+def test_a_game_option_given_as_its_default_is_the_same_run(tmp_path):
+    """``--game-param n_objects=4`` builds the game that no flag builds: resumable."""
+    tiny = dict(game="lewis", hidden=8, eval_every=10, eval_episodes=10)
+    train(TrainConfig(**tiny, epochs=10, game_params={"n_objects": 4}), tmp_path / "r",
+          quiet=True)
+    assert train(TrainConfig(**tiny, epochs=20), tmp_path / "r", resume=True,
+                 quiet=True).history[-1]["epoch"] == 20
+    with pytest.raises(ProtocolscopeError, match="game_params: saved {}, now {'n_objects': 8}"):
+        train(TrainConfig(**tiny, epochs=30, game_params={"n_objects": 8}), tmp_path / "r",
+              resume=True, quiet=True)
