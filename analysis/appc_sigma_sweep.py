@@ -54,6 +54,7 @@ from common import (
 
 import protocolscope
 from protocolscope.analysis import code_ceiling
+from protocolscope.rundir import CHECKPOINT_FILE
 
 SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0)
 STEPS = (2, 3, 4, 5)
@@ -95,12 +96,12 @@ def cell_of(config: str) -> tuple[int, float] | None:
 def evaluate_runs(runs_dir: Path, episodes: int) -> list[dict[str, float | str]]:
     """Greedy rewards of every cell's final checkpoint in ``runs_dir``."""
     rows: list[dict[str, float | str]] = []
-    for run in sorted(p for p in runs_dir.iterdir() if (p / "checkpoint.pt").exists()):
+    for run in sorted(p for p in runs_dir.iterdir() if (p / CHECKPOINT_FILE).exists()):
         named = config_and_seed(run.name)
         key = cell_of(named[0]) if named else None
         if key is None:
             continue
-        ckpt = protocolscope.load_checkpoint(run / "checkpoint.pt")
+        ckpt = protocolscope.load_checkpoint(run / CHECKPOINT_FILE)
         if ckpt.epoch != ckpt.config.epochs:
             print(f"skipping {run.name}: unfinished ({ckpt.epoch}/{ckpt.config.epochs})")
             continue

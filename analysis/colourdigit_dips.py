@@ -46,7 +46,9 @@ from common import (
 
 import protocolscope
 from protocolscope.analysis import colour_digit_protocol
+from protocolscope.analysis.timeline import snapshot_files
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.rundir import METRICS_FILE
 
 OUT_CSV = RESULTS / "colourdigit_dips.csv"
 OUTPUTS = ("colourdigit_dips.png",)
@@ -59,11 +61,11 @@ DIP = 0.2  # a dip: this far below the median recorded test reward once formed
 
 def evaluate_snapshots(run_dir: Path, episodes: int) -> list[dict[str, float]]:
     """One row of :data:`FIELDS` per snapshot of ``run_dir`` (see the module docstring)."""
-    snaps = sorted((run_dir / "snapshots").glob("epoch*.pt"))
+    snaps = [path for _, path in snapshot_files(run_dir)]
     if not snaps:
         raise ProtocolscopeError(f"{run_dir}: no snapshots (train with --snapshot-every)")
     train_reward = {int(e): r for e, r in zip(*(
-        read_curve(run_dir / "metrics.csv")[k] for k in ("epoch", "train_reward")),
+        read_curve(run_dir / METRICS_FILE)[k] for k in ("epoch", "train_reward")),
         strict=True)}
     rows = []
     for path in snaps:

@@ -238,8 +238,9 @@ def plot_methods(ax, prefix: str, title: str) -> list[str]:
 def trained(name: str):
     """The checkpoint ``trained/<name>``, or None when it has not been exported."""
     from protocolscope import load_checkpoint
+    from protocolscope.rundir import CHECKPOINT_FILE
 
-    path = TRAINED / name / "checkpoint.pt"
+    path = TRAINED / name / CHECKPOINT_FILE
     return load_checkpoint(path) if path.exists() else None
 
 

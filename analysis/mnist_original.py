@@ -24,7 +24,6 @@ the common budget of its new runs (the last epoch that all of them reached).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import shutil
 import sys
@@ -69,12 +68,14 @@ def cell_of(config: dict) -> str | None:
 
 def collect(sweep_dir: Path) -> int:
     """Copy the finished runs of ``sweep_dir`` into results/; returns how many."""
+    from protocolscope.rundir import CONFIG_FILE, METRICS_FILE, read_config
+
     game_key = {v: k for k, v in GAMES.items()}
     copied = 0
-    for run in sorted(p for p in sweep_dir.iterdir() if (p / "config.json").exists()):
-        config = json.loads((run / "config.json").read_text())
+    for run in sorted(p for p in sweep_dir.iterdir() if (p / CONFIG_FILE).exists()):
+        config = read_config(run)
         cell, game = cell_of(config), game_key.get(config.get("game"))
-        metrics = run / "metrics.csv"
+        metrics = run / METRICS_FILE
         if cell is None or game is None or not metrics.exists():
             continue
         rows = metrics.read_text().strip().splitlines()
@@ -92,14 +93,15 @@ BN_FIELDS = ("game", "method", "seed", "epoch", "episodes", "running", "batch")
 def evaluate_bn(sweep_dir: Path, episodes: int) -> list[dict]:
     """Both batch norm modes on the final checkpoint of each finished bnbatch run."""
     from protocolscope import evaluate, load_checkpoint
+    from protocolscope.rundir import CHECKPOINT_FILE, read_config
 
     game_key = {v: k for k, v in GAMES.items()}
     rows = []
-    for run in sorted(p for p in sweep_dir.iterdir() if (p / "checkpoint.pt").exists()):
-        config = json.loads((run / "config.json").read_text())
+    for run in sorted(p for p in sweep_dir.iterdir() if (p / CHECKPOINT_FILE).exists()):
+        config = read_config(run)
         if cell_of(config) != "bnbatch":
             continue
-        ckpt = load_checkpoint(run / "checkpoint.pt")
+        ckpt = load_checkpoint(run / CHECKPOINT_FILE)
         if ckpt.epoch != config["epochs"]:
             continue
         row = {"game": game_key[config["game"]], "method": config["method"],

@@ -555,11 +555,12 @@ def load_episodes(path: str | Path, n_episodes: int = 1000, seed: int = 0) -> Ep
     split); an ``.npz`` is read with :meth:`Episodes.load`.
     """
     from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.rundir import CHECKPOINT_FILE
 
     path = Path(path)
     if path.is_dir():
-        require((path / "checkpoint.pt").is_file(), f"{path}: no checkpoint.pt in it")
-        path = path / "checkpoint.pt"
+        require((path / CHECKPOINT_FILE).is_file(), f"{path}: no {CHECKPOINT_FILE} in it")
+        path = path / CHECKPOINT_FILE
     if path.suffix == ".npz":
         return Episodes.load(path)
     return sample_episodes(load_checkpoint(path), n_episodes=n_episodes, seed=seed)

@@ -466,6 +466,8 @@ def compare_runs(
 
 
 def _record_name(path: Path) -> str:
-    if path.is_dir() or path.name == "checkpoint.pt":
+    from protocolscope.rundir import CHECKPOINT_FILE
+
+    if path.is_dir() or path.name == CHECKPOINT_FILE:
         return (path if path.is_dir() else path.parent).name
     return path.stem

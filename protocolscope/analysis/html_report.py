@@ -38,6 +38,8 @@ import numpy as np
 
 from protocolscope.episodes import Episodes, load_episodes
 from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.methods import METHOD_CLASSES, get_method
+from protocolscope.rundir import CHECKPOINT_FILE, METRICS_FILE, is_run, read_config
 from protocolscope.storage import atomic_write_text, check_writable
 
 KINDS = ("record", "run", "sweep", "analysis")
@@ -284,13 +286,16 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
     from protocolscope.analysis.metrics import _sent_mask
 
     parts = []
-    if method == "dial" and sigma is not None and sigma > 0:
+    # a record of another trainer may name a method of its own, with no DRU known of it
+    dru = (method is not None and method in METHOD_CLASSES
+           and get_method(method, episodes.message_length).differentiable)
+    if dru and sigma is not None and sigma > 0:
         from protocolscope.analysis.channel import plot_dru_density
 
         parts.append(figure(plot_dru_density(sigmas=(float(sigma),)), f"DRU sigma={sigma:g}"))
         parts.append(note(f"The training channel: DIAL's discretise/regularise unit at sigma = "
                           f"{sigma:g} (docs/channel.md)."))
-    elif method == "dial":
+    elif dru:
         parts.append(note("DIAL without channel noise (sigma = 0): no DRU density to draw."))
     else:
         parts.append(note(f"No DRU: the messages of method {method or 'unknown'} are discrete."))
@@ -314,9 +319,9 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
 
 def timeline_section(run_dir: Path, n_episodes: int, seed: int) -> Section | None:
     """The snapshot timeline, when the run has snapshots."""
-    from protocolscope.analysis.timeline import snapshot_timeline
+    from protocolscope.analysis.timeline import snapshot_files, snapshot_timeline
 
-    if not list((run_dir / "snapshots").glob("epoch*.pt")):
+    if not snapshot_files(run_dir):
         return None
     tl = snapshot_timeline(run_dir, n_episodes=n_episodes, seed=seed)
     rows = [(int(e), *(tl.metrics[k][i] for k in ("message_entropy", "signalling", "listening",
@@ -333,10 +338,6 @@ def timeline_section(run_dir: Path, n_episodes: int, seed: int) -> Section | Non
 # ---------------------------------------------------------------------------------------------
 
 
-def _is_run(path: Path) -> bool:
-    return (path / "metrics.csv").is_file() and (path / "config.json").is_file()
-
-
 def _is_analysis(path: Path) -> bool:
     return all((path / n).is_file() for n in ("episodes.npz", "metrics.json", "protocol.txt"))
 
@@ -351,19 +352,13 @@ def report_kind(path: str | Path) -> str:
         return "record"
     if _is_analysis(path):
         return "analysis"
-    if _is_run(path):
-        require((path / "checkpoint.pt").is_file(), f"{path}: the run has no checkpoint.pt yet")
+    if is_run(path):
+        require((path / CHECKPOINT_FILE).is_file(),
+                f"{path}: the run has no {CHECKPOINT_FILE} yet")
         return "run"
-    runs = [p for p in sorted(path.iterdir()) if p.is_dir() and _is_run(p)]
+    runs = [p for p in sorted(path.iterdir()) if p.is_dir() and is_run(p)]
     require(runs, f"{path}: not a run, sweep or analysis directory")
     return "sweep"
-
-
-def _config(run: Path) -> dict[str, Any]:
-    try:
-        return json.loads((run / "config.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
-        raise ProtocolscopeError(f"{run / 'config.json'}: not readable ({err})") from None
 
 
 def _record_sections(episodes: Episodes, n_shuffles: int, seed: int,
@@ -392,7 +387,7 @@ def run_report(run: Path, n_episodes: int = 1000, seed: int = 0, n_shuffles: int
                timeline_episodes: int = 300) -> tuple[str, list[Section]]:
     from protocolscope.analysis.timeline import run_curve
 
-    cfg = _config(run)
+    cfg = read_config(run)
     episodes = load_episodes(run, n_episodes=n_episodes, seed=seed)
     pairs = sorted((k, json.dumps(v)) for k, v in cfg.items())
     per_row = 4
@@ -401,7 +396,7 @@ def run_report(run: Path, n_episodes: int = 1000, seed: int = 0, n_shuffles: int
     summary = table(("field", "value") * per_row, cells, left=2 * per_row)
     oracle = episodes.meta.get("oracle_reward")
     reward = float(episodes.episode_reward.mean())
-    head = note(f"{_describe(episodes)}. Greedy episodes of checkpoint.pt (epoch "
+    head = note(f"{_describe(episodes)}. Greedy episodes of {CHECKPOINT_FILE} (epoch "
                 f"{episodes.meta.get('epoch')}, seed {seed}, held-out split): mean reward "
                 f"{reward:.3f}" + (f", normalised {reward / oracle:.3f}" if oracle else "") + ".")
     sections = [Section("Run", head + summary), curve_section({run.name: run_curve(run)})]
@@ -420,7 +415,7 @@ def analysis_report(out: Path, n_shuffles: int = 20, seed: int = 0) -> tuple[str
     metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     ckpt = Path(metrics.get("checkpoint", {}).get("path", ""))
     run = ckpt.parent if ckpt.name else None
-    curve = run_curve(run) if run is not None and (run / "metrics.csv").is_file() else {}
+    curve = run_curve(run) if run is not None and (run / METRICS_FILE).is_file() else {}
     text = (out / "protocol.txt").read_text(encoding="utf-8")
     pngs = sorted(out.glob("*.png"))
     view = pre(text) + "".join(img(p.read_bytes(), p.stem) for p in pngs)
@@ -468,8 +463,8 @@ def sweep_report(sweep: Path, n_episodes: int = 1000, seed: int = 0,
     from protocolscope.plot import expand_run_dirs, plot_runs
 
     runs = expand_run_dirs([sweep])
-    ready = [r for r in runs if (r / "checkpoint.pt").is_file()]
-    require(ready, f"{sweep}: none of its runs has a checkpoint.pt yet")
+    ready = [r for r in runs if (r / CHECKPOINT_FILE).is_file()]
+    require(ready, f"{sweep}: none of its runs has a {CHECKPOINT_FILE} yet")
     sections = []
     try:
         curves = plot_runs([sweep])
@@ -497,7 +492,7 @@ def sweep_report(sweep: Path, n_episodes: int = 1000, seed: int = 0,
                                  "sends it</h3>" + protocol_section(rep).body)
     rows = []
     for run in ready:
-        ep, cfg, curve = records[run.name], _config(run), run_curve(run)
+        ep, cfg, curve = records[run.name], read_config(run), run_curve(run)
         feature = most_informative_feature(ep)
         sig = (signalling_information(ep, feature, n_shuffles=n_shuffles, seed=seed)
                if feature else None)

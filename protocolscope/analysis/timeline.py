@@ -270,20 +270,29 @@ def protocol_timeline(
                     curve=curve_arrays)
 
 
+def snapshot_files(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """``(epoch, path)`` of each snapshot of a run in epoch order (empty without any)."""
+    from protocolscope.rundir import SNAPSHOT_DIR
+
+    found = []
+    for path in sorted((Path(run_dir) / SNAPSHOT_DIR).glob("epoch*.pt")):
+        match = _SNAPSHOT.search(path.name)
+        if match:
+            found.append((int(match.group(1)), path))
+    return found
+
+
 def snapshot_paths(run_dir: str | Path) -> list[tuple[int, Path]]:
     """``(epoch, path)`` of each snapshot of a run, and of its final checkpoint when that
     is later than the last snapshot, in epoch order."""
     from protocolscope.checkpoint import read_checkpoint_file
+    from protocolscope.rundir import CHECKPOINT_FILE
 
     run = Path(run_dir)
     require(run.is_dir(), f"{run}: no such run directory")
-    found = []
-    for path in sorted((run / "snapshots").glob("epoch*.pt")):
-        match = _SNAPSHOT.search(path.name)
-        if match:
-            found.append((int(match.group(1)), path))
+    found = snapshot_files(run)
     require(found, f"{run}: no snapshots (train with --snapshot-every N to keep them)")
-    final = run / "checkpoint.pt"
+    final = run / CHECKPOINT_FILE
     if final.is_file():
         epoch = int(read_checkpoint_file(final)["epoch"])
         if epoch > found[-1][0]:
@@ -293,9 +302,9 @@ def snapshot_paths(run_dir: str | Path) -> list[tuple[int, Path]]:
 
 def run_curve(run_dir: str | Path) -> dict[str, NDArray[np.float64]]:
     """The run's ``metrics.csv`` as arrays by column (empty when it has none)."""
-    from protocolscope.train import read_metrics
+    from protocolscope.rundir import METRICS_FILE, read_metrics
 
-    path = Path(run_dir) / "metrics.csv"
+    path = Path(run_dir) / METRICS_FILE
     if not path.is_file():
         return {}
     rows = read_metrics(path)
