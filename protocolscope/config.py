@@ -11,7 +11,7 @@ from typing import Any
 from protocolscope.device import check_device_name
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
-from protocolscope.methods import METHODS
+from protocolscope.methods import METHODS, get_method
 
 NS_INITS = ("independent", "copy")
 OPTIMIZERS = ("rmsprop", "graves")
@@ -209,10 +209,11 @@ class TrainConfig:
                 "--optimizer rmsprop")
         require(self.ns_init == "independent" or not self.share_parameters,
                 f"ns_init {self.ns_init!r} needs --no-sharing (shared agents have one network)")
-        if self.method == "rial":
-            bits = self.message_bits or 1
-            require(bits <= 8,
-                    f"rial needs 2**message_bits Q-values: message_bits <= 8, got {bits}")
+        bits = self.message_bits or 1
+        width = get_method(self.method, bits).message_outputs
+        if width > bits:  # one output per message, not per bit (RIAL's Q-values): 2**bits
+            require(bits <= 8, f"{self.method} needs {width} message outputs (2**message_bits): "
+                               f"message_bits <= 8, got {bits}")
         self.make_game()  # validates the game options
 
     @property

@@ -28,6 +28,7 @@ from protocolscope.checkpoint import Checkpoint
 from protocolscope.episodes import Episodes, sample_episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import evaluate
+from protocolscope.methods import get_method
 from protocolscope.storage import atomic_save_figure, atomic_write_text
 
 
@@ -113,13 +114,14 @@ def analyze_checkpoint(
     except OSError as err:
         raise ProtocolscopeError(f"cannot create output directory {out}: {err.strerror}") from None
     cfg = checkpoint.config
+    method = get_method(cfg.method, checkpoint.game.message_bits)
     episodes = sample_episodes(checkpoint, n_episodes=n_episodes, seed=seed)
     episodes.save(out / "episodes.npz")
     text, metrics, figures = protocol_summary(episodes)
     metrics["evaluation"] = evaluate(checkpoint, episodes=n_episodes, seed=seed)
     metrics["checkpoint"] = {"path": str(checkpoint.path), "epoch": checkpoint.epoch,
                              "config": cfg.to_dict(), **checkpoint.meta}
-    if cfg.method == "dial":
+    if method.differentiable:
         hist = activation_histogram(episodes)
         metrics["activations"] = {"bimodality": bimodality(hist.values),
                                   "n": int(len(hist.values))}
@@ -127,7 +129,7 @@ def analyze_checkpoint(
             {f"{cfg.game} DIAL sigma={cfg.sigma:g}": episodes})
         if cfg.sigma > 0:
             figures["channel.png"] = plot_dru_density(sigmas=(cfg.sigma,))
-    if causal and cfg.method != "nocomm":
+    if causal and method.listens:
         from protocolscope.analysis.causal import communication_report
 
         metrics["communication"] = communication_report(checkpoint, n_episodes, seed)
