@@ -14,13 +14,14 @@ NAMES = {"switch3_dial": "sigma = 2", "switch3_dialsigma0": "sigma = 0"}
 
 def main() -> None:
     args = figure_args(__doc__.splitlines()[0])
-    runs = {}
-    for name, label in NAMES.items():
-        ckpt = trained(name)
-        if need(args, OUTPUTS[0], ckpt is not None, f"trained/{name} checkpoint"):
-            runs[label] = sample_episodes(ckpt, n_episodes=1000, seed=0)
-    if not runs:
+    ckpts = {name: trained(name) for name in NAMES}
+    # the figure compares the two: without either one it is skipped, not drawn half
+    present = [need(args, OUTPUTS[0], ckpt is not None, f"trained/{name} checkpoint")
+               for name, ckpt in ckpts.items()]
+    if not all(present):
         return
+    runs = {NAMES[name]: sample_episodes(ckpt, n_episodes=1000, seed=0)
+            for name, ckpt in ckpts.items()}
     for label, episodes in runs.items():
         values = activation_histogram(episodes).values
         print(f"{label}: bimodality {bimodality(values):.2f}, fraction |m| > 2: "

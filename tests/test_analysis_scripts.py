@@ -68,6 +68,25 @@ def test_a_missing_input_is_one_line_unless_allowed(tmp_path, monkeypatch, capsy
     assert not list(tmp_path.glob("*.png"))
 
 
+def test_a_figure_with_one_of_its_inputs_missing_is_skipped_whole(tmp_path, monkeypatch,
+                                                                  capsys):
+    fig5 = _module("fig5_histograms.py", monkeypatch)
+    appb = _module("appb_parity.py", monkeypatch)
+    # never sampled or drawn: the figure is skipped before its inputs are read
+    monkeypatch.setattr(fig5, "trained", lambda name: None if name == "switch3_dialsigma0"
+                        else object())
+    monkeypatch.setattr(appb, "load_results", lambda prefix: {"parity_dial": {0: {}}})
+    for module, script in ((fig5, "fig5_histograms"), (appb, "appb_parity")):
+        monkeypatch.setattr(sys, "argv", [f"{script}.py", "--out", str(tmp_path),
+                                          "--allow-missing"])
+        module.main()
+    assert capsys.readouterr().err.splitlines() == [
+        "fig5_histograms: skipped fig5_histograms.png: no trained/switch3_dialsigma0 "
+        "checkpoint",
+        "appb_parity: skipped appb_parity.png: no results/parity_rial_s*.csv curves"]
+    assert not list(tmp_path.iterdir())
+
+
 def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ANALYSIS))
     import summary
