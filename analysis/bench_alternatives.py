@@ -1,6 +1,7 @@
 """The speed-ups tried and not adopted (docs/performance.md), measured against the code as it is.
 
     python analysis/bench_alternatives.py [--variants eager compile ...] [--epochs N] [--profile]
+                                          [--cell-ops]
 
 Each variant patches one piece of the C-Net in this process only, then times
 ``--epochs`` training epochs of Switch n=3 DIAL (B = 32, one thread) after 3 warm-up
@@ -17,6 +18,7 @@ epochs and prints the median milliseconds per epoch.  Variants:
   derived by hand (one graph node per cell and step instead of ~12; forward ops
   unchanged, so outputs are bit-identical).
 
+``--cell-ops`` times one GRU cell step at 96 rows and each of its ops.
 ``--profile`` prints the ``torch.profiler`` table (self CPU time by op) of the eager
 code over 20 epochs.  Run it on a quiet machine: the variants differ by a few percent.
 """
@@ -161,16 +163,47 @@ def profile(epochs: int = 20) -> None:
     print(f"ops per epoch: {sum(e.count for e in table) / epochs:.0f}")
 
 
+def cell_ops(rows: int = 96, hidden: int = 128, repeats: int = 2000) -> None:
+    """Microseconds of one GRU cell step at ``rows`` rows and of its parts (no autograd)."""
+    torch.set_num_threads(1)
+    cell = cnet.GroupGRUCell(1, hidden, hidden)
+    gi, h = torch.randn(1, rows, 3 * hidden), torch.randn(1, rows, hidden)
+    a = torch.randn(rows, hidden)
+    parts = {
+        "whole cell (from_input_gates)": lambda: cell.from_input_gates(gi, h),
+        f"addmm ({rows} x {hidden}) @ ({hidden} x {3 * hidden})":
+            lambda: torch.addmm(cell.b_hh[0], h[0], cell.w_hh[0]),
+        "sigmoid": lambda: torch.sigmoid(a),
+        "tanh": lambda: torch.tanh(a),
+        "add": lambda: a + a,
+        "lerp": lambda: torch.lerp(a, a, a),
+        "chunk(3)": lambda: gi.chunk(3, dim=-1),
+    }
+    with torch.no_grad():
+        for name, fn in parts.items():
+            for _ in range(repeats // 10):
+                fn()
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                fn()
+            print(f"{name:>36}: {1e6 * (time.perf_counter() - t0) / repeats:7.1f} us")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     parser.add_argument("--epochs", type=int, default=40, help="timed epochs per variant")
     parser.add_argument("--profile", action="store_true", help="profile the eager code")
+    parser.add_argument("--cell-ops", action="store_true",
+                        help="time one GRU cell step and its ops at 96 rows")
     args = parser.parse_args()
     if args.epochs < 1:
         parser.error("--epochs must be >= 1")
     if args.profile:
         profile()
+        return 0
+    if args.cell_ops:
+        cell_ops()
         return 0
     # every variant patches the package, so each runs in a fresh interpreter
     import subprocess
