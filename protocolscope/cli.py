@@ -304,7 +304,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
     ckpt = load_checkpoint(args.checkpoint)
     metrics = analyze_checkpoint(ckpt, args.out, n_episodes=args.episodes, seed=args.seed,
-                                 causal=not args.no_causal)
+                                 causal=not args.no_causal, device=args.device)
     print((Path(args.out) / "protocol.txt").read_text(), end="")
     print(f"wrote {', '.join(metrics['files'])} to {args.out}")
     if not args.no_report:
@@ -473,6 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--no-causal", action="store_true", help="skip the intervention metrics")
     p.add_argument("--no-report", action="store_true", help="do not write DIR/report.html")
+    p.add_argument("--device", default="cpu", help="where the rollouts run: cpu, cuda or cuda:N")
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("report", help="one self-contained HTML page of a run, sweep or record")

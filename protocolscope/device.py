@@ -1,14 +1,13 @@
 """Where tensors live: ``--device cpu`` (the default) or ``cuda``.
 
-Training, evaluation and sampling run inside :func:`on_device`,
+Training, evaluation, sampling and the causal interventions run inside :func:`on_device`,
 PyTorch's default-device context, so every tensor a game, the DRU or the rollout
 creates lands on that device without the game knowing of devices, and every random
 stream is a generator on that device (:func:`generator`).  A CUDA run therefore draws
 other numbers than the CPU run with the same seed; on the CPU a seed gives the same
 numbers as before this module existed.  Checkpoints always hold CPU tensors and load
 on the CPU (:mod:`protocolscope.checkpoint`); episodes come back as NumPy arrays, which
-is what every analysis reads.  The interventions of :mod:`protocolscope.analysis.causal`
-(which replay rollouts) run on the CPU.
+is what every other analysis reads.
 """
 
 from __future__ import annotations

@@ -70,3 +70,24 @@ def test_cuda_training_checkpoints_load_on_the_cpu(tmp_path):
     assert sample_episodes(ckpt, n_episodes=10, device="cuda").n_episodes == 10
     train(TrainConfig(**{**TINY, "epochs": 30}, device="cuda"), tmp_path / "run",
           quiet=True, resume=True)
+
+
+def test_causal_analyses_take_a_device(tmp_path, capsys):
+    from protocolscope.analysis import causal_influence, message_ablation
+
+    train(TrainConfig(**TINY), tmp_path / "run", quiet=True)
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert causal_influence(ckpt, n_episodes=20, device="cpu") == causal_influence(
+        ckpt, n_episodes=20)
+    assert message_ablation(ckpt, n_episodes=20, device="cpu") == message_ablation(
+        ckpt, n_episodes=20)
+    if no_cuda:
+        with pytest.raises(ProtocolscopeError, match="no CUDA device"):
+            causal_influence(ckpt, n_episodes=20, device="cuda")
+        assert main(["analyze", str(tmp_path / "run" / "checkpoint.pt"), "--out",
+                     str(tmp_path / "a"), "--device", "cuda"]) == 2
+        assert "no CUDA device" in capsys.readouterr().err
+        assert not (tmp_path / "a").exists()
+    else:
+        on_gpu = causal_influence(ckpt, n_episodes=20, device="cuda")
+        assert on_gpu.n_events == causal_influence(ckpt, n_episodes=20).n_events

@@ -21,6 +21,8 @@ gradients.  See ``docs/causal.md`` for the definitions and for why they are what
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -30,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from protocolscope.device import generator, module_device, on_device, resolve
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.methods import get_method, index_to_bits
@@ -244,7 +247,7 @@ def _influence(
     b, n, n_act, steps = n_episodes, game.n_agents, game.n_actions, game.n_steps
     cached_task = game.static_observation and game.obs_kind == "image"
 
-    gen = torch.Generator().manual_seed(seed)
+    gen = generator(seed)
     batch = game.reset(b, gen, split=SPLIT)
     h = net.initial_state(b)
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
@@ -309,13 +312,19 @@ def _influence(
     return tuple(results)
 
 
-def _in_eval_mode(checkpoint: Checkpoint, fn: Callable[[], Any]) -> Any:
+def _in_eval_mode(checkpoint: Checkpoint, fn: Callable[[Checkpoint], Any],
+                  device: str = "cpu") -> Any:
+    """``fn(checkpoint)`` in eval mode without autograd, on ``device`` (there on a copy of
+    the checkpoint whose network is moved: :mod:`protocolscope.device`)."""
+    target = resolve(device)
+    if target != module_device(checkpoint.net):
+        checkpoint = dataclasses.replace(checkpoint, net=copy.deepcopy(checkpoint.net).to(target))
     net = checkpoint.net
     was_training = net.training
     net.eval()
     try:
-        with torch.inference_mode():
-            return fn()
+        with torch.inference_mode(), on_device(target):
+            return fn(checkpoint)
     finally:
         net.train(was_training)
 
@@ -326,6 +335,7 @@ def causal_influence(
     seed: int = 0,
     policy: Literal["softmax", "greedy"] = "softmax",
     temperature: float = 1.0,
+    device: str = "cpu",
 ) -> CausalInfluence:
     """Causal influence of communication (CIC) of a checkpoint's listeners.
 
@@ -360,6 +370,8 @@ def causal_influence(
         actually executed (see ``docs/causal.md`` for the difference).
     temperature : float, default 1.0
         Softmax temperature, in reward units (ignored for ``"greedy"``).
+    device : str, default "cpu"
+        Where the rollouts run (``"cuda"``: on a copy of the network there).
 
     Returns
     -------
@@ -374,7 +386,7 @@ def causal_influence(
     _check_common(n_episodes, seed)
     temp = _check_policy(policy, temperature)
     (result,) = _in_eval_mode(checkpoint,
-                              lambda: _influence(checkpoint, n_episodes, seed, ((policy, temp),)))
+                              lambda c: _influence(c, n_episodes, seed, ((policy, temp),)), device)
     return result
 
 
@@ -410,7 +422,7 @@ def ablation_generator(seed: int) -> torch.Generator:
     "random" messages copies of the episodes' own random state (in parity, of the bits).
     """
     state = np.random.SeedSequence([seed, _ABLATION_STREAM]).generate_state(2, dtype=np.uint32)
-    return torch.Generator().manual_seed(int(state[0]) << 31 | int(state[1]) >> 1)
+    return generator(int(state[0]) << 31 | int(state[1]) >> 1)
 
 
 def _shuffle_within_receivers(incoming: Tensor, receivers: Tensor, gen: torch.Generator) -> Tensor:
@@ -453,7 +465,7 @@ def _greedy_mean_reward(checkpoint: Checkpoint, n_episodes: int, seed: int,
     if mode is not None:
         game = _ReceiverProbe(checkpoint.game)
         hook = _ablation_hook(mode, game, seed)
-    trace = rollout(checkpoint.net, game, n_episodes, torch.Generator().manual_seed(seed),
+    trace = rollout(checkpoint.net, game, n_episodes, generator(seed),
                     method=cfg.method, dru=DRU(cfg.sigma, cfg.threshold), epsilon=0.0,
                     noisy_channel=False, split=SPLIT, channel_hook=hook)
     return float(trace.episode_reward.mean())
@@ -481,6 +493,7 @@ def message_ablation(
     mode: Literal["shuffle", "zero", "random"] = "shuffle",
     n_episodes: int = 1000,
     seed: int = 0,
+    device: str = "cpu",
 ) -> MessageAblation:
     """Greedy reward with the channel intact and with it intervened on.
 
@@ -509,6 +522,8 @@ def message_ablation(
         Episodes to roll out.
     seed : int, default 0
         Seed of the episodes and of the intervention.
+    device : str, default "cpu"
+        Where the rollouts run (``"cuda"``: on a copy of the network there).
 
     Returns
     -------
@@ -518,11 +533,11 @@ def message_ablation(
     _check_mode(mode)
     _check_common(n_episodes, seed)
 
-    def run() -> MessageAblation:
-        intact = _greedy_mean_reward(checkpoint, n_episodes, seed, None)
-        return _ablation(checkpoint, mode, n_episodes, seed, intact)
+    def run(c: Checkpoint) -> MessageAblation:
+        intact = _greedy_mean_reward(c, n_episodes, seed, None)
+        return _ablation(c, mode, n_episodes, seed, intact)
 
-    return _in_eval_mode(checkpoint, run)
+    return _in_eval_mode(checkpoint, run, device)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -531,7 +546,7 @@ def message_ablation(
 
 
 def communication_report(
-    checkpoint: Checkpoint, n_episodes: int = 1000, seed: int = 0
+    checkpoint: Checkpoint, n_episodes: int = 1000, seed: int = 0, device: str = "cpu"
 ) -> dict[str, Any]:
     """CIC (softmax at temperature 1, and greedy) and the three ablations, as a plain dict.
 
@@ -549,6 +564,8 @@ def communication_report(
         Episodes per rollout.
     seed : int, default 0
         Seed of the episodes (the same episodes in every part of the report).
+    device : str, default "cpu"
+        Where the rollouts run (``"cuda"``: on a copy of the network there).
 
     Returns
     -------
@@ -558,12 +575,10 @@ def communication_report(
     _check_common(n_episodes, seed)
     cfg = checkpoint.config
 
-    def run() -> dict[str, Any]:
-        soft, greedy = _influence(checkpoint, n_episodes, seed,
-                                  (("softmax", 1.0), ("greedy", None)))
-        intact = _greedy_mean_reward(checkpoint, n_episodes, seed, None)
-        ablations = {m: _ablation(checkpoint, m, n_episodes, seed, intact).to_dict()
-                     for m in ABLATIONS}
+    def run(c: Checkpoint) -> dict[str, Any]:
+        soft, greedy = _influence(c, n_episodes, seed, (("softmax", 1.0), ("greedy", None)))
+        intact = _greedy_mean_reward(c, n_episodes, seed, None)
+        ablations = {m: _ablation(c, m, n_episodes, seed, intact).to_dict() for m in ABLATIONS}
         oracle = checkpoint.game.oracle_reward()
         return {
             "checkpoint": str(checkpoint.path),
@@ -580,4 +595,4 @@ def communication_report(
             "ablations": ablations,
         }
 
-    return _plain(_in_eval_mode(checkpoint, run))
+    return _plain(_in_eval_mode(checkpoint, run, device))

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from protocolscope.checkpoint import Checkpoint
+from protocolscope.device import resolve
 from protocolscope.episodes import Episodes, sample_episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import evaluate
@@ -98,9 +99,10 @@ def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str,
 
 def analyze_checkpoint(
     checkpoint: Checkpoint, out_dir: str | Path, n_episodes: int = 1000, seed: int = 0,
-    causal: bool = True,
+    causal: bool = True, device: str = "cpu",
 ) -> dict[str, Any]:
-    """Write the protocol, figures and metrics of ``checkpoint`` to ``out_dir``."""
+    """Write the protocol, figures and metrics of ``checkpoint`` to ``out_dir``; the
+    rollouts (sampling, interventions) run on ``device``."""
     from protocolscope.analysis.activations import (
         activation_histogram,
         bimodality,
@@ -108,6 +110,7 @@ def analyze_checkpoint(
     )
     from protocolscope.analysis.channel import plot_dru_density
 
+    resolve(device)  # a missing CUDA device: before the output directory is made
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -115,7 +118,7 @@ def analyze_checkpoint(
         raise ProtocolscopeError(f"cannot create output directory {out}: {err.strerror}") from None
     cfg = checkpoint.config
     method = get_method(cfg.method, checkpoint.game.message_bits)
-    episodes = sample_episodes(checkpoint, n_episodes=n_episodes, seed=seed)
+    episodes = sample_episodes(checkpoint, n_episodes=n_episodes, seed=seed, device=device)
     episodes.save(out / "episodes.npz")
     text, metrics, figures = protocol_summary(episodes)
     metrics["evaluation"] = evaluate(checkpoint, episodes=n_episodes, seed=seed)
@@ -132,7 +135,7 @@ def analyze_checkpoint(
     if causal and method.listens:
         from protocolscope.analysis.causal import communication_report
 
-        metrics["communication"] = communication_report(checkpoint, n_episodes, seed)
+        metrics["communication"] = communication_report(checkpoint, n_episodes, seed, device)
     written = [_save(fig, out / name) for name, fig in figures.items()]
     header = (f"{cfg.game} / {cfg.method}{'' if cfg.share_parameters else '-NS'}, epoch "
               f"{checkpoint.epoch}: test normalised reward "
