@@ -228,7 +228,9 @@ def test_a_sweep_reports_a_held_run_and_trains_the_others(tmp_path, capsys):
 
 # -------------------------------------------------------- workers die with their driver
 
-KILL_BASE = {"game": "parity", "epochs": 300, "eval_every": 10, "eval_episodes": 20}
+# 1,000 epochs: long enough that one worker cannot finish before the other, started late
+# on a loaded machine, has written its first checkpoint (300 was, once: [252, 300])
+KILL_BASE = {"game": "parity", "epochs": 1000, "eval_every": 10, "eval_episodes": 20}
 KILL_SPEC = "[base]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in KILL_BASE.items()) + \
     "[grid]\nhidden = [8, 12]\n"  # not seeds: those may train as one population
 RUNS = ("hidden=8", "hidden=12")
