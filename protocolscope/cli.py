@@ -20,7 +20,7 @@ from typing import Any
 
 import protocolscope
 from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainConfig
-from protocolscope.errors import ProtocolscopeError
+from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import GAMES, make_game
 from protocolscope.games.base import random_policy_reward
 
@@ -136,6 +136,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     names = [f.name for f in dataclasses.fields(TrainConfig)]
     given = {name: getattr(args, name) for name in names if hasattr(args, name)}
     if "game_params" in given:
+        names = [name for name, _ in given["game_params"]]
+        twice = sorted({name for name in names if names.count(name) > 1})
+        require(not twice, f"--game-param {twice[0] if twice else ''} is given twice")
         given["game_params"] = dict(given["game_params"])
     if args.preset is not None:
         return TrainConfig.from_preset(args.preset, **given)

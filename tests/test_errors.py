@@ -43,6 +43,10 @@ def files(tmp_path_factory):
 CASES = [
     # (id, argv with {root} placeholders, fragment of the message)
     ("unknown-game", ["train", "chess", "--out", "{root}/o1"], "unknown game 'chess'"),
+    ("game-param-twice", ["train", "lewis", "--game-param", "n_objects=8", "--game-param",
+                          "n_objects=4", "--out", "{root}/o60"], "n_objects is given twice"),
+    ("bad-device", ["train", "parity", "--device", "gpu", "--out", "{root}/o61"],
+     "device must be 'cpu', 'cuda' or 'cuda:N'"),
     ("unknown-method", ["train", "switch", "--method", "telepathy", "--out", "{root}/o2"],
      "invalid choice: 'telepathy'"),
     ("one-agent", ["train", "switch", "--agents", "1", "--out", "{root}/o3"], "n_agents must be"),
