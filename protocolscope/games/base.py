@@ -225,6 +225,14 @@ class Game(ABC):
         return None
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _fixed_length_end(batch: GameBatch, last: bool, reward: Tensor) -> tuple[Tensor, Tensor]:
+        """``step``'s (reward, terminal) in a game of fixed length: every running episode
+        ends at the ``last`` step, and is marked done."""
+        terminal = torch.full((batch.size,), last) & ~batch.done
+        batch.done = batch.done | terminal
+        return reward, terminal
+
     def _new_batch(self, batch_size: int, generator: torch.Generator, split: str) -> GameBatch:
         require(
             isinstance(batch_size, int) and batch_size > 0,

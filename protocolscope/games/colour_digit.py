@@ -75,9 +75,7 @@ class ColourDigit(TwoAgentMnistGame):
             reward = colour_digit_reward(actions, batch.state["colours"], batch.state["digits"])
         else:
             reward = torch.zeros(batch.size)
-        terminal = torch.full((batch.size,), last) & ~batch.done
-        batch.done = batch.done | terminal
-        return reward, terminal
+        return self._fixed_length_end(batch, last, reward)
 
     def oracle_reward(self) -> float:
         return ORACLE_REWARD

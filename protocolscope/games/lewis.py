@@ -78,9 +78,7 @@ class Lewis(Game):
             reward = (actions[:, LISTENER] == batch.state["object"]).float()
         else:
             reward = torch.zeros(batch.size)
-        terminal = torch.full((batch.size,), last) & ~batch.done
-        batch.done = batch.done | terminal
-        return reward, terminal
+        return self._fixed_length_end(batch, last, reward)
 
     def oracle_reward(self) -> float:
         return 1.0

@@ -49,9 +49,7 @@ class MultiStep(TwoAgentMnistGame):
             reward = 0.5 * correct.float().sum(dim=1)
         else:
             reward = torch.zeros(batch.size)
-        terminal = torch.full((batch.size,), last) & ~batch.done
-        batch.done = batch.done | terminal
-        return reward, terminal
+        return self._fixed_length_end(batch, last, reward)
 
     def oracle_reward(self) -> float:
         return 1.0

@@ -63,9 +63,7 @@ class Parity(Game):
             reward = 1.0 - 2.0 * ((s[:, 0] + s[:, 1] + actions[:, 1]) % 2).float()
         else:
             reward = torch.zeros(batch.size)
-        terminal = torch.full((batch.size,), last) & ~batch.done
-        batch.done = batch.done | terminal
-        return reward, terminal
+        return self._fixed_length_end(batch, last, reward)
 
     def oracle_reward(self) -> float:
         return 1.0
