@@ -1,11 +1,12 @@
 """The speed-ups tried and not adopted (docs/performance.md), measured against the code as it is.
 
-    python analysis/bench_alternatives.py [--variants eager compile ...] [--epochs N] [--profile]
-                                          [--cell-ops]
+    python analysis/bench_alternatives.py [--variants eager compile ...] [--epochs N]
+                                          [--members S] [--profile] [--cell-ops]
 
 Each variant patches one piece of the C-Net in this process only, then times
-``--epochs`` training epochs of Switch n=3 DIAL (B = 32, one thread) after 3 warm-up
-epochs and prints the median milliseconds per epoch.  Variants:
+``--epochs`` training epochs of Switch n=3 DIAL (B = 32, one thread; ``--members S``:
+a population of S such runs) after 3 warm-up epochs and prints the median
+milliseconds per epoch.  Variants:
 
 * ``eager``: the package as it is.
 * ``manual_bn``: the message batch norm written out by hand, running statistics
@@ -17,6 +18,11 @@ epochs and prints the median milliseconds per epoch.  Variants:
 * ``hand_backward``: the GRU cell as one ``autograd.Function`` whose backward is
   derived by hand (one graph node per cell and step instead of ~12; forward ops
   unchanged, so outputs are bit-identical).
+* ``fused_cpp``: ``hand_backward`` with the element-wise gate work of the forward and
+  of the backward each one C++ loop (compiled on first use with
+  ``torch.utils.cpp_extension.load_inline``, ``-O3 -march=native -ffast-math``; needs
+  a C++ compiler, ~1 min the first time).  Its numbers differ from the package's in the
+  last bits (its own exp and tanh).
 
 ``--cell-ops`` times one GRU cell step at 96 rows and each of its ops.
 ``--profile`` prints the ``torch.profiler`` table (self CPU time by op) of the eager
@@ -26,6 +32,7 @@ code over 20 epochs.  Run it on a quiet machine: the variants differ by a few pe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -36,8 +43,10 @@ import torch
 import protocolscope.cnet as cnet
 from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
+from protocolscope.population import PopulationLearner
 
-VARIANTS = ("eager", "manual_bn", "compile", "fused_rz", "matmul", "hand_backward")
+VARIANTS = ("eager", "manual_bn", "compile", "fused_rz", "matmul", "hand_backward",
+            "fused_cpp")
 
 
 def _manual_batch_norm(self, x, step):
@@ -106,6 +115,119 @@ def _hand_backward(self, gi, h):
     return _HandGRU.apply(gi, h, self.w_hh, self.b_hh)
 
 
+_FUSED_SOURCE = r"""
+#include <torch/extension.h>
+#include <cmath>
+
+// gi (N, 3H), gh (G, Rg, 3H) with Rg in {1, N/G} (1: the bias alone, h = 0), h (N, H) or
+// empty; returns new h (N, H) and r, z, n (N, 3H)
+std::vector<torch::Tensor> gru_forward(torch::Tensor gi, torch::Tensor gh, torch::Tensor h,
+                                       int64_t groups) {
+  const int64_t n_rows = gi.size(0), H = gi.size(1) / 3, Rg = gh.size(1);
+  const int64_t rows_per_group = n_rows / groups;
+  auto out = torch::empty({n_rows, H}, gi.options());
+  auto rzn = torch::empty({n_rows, 3 * H}, gi.options());
+  const float* pgi = gi.data_ptr<float>(); const float* pgh = gh.data_ptr<float>();
+  const bool has_h = h.numel() > 0; const float* ph = has_h ? h.data_ptr<float>() : nullptr;
+  float* po = out.data_ptr<float>(); float* ps = rzn.data_ptr<float>();
+  for (int64_t i = 0; i < n_rows; ++i) {
+    const int64_t g = i / rows_per_group;
+    const float* a = pgi + i * 3 * H;
+    const float* b = pgh + (Rg == 1 ? g : i) * 3 * H;
+    float* sv = ps + i * 3 * H;
+    for (int64_t j = 0; j < H; ++j) {
+      const float r = 1.f / (1.f + std::exp(-(a[j] + b[j])));
+      const float z = 1.f / (1.f + std::exp(-(a[H + j] + b[H + j])));
+      const float nn = std::tanh(a[2 * H + j] + r * b[2 * H + j]);
+      const float hp = has_h ? ph[i * H + j] : 0.f;
+      po[i * H + j] = nn + z * (hp - nn);
+      sv[j] = r; sv[H + j] = z; sv[2 * H + j] = nn;
+    }
+  }
+  return {out, rzn};
+}
+
+// the gradients of gi, gh (per row) and the direct part of h's
+std::vector<torch::Tensor> gru_backward(torch::Tensor d_new, torch::Tensor rzn,
+                                        torch::Tensor gh, torch::Tensor h, int64_t groups) {
+  const int64_t n_rows = d_new.size(0), H = d_new.size(1), Rg = gh.size(1);
+  const int64_t rows_per_group = n_rows / groups;
+  auto d_gi = torch::empty({n_rows, 3 * H}, d_new.options());
+  auto d_gh = torch::empty({n_rows, 3 * H}, d_new.options());
+  auto d_h = torch::empty({n_rows, H}, d_new.options());
+  const float* pd = d_new.data_ptr<float>(); const float* ps = rzn.data_ptr<float>();
+  const float* pgh = gh.data_ptr<float>();
+  const bool has_h = h.numel() > 0; const float* ph = has_h ? h.data_ptr<float>() : nullptr;
+  float* pgi = d_gi.data_ptr<float>(); float* pgg = d_gh.data_ptr<float>();
+  float* pdh = d_h.data_ptr<float>();
+  for (int64_t i = 0; i < n_rows; ++i) {
+    const int64_t g = i / rows_per_group;
+    const float* sv = ps + i * 3 * H;
+    const float* b = pgh + (Rg == 1 ? g : i) * 3 * H;
+    for (int64_t j = 0; j < H; ++j) {
+      const float d = pd[i * H + j], r = sv[j], z = sv[H + j], nn = sv[2 * H + j];
+      const float hp = has_h ? ph[i * H + j] : 0.f;
+      const float da_n = d * (1.f - z) * (1.f - nn * nn);
+      const float da_r = da_n * b[2 * H + j] * r * (1.f - r);
+      const float da_z = d * (hp - nn) * z * (1.f - z);
+      pgi[i * 3 * H + j] = da_r; pgi[i * 3 * H + H + j] = da_z;
+      pgi[i * 3 * H + 2 * H + j] = da_n;
+      pgg[i * 3 * H + j] = da_r; pgg[i * 3 * H + H + j] = da_z;
+      pgg[i * 3 * H + 2 * H + j] = da_n * r;
+      pdh[i * H + j] = d * z;
+    }
+  }
+  return {d_gi, d_gh, d_h};
+}
+"""
+_fused = []
+
+
+def _fused_module():
+    if not _fused:
+        from torch.utils.cpp_extension import load_inline
+
+        _fused.append(load_inline(
+            "protocolscope_fused_gru", cpp_sources=_FUSED_SOURCE,
+            functions=["gru_forward", "gru_backward"], extra_cflags=["-O3", "-march=native",
+                                                                     "-ffast-math"]))
+    return _fused[0]
+
+
+class _FusedGRU(torch.autograd.Function):
+    """:class:`_HandGRU` with the element-wise work of each direction in one C++ loop."""
+
+    @staticmethod
+    def forward(ctx, gi, h, w_hh, b_hh):
+        g, rows, three_h = gi.shape
+        gh = b_hh if h is None else cnet.group_affine(b_hh, h, w_hh)
+        flat_h = torch.empty(0) if h is None else h.reshape(g * rows, -1)
+        new, rzn = _fused_module().gru_forward(gi.reshape(g * rows, three_h).contiguous(),
+                                               gh.contiguous(), flat_h.contiguous(), g)
+        ctx.save_for_backward(rzn, gh, *(() if h is None else (h, w_hh)))
+        return new.view(g, rows, -1)
+
+    @staticmethod
+    def backward(ctx, d_new):
+        rzn, gh, *rest = ctx.saved_tensors
+        g, rows, hidden = d_new.shape
+        h = rest[0] if rest else None
+        flat_h = torch.empty(0) if h is None else h.reshape(g * rows, -1).contiguous()
+        d_gi, d_gh, d_h = _fused_module().gru_backward(
+            d_new.reshape(g * rows, hidden).contiguous(), rzn, gh.contiguous(), flat_h, g)
+        d_gi, d_gh = d_gi.view(g, rows, -1), d_gh.view(g, rows, -1)
+        d_b = d_gh.sum(dim=-2, keepdim=True)
+        if h is None:
+            return d_gi, None, None, d_b
+        w_hh = rest[1]
+        d_h = torch.baddbmm(d_h.view(g, rows, -1), d_gh, w_hh.transpose(1, 2))
+        return d_gi, d_h, torch.bmm(h.transpose(1, 2), d_gh), d_b
+
+
+def _fused_cpp(self, gi, h):
+    return _FusedGRU.apply(gi, h, self.w_hh, self.b_hh)
+
+
 def _patch(variant: str) -> None:
     if variant in ("manual_bn", "compile"):
         cnet.StepBatchNorm.forward = _manual_batch_norm
@@ -115,15 +237,24 @@ def _patch(variant: str) -> None:
         cnet.group_affine = _matmul_affine
     elif variant == "hand_backward":
         cnet.GroupGRUCell.from_input_gates = _hand_backward
+    elif variant == "fused_cpp":
+        _fused_module()
+        cnet.GroupGRUCell.from_input_gates = _fused_cpp
 
 
-def time_variant(variant: str, epochs: int) -> None:
+def time_variant(variant: str, epochs: int, members: int = 1) -> None:
     torch.set_num_threads(1)
     _patch(variant)
     cfg = TrainConfig(game="switch", method="dial")
     game = cfg.make_game()
     torch.manual_seed(0)
-    learner = Learner(cfg, game)
+    if members > 1:  # a population: S runs in one network (docs/population.md)
+        pop = PopulationLearner([dataclasses.replace(cfg, seed=k) for k in range(members)], game)
+        gens = [torch.Generator().manual_seed(k) for k in range(members)]
+        learner = pop
+        pop.train_epoch = lambda _gen, f=pop.train_epoch: tuple(x[0] for x in f(gens))
+    else:
+        learner = Learner(cfg, game)
     if variant == "compile":
         import torch._dynamo as dynamo
 
@@ -193,12 +324,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     parser.add_argument("--epochs", type=int, default=40, help="timed epochs per variant")
+    parser.add_argument("--members", type=int, default=1,
+                        help="time a population of this many runs instead of one run")
     parser.add_argument("--profile", action="store_true", help="profile the eager code")
     parser.add_argument("--cell-ops", action="store_true",
                         help="time one GRU cell step and its ops at 96 rows")
     args = parser.parse_args()
-    if args.epochs < 1:
-        parser.error("--epochs must be >= 1")
+    if args.epochs < 1 or args.members < 1:
+        parser.error("--epochs and --members must be >= 1")
     if args.profile:
         profile()
         return 0
@@ -211,7 +344,8 @@ def main() -> int:
     for variant in args.variants:
         here = str(Path(__file__).resolve().parent)
         code = (f"import sys; sys.path.insert(0, {here!r}); "
-                f"import bench_alternatives as b; b.time_variant({variant!r}, {args.epochs})")
+                f"import bench_alternatives as b; "
+                f"b.time_variant({variant!r}, {args.epochs}, {args.members})")
         done = subprocess.run([sys.executable, "-c", code], check=False)
         if done.returncode != 0:
             print(f"{variant}: failed (exit {done.returncode})", file=sys.stderr)
