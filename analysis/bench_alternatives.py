@@ -21,8 +21,8 @@ milliseconds per epoch.  Variants:
 * ``fused_cpp``: ``hand_backward`` with the element-wise gate work of the forward and
   of the backward each one C++ loop (compiled on first use with
   ``torch.utils.cpp_extension.load_inline``, ``-O3 -march=native -ffast-math``; needs
-  a C++ compiler, ~1 min the first time).  Its numbers differ from the package's in the
-  last bits (its own exp and tanh).
+  a C++ compiler).  Its numbers differ from the package's in the last bits (its own
+  exp and tanh).
 
 ``--cell-ops`` times one GRU cell step at 96 rows and each of its ops.
 ``--profile`` prints the ``torch.profiler`` table (self CPU time by op) of the eager
