@@ -12,6 +12,7 @@ is what every other analysis reads.
 
 from __future__ import annotations
 
+import copy
 import re
 from contextlib import AbstractContextManager, nullcontext
 
@@ -58,3 +59,10 @@ def module_device(module: torch.nn.Module) -> torch.device:
     for p in module.parameters():
         return p.device
     return torch.device("cpu")
+
+
+def network_on(net: torch.nn.Module, name: str) -> tuple[torch.nn.Module, torch.device]:
+    """``net`` itself if it already lives on device ``name``, else a copy moved there;
+    and that device (a one-line error if this machine lacks it)."""
+    device = resolve(name)
+    return (net if module_device(net) == device else copy.deepcopy(net).to(device)), device

@@ -25,7 +25,6 @@ that game is registered (:func:`derived_views`).
 
 from __future__ import annotations
 
-import copy
 import io
 import json
 from collections.abc import Mapping
@@ -37,7 +36,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
-from protocolscope.device import generator, module_device, on_device, resolve
+from protocolscope.device import generator, network_on, on_device
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import check_rollout_request
@@ -583,9 +582,7 @@ def sample_episodes(
     """
     check_rollout_request(n_episodes, channel)
     cfg, game, net = checkpoint.config, checkpoint.game, checkpoint.net
-    target = resolve(device)
-    if target != module_device(net):
-        net = copy.deepcopy(net).to(target)
+    net, target = network_on(net, device)
     net.eval()
     with torch.inference_mode(), on_device(target):
         trace = rollout(net, game, n_episodes, generator(seed),

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from protocolscope.cnet import CNet
-from protocolscope.device import generator, module_device, on_device, resolve
+from protocolscope.device import generator, module_device, network_on, on_device
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
@@ -155,9 +155,7 @@ def evaluate(
             "recalibrate re-estimates the statistics of the discrete channel: use it with "
             "channel='discrete'")
     net = checkpoint.net
-    target = resolve(device)
-    if target != module_device(net):
-        net = copy.deepcopy(net).to(target)
+    net, _ = network_on(net, device)
     if bn_eval is not None and bn_eval != net.spec.bn_eval:
         net = copy.deepcopy(net).set_bn_eval(bn_eval)
     if recalibrate:

@@ -21,7 +21,6 @@ gradients.  See ``docs/causal.md`` for the definitions and for why they are what
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 from collections.abc import Callable
@@ -32,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from protocolscope.device import generator, module_device, on_device, resolve
+from protocolscope.device import generator, network_on, on_device
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.methods import get_method, index_to_bits
@@ -316,9 +315,9 @@ def _in_eval_mode(checkpoint: Checkpoint, fn: Callable[[Checkpoint], Any],
                   device: str = "cpu") -> Any:
     """``fn(checkpoint)`` in eval mode without autograd, on ``device`` (there on a copy of
     the checkpoint whose network is moved: :mod:`protocolscope.device`)."""
-    target = resolve(device)
-    if target != module_device(checkpoint.net):
-        checkpoint = dataclasses.replace(checkpoint, net=copy.deepcopy(checkpoint.net).to(target))
+    net, target = network_on(checkpoint.net, device)
+    if net is not checkpoint.net:
+        checkpoint = dataclasses.replace(checkpoint, net=net)
     net = checkpoint.net
     was_training = net.training
     net.eval()
