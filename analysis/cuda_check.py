@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from protocolscope import TrainConfig, evaluate, load_checkpoint, sample_episodes, train
+from protocolscope.rundir import CHECKPOINT_FILE
 from protocolscope.train import train_population
 
 
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     more = dataclasses.replace(base, device="cuda", epochs=args.epochs + 20)
     _timed("cuda: resume for 20 epochs", lambda: train(more, out / "cuda" / "single",
                                                       quiet=True, resume=True))
-    ckpt = load_checkpoint(out / "cuda" / "single" / "checkpoint.pt")
+    ckpt = load_checkpoint(out / "cuda" / "single" / CHECKPOINT_FILE)
     assert all(t.device.type == "cpu" for t in ckpt.net.state_dict().values())
     for device in ("cpu", "cuda"):
         result = _timed(f"{device}: evaluate 1000 episodes", lambda d=device: evaluate(

@@ -18,6 +18,7 @@ from protocolscope.analysis import (
     signalling_information,
 )
 from protocolscope.episodes import load_episodes
+from protocolscope.rundir import CHECKPOINT_FILE
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"
 OUTPUTS = ()  # the table goes to stdout; a missing checkpoint is a one-line error
@@ -27,7 +28,7 @@ RUNS = [("parity_dial", [0]), ("switch3_dial", [None]), ("switch3_dialsigma0", [
 
 
 def main() -> int:
-    missing = [name for name, _ in RUNS if not (TRAINED / name / "checkpoint.pt").is_file()]
+    missing = [name for name, _ in RUNS if not (TRAINED / name / CHECKPOINT_FILE).is_file()]
     if missing:
         print(f"trained_metrics: error: no trained/{missing[0]}/checkpoint.pt", file=sys.stderr)
         return 2

@@ -349,6 +349,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Train Switch n=3 with DIAL, then print and draw its protocol."""
     from protocolscope.analysis.report import analyze_checkpoint
     from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.rundir import CHECKPOINT_FILE
     from protocolscope.train import train
 
     config = TrainConfig(game="switch", method="dial", n_agents=3, epochs=args.epochs,
@@ -358,7 +359,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     final = result.final
     print(f"test normalised reward {final['test_normalised']:.3f} after {final['epoch']} epochs "
           f"({result.wall_s:.1f} s)\n", flush=True)
-    ckpt = load_checkpoint(Path(args.out) / "checkpoint.pt")
+    ckpt = load_checkpoint(Path(args.out) / CHECKPOINT_FILE)
     analysis_dir = Path(args.out) / "analysis"
     metrics = analyze_checkpoint(ckpt, analysis_dir, n_episodes=1000, seed=0)
     print((analysis_dir / "protocol.txt").read_text(), end="")
