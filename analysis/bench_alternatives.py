@@ -1,6 +1,6 @@
 """The speed-ups tried and not adopted (docs/performance.md), measured against the code as it is.
 
-    python analysis/bench_alternatives.py [--variants eager compile ...] [--epochs N]
+    python analysis/bench_alternatives.py [--variants eager per_step_target ...] [--epochs N]
                                           [--members S] [--profile] [--cell-ops]
 
 Each variant patches one piece of the C-Net in this process only, then times
@@ -9,15 +9,14 @@ a population of S such runs) after 3 warm-up epochs and prints the median
 milliseconds per epoch.  Variants:
 
 * ``eager``: the package as it is.
-* ``manual_bn``: the message batch norm written out by hand, running statistics
-  updated outside autograd (what ``torch.compile`` needs; eager, for comparison).
-* ``compile``: ``manual_bn`` plus ``torch.compile`` of the online and target C-Nets'
-  forward; also prints the time of the first (compiling) epochs.
-* ``fused_rz``: one sigmoid over the GRU's r and z gates instead of two.
-* ``matmul``: ``torch.matmul`` instead of ``addmm`` + ``squeeze`` in shared mode.
-* ``hand_backward``: the GRU cell as one ``autograd.Function`` whose backward is
-  derived by hand (one graph node per cell and step instead of ~12; forward ops
-  unchanged, so outputs are bit-identical).
+* ``unprepared``: the rollout calls ``CNet.forward`` every step, which prepares the
+  weights (folded table, squeezed weights) every step instead of once per rollout.
+* ``per_step_target``: the target network runs alongside the online one, one call per
+  step, instead of after it over all T steps (``CNet.forward_sequence``).
+* ``unfused_gates``: the GRU gates as before: two sigmoids, ``i_n + r * h_n`` as a
+  multiply and an add (8 element-wise kernels instead of 5).
+* ``hand_backward``: the GRU gates as one ``autograd.Function`` whose backward is
+  derived by hand (one graph node per cell and step; forward ops unchanged).
 * ``fused_cpp``: ``hand_backward`` with the element-wise gate work of the forward and
   of the backward each one C++ loop (compiled on first use with
   ``torch.utils.cpp_extension.load_inline``, ``-O3 -march=native -ffast-math``; needs
@@ -45,52 +44,49 @@ from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
 from protocolscope.population import PopulationLearner
 
-VARIANTS = ("eager", "manual_bn", "compile", "fused_rz", "matmul", "hand_backward",
+VARIANTS = ("eager", "unprepared", "per_step_target", "unfused_gates", "hand_backward",
             "fused_cpp")
 
 
-def _manual_batch_norm(self, x, step):
-    g, r, f = x.shape
-    step = min(step, self.running_mean.shape[0] - 1)
-    flat = x.transpose(0, 1).reshape(r, g * f)
-    if self.training:
-        mean, var = flat.mean(0), flat.var(0, unbiased=False)
-        with torch.no_grad():
-            self.running_mean[step].lerp_(mean.detach(), self.momentum)
-            self.running_var[step].lerp_(flat.var(0, unbiased=True).detach(), self.momentum)
-    else:
-        mean, var = self.running_mean[step], self.running_var[step]
-    y = (flat - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
-    return y.view(r, g, f).transpose(0, 1)
-
-
-def _fused_rz(self, gi, h):
-    gh = self.b_hh if h is None else cnet.group_affine(self.b_hh, h, self.w_hh)
-    hidden = self.hidden
-    r, z = torch.sigmoid(gi[..., : 2 * hidden] + gh[..., : 2 * hidden]).chunk(2, dim=-1)
-    n = torch.tanh(torch.addcmul(gi[..., 2 * hidden:], r, gh[..., 2 * hidden:]))
+def _unfused_gates(gi, gh, h):
+    i_r, i_z, i_n = gi.chunk(3, dim=-1)
+    h_r, h_z, h_n = gh.chunk(3, dim=-1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
     return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
 
-def _matmul_affine(bias, x, weight):
-    if x.shape[0] == 1:
-        return torch.matmul(x, weight) + bias
-    return torch.baddbmm(bias, x, weight)
+class _Unprepared:
+    """A stepper that prepares the weights afresh every step, as ``CNet.forward`` does."""
+
+    def __init__(self, net):
+        self.net = net
+
+    def task_gates(self, obs):
+        return cnet.CNetStepper(self.net).task_gates(obs)
+
+    def __call__(self, *args, **kwargs):
+        return cnet.CNetStepper(self.net)(*args, **kwargs)
+
+
+def _reduce_to(grad, shape):
+    """Sum a gradient over the rows a broadcast input (the bias alone) was spread over."""
+    return grad if grad.shape == shape else grad.sum(dim=-2, keepdim=True).view(shape)
 
 
 class _HandGRU(torch.autograd.Function):
-    """GRU cell (gates r, z, n) from its input gates ``gi``; the backward by hand."""
+    """GRU gates (r, z, n) from the input and hidden projections; the backward by hand."""
 
     @staticmethod
-    def forward(ctx, gi, h, w_hh, b_hh):
-        gh = b_hh if h is None else cnet.group_affine(b_hh, h, w_hh)
+    def forward(ctx, gi, gh, h):
         i_r, i_z, i_n = gi.chunk(3, dim=-1)
         h_r, h_z, h_n = gh.chunk(3, dim=-1)
         r = torch.sigmoid(i_r + h_r)
         z = torch.sigmoid(i_z + h_z)
         n = torch.tanh(i_n + r * h_n)
-        ctx.first = h is None
-        ctx.save_for_backward(r, z, n, h_n, *(() if h is None else (h, w_hh)))
+        ctx.gh_shape, ctx.first = gh.shape, h is None
+        ctx.save_for_backward(r, z, n, h_n, *(() if h is None else (h,)))
         return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
     @staticmethod
@@ -102,17 +98,8 @@ class _HandGRU(torch.autograd.Function):
         da_r = torch.ops.aten.sigmoid_backward(da_n * h_n, r)
         da_z = torch.ops.aten.sigmoid_backward(dz, z)
         d_gi = torch.cat((da_r, da_z, da_n), dim=-1)
-        d_gh = torch.cat((da_r, da_z, da_n * r), dim=-1)
-        d_b = d_gh.sum(dim=-2, keepdim=True)
-        if ctx.first:
-            return d_gi, None, None, d_b
-        h, w_hh = rest
-        d_h = torch.baddbmm(d_new * z, d_gh, w_hh.transpose(1, 2))
-        return d_gi, d_h, torch.bmm(h.transpose(1, 2), d_gh), d_b
-
-
-def _hand_backward(self, gi, h):
-    return _HandGRU.apply(gi, h, self.w_hh, self.b_hh)
+        d_gh = _reduce_to(torch.cat((da_r, da_z, da_n * r), dim=-1), ctx.gh_shape)
+        return d_gi, d_gh, None if ctx.first else d_new * z
 
 
 _FUSED_SOURCE = r"""
@@ -198,48 +185,42 @@ class _FusedGRU(torch.autograd.Function):
     """:class:`_HandGRU` with the element-wise work of each direction in one C++ loop."""
 
     @staticmethod
-    def forward(ctx, gi, h, w_hh, b_hh):
-        g, rows, three_h = gi.shape
-        gh = b_hh if h is None else cnet.group_affine(b_hh, h, w_hh)
-        flat_h = torch.empty(0) if h is None else h.reshape(g * rows, -1)
-        new, rzn = _fused_module().gru_forward(gi.reshape(g * rows, three_h).contiguous(),
-                                               gh.contiguous(), flat_h.contiguous(), g)
-        ctx.save_for_backward(rzn, gh, *(() if h is None else (h, w_hh)))
-        return new.view(g, rows, -1)
+    def forward(ctx, gi, gh, h):
+        three_h = gi.shape[-1]
+        groups = 1 if gi.dim() == 2 else gi.shape[0]
+        gh3 = gh.reshape(groups, -1, three_h).contiguous()
+        flat_h = torch.empty(0) if h is None else h.reshape(-1, three_h // 3).contiguous()
+        new, rzn = _fused_module().gru_forward(gi.reshape(-1, three_h).contiguous(), gh3,
+                                               flat_h, groups)
+        ctx.groups, ctx.gh_shape = groups, gh.shape
+        ctx.save_for_backward(rzn, gh3, flat_h)
+        return new.view(*gi.shape[:-1], -1)
 
     @staticmethod
     def backward(ctx, d_new):
-        rzn, gh, *rest = ctx.saved_tensors
-        g, rows, hidden = d_new.shape
-        h = rest[0] if rest else None
-        flat_h = torch.empty(0) if h is None else h.reshape(g * rows, -1).contiguous()
+        rzn, gh3, flat_h = ctx.saved_tensors
         d_gi, d_gh, d_h = _fused_module().gru_backward(
-            d_new.reshape(g * rows, hidden).contiguous(), rzn, gh.contiguous(), flat_h, g)
-        d_gi, d_gh = d_gi.view(g, rows, -1), d_gh.view(g, rows, -1)
-        d_b = d_gh.sum(dim=-2, keepdim=True)
-        if h is None:
-            return d_gi, None, None, d_b
-        w_hh = rest[1]
-        d_h = torch.baddbmm(d_h.view(g, rows, -1), d_gh, w_hh.transpose(1, 2))
-        return d_gi, d_h, torch.bmm(h.transpose(1, 2), d_gh), d_b
-
-
-def _fused_cpp(self, gi, h):
-    return _FusedGRU.apply(gi, h, self.w_hh, self.b_hh)
+            d_new.reshape(-1, d_new.shape[-1]).contiguous(), rzn, gh3, flat_h, ctx.groups)
+        shape = (*d_new.shape[:-1], -1)
+        d_gh = _reduce_to(d_gh.view(shape), ctx.gh_shape)
+        return d_gi.view(shape), d_gh, None if flat_h.numel() == 0 else d_h.view(shape)
 
 
 def _patch(variant: str) -> None:
-    if variant in ("manual_bn", "compile"):
-        cnet.StepBatchNorm.forward = _manual_batch_norm
-    elif variant == "fused_rz":
-        cnet.GroupGRUCell.from_input_gates = _fused_rz
-    elif variant == "matmul":
-        cnet.group_affine = _matmul_affine
+    import protocolscope.rollout as rollout
+
+    if variant == "unprepared":
+        cnet.CNet.stepper = lambda self: _Unprepared(self)
+        rollout.TARGET_AFTER_ROLLOUT = False  # forward_sequence prepares once anyway
+    elif variant == "per_step_target":
+        rollout.TARGET_AFTER_ROLLOUT = False
+    elif variant == "unfused_gates":
+        cnet.gru_gates = _unfused_gates
     elif variant == "hand_backward":
-        cnet.GroupGRUCell.from_input_gates = _hand_backward
+        cnet.gru_gates = _HandGRU.apply
     elif variant == "fused_cpp":
         _fused_module()
-        cnet.GroupGRUCell.from_input_gates = _fused_cpp
+        cnet.gru_gates = _FusedGRU.apply
 
 
 def time_variant(variant: str, epochs: int, members: int = 1) -> None:
@@ -255,12 +236,6 @@ def time_variant(variant: str, epochs: int, members: int = 1) -> None:
         pop.train_epoch = lambda _gen, f=pop.train_epoch: tuple(x[0] for x in f(gens))
     else:
         learner = Learner(cfg, game)
-    if variant == "compile":
-        import torch._dynamo as dynamo
-
-        dynamo.config.cache_size_limit = 64  # one graph per step and grad mode
-        for net in (learner.net, learner.target):
-            net.forward = torch.compile(net.forward, dynamic=False)
     gen = torch.Generator().manual_seed(0)
     t0 = time.perf_counter()
     for _ in range(3):
@@ -304,6 +279,7 @@ def cell_ops(rows: int = 96, hidden: int = 128, repeats: int = 2000) -> None:
         "whole cell (from_input_gates)": lambda: cell.from_input_gates(gi, h),
         f"addmm ({rows} x {hidden}) @ ({hidden} x {3 * hidden})":
             lambda: torch.addmm(cell.b_hh[0], h[0], cell.w_hh[0]),
+        "addcmul": lambda: torch.addcmul(a, a, a),
         "sigmoid": lambda: torch.sigmoid(a),
         "tanh": lambda: torch.tanh(a),
         "add": lambda: a + a,

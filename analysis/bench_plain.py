@@ -1,6 +1,6 @@
 """The plain batched baseline of a training epoch, timed beside the project's own.
 
-    python analysis/bench_plain.py [--game switch] [--agents 3] [--epochs 30] [--members 8]
+    python analysis/bench_plain.py [--agents 3] [--epochs 20] [--rounds 5] [--members 8]
 
 The baseline is what one would write by hand: a 2-layer ``nn.GRU`` stepped one step
 at a time, ``nn.Embedding`` lookups for the observation, the previous action and the
@@ -8,9 +8,9 @@ agent index, batch norm and a linear layer on the incoming message, an MLP head;
 target network runs alongside without gradients; the DRU adds noise and a logistic;
 the TD loss over (t, b, a) is backpropagated through the channel (DIAL) and one
 RMSprop step is taken.  Same B, T, sizes and episodes (the project's Switch game) as
-``Learner.train_epoch``.  Both are timed in this process, one thread, alternating,
-and the median milliseconds per epoch and their ratio are printed, with the population
-(``--members`` runs in one process) beside them.  Run it on a quiet machine: name the
+``Learner.train_epoch``.  All are timed in this process, one thread, in alternating
+rounds, and the median over rounds of each round's ratio is printed, with the
+population (``--members`` runs in one process) beside them.  Run it on a quiet machine: name the
 CPU (``lscpu``) beside any figure it prints.
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import statistics
 import sys
 
 import torch
@@ -109,34 +110,56 @@ class PlainLearner:
         return loss.detach()
 
 
+def alternating(steps: dict[str, object], rounds: int, epochs: int) -> dict[str, list[float]]:
+    """Median seconds per epoch of each step in each of ``rounds`` rounds that take the
+    steps in turn (a machine whose speed drifts moves every step of a round alike)."""
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    for step in steps.values():  # warm-up
+        median_epoch_seconds(step, 3, 1)
+    for _ in range(rounds):
+        for name, step in steps.items():
+            times[name].append(median_epoch_seconds(step, 1, epochs))
+    return times
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, default=3)
-    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--epochs", type=int, default=20, help="timed epochs per round")
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--members", type=int, default=8, help="population size (0: none)")
     args = parser.parse_args(argv)
-    if args.epochs < 1 or args.agents < 2 or args.members < 0:
-        parser.error("--epochs >= 1, --agents >= 2 and --members >= 0")
+    if args.epochs < 1 or args.rounds < 1 or args.agents < 2 or args.members < 0:
+        parser.error("--epochs >= 1, --rounds >= 1, --agents >= 2 and --members >= 0")
     torch.set_num_threads(1)
     config = TrainConfig(game="switch", n_agents=args.agents)
     torch.manual_seed(0)
     plain = PlainLearner(config)
     ours = Learner(config, config.make_game())
     g_plain, g_ours = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
-    plain_s = median_epoch_seconds(lambda: float(plain.train_epoch(g_plain)), 3, args.epochs)
-    ours_s = median_epoch_seconds(lambda: float(ours.train_epoch(g_ours)[0]), 3, args.epochs)
-    print(f"switch n={args.agents} DIAL, B={config.batch_size}, one thread:")
-    print(f"  plain nn.GRU baseline  {1000 * plain_s:8.2f} ms/epoch")
-    print(f"  protocolscope Learner  {1000 * ours_s:8.2f} ms/epoch  "
-          f"({plain_s / ours_s:.2f}x the baseline's speed)")
+    steps = {"plain": lambda: float(plain.train_epoch(g_plain)),
+             "ours": lambda: float(ours.train_epoch(g_ours)[0])}
     if args.members:
         configs = [dataclasses.replace(config, seed=k) for k in range(args.members)]
         pop = PopulationLearner(configs, config.make_game())
         gens = [torch.Generator().manual_seed(k) for k in range(args.members)]
-        pop_s = median_epoch_seconds(lambda: float(pop.train_epoch(gens)[0][0]), 3, args.epochs)
-        print(f"  population of {args.members:<3}     {1000 * pop_s:8.2f} ms/epoch  "
-              f"({args.members * ours_s / pop_s:.2f}x the throughput of single runs, "
-              f"{args.members * plain_s / pop_s:.2f}x the baseline's)")
+        steps["population"] = lambda: float(pop.train_epoch(gens)[0][0])
+    times = alternating(steps, args.rounds, args.epochs)
+
+    def ratio(num: str, den: str, scale: float = 1.0) -> str:
+        ratios = [scale * a / b for a, b in zip(times[num], times[den], strict=True)]
+        return (f"median {statistics.median(ratios):.2f}x (rounds: "
+                + " ".join(f"{r:.2f}" for r in ratios) + ")")
+
+    print(f"switch n={args.agents} DIAL, B={config.batch_size}, one thread, {args.rounds} "
+          f"alternating rounds of {args.epochs} epochs (ratios only: name the CPU beside them)")
+    print(f"  protocolscope Learner against the plain nn.GRU baseline: "
+          f"{ratio('plain', 'ours')} the baseline's speed")
+    if args.members:
+        print(f"  population of {args.members} against {args.members} single runs: "
+              f"{ratio('ours', 'population', args.members)} the throughput")
+        print(f"  population of {args.members} against {args.members} baseline runs: "
+              f"{ratio('plain', 'population', args.members)} the throughput")
     return 0
 
 

@@ -173,11 +173,48 @@ class StepBatchNorm(nn.Module):
 
     def forward(self, x: Tensor, step: int) -> Tensor:  # (G, R, F)
         g, r, f = x.shape
+        return self.normalise(x.transpose(0, 1).reshape(r, g * f), step).view(
+            r, g, f).transpose(0, 1)
+
+    def normalise(self, x: Tensor, step: int) -> Tensor:
+        """One step's (R, G*F) messages, groups side by side in the columns."""
         step = min(step, self.running_mean.shape[0] - 1)
-        y = _batch_norm(x.transpose(0, 1).reshape(r, g * f), self.running_mean[step],
-                        self.running_var[step], self.weight, self.bias, self.training,
-                        self.batch_stats_at_eval, self.momentum, self.eps)
-        return y.view(r, g, f).transpose(0, 1)
+        return _batch_norm(x, self.running_mean[step], self.running_var[step], self.weight,
+                           self.bias, self.training, self.batch_stats_at_eval,
+                           self.momentum, self.eps)
+
+    def normalise_steps(self, x: Tensor, steps: int) -> Tensor:
+        """Steps 0..steps-1 at once: (R, steps*G*F), step-major columns.
+
+        Each (step, group, feature) column is its own batch norm channel, with that
+        step's running statistics (a view of the buffers, updated in place), so one
+        call computes what ``steps`` calls of :meth:`normalise` do.
+        """
+        if steps > self.running_mean.shape[0]:  # later steps share the last statistics
+            cols = x.shape[1] // steps
+            return torch.cat([self.normalise(x[:, t * cols:(t + 1) * cols], t)
+                              for t in range(steps)], dim=1)
+        return _batch_norm(x, self.running_mean[:steps].view(-1),
+                           self.running_var[:steps].view(-1), self.weight.repeat(steps),
+                           self.bias.repeat(steps), self.training, self.batch_stats_at_eval,
+                           self.momentum, self.eps)
+
+
+def gru_gates(gi: Tensor, gh: Tensor, h: Tensor | None) -> Tensor:
+    """A GRU cell's new state from its input and hidden projections (PyTorch's gate
+    order r, z, n; biases included), over any leading dimensions.
+
+    ``gh`` may be the hidden bias alone (broadcast), for the zero state ``h=None``.
+    The r and z gates share one add and one sigmoid and ``i_n + r * h_n`` is one
+    ``addcmul``: 5 element-wise kernels instead of 8, forward and backward.
+    """
+    hdim = gi.shape[-1] // 3
+    gi_rz, gi_n = gi.split([2 * hdim, hdim], dim=-1)
+    gh_rz, gh_n = gh.split([2 * hdim, hdim], dim=-1)
+    r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, dim=-1)
+    n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
+    # (1 - z) * n + z * h; a 0-d zero for h=None keeps lerp's rounding, bit for bit
+    return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
 
 class GroupGRUCell(nn.Module):
@@ -202,13 +239,7 @@ class GroupGRUCell(nn.Module):
         epoch's FLOPs (docs/performance.md).
         """
         gh = self.b_hh if h is None else group_affine(self.b_hh, h, self.w_hh)
-        i_r, i_z, i_n = gi.chunk(3, dim=-1)
-        h_r, h_z, h_n = gh.chunk(3, dim=-1)
-        r = torch.sigmoid(i_r + h_r)
-        z = torch.sigmoid(i_z + h_z)
-        n = torch.tanh(i_n + r * h_n)
-        # (1 - z) * n + z * h; a 0-d zero for h=None keeps lerp's rounding, bit for bit
-        return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
+        return gru_gates(gi, gh, h)
 
 
 class CNet(nn.Module):
@@ -261,31 +292,32 @@ class CNet(nn.Module):
                 rows[1:] = rows[0]
 
     # ----------------------------------------------------------- layout helpers
-    def to_groups(self, x: Tensor) -> Tensor:
+    def to_groups(self, x: Tensor, lead: int = 0) -> Tensor:
         """(B, n, ...) -> (G, R, ...): one group of B*n rows, or n groups of B rows.
 
         A population of S stacks its members' rows member-major ((S*B, n, ...) in):
         S groups of B*n rows, or S*n groups (member-major, then agent) of B rows.
+        ``lead`` leading dimensions (time) are kept: (T, B, n, ...) -> (T, G, R, ...).
         """
-        b, n = x.shape[:2]
+        pre, (b, n), rest = x.shape[:lead], x.shape[lead:lead + 2], x.shape[lead + 2:]
         s = self.spec.population
         if self.spec.share_parameters:
-            return x.reshape(s, b * n // s, *x.shape[2:])
+            return x.reshape(*pre, s, b * n // s, *rest)
         if s == 1:
-            return x.transpose(0, 1)
-        return x.reshape(s, b // s, n, *x.shape[2:]).transpose(1, 2).reshape(
-            s * n, b // s, *x.shape[2:])
+            return x.transpose(lead, lead + 1)
+        return x.reshape(*pre, s, b // s, n, *rest).transpose(lead + 1, lead + 2).reshape(
+            *pre, s * n, b // s, *rest)
 
-    def from_groups(self, x: Tensor, batch_size: int) -> Tensor:
+    def from_groups(self, x: Tensor, batch_size: int, lead: int = 0) -> Tensor:
         """(G, R, ...) -> (B, n, ...), the inverse of :meth:`to_groups`."""
+        pre, (g, rows), rest = x.shape[:lead], x.shape[lead:lead + 2], x.shape[lead + 2:]
         if self.spec.share_parameters:  # -1: n columns, or fewer with ``agents=``
-            return x.reshape(batch_size, -1, *x.shape[2:])
+            return x.reshape(*pre, batch_size, -1, *rest)
         s = self.spec.population
         if s == 1:
-            return x.transpose(0, 1)
-        n, rows = x.shape[0] // s, x.shape[1]
-        return x.reshape(s, n, rows, *x.shape[2:]).transpose(1, 2).reshape(
-            s * rows, n, *x.shape[2:])
+            return x.transpose(lead, lead + 1)
+        return x.reshape(*pre, s, g // s, rows, *rest).transpose(lead + 1, lead + 2).reshape(
+            *pre, s * rows, g // s, *rest)
 
     def initial_state(self, batch_size: int) -> tuple[Tensor, Tensor]:
         """Zero recurrent state: one (G, R, H) tensor per GRU layer."""
@@ -346,6 +378,10 @@ class CNet(nn.Module):
         return single.train(self.training)
 
     # ----------------------------------------------------------------- forward
+    def stepper(self) -> CNetStepper:
+        """The network for the steps of one rollout (:class:`CNetStepper`)."""
+        return CNetStepper(self)
+
     def embed_task(self, obs: Tensor) -> Tensor:
         """TaskNet of image observations (B, n, C, 28, 28) -> (G, R, H)."""
         x = self.to_groups(obs.flatten(2))
@@ -386,38 +422,240 @@ class CNet(nn.Module):
         Returns:
             q (B, n, |U|), message outputs (B, n, M), new recurrent state.
         """
-        spec = self.spec
+        run = self.stepper()
+        if task_embedding is not None:
+            task_embedding = run.internal(task_embedding)
+        if h is not None:
+            h = (run.internal(h[0]), run.internal(h[1]))
+        q, m, (h1, h2) = run(obs, incoming, prev_action, h, prev_message, task_embedding,
+                             step, agents)
+        return q, m, (run.external(h1), run.external(h2))
+
+    def forward_sequence(
+        self,
+        obs: Tensor,
+        incoming: Tensor,
+        prev_action: Tensor,
+        prev_message: Tensor | None = None,
+        task_embedding: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Whole episodes from the zero state, when every step's inputs are known
+        (the target network, after the online network's rollout).
+
+        The inputs are :meth:`forward`'s stacked over T steps ((T, B, n, ...);
+        ``task_embedding`` is one static image's :meth:`task_gates`).  Everything but
+        the two recurrences runs on all T*B*n rows in one call per layer; only the
+        hidden-state matmuls and the gates step through time.  Returns q (T, B, n, |U|)
+        and message outputs (T, B, n, M), what T calls of :meth:`forward` return.
+        """
+        run = self.stepper()
+        return run.sequence(obs, incoming, prev_action, prev_message,
+                            None if task_embedding is None else run.internal(task_embedding))
+
+
+def _affine(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
+    """bias + x @ weight, for one group (2-D x) or several (3-D)."""
+    return torch.addmm(bias, x, weight) if x.dim() == 2 else torch.baddbmm(bias, x, weight)
+
+
+def _mm(x: Tensor, weight: Tensor) -> Tensor:
+    return torch.mm(x, weight) if x.dim() == 2 else torch.bmm(x, weight)
+
+
+class CNetStepper:
+    """A C-Net's weights prepared once for the steps of one rollout.
+
+    What every step would otherwise recompute is computed here, once per rollout and
+    inside the autograd graph (so gradients still reach every parameter): the lookup
+    table projected by GRU1's input weights, with GRU1's input bias (and MsgNet's
+    bias, projected) added to the agent rows, since every bag holds exactly one agent
+    row; MsgNet's weight projected by GRU1's input weights; the index offsets.  With
+    one group (shared parameters, one run) rows are 2-D (R, ...) and every layer a
+    plain ``addmm``: the group axis and its squeeze / unsqueeze (and their backward
+    nodes) are gone from the steps.  Several groups keep (G, R, ...) and ``baddbmm``.
+    A step issues about half the kernels of the unprepared network, forward and
+    backward (docs/performance.md).
+    """
+
+    def __init__(self, net: CNet) -> None:
+        self.net, spec = net, net.spec
+        g, hdim, vocab = spec.groups, spec.hidden, net.vocab
+        self.flat = flat = g == 1
+
+        def lay(p: Tensor) -> Tensor:
+            return p.squeeze(0) if flat else p
+
+        w_ih = net.gru1.w_ih
+        table = group_mm(net.lookup.view(g, vocab, hdim), w_ih)  # (G, vocab, 3H)
+        bias = net.gru1.b_ih
+        self.w_msg = self.msg_weight = self.msg_bias = None
+        if spec.listens and spec.message_relu:  # non-linear MsgNet: project its output
+            self.msg_weight, self.msg_bias = lay(net.msg_fc.weight), lay(net.msg_fc.bias)
+            self.w_ih1 = lay(w_ih)
+        elif spec.listens:
+            self.w_msg = lay(group_mm(net.msg_fc.weight, w_ih))  # (G, bits, 3H)
+            bias = bias + group_mm(net.msg_fc.bias, w_ih)
+        device = net.lookup.device
+        agent_rows = torch.zeros(vocab, 1, device=device)
+        agent_rows[net.lookup_offsets["agent"]:][:spec.n_agents] = 1.0
+        self.table = (table + agent_rows * bias).view(g * vocab, -1)
+        offsets = [net.lookup_offsets["action"], net.lookup_offsets["agent"]]
+        if spec.obs_kind == "discrete":
+            offsets.append(net.lookup_offsets["obs"])
+        if spec.own_message_input:
+            offsets.append(net.lookup_offsets["own_message"])
+        self.offsets = torch.tensor(offsets, device=device)
+        if not flat:
+            self.offsets = self.offsets + (torch.arange(g, device=device) * vocab).view(g, 1, 1)
+        self.gru1 = (lay(net.gru1.w_hh), lay(net.gru1.b_hh))
+        self.gru2_in = (lay(net.gru2.w_ih), lay(net.gru2.b_ih))
+        self.gru2 = (lay(net.gru2.w_hh), lay(net.gru2.b_hh))
+        self.out1 = (lay(net.out_fc1.weight), lay(net.out_fc1.bias))
+        self.out2 = (lay(net.out_fc2.weight), lay(net.out_fc2.bias))
+
+    # layout: the network's (G, R, ...) <-> this stepper's rows
+    def internal(self, x: Tensor) -> Tensor:
+        """A (G, R, ...) tensor (a recurrent state, task gates) in this stepper's layout."""
+        return x.squeeze(0) if self.flat else x
+
+    def external(self, x: Tensor) -> Tensor:
+        return x.unsqueeze(0) if self.flat else x
+
+    def _rows(self, x: Tensor, lead: int = 0) -> Tensor:
+        """(..., B, n, ...) -> rows: (R, ...) flat, (G, R, ...) grouped; ``lead`` time
+        dimensions go into the rows, step-major ((T*R, ...) or (G, T*R, ...))."""
+        if self.flat:
+            return x.reshape(-1, *x.shape[lead + 2:])
+        x = self.net.to_groups(x, lead)
+        if lead:
+            x = x.transpose(0, 1)  # (G, T, R, ...)
+            x = x.reshape(x.shape[0], -1, *x.shape[3:])
+        return x
+
+    def _unrows(self, y: Tensor, batch_size: int, steps: int = 0) -> Tensor:
+        """The inverse of :meth:`_rows`."""
+        if self.flat:
+            return y.view(*((steps,) if steps else ()), batch_size, -1, *y.shape[1:])
+        if steps:
+            y = y.view(y.shape[0], steps, -1, *y.shape[2:]).transpose(0, 1)
+            return self.net.from_groups(y, batch_size, lead=1)
+        return self.net.from_groups(y, batch_size)
+
+    def task_gates(self, obs: Tensor) -> Tensor:
+        """:meth:`CNet.task_gates` in this stepper's layout."""
+        return self.internal(self.net.task_gates(obs))
+
+    def _input_gates(self, idx: Tensor, incoming_rows: Tensor | None) -> Tensor:
+        """GRU1's input projection: the bag of projected lookup rows, plus MsgNet's."""
+        k = idx.shape[-1]
+        gi = F.embedding_bag((idx + self.offsets).reshape(-1, k), self.table, mode="sum")
+        if not self.flat:
+            gi = gi.view(idx.shape[0], idx.shape[1], -1)
+        if incoming_rows is None:
+            return gi
+        if self.w_msg is not None:
+            return _affine(gi, incoming_rows, self.w_msg)  # gi + bn(m) @ W_msg
+        z_msg = F.relu(_affine(self.msg_bias, incoming_rows, self.msg_weight))
+        return _affine(gi, z_msg, self.w_ih1)
+
+    def _columns(self, obs: Tensor, prev_action: Tensor, prev_message: Tensor | None,
+                 agents: Tensor) -> Tensor:
+        spec = self.net.spec
+        columns = [prev_action, agents]
+        if spec.obs_kind == "discrete":
+            columns.append(obs)
+        if spec.own_message_input:
+            columns.append(prev_message)
+        return torch.stack(columns, dim=-1)
+
+    def _head(self, h2: Tensor) -> Tensor:
+        return _affine(self.out2[1], F.relu(_affine(self.out1[1], h2, self.out1[0])),
+                       self.out2[0])
+
+    def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        n_actions = self.net.spec.n_actions
+        q, m = out.split([n_actions, out.shape[-1] - n_actions], dim=-1)
+        return q, m
+
+    def __call__(self, obs: Tensor, incoming: Tensor, prev_action: Tensor,
+                 h: tuple[Tensor, Tensor] | None, prev_message: Tensor | None = None,
+                 task_embedding: Tensor | None = None, step: int = 0,
+                 agents: Tensor | None = None) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+        """:meth:`CNet.forward`, with ``h`` and ``task_embedding`` in this stepper's
+        layout (what it returned, and :meth:`task_gates`)."""
+        net, spec = self.net, self.net.spec
         b = prev_action.shape[0]
-        off = self.lookup_offsets
         if agents is None:
-            agents = self._agents(b)
+            agents = net._agents(b)
         else:
             require(spec.share_parameters, "agents= needs one group of weights: use for_agent(a)")
-        columns = [prev_action + off["action"], agents + off["agent"]]
-        if spec.obs_kind == "discrete":
-            columns.append(obs + off["obs"])
-        if spec.own_message_input:
-            columns.append(prev_message + off["own_message"])
-        idx = self.to_groups(torch.stack(columns, dim=-1))  # (G, R, k)
-        g, rows, _ = idx.shape
-        if g > 1:
-            idx = idx + (torch.arange(g, device=idx.device) * self.vocab).view(g, 1, 1)
-        w_ih, bias = self.gru1.w_ih, self.gru1.b_ih  # (G, H, 3H), (G, 1, 3H)
-        table = group_mm(self.lookup.view(g, self.vocab, spec.hidden), w_ih)
-        gi = F.embedding_bag(idx.reshape(g * rows, -1), table.view(g * self.vocab, -1),
-                             mode="sum").view(g, rows, -1)
+        incoming_rows = None
+        if spec.listens:
+            if self.flat:
+                incoming_rows = net.msg_bn.normalise(incoming.reshape(-1, incoming.shape[-1]),
+                                                     step)
+            else:
+                incoming_rows = net.msg_bn(net.to_groups(incoming), step)
+        gi = self._input_gates(self._rows(self._columns(obs, prev_action, prev_message, agents)),
+                               incoming_rows)
         if spec.obs_kind == "image":
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
-        if spec.listens and spec.message_relu:
-            # the ReLU makes MsgNet non-linear: materialise its output, then project it
-            z_msg = F.relu(self.msg_fc(self.msg_bn(self.to_groups(incoming), step)))
-            gi = gi + group_mm(z_msg, w_ih)
-        elif spec.listens:
-            w_msg = group_mm(self.msg_fc.weight, w_ih)  # (G, bits, 3H)
-            bias = bias + group_mm(self.msg_fc.bias, w_ih)
-            gi = gi + group_mm(self.msg_bn(self.to_groups(incoming), step), w_msg)
-        h1 = self.gru1.from_input_gates(gi + bias, None if h is None else h[0])
-        h2 = self.gru2(h1, None if h is None else h[1])
-        out = self.out_fc2(F.relu(self.out_fc1(h2)))
-        out = self.from_groups(out, b)
-        return out[..., : spec.n_actions], out[..., spec.n_actions :], (h1, h2)
+        h1_prev, h2_prev = (None, None) if h is None else h
+        w_hh, b_hh = self.gru1
+        h1 = gru_gates(gi, b_hh if h1_prev is None else _affine(b_hh, h1_prev, w_hh), h1_prev)
+        w_hh, b_hh = self.gru2
+        gi2 = _affine(self.gru2_in[1], h1, self.gru2_in[0])
+        h2 = gru_gates(gi2, b_hh if h2_prev is None else _affine(b_hh, h2_prev, w_hh), h2_prev)
+        q, m = self._split(self._unrows(self._head(h2), b))
+        return q, m, (h1, h2)
+
+    def _recurrence(self, gi: Tensor, steps: int, w_hh: Tensor, b_hh: Tensor) -> Tensor:
+        """A GRU layer over ``steps`` from the zero state, given all its input gates."""
+        if self.flat:
+            gates = gi.view(steps, -1, gi.shape[-1]).unbind(0)
+        else:
+            gates = gi.view(gi.shape[0], steps, -1, gi.shape[-1]).unbind(1)
+        h, states = None, []
+        for gi_t in gates:
+            h = gru_gates(gi_t, b_hh if h is None else _affine(b_hh, h, w_hh), h)
+            states.append(h)
+        if self.flat:
+            return torch.cat(states)
+        return torch.stack(states, dim=1).view(gi.shape[0], -1, states[0].shape[-1])
+
+    def sequence(self, obs: Tensor, incoming: Tensor, prev_action: Tensor,
+                 prev_message: Tensor | None = None,
+                 task_embedding: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """:meth:`CNet.forward_sequence` (``task_embedding`` in this layout)."""
+        net, spec = self.net, self.net.spec
+        require(spec.obs_kind != "image" or task_embedding is not None,
+                "forward_sequence of an image C-Net needs the episode's static task_gates")
+        steps, b = prev_action.shape[:2]
+        agents = net._agents(b).expand(steps, -1, -1)
+        incoming_rows = None
+        if spec.listens:
+            bits = incoming.shape[-1]
+            per_step = self._rows(incoming[0]).shape  # (R, F) or (G, R, F)
+            x = net.to_groups(incoming, lead=1) if not self.flat else incoming.reshape(
+                steps, -1, bits)  # (T, [G,] R, F)
+            rows = per_step[-2]
+            x = x.movedim(-2, 0).reshape(rows, -1)  # (R, T*[G*]F), step-major columns
+            x = net.msg_bn.normalise_steps(x, steps).view(rows, steps, *per_step[:-2], bits)
+            if self.flat:
+                incoming_rows = x.transpose(0, 1).reshape(-1, bits)
+            else:
+                incoming_rows = x.permute(2, 1, 0, 3).reshape(per_step[0], -1, bits)
+        gi = self._input_gates(
+            self._rows(self._columns(obs, prev_action, prev_message, agents), lead=1),
+            incoming_rows)
+        if spec.obs_kind == "image":
+            task = task_embedding
+            if self.flat:
+                gi = (gi.view(steps, -1, gi.shape[-1]) + task).view(gi.shape)
+            else:
+                gi = (gi.view(gi.shape[0], steps, -1, gi.shape[-1]) + task.unsqueeze(1)).view(
+                    gi.shape)
+        h1 = self._recurrence(gi, steps, *self.gru1)
+        h2 = self._recurrence(_affine(self.gru2_in[1], h1, self.gru2_in[0]), steps,
+                              *self.gru2)
+        return self._split(self._unrows(self._head(h2), b, steps))

@@ -122,10 +122,10 @@ def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
 
 def test_bench_alternatives_runs_one_variant():
     done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
-                           "--variants", "eager", "fused_rz", "--epochs", "1"],
+                           "--variants", "eager", "per_step_target", "--epochs", "1"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "eager:" in done.stdout and "fused_rz:" in done.stdout
+    assert "eager:" in done.stdout and "per_step_target:" in done.stdout
     assert "failed" not in done.stderr
 
 
