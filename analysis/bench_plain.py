@@ -24,7 +24,7 @@ import sys
 import torch
 from torch import nn
 
-from protocolscope.bench import median_epoch_seconds
+from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.learner import Learner
@@ -110,18 +110,6 @@ class PlainLearner:
         return loss.detach()
 
 
-def alternating(steps: dict[str, object], rounds: int, epochs: int) -> dict[str, list[float]]:
-    """Median seconds per epoch of each step in each of ``rounds`` rounds that take the
-    steps in turn (a machine whose speed drifts moves every step of a round alike)."""
-    times: dict[str, list[float]] = {name: [] for name in steps}
-    for step in steps.values():  # warm-up
-        median_epoch_seconds(step, 3, 1)
-    for _ in range(rounds):
-        for name, step in steps.items():
-            times[name].append(median_epoch_seconds(step, 1, epochs))
-    return times
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, default=3)
@@ -144,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         pop = PopulationLearner(configs, config.make_game())
         gens = [torch.Generator().manual_seed(k) for k in range(args.members)]
         steps["population"] = lambda: float(pop.train_epoch(gens)[0][0])
-    times = alternating(steps, args.rounds, args.epochs)
+    times = alternating_medians(steps, args.rounds, args.epochs)
 
     def ratio(num: str, den: str, scale: float = 1.0) -> str:
         ratios = [scale * a / b for a, b in zip(times[num], times[den], strict=True)]

@@ -147,14 +147,36 @@ def median_epoch_seconds(step, warmup: int, repeats: int) -> float:
     return statistics.median(times)
 
 
+def alternating_medians(steps: dict[str, Any], rounds: int, epochs: int,
+                        warmup: int = 3) -> dict[str, list[float]]:
+    """Per round, each step's median seconds per call: ``rounds`` rounds of ``epochs``
+    turns in which every step runs once.  Taking turns call by call keeps a machine
+    whose speed drifts within seconds (this one's does) from favouring one step; the
+    ratio of two steps is best read as the median of the rounds' ratios."""
+    for step in steps.values():
+        for _ in range(warmup):
+            step()
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    for _ in range(rounds):
+        this_round: dict[str, list[float]] = {name: [] for name in steps}
+        for _ in range(epochs):
+            for name, step in steps.items():
+                t0 = time.perf_counter()
+                step()
+                this_round[name].append(time.perf_counter() - t0)
+        for name, values in this_round.items():
+            times[name].append(statistics.median(values))
+    return times
+
+
 def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 3,
                      repeats: int = 10, rounds: int = 3) -> list[PopulationRow]:
     """Throughput of populations of ``sizes`` members of ``config`` (seeds 0..S-1),
     against today's single run and the FLOP bound, all measured in this call.
 
-    Each size is timed in ``rounds`` rounds that alternate the single run and the
-    population (``repeats`` epochs each); the speedup is the median of the rounds'
-    ratios, so a machine whose speed drifts moves both sides of each ratio alike.
+    Each size is timed in ``rounds`` rounds of ``repeats`` epochs in which the single
+    run and the population take turns epoch by epoch (:func:`alternating_medians`);
+    the speedup is the median of the rounds' ratios.
     """
     import dataclasses
 
@@ -174,13 +196,12 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
     for s in sizes:
         pop = PopulationLearner([dataclasses.replace(config, seed=k) for k in range(s)], game)
         gens = [torch.Generator().manual_seed(k) for k in range(s)]
-        secs, ratios = [], []
-        for r in range(rounds):
-            one = median_epoch_seconds(single_epoch, warmup if r == 0 else 1, repeats)
-            sec = median_epoch_seconds(lambda pop=pop, gens=gens: float(
-                pop.train_epoch(gens)[0][0]), warmup if r == 0 else 1, repeats)
-            secs.append(sec)
-            ratios.append(s * one / sec)
+        times = alternating_medians(
+            {"single": single_epoch,
+             "population": lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0])},
+            rounds, repeats, warmup)
+        secs = times["population"]
+        ratios = [s * one / sec for one, sec in zip(times["single"], secs, strict=True)]
         sec = statistics.median(secs)
         flops = s * epoch_flops(config)
         rows.append(PopulationRow(
