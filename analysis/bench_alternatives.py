@@ -1,12 +1,14 @@
-"""The speed-ups tried and not adopted (docs/performance.md), measured against the code as it is.
+"""What each piece of the training step buys, and the speed-ups tried and not adopted
+(docs/performance.md), measured against the code as it is.
 
-    python analysis/bench_alternatives.py [--variants eager per_step_target ...] [--epochs N]
-                                          [--members S] [--profile] [--cell-ops]
+    python analysis/bench_alternatives.py [--variants per_step_target ...] [--epochs N]
+                                          [--rounds R] [--members S] [--profile] [--cell-ops]
 
-Each variant patches one piece of the C-Net in this process only, then times
-``--epochs`` training epochs of Switch n=3 DIAL (B = 32, one thread; ``--members S``:
-a population of S such runs) after 3 warm-up epochs and prints the median
-milliseconds per epoch.  Variants:
+Each variant is the package with one piece swapped (in this process only, while its
+own learner trains).  All variants and ``eager`` train Switch n=3 DIAL (B = 32, one
+thread; ``--members S``: a population of S such runs) in one process, taking turns
+epoch by epoch for ``--rounds`` rounds of ``--epochs`` epochs, and each one's speed
+relative to ``eager`` is printed (the median of the rounds' ratios).  Variants:
 
 * ``eager``: the package as it is.
 * ``unprepared``: the rollout calls ``CNet.forward`` every step, which prepares the
@@ -31,15 +33,16 @@ code over 20 epochs.  Run it on a quiet machine: the variants differ by a few pe
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 import protocolscope.cnet as cnet
+from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
 from protocolscope.population import PopulationLearner
@@ -206,9 +209,12 @@ class _FusedGRU(torch.autograd.Function):
         return d_gi.view(shape), d_gh, None if flat_h.numel() == 0 else d_h.view(shape)
 
 
-def _patch(variant: str) -> None:
+@contextlib.contextmanager
+def _patched(variant: str):
+    """The package with ``variant`` swapped in, restored on exit."""
     import protocolscope.rollout as rollout
 
+    saved = (cnet.CNet.stepper, cnet.gru_gates, rollout.TARGET_AFTER_ROLLOUT)
     if variant == "unprepared":
         cnet.CNet.stepper = lambda self: _Unprepared(self)
         rollout.TARGET_AFTER_ROLLOUT = False  # forward_sequence prepares once anyway
@@ -221,34 +227,45 @@ def _patch(variant: str) -> None:
     elif variant == "fused_cpp":
         _fused_module()
         cnet.gru_gates = _FusedGRU.apply
+    try:
+        yield
+    finally:
+        cnet.CNet.stepper, cnet.gru_gates, rollout.TARGET_AFTER_ROLLOUT = saved
 
 
-def time_variant(variant: str, epochs: int, members: int = 1) -> None:
+def time_variants(variants: list[str], epochs: int, members: int = 1,
+                  rounds: int = 5) -> dict[str, list[float]]:
+    """Each variant's own learner (same seed), all in this process, taking turns epoch
+    by epoch (:func:`protocolscope.bench.alternating_medians`); prints each variant's
+    median ms per epoch and its speed relative to ``eager`` (median of the rounds)."""
     torch.set_num_threads(1)
-    _patch(variant)
     cfg = TrainConfig(game="switch", method="dial")
     game = cfg.make_game()
-    torch.manual_seed(0)
-    if members > 1:  # a population: S runs in one network (docs/population.md)
-        pop = PopulationLearner([dataclasses.replace(cfg, seed=k) for k in range(members)], game)
-        gens = [torch.Generator().manual_seed(k) for k in range(members)]
-        learner = pop
-        pop.train_epoch = lambda _gen, f=pop.train_epoch: tuple(x[0] for x in f(gens))
-    else:
-        learner = Learner(cfg, game)
-    gen = torch.Generator().manual_seed(0)
-    t0 = time.perf_counter()
-    for _ in range(3):
-        learner.train_epoch(gen)
-    warm = time.perf_counter() - t0
-    times = []
-    for _ in range(epochs):
-        t0 = time.perf_counter()
-        loss, _ = learner.train_epoch(gen)
-        float(loss)
-        times.append(time.perf_counter() - t0)
-    print(f"{variant:>10}: {1000 * statistics.median(times):6.1f} ms/epoch "
-          f"(3 warm-up epochs: {warm:.1f} s)")
+    steps = {}
+    for variant in dict.fromkeys(["eager", *variants]):
+        torch.manual_seed(0)
+        if members > 1:  # a population: S runs in one network (docs/population.md)
+            learner = PopulationLearner(
+                [dataclasses.replace(cfg, seed=k) for k in range(members)], game)
+            gens = [torch.Generator().manual_seed(k) for k in range(members)]
+        else:
+            learner, gens = Learner(cfg, game), torch.Generator().manual_seed(0)
+
+        def step(variant=variant, learner=learner, gens=gens):
+            with _patched(variant):
+                loss = learner.train_epoch(gens)[0]
+            float(loss.sum())
+
+        steps[variant] = step
+    times = alternating_medians(steps, rounds, epochs)
+    what = f"a population of {members}" if members > 1 else "one run"
+    print(f"Switch n=3 DIAL, B=32, {what}, one thread; {rounds} rounds of {epochs} epochs "
+          "taken in turns (ratios only: name the CPU beside them)")
+    for variant, secs in times.items():
+        speed = [e / v for e, v in zip(times["eager"], secs, strict=True)]
+        print(f"{variant:>16}: {statistics.median(speed):5.2f}x the speed of eager "
+              f"(rounds: {' '.join(f'{x:.2f}' for x in speed)})")
+    return times
 
 
 def profile(epochs: int = 20) -> None:
@@ -299,32 +316,24 @@ def cell_ops(rows: int = 96, hidden: int = 128, repeats: int = 2000) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
-    parser.add_argument("--epochs", type=int, default=40, help="timed epochs per variant")
+    parser.add_argument("--epochs", type=int, default=20,
+                        help="timed epochs per variant and round")
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--members", type=int, default=1,
                         help="time a population of this many runs instead of one run")
     parser.add_argument("--profile", action="store_true", help="profile the eager code")
     parser.add_argument("--cell-ops", action="store_true",
                         help="time one GRU cell step and its ops at 96 rows")
     args = parser.parse_args()
-    if args.epochs < 1 or args.members < 1:
-        parser.error("--epochs and --members must be >= 1")
+    if args.epochs < 1 or args.members < 1 or args.rounds < 1:
+        parser.error("--epochs, --rounds and --members must be >= 1")
     if args.profile:
         profile()
         return 0
     if args.cell_ops:
         cell_ops()
         return 0
-    # every variant patches the package, so each runs in a fresh interpreter
-    import subprocess
-
-    for variant in args.variants:
-        here = str(Path(__file__).resolve().parent)
-        code = (f"import sys; sys.path.insert(0, {here!r}); "
-                f"import bench_alternatives as b; "
-                f"b.time_variant({variant!r}, {args.epochs}, {args.members})")
-        done = subprocess.run([sys.executable, "-c", code], check=False)
-        if done.returncode != 0:
-            print(f"{variant}: failed (exit {done.returncode})", file=sys.stderr)
+    time_variants(args.variants, args.epochs, args.members, args.rounds)
     return 0
 
 

@@ -122,11 +122,12 @@ def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
 
 def test_bench_alternatives_runs_one_variant():
     done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
-                           "--variants", "eager", "per_step_target", "--epochs", "1"],
+                           "--variants", "per_step_target", "unfused_gates", "--epochs", "1",
+                           "--rounds", "1"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "eager:" in done.stdout and "per_step_target:" in done.stdout
-    assert "failed" not in done.stderr
+    for variant in ("eager", "per_step_target", "unfused_gates"):
+        assert f"{variant}:" in done.stdout
 
 
 def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypatch, capsys):
