@@ -1,7 +1,7 @@
 """What each piece of the training step buys, and the speed-ups tried and not adopted
 (docs/performance.md), measured against the code as it is.
 
-    python analysis/bench_alternatives.py [--variants per_step_target ...] [--epochs N]
+    python analysis/bench_alternatives.py [--variants unprepared ...] [--epochs N]
                                           [--rounds R] [--members S] [--profile] [--cell-ops]
 
 Each variant is the package with one piece swapped (in this process only, while its
@@ -13,10 +13,8 @@ relative to ``eager`` is printed (the median of the rounds' ratios).  Variants:
 * ``eager``: the package as it is.
 * ``unprepared``: the rollout calls ``CNet.forward`` every step, which prepares the
   weights (folded table, squeezed weights) every step instead of once per rollout.
-* ``per_step_target``: the target network runs alongside the online one, one call per
-  step, instead of after it over all T steps (``CNet.forward_sequence``).
-* ``unfused_gates``: the GRU gates as before: two sigmoids, ``i_n + r * h_n`` as a
-  multiply and an add (8 element-wise kernels instead of 5).
+* ``fused_gates``: the GRU gates in 5 element-wise kernels instead of 8: one add and
+  one sigmoid over r and z together, ``addcmul`` for ``i_n + r * h_n``.
 * ``hand_backward``: the GRU gates as one ``autograd.Function`` whose backward is
   derived by hand (one graph node per cell and step; forward ops unchanged).
 * ``fused_cpp``: ``hand_backward`` with the element-wise gate work of the forward and
@@ -47,16 +45,15 @@ from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
 from protocolscope.population import PopulationLearner
 
-VARIANTS = ("eager", "unprepared", "per_step_target", "unfused_gates", "hand_backward",
-            "fused_cpp")
+VARIANTS = ("eager", "unprepared", "fused_gates", "hand_backward", "fused_cpp")
 
 
-def _unfused_gates(gi, gh, h):
-    i_r, i_z, i_n = gi.chunk(3, dim=-1)
-    h_r, h_z, h_n = gh.chunk(3, dim=-1)
-    r = torch.sigmoid(i_r + h_r)
-    z = torch.sigmoid(i_z + h_z)
-    n = torch.tanh(i_n + r * h_n)
+def _fused_gates(gi, gh, h):
+    hdim = gi.shape[-1] // 3
+    gi_rz, gi_n = gi.split([2 * hdim, hdim], dim=-1)
+    gh_rz, gh_n = gh.split([2 * hdim, hdim], dim=-1)
+    r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, dim=-1)
+    n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
     return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
 
@@ -212,16 +209,11 @@ class _FusedGRU(torch.autograd.Function):
 @contextlib.contextmanager
 def _patched(variant: str):
     """The package with ``variant`` swapped in, restored on exit."""
-    import protocolscope.rollout as rollout
-
-    saved = (cnet.CNet.stepper, cnet.gru_gates, rollout.TARGET_AFTER_ROLLOUT)
+    saved = (cnet.CNet.stepper, cnet.gru_gates)
     if variant == "unprepared":
         cnet.CNet.stepper = lambda self: _Unprepared(self)
-        rollout.TARGET_AFTER_ROLLOUT = False  # forward_sequence prepares once anyway
-    elif variant == "per_step_target":
-        rollout.TARGET_AFTER_ROLLOUT = False
-    elif variant == "unfused_gates":
-        cnet.gru_gates = _unfused_gates
+    elif variant == "fused_gates":
+        cnet.gru_gates = _fused_gates
     elif variant == "hand_backward":
         cnet.gru_gates = _HandGRU.apply
     elif variant == "fused_cpp":
@@ -230,7 +222,7 @@ def _patched(variant: str):
     try:
         yield
     finally:
-        cnet.CNet.stepper, cnet.gru_gates, rollout.TARGET_AFTER_ROLLOUT = saved
+        cnet.CNet.stepper, cnet.gru_gates = saved
 
 
 def time_variants(variants: list[str], epochs: int, members: int = 1,

@@ -183,36 +183,21 @@ class StepBatchNorm(nn.Module):
                            self.bias, self.training, self.batch_stats_at_eval,
                            self.momentum, self.eps)
 
-    def normalise_steps(self, x: Tensor, steps: int) -> Tensor:
-        """Steps 0..steps-1 at once: (R, steps*G*F), step-major columns.
-
-        Each (step, group, feature) column is its own batch norm channel, with that
-        step's running statistics (a view of the buffers, updated in place), so one
-        call computes what ``steps`` calls of :meth:`normalise` do.
-        """
-        if steps > self.running_mean.shape[0]:  # later steps share the last statistics
-            cols = x.shape[1] // steps
-            return torch.cat([self.normalise(x[:, t * cols:(t + 1) * cols], t)
-                              for t in range(steps)], dim=1)
-        return _batch_norm(x, self.running_mean[:steps].view(-1),
-                           self.running_var[:steps].view(-1), self.weight.repeat(steps),
-                           self.bias.repeat(steps), self.training, self.batch_stats_at_eval,
-                           self.momentum, self.eps)
-
 
 def gru_gates(gi: Tensor, gh: Tensor, h: Tensor | None) -> Tensor:
     """A GRU cell's new state from its input and hidden projections (PyTorch's gate
     order r, z, n; biases included), over any leading dimensions.
 
     ``gh`` may be the hidden bias alone (broadcast), for the zero state ``h=None``.
-    The r and z gates share one add and one sigmoid and ``i_n + r * h_n`` is one
-    ``addcmul``: 5 element-wise kernels instead of 8, forward and backward.
+    One sigmoid over r and z together and ``addcmul`` for ``i_n + r * h_n`` issue 5
+    element-wise kernels instead of 8, yet train 7 % slower here (their backward
+    splits and concatenates): ``fused_gates`` in analysis/bench_alternatives.py.
     """
-    hdim = gi.shape[-1] // 3
-    gi_rz, gi_n = gi.split([2 * hdim, hdim], dim=-1)
-    gh_rz, gh_n = gh.split([2 * hdim, hdim], dim=-1)
-    r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, dim=-1)
-    n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
+    i_r, i_z, i_n = gi.chunk(3, dim=-1)
+    h_r, h_z, h_n = gh.chunk(3, dim=-1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
     # (1 - z) * n + z * h; a 0-d zero for h=None keeps lerp's rounding, bit for bit
     return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
@@ -292,32 +277,31 @@ class CNet(nn.Module):
                 rows[1:] = rows[0]
 
     # ----------------------------------------------------------- layout helpers
-    def to_groups(self, x: Tensor, lead: int = 0) -> Tensor:
+    def to_groups(self, x: Tensor) -> Tensor:
         """(B, n, ...) -> (G, R, ...): one group of B*n rows, or n groups of B rows.
 
         A population of S stacks its members' rows member-major ((S*B, n, ...) in):
         S groups of B*n rows, or S*n groups (member-major, then agent) of B rows.
-        ``lead`` leading dimensions (time) are kept: (T, B, n, ...) -> (T, G, R, ...).
         """
-        pre, (b, n), rest = x.shape[:lead], x.shape[lead:lead + 2], x.shape[lead + 2:]
+        b, n = x.shape[:2]
         s = self.spec.population
         if self.spec.share_parameters:
-            return x.reshape(*pre, s, b * n // s, *rest)
+            return x.reshape(s, b * n // s, *x.shape[2:])
         if s == 1:
-            return x.transpose(lead, lead + 1)
-        return x.reshape(*pre, s, b // s, n, *rest).transpose(lead + 1, lead + 2).reshape(
-            *pre, s * n, b // s, *rest)
+            return x.transpose(0, 1)
+        return x.reshape(s, b // s, n, *x.shape[2:]).transpose(1, 2).reshape(
+            s * n, b // s, *x.shape[2:])
 
-    def from_groups(self, x: Tensor, batch_size: int, lead: int = 0) -> Tensor:
+    def from_groups(self, x: Tensor, batch_size: int) -> Tensor:
         """(G, R, ...) -> (B, n, ...), the inverse of :meth:`to_groups`."""
-        pre, (g, rows), rest = x.shape[:lead], x.shape[lead:lead + 2], x.shape[lead + 2:]
         if self.spec.share_parameters:  # -1: n columns, or fewer with ``agents=``
-            return x.reshape(*pre, batch_size, -1, *rest)
+            return x.reshape(batch_size, -1, *x.shape[2:])
         s = self.spec.population
         if s == 1:
-            return x.transpose(lead, lead + 1)
-        return x.reshape(*pre, s, g // s, rows, *rest).transpose(lead + 1, lead + 2).reshape(
-            *pre, s * rows, g // s, *rest)
+            return x.transpose(0, 1)
+        n, rows = x.shape[0] // s, x.shape[1]
+        return x.reshape(s, n, rows, *x.shape[2:]).transpose(1, 2).reshape(
+            s * rows, n, *x.shape[2:])
 
     def initial_state(self, batch_size: int) -> tuple[Tensor, Tensor]:
         """Zero recurrent state: one (G, R, H) tensor per GRU layer."""
@@ -431,27 +415,6 @@ class CNet(nn.Module):
                              step, agents)
         return q, m, (run.external(h1), run.external(h2))
 
-    def forward_sequence(
-        self,
-        obs: Tensor,
-        incoming: Tensor,
-        prev_action: Tensor,
-        prev_message: Tensor | None = None,
-        task_embedding: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """Whole episodes from the zero state, when every step's inputs are known
-        (the target network, after the online network's rollout).
-
-        The inputs are :meth:`forward`'s stacked over T steps ((T, B, n, ...);
-        ``task_embedding`` is one static image's :meth:`task_gates`).  Everything but
-        the two recurrences runs on all T*B*n rows in one call per layer; only the
-        hidden-state matmuls and the gates step through time.  Returns q (T, B, n, |U|)
-        and message outputs (T, B, n, M), what T calls of :meth:`forward` return.
-        """
-        run = self.stepper()
-        return run.sequence(obs, incoming, prev_action, prev_message,
-                            None if task_embedding is None else run.internal(task_embedding))
-
 
 def _affine(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
     """bias + x @ weight, for one group (2-D x) or several (3-D)."""
@@ -521,24 +484,14 @@ class CNetStepper:
     def external(self, x: Tensor) -> Tensor:
         return x.unsqueeze(0) if self.flat else x
 
-    def _rows(self, x: Tensor, lead: int = 0) -> Tensor:
-        """(..., B, n, ...) -> rows: (R, ...) flat, (G, R, ...) grouped; ``lead`` time
-        dimensions go into the rows, step-major ((T*R, ...) or (G, T*R, ...))."""
-        if self.flat:
-            return x.reshape(-1, *x.shape[lead + 2:])
-        x = self.net.to_groups(x, lead)
-        if lead:
-            x = x.transpose(0, 1)  # (G, T, R, ...)
-            x = x.reshape(x.shape[0], -1, *x.shape[3:])
-        return x
+    def _rows(self, x: Tensor) -> Tensor:
+        """(B, n, ...) -> this stepper's rows: (R, ...) flat, (G, R, ...) grouped."""
+        return x.reshape(-1, *x.shape[2:]) if self.flat else self.net.to_groups(x)
 
-    def _unrows(self, y: Tensor, batch_size: int, steps: int = 0) -> Tensor:
+    def _unrows(self, y: Tensor, batch_size: int) -> Tensor:
         """The inverse of :meth:`_rows`."""
         if self.flat:
-            return y.view(*((steps,) if steps else ()), batch_size, -1, *y.shape[1:])
-        if steps:
-            y = y.view(y.shape[0], steps, -1, *y.shape[2:]).transpose(0, 1)
-            return self.net.from_groups(y, batch_size, lead=1)
+            return y.view(batch_size, -1, *y.shape[1:])
         return self.net.from_groups(y, batch_size)
 
     def task_gates(self, obs: Tensor) -> Tensor:
@@ -608,54 +561,3 @@ class CNetStepper:
         h2 = gru_gates(gi2, b_hh if h2_prev is None else _affine(b_hh, h2_prev, w_hh), h2_prev)
         q, m = self._split(self._unrows(self._head(h2), b))
         return q, m, (h1, h2)
-
-    def _recurrence(self, gi: Tensor, steps: int, w_hh: Tensor, b_hh: Tensor) -> Tensor:
-        """A GRU layer over ``steps`` from the zero state, given all its input gates."""
-        if self.flat:
-            gates = gi.view(steps, -1, gi.shape[-1]).unbind(0)
-        else:
-            gates = gi.view(gi.shape[0], steps, -1, gi.shape[-1]).unbind(1)
-        h, states = None, []
-        for gi_t in gates:
-            h = gru_gates(gi_t, b_hh if h is None else _affine(b_hh, h, w_hh), h)
-            states.append(h)
-        if self.flat:
-            return torch.cat(states)
-        return torch.stack(states, dim=1).view(gi.shape[0], -1, states[0].shape[-1])
-
-    def sequence(self, obs: Tensor, incoming: Tensor, prev_action: Tensor,
-                 prev_message: Tensor | None = None,
-                 task_embedding: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """:meth:`CNet.forward_sequence` (``task_embedding`` in this layout)."""
-        net, spec = self.net, self.net.spec
-        require(spec.obs_kind != "image" or task_embedding is not None,
-                "forward_sequence of an image C-Net needs the episode's static task_gates")
-        steps, b = prev_action.shape[:2]
-        agents = net._agents(b).expand(steps, -1, -1)
-        incoming_rows = None
-        if spec.listens:
-            bits = incoming.shape[-1]
-            per_step = self._rows(incoming[0]).shape  # (R, F) or (G, R, F)
-            x = net.to_groups(incoming, lead=1) if not self.flat else incoming.reshape(
-                steps, -1, bits)  # (T, [G,] R, F)
-            rows = per_step[-2]
-            x = x.movedim(-2, 0).reshape(rows, -1)  # (R, T*[G*]F), step-major columns
-            x = net.msg_bn.normalise_steps(x, steps).view(rows, steps, *per_step[:-2], bits)
-            if self.flat:
-                incoming_rows = x.transpose(0, 1).reshape(-1, bits)
-            else:
-                incoming_rows = x.permute(2, 1, 0, 3).reshape(per_step[0], -1, bits)
-        gi = self._input_gates(
-            self._rows(self._columns(obs, prev_action, prev_message, agents), lead=1),
-            incoming_rows)
-        if spec.obs_kind == "image":
-            task = task_embedding
-            if self.flat:
-                gi = (gi.view(steps, -1, gi.shape[-1]) + task).view(gi.shape)
-            else:
-                gi = (gi.view(gi.shape[0], steps, -1, gi.shape[-1]) + task.unsqueeze(1)).view(
-                    gi.shape)
-        h1 = self._recurrence(gi, steps, *self.gru1)
-        h2 = self._recurrence(_affine(self.gru2_in[1], h1, self.gru2_in[0]), steps,
-                              *self.gru2)
-        return self._split(self._unrows(self._head(h2), b, steps))

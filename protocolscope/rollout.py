@@ -25,10 +25,6 @@ from protocolscope.games.base import Game, GameBatch, concat_batches
 from protocolscope.methods import epsilon_greedy, get_method
 from protocolscope.streams import Generators, members
 
-#: run the target network after the online one, over all T steps at once, wherever its
-#: inputs allow (False: alongside, one call per step; analysis/bench_alternatives.py)
-TARGET_AFTER_ROLLOUT = True
-
 
 @dataclass
 class Trace:
@@ -97,21 +93,14 @@ def rollout(
     own_target = target_messages == "own" and channel.differentiable
     task = task_target = None  # image embeddings, computed once per episode
     embed_once = game.static_observation and game.obs_kind == "image"
-    run = net.stepper() if hasattr(net, "stepper") else net
-    # The target's inputs are all known once the online network has played (unless it
-    # sends its own messages): then it runs after the loop, T steps in one call per
-    # layer (CNet.forward_sequence), instead of alongside, one call per step.
-    target_after = (TARGET_AFTER_ROLLOUT and target is not None and not own_target
-                    and hasattr(target, "stepper")
-                    and (game.obs_kind == "discrete" or embed_once))
-    run_target = target.stepper() if target is not None and not target_after else None
+    run = net.stepper() if hasattr(net, "stepper") else net  # weights prepared once
+    run_target = None if target is None else (
+        target.stepper() if hasattr(target, "stepper") else target)
     cols: dict[str, list[Tensor]] = {
         k: [] for k in ("rewards", "alive", "terminal", "q_taken", "target_max", "qm_taken",
                         "qm_target_max", "actions", "messages", "messages_raw", "q_values",
                         "received", "heard", "observations")
     }
-    inputs: dict[str, list[Tensor]] = {k: [] for k in ("obs", "incoming", "prev_action",
-                                                        "prev_message", "mask")}
     for t in range(game.n_steps):
         alive = ~batch.done
         obs = game.observe(batch, t)
@@ -126,13 +115,7 @@ def rollout(
         if embed_once and t == 0:
             task = run.task_gates(obs)
         q, m_out, h = run(obs, incoming, prev_action, h, prev_message, task, step=t)
-        if target_after:
-            for k, v in (("obs", obs), ("incoming", incoming.detach()),
-                         ("prev_action", prev_action), ("prev_message", prev_message),
-                         ("mask", mask)):
-                if v is not None and not (k == "obs" and embed_once and t > 0):
-                    inputs[k].append(v)
-        elif run_target is not None:
+        if run_target is not None:
             with torch.no_grad():
                 if embed_once and t == 0:
                     task_target = run_target.task_gates(obs)
@@ -166,22 +149,8 @@ def rollout(
             cols["q_values"].append(q.detach())
             cols["received"].append(incoming.detach())
         prev_action = actions
-    if target_after:
-        with torch.no_grad():
-            seq = {k: torch.stack(v) if v else None for k, v in inputs.items()}
-            if embed_once:
-                task_target = target.task_gates(inputs["obs"][0])
-            q_t, m_t = target.forward_sequence(seq["obs"], seq["incoming"],
-                                               seq["prev_action"], seq["prev_message"],
-                                               task_target)
-            cols["target_max"] = [q_t.masked_fill(~seq["mask"], float("-inf")).amax(-1)]
-            qm_max = channel.message_target_max(m_t)
-            if qm_max is not None:
-                cols["qm_target_max"] = [qm_max]
 
     def stacked(name: str) -> Tensor | None:
-        if target_after and name in ("target_max", "qm_target_max"):
-            return cols[name][0] if cols[name] else None  # already (T, ...)
         return torch.stack(cols[name]) if cols[name] else None
 
     trace = Trace(

@@ -122,11 +122,11 @@ def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
 
 def test_bench_alternatives_runs_one_variant():
     done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
-                           "--variants", "per_step_target", "unfused_gates", "--epochs", "1",
+                           "--variants", "unprepared", "fused_gates", "--epochs", "1",
                            "--rounds", "1"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    for variant in ("eager", "per_step_target", "unfused_gates"):
+    for variant in ("eager", "unprepared", "fused_gates"):
         assert f"{variant}:" in done.stdout
 
 
