@@ -97,7 +97,7 @@ def rollout(
     run_target = None if target is None else (
         target.stepper() if hasattr(target, "stepper") else target)
     cols: dict[str, list[Tensor]] = {
-        k: [] for k in ("rewards", "alive", "terminal", "q_taken", "target_max", "qm_taken",
+        k: [] for k in ("rewards", "alive", "terminal", "q", "target_q", "masks", "qm_taken",
                         "qm_target_max", "actions", "messages", "messages_raw", "q_values",
                         "received", "heard", "observations")
     }
@@ -127,7 +127,8 @@ def rollout(
                     sent_target = channel.send(m_t, dru=dru, epsilon=epsilon,
                                                noisy_channel=noisy_channel,
                                                generator=generator).channel
-                cols["target_max"].append(q_t.masked_fill(~mask, float("-inf")).amax(-1))
+                cols["target_q"].append(q_t)
+                cols["masks"].append(mask)
                 qm_max = channel.message_target_max(m_t)
                 if qm_max is not None:
                     cols["qm_target_max"].append(qm_max)
@@ -141,9 +142,9 @@ def rollout(
         cols["rewards"].append(reward)
         cols["alive"].append(alive)
         cols["terminal"].append(terminal)
-        cols["q_taken"].append(q.gather(-1, actions.unsqueeze(-1)).squeeze(-1))
+        cols["q"].append(q)
+        cols["actions"].append(actions)
         if record:
-            cols["actions"].append(actions)
             cols["messages"].append(discrete)
             cols["messages_raw"].append(raw)
             cols["q_values"].append(q.detach())
@@ -153,13 +154,20 @@ def rollout(
     def stacked(name: str) -> Tensor | None:
         return torch.stack(cols[name]) if cols[name] else None
 
+    # once over all steps, not once per step: 2 kernels (and graph nodes) instead of 2T
+    actions_taken = stacked("actions")
+    q_taken = stacked("q").gather(-1, actions_taken.unsqueeze(-1)).squeeze(-1)
+    target_max = None
+    if cols["target_q"]:
+        target_max = stacked("target_q").masked_fill_(~stacked("masks"), float("-inf")).amax(-1)
+
     trace = Trace(
         batch=batch,
         rewards=stacked("rewards"),
         alive=stacked("alive"),
         terminal=stacked("terminal"),
-        q_taken=stacked("q_taken"),
-        target_max=stacked("target_max"),
+        q_taken=q_taken,
+        target_max=target_max,
         qm_taken=stacked("qm_taken"),
         qm_target_max=stacked("qm_target_max"),
     )
