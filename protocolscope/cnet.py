@@ -31,6 +31,11 @@ but skips one (B*n x H x 3H) matmul per step, forward and backward.  The image
 embedding, constant over an episode, is projected once per episode
 (:meth:`CNet.task_gates`).
 
+A rollout calls the network T times with the same weights, so it asks for a
+:class:`CNetStepper` (:meth:`CNet.stepper`) once and steps that: the projected table,
+the folded message weights and biases and the squeezed weights are computed once per
+rollout instead of once per step (``forward`` is a stepper built for one call).
+
 Decentralised execution runs one agent alone (:mod:`protocolscope.agents`):
 ``forward(..., agents=)`` names the agent of each column (shared mode), and
 :meth:`CNet.for_agent` gives agent ``a``'s own one-group network in NS mode.
