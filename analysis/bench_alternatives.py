@@ -20,8 +20,8 @@ relative to ``eager`` is printed (the median of the rounds' ratios).  Variants:
 * ``fused_cpp``: ``hand_backward`` with the element-wise gate work of the forward and
   of the backward each one C++ loop (compiled on first use with
   ``torch.utils.cpp_extension.load_inline``, ``-O3 -march=native -ffast-math``; needs
-  a C++ compiler).  Its numbers differ from the package's in the last bits (its own
-  exp and tanh).
+  a C++ compiler).  Its exp is a polynomial (Cephes' expf) that the compiler
+  vectorises; its numbers differ from the package's in the last bits (within 1e-6).
 
 ``--cell-ops`` times one GRU cell step at 96 rows and each of its ops.
 ``--profile`` prints the ``torch.profiler`` table (self CPU time by op) of the eager
@@ -105,6 +105,30 @@ class _HandGRU(torch.autograd.Function):
 _FUSED_SOURCE = r"""
 #include <torch/extension.h>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
+
+// exp(x) as Cephes' expf: x = k ln2 + r, a degree-6 polynomial in r, 2^k from the
+// exponent bits.  Plain arithmetic only, so that the compiler vectorises the loops
+// that call it (std::exp is a scalar libm call).
+static inline float fast_exp(float x) {
+  x = std::fmin(std::fmax(x, -87.0f), 88.0f);
+  const float k = std::floor(x * 1.44269504088896341f + 0.5f);
+  const float r = x - k * 0.693359375f + k * 2.12194440e-4f;
+  float y = 1.9875691500e-4f;
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = y * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(k) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return y * scale;
+}
+static inline float fast_sigmoid(float x) { return 1.0f / (1.0f + fast_exp(-x)); }
+static inline float fast_tanh(float x) { return 1.0f - 2.0f / (1.0f + fast_exp(2.0f * x)); }
 
 // gi (N, 3H), gh (G, Rg, 3H) with Rg in {1, N/G} (1: the bias alone, h = 0), h (N, H) or
 // empty; returns new h (N, H) and r, z, n (N, 3H)
@@ -115,19 +139,22 @@ std::vector<torch::Tensor> gru_forward(torch::Tensor gi, torch::Tensor gh, torch
   auto out = torch::empty({n_rows, H}, gi.options());
   auto rzn = torch::empty({n_rows, 3 * H}, gi.options());
   const float* pgi = gi.data_ptr<float>(); const float* pgh = gh.data_ptr<float>();
-  const bool has_h = h.numel() > 0; const float* ph = has_h ? h.data_ptr<float>() : nullptr;
+  if (h.numel() == 0) h = torch::zeros({n_rows, H}, gi.options());  // no branch in the loop
+  const float* ph = h.data_ptr<float>();
   float* po = out.data_ptr<float>(); float* ps = rzn.data_ptr<float>();
   for (int64_t i = 0; i < n_rows; ++i) {
     const int64_t g = i / rows_per_group;
-    const float* a = pgi + i * 3 * H;
-    const float* b = pgh + (Rg == 1 ? g : i) * 3 * H;
-    float* sv = ps + i * 3 * H;
+    const float* __restrict__ a = pgi + i * 3 * H;
+    const float* __restrict__ b = pgh + (Rg == 1 ? g : i) * 3 * H;
+    const float* __restrict__ hr = ph + i * H;
+    float* __restrict__ sv = ps + i * 3 * H;
+    float* __restrict__ orow = po + i * H;
+#pragma GCC ivdep
     for (int64_t j = 0; j < H; ++j) {
-      const float r = 1.f / (1.f + std::exp(-(a[j] + b[j])));
-      const float z = 1.f / (1.f + std::exp(-(a[H + j] + b[H + j])));
-      const float nn = std::tanh(a[2 * H + j] + r * b[2 * H + j]);
-      const float hp = has_h ? ph[i * H + j] : 0.f;
-      po[i * H + j] = nn + z * (hp - nn);
+      const float r = fast_sigmoid(a[j] + b[j]);
+      const float z = fast_sigmoid(a[H + j] + b[H + j]);
+      const float nn = fast_tanh(a[2 * H + j] + r * b[2 * H + j]);
+      orow[j] = nn + z * (hr[j] - nn);
       sv[j] = r; sv[H + j] = z; sv[2 * H + j] = nn;
     }
   }
@@ -144,24 +171,29 @@ std::vector<torch::Tensor> gru_backward(torch::Tensor d_new, torch::Tensor rzn,
   auto d_h = torch::empty({n_rows, H}, d_new.options());
   const float* pd = d_new.data_ptr<float>(); const float* ps = rzn.data_ptr<float>();
   const float* pgh = gh.data_ptr<float>();
-  const bool has_h = h.numel() > 0; const float* ph = has_h ? h.data_ptr<float>() : nullptr;
+  if (h.numel() == 0) h = torch::zeros({n_rows, H}, d_new.options());
+  const float* ph = h.data_ptr<float>();
   float* pgi = d_gi.data_ptr<float>(); float* pgg = d_gh.data_ptr<float>();
   float* pdh = d_h.data_ptr<float>();
   for (int64_t i = 0; i < n_rows; ++i) {
     const int64_t g = i / rows_per_group;
-    const float* sv = ps + i * 3 * H;
-    const float* b = pgh + (Rg == 1 ? g : i) * 3 * H;
+    const float* __restrict__ sv = ps + i * 3 * H;
+    const float* __restrict__ b = pgh + (Rg == 1 ? g : i) * 3 * H;
+    const float* __restrict__ hr = ph + i * H;
+    const float* __restrict__ dr = pd + i * H;
+    float* __restrict__ gi_row = pgi + i * 3 * H;
+    float* __restrict__ gh_row = pgg + i * 3 * H;
+    float* __restrict__ dh_row = pdh + i * H;
+#pragma GCC ivdep
     for (int64_t j = 0; j < H; ++j) {
-      const float d = pd[i * H + j], r = sv[j], z = sv[H + j], nn = sv[2 * H + j];
-      const float hp = has_h ? ph[i * H + j] : 0.f;
+      const float d = dr[j], r = sv[j], z = sv[H + j], nn = sv[2 * H + j];
+      const float hp = hr[j];
       const float da_n = d * (1.f - z) * (1.f - nn * nn);
       const float da_r = da_n * b[2 * H + j] * r * (1.f - r);
       const float da_z = d * (hp - nn) * z * (1.f - z);
-      pgi[i * 3 * H + j] = da_r; pgi[i * 3 * H + H + j] = da_z;
-      pgi[i * 3 * H + 2 * H + j] = da_n;
-      pgg[i * 3 * H + j] = da_r; pgg[i * 3 * H + H + j] = da_z;
-      pgg[i * 3 * H + 2 * H + j] = da_n * r;
-      pdh[i * H + j] = d * z;
+      gi_row[j] = da_r; gi_row[H + j] = da_z; gi_row[2 * H + j] = da_n;
+      gh_row[j] = da_r; gh_row[H + j] = da_z; gh_row[2 * H + j] = da_n * r;
+      dh_row[j] = d * z;
     }
   }
   return {d_gi, d_gh, d_h};
@@ -175,7 +207,7 @@ def _fused_module():
         from torch.utils.cpp_extension import load_inline
 
         _fused.append(load_inline(
-            "protocolscope_fused_gru", cpp_sources=_FUSED_SOURCE,
+            "protocolscope_fused_gru_v3", cpp_sources=_FUSED_SOURCE,
             functions=["gru_forward", "gru_backward"], extra_cflags=["-O3", "-march=native",
                                                                      "-ffast-math"]))
     return _fused[0]
