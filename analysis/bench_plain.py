@@ -1,6 +1,7 @@
 """The plain batched baseline of a training epoch, timed beside the project's own.
 
     python analysis/bench_plain.py [--agents 3] [--epochs 20] [--rounds 5] [--members 8]
+                                   [--profile]
 
 The baseline is what one would write by hand: a 2-layer ``nn.GRU`` stepped one step
 at a time, ``nn.Embedding`` lookups for the observation, the previous action and the
@@ -10,8 +11,9 @@ the TD loss over (t, b, a) is backpropagated through the channel (DIAL) and one
 RMSprop step is taken.  Same B, T, sizes and episodes (the project's Switch game) as
 ``Learner.train_epoch``.  All are timed in this process, one thread, in alternating
 rounds, and the median over rounds of each round's ratio is printed, with the
-population (``--members`` runs in one process) beside them.  Run it on a quiet machine: name the
-CPU (``lscpu``) beside any figure it prints.
+population (``--members`` runs in one process) beside them; ``--profile`` prints
+``torch.profiler``'s table of the baseline and of the project's epoch instead.  Run
+it on a quiet machine: name the CPU (``lscpu``) beside any figure it prints.
 """
 
 from __future__ import annotations
@@ -110,12 +112,28 @@ class PlainLearner:
         return loss.detach()
 
 
+def profile_step(name: str, step, epochs: int, rows: int = 15) -> None:
+    """``torch.profiler``'s top ops (self CPU time) of ``epochs`` calls of ``step``."""
+    from torch.profiler import ProfilerActivity, profile
+
+    for _ in range(3):
+        step()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(epochs):
+            step()
+    table = prof.key_averages()
+    print(f"== {name}: {sum(e.count for e in table) / epochs:.0f} profiler events per epoch")
+    print(table.table(sort_by="self_cpu_time_total", row_limit=rows))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, default=3)
     parser.add_argument("--epochs", type=int, default=20, help="timed epochs per round")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--members", type=int, default=8, help="population size (0: none)")
+    parser.add_argument("--profile", action="store_true",
+                        help="print torch.profiler's top ops of the baseline and of Learner")
     args = parser.parse_args(argv)
     if args.epochs < 1 or args.rounds < 1 or args.agents < 2 or args.members < 0:
         parser.error("--epochs >= 1, --rounds >= 1, --agents >= 2 and --members >= 0")
@@ -132,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         pop = PopulationLearner(configs, config.make_game())
         gens = [torch.Generator().manual_seed(k) for k in range(args.members)]
         steps["population"] = lambda: float(pop.train_epoch(gens)[0][0])
+    if args.profile:
+        for name in ("plain", "ours"):
+            profile_step(name, steps[name], args.epochs)
+        return 0
     times = alternating_medians(steps, args.rounds, args.epochs)
 
     def ratio(num: str, den: str, scale: float = 1.0) -> str:
