@@ -212,6 +212,9 @@ METHOD_STYLE = {
     "nocomm": dict(label="NoComm", color="C2"),
     "dialnscopy": dict(label="DIAL-NS, agents start identical", color="C4", linestyle=":"),
     "rialnscopy": dict(label="RIAL-NS, agents start identical", color="C3", linestyle=":"),
+    # Fig. 3b at the paper's 50,000 epochs (populations, analysis/sweeps/fig3b_switch4_50k.toml)
+    "dial50k": dict(label="DIAL, 50k epochs", color="C9"),
+    "rial50k": dict(label="RIAL, 50k epochs", color="C6"),
 }
 
 

@@ -52,7 +52,7 @@ else:  # pragma: no cover - Python 3.10
 BACKENDS = ("local", "ray")
 SPEC_KEYS = ("name", "description", "base", "grid", "exclude", "include")
 SUMMARY_FIELDS = ("status", "final_epoch", "final_test_normalised", "best_test_normalised",
-                  "wall_s", "error")
+                  "best_pt_epoch", "best_pt_test_normalised", "wall_s", "error")
 RAY_MISSING = 'the ray backend needs Ray: pip install "protocolscope[ray]"'
 #: TrainConfig field -> its TOML type ("int", "float", "str", "bool" or "dict", a table
 #: such as ``game_params = {n_objects = 8}``; None is never given)
@@ -419,10 +419,16 @@ def metrics_summary(out: Path) -> dict[str, Any]:
         rows = []
     if not rows:
         return {"final_epoch": "", "final_test_normalised": "", "best_test_normalised": "",
-                "wall_s": ""}
+                "best_pt_epoch": "", "best_pt_test_normalised": "", "wall_s": ""}
+    # best.pt's row: the first best validation (train.py keeps the first of equals); its
+    # test figure is the honest one, where best_test_normalised selects on test
+    valid = [r for r in rows if "valid_normalised" in r]
+    best = max(valid, key=lambda r: r["valid_normalised"]) if valid else None
     return {"final_epoch": rows[-1]["epoch"],
             "final_test_normalised": f"{rows[-1]['test_normalised']:.6g}",
             "best_test_normalised": f"{max(r['test_normalised'] for r in rows):.6g}",
+            "best_pt_epoch": best["epoch"] if best else "",
+            "best_pt_test_normalised": f"{best['test_normalised']:.6g}" if best else "",
             "wall_s": f"{rows[-1]['wall_s']:.3f}"}
 
 

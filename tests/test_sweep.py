@@ -65,11 +65,19 @@ def test_local_sweep_trains_every_run_and_resumes_the_interrupted_one(local_swee
     assert list(rows) == NAMES
     assert list(next(iter(rows.values()))) == [
         "run", "method", "seed", "status", "final_epoch", "final_test_normalised",
-        "best_test_normalised", "wall_s", "error"]
+        "best_test_normalised", "best_pt_epoch", "best_pt_test_normalised", "wall_s",
+        "error"]
     for name, row in rows.items():
         assert (row["status"], row["final_epoch"], row["error"]) == ("done", "20", "")
         assert float(row["best_test_normalised"]) >= float(row["final_test_normalised"])
         assert load_checkpoint(out / name / "checkpoint.pt").epoch == 20
+        # best.pt's epoch and the test figure it reports, from the first best validation
+        metrics = list(csv.DictReader((out / name / "metrics.csv").open()))
+        best = max(metrics, key=lambda r: float(r["valid_normalised"]))
+        assert row["best_pt_epoch"] == best["epoch"]
+        assert load_checkpoint(out / name / "best.pt").epoch == int(best["epoch"])
+        assert float(row["best_pt_test_normalised"]) == pytest.approx(
+            float(best["test_normalised"]), rel=1e-5)
     assert json.loads((out / NAMES[0] / "run.json").read_text())["resumed_from_epoch"] == 10
     assert json.loads((out / NAMES[1] / "run.json").read_text())["resumed_from_epoch"] is None
 
