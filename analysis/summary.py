@@ -21,6 +21,13 @@ epoch at which each seed's test reward reached the level (the whole curve, not j
 common budget) and their median ("-": never).  ``--at EPOCH`` first cuts every curve
 at that epoch, so ``--prefix switch4_ --at 10000`` compares all methods at 10,000
 epochs although some seeds ran to 20,000.
+
+    python analysis/summary.py --best --prefix switch4_
+
+prints, for each configuration whose curves have validation columns, the evaluation
+that ``best.pt`` holds (the first with the best ``valid_normalised``): per seed its
+epoch and its validation and test figures, and the test figure's mean +- std over
+seeds beside the last evaluation's (selected on validation, reported on test).
 """
 
 import argparse
@@ -45,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="only the configurations whose name starts with this")
     parser.add_argument("--reach", type=float, metavar="LEVEL",
                         help="print the first epoch each seed reached LEVEL instead")
+    parser.add_argument("--best", action="store_true",
+                        help="print best.pt's evaluation (chosen on validation) instead")
     parser.add_argument("--at", type=int, metavar="EPOCH",
                         help="cut every curve at EPOCH first (compare at a smaller budget)")
     args = parser.parse_args(argv)
@@ -56,7 +65,14 @@ def main(argv: list[str] | None = None) -> int:
                    for name, seeds in results.items()}
         if any(len(c["epoch"]) == 0 for seeds in results.values() for c in seeds.values()):
             parser.error(f"--at {args.at}: some curve has no evaluation by that epoch")
-    if args.reach is not None:
+    if args.best:
+        results = {name: seeds for name, seeds in results.items()
+                   if all("valid_normalised" in c for c in seeds.values())}
+        if not results:
+            parser.error(f"--best: no curves matching --prefix {args.prefix!r} have "
+                         "validation columns")
+        _print_best(results)
+    elif args.reach is not None:
         _print_reach(results, args.reach)
     else:
         _print_summary(results)
@@ -70,6 +86,28 @@ def _print_reach(results, level: float) -> None:
         epochs = np.array([first_epoch_reaching(c, level) for c in seeds.values()])
         print(f"| {name} | {len(seeds)} | {' / '.join(_epoch(e) for e in epochs)} | "
               f"{_epoch(median_epoch(epochs))} |")
+
+
+def _mean_std(values: list[float]) -> str:
+    if len(values) < 2:
+        return f"{values[0]:.3f} (1 seed)"
+    return f"{np.mean(values):.3f} +- {np.std(values, ddof=1):.3f}"
+
+
+def _print_best(results) -> None:
+    print("| configuration | seeds | best.pt: epoch / valid / test, per seed | best.pt test "
+          "(mean +- std) | last evaluation test (mean +- std) |")
+    print("|---|---|---|---|---|")
+    for name, seeds in results.items():
+        cells, best_tests, last_tests = [], [], []
+        for curve in seeds.values():
+            k = int(np.argmax(curve["valid_normalised"]))  # argmax: the first of equals
+            cells.append(f"{curve['epoch'][k]:.0f} / {curve['valid_normalised'][k]:.3f} / "
+                         f"{curve['test_normalised'][k]:.3f}")
+            best_tests.append(float(curve["test_normalised"][k]))
+            last_tests.append(float(curve["test_normalised"][-1]))
+        print(f"| {name} | {len(seeds)} | {'; '.join(cells)} | {_mean_std(best_tests)} | "
+              f"{_mean_std(last_tests)} |")
 
 
 def _print_summary(results) -> None:

@@ -105,6 +105,27 @@ def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
     assert exc.value.code == 2
 
 
+def test_summary_best_reports_the_evaluation_best_pt_holds(monkeypatch, capsys):
+    """best.pt's row is the first best validation; its test figure is reported."""
+    monkeypatch.syspath_prepend(str(ANALYSIS))
+    import numpy as np
+    import summary
+    from common import load_results
+
+    seeds = load_results("switch3_dialpop_")["switch3_dialpop"]
+    assert summary.main(["--best", "--prefix", "switch3_dialpop"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines()
+               if line.startswith("| switch3_dialpop |"))
+    for curve in seeds.values():
+        k = next(i for i, v in enumerate(curve["valid_normalised"])
+                 if v == np.max(curve["valid_normalised"]))
+        assert (f"{curve['epoch'][k]:.0f} / {curve['valid_normalised'][k]:.3f} / "
+                f"{curve['test_normalised'][k]:.3f}") in row
+    with pytest.raises(SystemExit) as exc:  # curves from before validation existed
+        summary.main(["--best", "--prefix", "switch4_dial_"])
+    assert exc.value.code == 2
+
+
 def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ANALYSIS))
     import summary
