@@ -98,7 +98,10 @@ def group_affine(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
 
     With one group this is a plain ``addmm``: on CPU, ``baddbmm`` with a batch of
     one is several times slower than ``addmm`` for these shapes (docs/performance.md).
+    A 2-D ``x`` is one group already squeezed (:class:`CNetStepper`'s rows).
     """
+    if x.dim() == 2:
+        return torch.addmm(bias, x, weight)
     if x.shape[0] == 1:  # squeeze, not [0]: its backward is a view, not zeros + copy
         return torch.addmm(bias.squeeze(0), x.squeeze(0), weight.squeeze(0)).unsqueeze(0)
     return torch.baddbmm(bias, x, weight)
@@ -195,8 +198,9 @@ def gru_gates(gi: Tensor, gh: Tensor, h: Tensor | None) -> Tensor:
 
     ``gh`` may be the hidden bias alone (broadcast), for the zero state ``h=None``.
     One sigmoid over r and z together and ``addcmul`` for ``i_n + r * h_n`` issue 5
-    element-wise kernels instead of 8, yet train 7 % slower here (their backward
-    splits and concatenates): ``fused_gates`` in analysis/bench_alternatives.py.
+    element-wise kernels instead of 8, yet train at 0.97x the speed of this form here
+    (their backward splits and concatenates): ``fused_gates`` in
+    analysis/bench_alternatives.py, docs/performance.md.
     """
     i_r, i_z, i_n = gi.chunk(3, dim=-1)
     h_r, h_z, h_n = gh.chunk(3, dim=-1)
@@ -421,15 +425,6 @@ class CNet(nn.Module):
         return q, m, (run.external(h1), run.external(h2))
 
 
-def _affine(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
-    """bias + x @ weight, for one group (2-D x) or several (3-D)."""
-    return torch.addmm(bias, x, weight) if x.dim() == 2 else torch.baddbmm(bias, x, weight)
-
-
-def _mm(x: Tensor, weight: Tensor) -> Tensor:
-    return torch.mm(x, weight) if x.dim() == 2 else torch.bmm(x, weight)
-
-
 class CNetStepper:
     """A C-Net's weights prepared once for the steps of one rollout.
 
@@ -441,8 +436,8 @@ class CNetStepper:
     one group (shared parameters, one run) rows are 2-D (R, ...) and every layer a
     plain ``addmm``: the group axis and its squeeze / unsqueeze (and their backward
     nodes) are gone from the steps.  Several groups keep (G, R, ...) and ``baddbmm``.
-    A step issues about half the kernels of the unprepared network, forward and
-    backward (docs/performance.md).
+    A Switch n=3 epoch issues 5,214 profiler events against 7,446 unprepared, and trains
+    at 1/0.86 its speed (docs/performance.md).
     """
 
     def __init__(self, net: CNet) -> None:
@@ -512,9 +507,9 @@ class CNetStepper:
         if incoming_rows is None:
             return gi
         if self.w_msg is not None:
-            return _affine(gi, incoming_rows, self.w_msg)  # gi + bn(m) @ W_msg
-        z_msg = F.relu(_affine(self.msg_bias, incoming_rows, self.msg_weight))
-        return _affine(gi, z_msg, self.w_ih1)
+            return group_affine(gi, incoming_rows, self.w_msg)  # gi + bn(m) @ W_msg
+        z_msg = F.relu(group_affine(self.msg_bias, incoming_rows, self.msg_weight))
+        return group_affine(gi, z_msg, self.w_ih1)
 
     def _columns(self, obs: Tensor, prev_action: Tensor, prev_message: Tensor | None,
                  agents: Tensor) -> Tensor:
@@ -527,8 +522,8 @@ class CNetStepper:
         return torch.stack(columns, dim=-1)
 
     def _head(self, h2: Tensor) -> Tensor:
-        return _affine(self.out2[1], F.relu(_affine(self.out1[1], h2, self.out1[0])),
-                       self.out2[0])
+        hidden = F.relu(group_affine(self.out1[1], h2, self.out1[0]))
+        return group_affine(self.out2[1], hidden, self.out2[0])
 
     def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
         n_actions = self.net.spec.n_actions
@@ -560,9 +555,11 @@ class CNetStepper:
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
         h1_prev, h2_prev = (None, None) if h is None else h
         w_hh, b_hh = self.gru1
-        h1 = gru_gates(gi, b_hh if h1_prev is None else _affine(b_hh, h1_prev, w_hh), h1_prev)
+        gh1 = b_hh if h1_prev is None else group_affine(b_hh, h1_prev, w_hh)
+        h1 = gru_gates(gi, gh1, h1_prev)
         w_hh, b_hh = self.gru2
-        gi2 = _affine(self.gru2_in[1], h1, self.gru2_in[0])
-        h2 = gru_gates(gi2, b_hh if h2_prev is None else _affine(b_hh, h2_prev, w_hh), h2_prev)
+        gi2 = group_affine(self.gru2_in[1], h1, self.gru2_in[0])
+        gh2 = b_hh if h2_prev is None else group_affine(b_hh, h2_prev, w_hh)
+        h2 = gru_gates(gi2, gh2, h2_prev)
         q, m = self._split(self._unrows(self._head(h2), b))
         return q, m, (h1, h2)

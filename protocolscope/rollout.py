@@ -174,5 +174,6 @@ def rollout(
     if record:
         names = ("actions", "messages", "messages_raw", "q_values", "received", "heard",
                  "observations")
-        trace.records = {k: stacked(k) for k in names if cols[k]}
+        trace.records = {k: actions_taken if k == "actions" else stacked(k)
+                         for k in names if cols[k]}
     return trace
