@@ -17,9 +17,11 @@ NS_INITS = ("independent", "copy")
 OPTIMIZERS = ("rmsprop", "graves")
 BN_EVALS = ("running", "batch")
 TARGET_MESSAGES = ("online", "own")
+TARGET_BNS = ("batch", "initial")
 #: the TrainConfig fields that a field's value must be one of (a CLI ``choices=``)
 CHOICES = {"method": METHODS, "ns_init": NS_INITS, "optimizer": OPTIMIZERS,
-           "bn_eval": BN_EVALS, "target_messages": TARGET_MESSAGES}
+           "bn_eval": BN_EVALS, "target_messages": TARGET_MESSAGES,
+           "target_bn": TARGET_BNS}
 
 #: Named combinations of fields (``--preset``; explicit fields win).  "paper" is the
 #: paper's text, with "RMSProp with momentum 0.95" read as Graves' RMSProp with decay
@@ -77,6 +79,10 @@ FIELD_HELP = {
     "input_bn": "MNIST games: batch norm on the input pixels before the task MLP (the original)",
     "target_messages": "DIAL: the target network receives the online network's messages "
                        "('online') or its own, through its own DRU ('own', the original)",
+    "target_bn": "the target network's batch norm: 'batch' (training mode, a lagged copy "
+                 "of the online network) or 'initial' (eval mode on the initial statistics "
+                 "0 / 1, synced parameters only: the original code)",
+    "pixel_scale": "MNIST games: pixels in [0, pixel_scale] (1; the original: 255, raw bytes)",
     "rial_avg_q": "RIAL: both heads bootstrap on the mean of the two target maxima "
                   "(the original's model_avg_q)",
     "loss_scale": "factor on the TD loss (the original's 0.5 * delta^2: 0.5)",
@@ -132,6 +138,8 @@ class TrainConfig:
     message_relu: bool = False
     input_bn: bool = False
     target_messages: str = "online"
+    target_bn: str = "batch"
+    pixel_scale: float = 1.0
     rial_avg_q: bool = False
     target_update: int = 100  # epochs between target network resets
     # evaluation and bookkeeping
@@ -193,6 +201,7 @@ class TrainConfig:
         require(self.grad_clip >= 0, f"grad_clip must be >= 0, got {self.grad_clip!r}")
         require(self.grad_clip_value >= 0,
                 f"grad_clip_value must be >= 0, got {self.grad_clip_value!r}")
+        require(self.pixel_scale > 0, f"pixel_scale must be > 0, got {self.pixel_scale!r}")
         require(self.loss_scale > 0, f"loss_scale must be > 0, got {self.loss_scale!r}")
         require(0 <= self.graves_decay < 1,
                 f"graves_decay must be in [0, 1), got {self.graves_decay!r}")
@@ -226,7 +235,7 @@ class TrainConfig:
         known = {spec.name for spec in game_class(self.game).options}
         require(isinstance(self.game_params, dict),
                 f"game_params must be a table of options, got {self.game_params!r}")
-        fields = ("n_agents", "n_steps", "message_bits", "mnist_dir")
+        fields = ("n_agents", "n_steps", "message_bits", "mnist_dir", "pixel_scale")
         twice = sorted(set(self.game_params) & set(fields))
         require(not twice, f"game_params: set {twice[0] if twice else ''} with its own "
                            "field (flag), not in game_params")
@@ -237,6 +246,11 @@ class TrainConfig:
             "mnist_dir": self.mnist_dir,
         }
         given = {k: v for k, v in options.items() if v is not None}
+        if "pixel_scale" in known:
+            given["pixel_scale"] = self.pixel_scale
+        else:
+            require(self.pixel_scale == 1.0,
+                    f"game {self.game!r} has no pixels: pixel_scale must stay 1")
         given.update(self.game_params)
         unknown = sorted(set(given) - known)
         if unknown:

@@ -89,14 +89,51 @@ def make_optimizer(config: TrainConfig, params) -> torch.optim.Optimizer:
                                eps=config.rms_eps, momentum=config.momentum, foreach=True)
 
 
+def make_target(net: torch.nn.Module, target_bn: str) -> torch.nn.Module:
+    """The target network theta^- of ``net`` (a copy, no gradients).
+
+    ``target_bn="batch"``: it runs in training mode, as the online network, so it is a
+    lagged copy of the same function.  ``"initial"`` (the original code, comm.lua):
+    it stays in evaluation mode with every batch norm's running statistics at their
+    initial values (mean 0, variance 1), so each batch norm is the fixed affine map
+    ``gamma * x / sqrt(1 + eps) + beta``; :func:`sync_target` copies parameters only.
+    """
+    target = copy.deepcopy(net)
+    target.requires_grad_(False)
+    if target_bn == "initial":
+        for module in target.modules():
+            if hasattr(module, "running_mean"):
+                module.running_mean.zero_()
+                module.running_var.fill_(1.0)
+        target.set_bn_eval("running")  # eval mode on running statistics, whatever bn_eval
+        target.eval()
+    return target
+
+
+def target_mode(target: torch.nn.Module, target_bn: str) -> None:
+    """Put the target in the mode its ``target_bn`` plays an epoch in."""
+    target.train(target_bn == "batch")
+
+
+def sync_target(target: torch.nn.Module, net: torch.nn.Module, target_bn: str) -> None:
+    """theta^- <- theta.  ``"batch"``: parameters and batch norm buffers (the whole
+    state).  ``"initial"``: parameters only, as ``params_target:copy(params)`` of the
+    flattened ``getParameters()`` vector in comm.lua, which holds no buffers."""
+    if target_bn == "batch":
+        target.load_state_dict(net.state_dict())
+        return
+    with torch.no_grad():
+        for p_target, p in zip(target.parameters(), net.parameters(), strict=True):
+            p_target.copy_(p)
+
+
 class Learner:
     """Online and target C-Nets, the DRU and the optimiser of one run."""
 
     def __init__(self, config: TrainConfig, game: Game) -> None:
         self.config, self.game = config, game
         self.net = build_network(config, game)
-        self.target = copy.deepcopy(self.net)
-        self.target.requires_grad_(False)
+        self.target = make_target(self.net, config.target_bn)
         self.dru = DRU(config.sigma, config.threshold)
         self.optimizer = make_optimizer(config, self.net.parameters())
 
@@ -107,7 +144,7 @@ class Learner:
         """
         cfg = self.config
         self.net.train()
-        self.target.train()
+        target_mode(self.target, cfg.target_bn)
         trace = rollout(
             self.net, self.game, cfg.batch_size, generator,
             method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
@@ -119,5 +156,5 @@ class Learner:
         return loss.detach(), trace.episode_reward.mean()
 
     def sync_target(self) -> None:
-        """theta^- <- theta (every ``target_update`` epochs)."""
-        self.target.load_state_dict(self.net.state_dict())
+        """theta^- <- theta (every ``target_update`` epochs; :func:`sync_target`)."""
+        sync_target(self.target, self.net, self.config.target_bn)

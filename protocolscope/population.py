@@ -35,7 +35,15 @@ from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
-from protocolscope.learner import apply_update, bootstrap_maxima, make_optimizer, td_errors_sq
+from protocolscope.learner import (
+    apply_update,
+    bootstrap_maxima,
+    make_optimizer,
+    make_target,
+    sync_target,
+    target_mode,
+    td_errors_sq,
+)
 from protocolscope.network import build_network
 from protocolscope.rollout import Trace, rollout
 
@@ -170,8 +178,7 @@ class PopulationLearner:
             torch.manual_seed(cfg.seed)  # member k starts as the single run of seed k
             nets.append(build_network(cfg, game))
         self.net = stack_networks(nets)
-        self.target = copy.deepcopy(self.net)
-        self.target.requires_grad_(False)
+        self.target = make_target(self.net, base.target_bn)
         self.dru = DRU(base.sigma, base.threshold)
         self.optimizer = make_optimizer(base, self.net.parameters())
         self.active = torch.ones(self.size, dtype=torch.bool)
@@ -180,7 +187,7 @@ class PopulationLearner:
         """One batch per member, one update; returns (S,) losses and (S,) mean rewards."""
         cfg = self.config
         self.net.train()
-        self.target.train()
+        target_mode(self.target, cfg.target_bn)
         trace = rollout(self.net, self.game, cfg.batch_size, generators,
                         method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
                         noisy_channel=True, target=self.target,
@@ -195,7 +202,7 @@ class PopulationLearner:
 
     def sync_target(self) -> None:
         """theta^- <- theta for every member (they share ``target_update``)."""
-        self.target.load_state_dict(self.net.state_dict())
+        sync_target(self.target, self.net, self.config.target_bn)
 
     def member(self, k: int) -> tuple[CNet, CNet, _StateDict]:
         """Member k as a single run: (online, target, optimiser state) copies."""

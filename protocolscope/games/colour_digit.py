@@ -42,12 +42,15 @@ class ColourDigit(TwoAgentMnistGame):
         OptionSpec("n_steps", 2, "steps per episode (>= 2); actions count on the last"),
         OptionSpec("message_bits", 1, "bits each agent sends per step (1..16)"),
         OptionSpec("mnist_dir", None, "directory of MNIST IDX files; default: embedded"),
+        OptionSpec("pixel_scale", 1.0, "pixels in [0, pixel_scale]; 255: raw bytes (the "
+                                       "original)"),
     )
     n_actions = 2
     obs_shape = (2, 28, 28)
 
-    def __init__(self, n_steps: int = 2, message_bits: int = 1, mnist_dir: str | None = None):
-        super().__init__(n_steps, message_bits, mnist_dir)
+    def __init__(self, n_steps: int = 2, message_bits: int = 1, mnist_dir: str | None = None,
+                 pixel_scale: float = 1.0):
+        super().__init__(n_steps, message_bits, mnist_dir, pixel_scale)
 
     def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:
         batch = self._new_mnist_batch(batch_size, generator, split)

@@ -20,7 +20,8 @@ class TwoAgentMnistGame(Game):
     obs_kind = "image"
     static_observation = True
 
-    def __init__(self, n_steps: int, message_bits: int, mnist_dir: str | None) -> None:
+    def __init__(self, n_steps: int, message_bits: int, mnist_dir: str | None,
+                 pixel_scale: float = 1.0) -> None:
         require(
             isinstance(n_steps, int) and n_steps >= 2,
             f"{self.name}: n_steps must be an integer >= 2, got {n_steps!r}",
@@ -29,8 +30,12 @@ class TwoAgentMnistGame(Game):
             isinstance(message_bits, int) and 1 <= message_bits <= 16,
             f"{self.name}: message_bits must be an integer in 1..16, got {message_bits!r}",
         )
+        require(isinstance(pixel_scale, (int, float)) and not isinstance(pixel_scale, bool)
+                and 0 < pixel_scale < float("inf"),
+                f"{self.name}: pixel_scale must be a number > 0, got {pixel_scale!r}")
         self.n_steps = n_steps
         self.message_bits = message_bits
+        self.pixel_scale = float(pixel_scale)
         self.mnist_dir = mnist_dir
         self._data: MNIST | None = None
 
@@ -48,9 +53,15 @@ class TwoAgentMnistGame(Game):
         batch.state["digits"] = labels[index]
 
     def _images(self, batch: GameBatch, split: str) -> Tensor:
-        """(B, 2, 1, 28, 28) float images in [0, 1]."""
+        """(B, 2, 1, 28, 28) float images in [0, pixel_scale]: [0, 1] by default, the
+        raw bytes 0..255 with ``pixel_scale=255`` (the original's mnist package, which
+        game/ColorDigit.lua copies unscaled)."""
         images, _ = self.data.split(split)
-        return images[batch.state["image_index"]].unsqueeze(2).float().div_(255.0)
+        pixels = images[batch.state["image_index"]].unsqueeze(2).float()
+        if self.pixel_scale == 255.0:
+            return pixels
+        return pixels.div_(255.0) if self.pixel_scale == 1.0 else pixels.mul_(
+            self.pixel_scale / 255.0)
 
     def receive(self, batch: GameBatch, t: int, sent: Tensor | None) -> Tensor:
         if t == 0 or sent is None:

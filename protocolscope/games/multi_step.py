@@ -23,12 +23,15 @@ class MultiStep(TwoAgentMnistGame):
         OptionSpec("n_steps", 5, "steps per episode (>= 2); T-1 messages are received"),
         OptionSpec("message_bits", 1, "bits each agent sends per step (1..16)"),
         OptionSpec("mnist_dir", None, "directory of MNIST IDX files; default: embedded"),
+        OptionSpec("pixel_scale", 1.0, "pixels in [0, pixel_scale]; 255: raw bytes (the "
+                                       "original)"),
     )
     n_actions = 10
     obs_shape = (1, 28, 28)
 
-    def __init__(self, n_steps: int = 5, message_bits: int = 1, mnist_dir: str | None = None):
-        super().__init__(n_steps, message_bits, mnist_dir)
+    def __init__(self, n_steps: int = 5, message_bits: int = 1, mnist_dir: str | None = None,
+                 pixel_scale: float = 1.0):
+        super().__init__(n_steps, message_bits, mnist_dir, pixel_scale)
 
     def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:
         return self._new_mnist_batch(batch_size, generator, split)
