@@ -1,0 +1,68 @@
+"""Short training runs whose every number must not move when the training code is
+restructured (issue 25: "curves bit-identical before and after").
+
+``python tests/golden_curves.py`` rewrites ``tests/data/golden_curves.json`` from the
+current code; it was written at revision fdc7f62, before the algorithm-per-file
+change, and ``tests/test_golden_curves.py`` holds every later revision to it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from protocolscope import TrainConfig, train, train_population
+
+DATA = Path(__file__).parent / "data" / "golden_curves.json"
+
+#: (name, config fields, population seeds or None)
+CASES = [
+    ("switch_dial", dict(game="switch", method="dial"), None),
+    ("switch_rial", dict(game="switch", method="rial"), None),
+    ("switch_nocomm", dict(game="switch", method="nocomm"), None),
+    ("switch_rial_ns", dict(game="switch", method="rial", share_parameters=False), None),
+    ("colourdigit_dial", dict(game="colour-digit", method="dial"), None),
+    ("multistep_rial", dict(game="multi-step", method="rial"), None),
+    ("parity_dial_original", dict(game="parity", method="dial", preset="original"), None),
+    ("switch_dial_pop", dict(game="switch", method="dial"), [0, 1]),
+    ("colourdigit_rial_pop", dict(game="colour-digit", method="rial"), [0, 1]),
+]
+
+
+def _config(fields: dict) -> TrainConfig:
+    base = dict(hidden=24, batch_size=16, epochs=24, eval_every=8, eval_episodes=64,
+                target_update=5)
+    return TrainConfig.from_dict({**base, **fields})
+
+
+def _checksum(net: torch.nn.Module) -> str:
+    """The float64 sum of every parameter, as its exact hex string."""
+    return float(sum(p.detach().double().sum() for p in net.parameters())).hex()
+
+
+def _rows(result) -> list[dict]:
+    return [{k: (float(v).hex() if isinstance(v, float) and math.isfinite(v) else v)
+             for k, v in row.items() if k != "wall_s"} for row in result.history]
+
+
+def curves() -> dict[str, dict]:
+    """Every case's metrics rows (floats as exact hex strings) and weight checksum."""
+    out = {}
+    for name, fields, seeds in CASES:
+        cfg = _config(fields)
+        if seeds is None:
+            results = {name: train(cfg, quiet=True)}
+        else:
+            results = {f"{name}_s{s}": r for s, r in
+                       zip(seeds, train_population(cfg, seeds, quiet=True), strict=True)}
+        for key, result in results.items():
+            out[key] = {"rows": _rows(result), "weights": _checksum(result.checkpoint.net)}
+    return out
+
+
+if __name__ == "__main__":
+    DATA.write_text(json.dumps(curves(), indent=1, sort_keys=True) + "\n")
+    print(f"wrote {DATA}")
