@@ -43,7 +43,6 @@ import protocolscope.cnet as cnet
 from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
-from protocolscope.population import PopulationLearner
 
 VARIANTS = ("eager", "unprepared", "fused_gates", "hand_backward", "fused_cpp")
 
@@ -269,7 +268,7 @@ def time_variants(variants: list[str], epochs: int, members: int = 1,
     for variant in dict.fromkeys(["eager", *variants]):
         torch.manual_seed(0)
         if members > 1:  # a population: S runs in one network (docs/population.md)
-            learner = PopulationLearner(
+            learner = Learner(
                 [dataclasses.replace(cfg, seed=k) for k in range(members)], game)
             gens = [torch.Generator().manual_seed(k) for k in range(members)]
         else:

@@ -30,7 +30,6 @@ from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.learner import Learner
-from protocolscope.population import PopulationLearner
 from protocolscope.rollout import epsilon_greedy
 
 
@@ -147,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
              "ours": lambda: float(ours.train_epoch(g_ours)[0])}
     if args.members:
         configs = [dataclasses.replace(config, seed=k) for k in range(args.members)]
-        pop = PopulationLearner(configs, config.make_game())
+        pop = Learner(configs, config.make_game())
         gens = [torch.Generator().manual_seed(k) for k in range(args.members)]
         steps["population"] = lambda: float(pop.train_epoch(gens)[0][0])
     if args.profile:

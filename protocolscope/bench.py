@@ -180,7 +180,6 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
     """
     import dataclasses
 
-    from protocolscope.population import PopulationLearner
 
     torch.set_num_threads(config.threads)
     game = config.make_game()
@@ -194,7 +193,7 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
     peak = peak_matmul_rate()
     rows = []
     for s in sizes:
-        pop = PopulationLearner([dataclasses.replace(config, seed=k) for k in range(s)], game)
+        pop = Learner([dataclasses.replace(config, seed=k) for k in range(s)], game)
         gens = [torch.Generator().manual_seed(k) for k in range(s)]
         times = alternating_medians(
             {"single": single_epoch,

@@ -86,7 +86,8 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
                         "'paper' (the paper's text), 'original' (the original code's first "
                         "public release); docs/learners.md")
     p.add_argument("--method", choices=METHODS, default=argparse.SUPPRESS,
-                   help="dial, rial or nocomm (default: dial)")
+                   help="dial, rial, nocomm, pg (actor-critic policy gradient) or gumbel "
+                        "(DIAL with a Gumbel-softmax channel); default: dial")
     p.add_argument("--no-sharing", dest="share_parameters", action="store_false",
                    default=argparse.SUPPRESS, help="one network per agent (the paper's -NS)")
     types = {"int": int, "float": float, "str": str, "int | None": int,

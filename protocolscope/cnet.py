@@ -7,10 +7,12 @@ Per agent and step::
     Q_u, m_out = MLP[H -> H -> |U| + M](h2)
 
 ``M`` is ``message_bits`` real values for DIAL, ``2**message_bits`` Q-values for
-RIAL and 0 for NoComm.  TaskNet is a lookup for discrete observations (switch,
-parity) and a 2-layer MLP [C*28*28 -> H -> H] with batch norm after the first layer
-for images.  MsgNet is batch norm on the incoming bits (statistics per time step, see
-:class:`StepBatchNorm`), then a linear layer to H.
+RIAL (word logits for policy gradient and Gumbel-softmax) and 0 for NoComm; policy
+gradient adds one output, its value baseline (``extra_outputs``), after them.
+TaskNet is a lookup for discrete observations (switch, parity) and a 2-layer MLP
+[C*28*28 -> H -> H] with batch norm after the first layer for images.  MsgNet is batch
+norm on the incoming bits (statistics per time step, see :class:`StepBatchNorm`), then a
+linear layer to H.
 
 Parameter sharing and the paper's "-NS" variant are the same code: every weight
 carries a leading *group* dimension G, with G = 1 (shared: all B*n rows in one
@@ -77,6 +79,7 @@ class CNetSpec:
     input_bn: bool = False  # batch norm on the image pixels before TaskNet (the original's)
     bn_eval: str = "running"  # "batch": eval mode normalises with the batch's statistics
     population: int = 1  # S independent runs stacked on the group axis (population.py)
+    extra_outputs: int = 0  # outputs after the message head (policy gradient's value)
 
     @property
     def member_groups(self) -> int:
@@ -272,7 +275,8 @@ class CNet(nn.Module):
         self.gru1 = GroupGRUCell(g, hdim, hdim)
         self.gru2 = GroupGRUCell(g, hdim, hdim)
         self.out_fc1 = GroupLinear(g, hdim, hdim)
-        self.out_fc2 = GroupLinear(g, hdim, spec.n_actions + spec.message_outputs)
+        self.out_fc2 = GroupLinear(g, hdim, spec.n_actions + spec.message_outputs
+                                   + spec.extra_outputs)
         self._agent_index: dict[int, Tensor] = {}
         if spec.identical_init:
             self._copy_group_zero()

@@ -8,10 +8,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from protocolscope.algorithms import METHODS, get_channel
 from protocolscope.device import check_device_name
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
-from protocolscope.methods import METHODS, get_method
 
 NS_INITS = ("independent", "copy")
 OPTIMIZERS = ("rmsprop", "graves")
@@ -87,6 +87,10 @@ FIELD_HELP = {
                   "(the original's model_avg_q)",
     "loss_scale": "factor on the TD loss (the original's 0.5 * delta^2: 0.5)",
     "target_update": "epochs between target network resets",
+    "gumbel_temperature": "gumbel: temperature tau of the relaxed sample "
+                          "softmax((logits + g) / tau) whose gradient the word gets",
+    "entropy_coef": "pg: weight of the policies' entropy bonus",
+    "value_coef": "pg: weight of the value baseline's squared error",
     "eval_every": "epochs between greedy test evaluations",
     "eval_episodes": "episodes per test evaluation",
     "valid_episodes": "episodes per validation evaluation, which picks best.pt (default: "
@@ -142,6 +146,10 @@ class TrainConfig:
     pixel_scale: float = 1.0
     rial_avg_q: bool = False
     target_update: int = 100  # epochs between target network resets
+    # the other algorithms' options (docs/learners.md, "Algorithms")
+    gumbel_temperature: float = 1.0
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
     # evaluation and bookkeeping
     eval_every: int = 100
     eval_episodes: int = 1000
@@ -201,6 +209,10 @@ class TrainConfig:
         require(self.grad_clip >= 0, f"grad_clip must be >= 0, got {self.grad_clip!r}")
         require(self.grad_clip_value >= 0,
                 f"grad_clip_value must be >= 0, got {self.grad_clip_value!r}")
+        require(self.gumbel_temperature > 0,
+                f"gumbel_temperature must be > 0, got {self.gumbel_temperature!r}")
+        require(self.entropy_coef >= 0, f"entropy_coef must be >= 0, got {self.entropy_coef!r}")
+        require(self.value_coef >= 0, f"value_coef must be >= 0, got {self.value_coef!r}")
         require(self.pixel_scale > 0, f"pixel_scale must be > 0, got {self.pixel_scale!r}")
         require(self.loss_scale > 0, f"loss_scale must be > 0, got {self.loss_scale!r}")
         require(0 <= self.graves_decay < 1,
@@ -219,7 +231,7 @@ class TrainConfig:
         require(self.ns_init == "independent" or not self.share_parameters,
                 f"ns_init {self.ns_init!r} needs --no-sharing (shared agents have one network)")
         bits = self.message_bits or 1
-        width = get_method(self.method, bits).message_outputs
+        width = get_channel(self.method, bits).message_outputs
         if width > bits:  # one output per message, not per bit (RIAL's Q-values): 2**bits
             require(bits <= 8, f"{self.method} needs {width} message outputs (2**message_bits): "
                                f"message_bits <= 8, got {bits}")

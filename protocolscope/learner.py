@@ -1,76 +1,58 @@
-"""The learning step shared by DIAL, RIAL and NoComm: one epoch = one batch of B
-parallel episodes, a TD loss over all (step, episode, agent) at once, one update.
+"""One learner for any number of runs: an epoch is one batch of B parallel episodes per
+run, the algorithm's loss, one update.
 
-Loss (docs/learners.md)::
-
-    y_t = r_t + gamma * (1 - terminal_t) * max_u' Q^-(t+1, u')      (legal u' only)
-    L   = sum_{t, b, a} alive_t,b * (y_t - Q(t, u^a_t))^2 / (B * n)
-
-DIAL trains only the environment Q-head this way; the message head learns from
-the receivers' TD errors backpropagated through the DRU.  RIAL adds the same loss
-for the message Q-head (its own bootstrap ``max_m' Q_m^-``), with no gradient
-through the channel.  NoComm has no message head.
+A single run is a population of one (docs/population.md): the S runs of one config
+(seeds differ) are stacked on the C-Net's group axis, so every layer and step is one
+batched call for all of them, and each keeps its own weights, episodes, optimiser
+state, gradient clipping and target network.  What is learned, and how, is the
+algorithm's (:mod:`protocolscope.algorithms`); this file is the loop around it.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
 
+from protocolscope.algorithms import algorithm_class
+from protocolscope.algorithms.qlearning import (  # noqa: F401 - importable from here, as before
+    bootstrap_maxima,
+    make_target,
+    sync_target,
+    target_mode,
+    td_error_sq,
+    td_errors_sq,
+    td_loss,
+    td_loss_per_member,
+)
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
+from protocolscope.errors import require
 from protocolscope.games import Game
 from protocolscope.network import build_network
 from protocolscope.optim import Graves
-from protocolscope.rollout import Trace, rollout
-
-
-def td_errors_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:
-    """(T, B, n) masked squared TD errors of one Q-head."""
-    bootstrap = torch.zeros_like(target_max)
-    bootstrap[:-1] = target_max[1:]
-    not_terminal = (~trace.terminal).unsqueeze(-1)
-    y = trace.rewards.unsqueeze(-1) + gamma * not_terminal * bootstrap
-    err = (y - q_taken) * trace.alive.unsqueeze(-1)
-    return err.pow(2)
-
-
-def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Trace, gamma: float) -> Tensor:
-    """Sum over (t, b, a) of the masked squared TD error, for one Q-head."""
-    return td_errors_sq(q_taken, target_max, trace, gamma).sum()
-
-
-def bootstrap_maxima(trace: Trace, avg_q: bool = False) -> tuple[Tensor, Tensor | None]:
-    """The target maxima each head bootstraps on: (environment, message or None).
-
-    ``avg_q`` (RIAL): both heads bootstrap on the mean of the two target maxima,
-    ``(max_u' Q_u^- + max_m' Q_m^-) / 2``, as the original code's ``model_avg_q``.
-    """
-    env_max, msg_max = trace.target_max, trace.qm_target_max
-    if avg_q and msg_max is not None:
-        env_max = msg_max = (env_max + msg_max) / 2
-    return env_max, msg_max
-
-
-def td_loss(trace: Trace, gamma: float, avg_q: bool = False) -> Tensor:
-    """The loss of one batch: environment head, plus the message head for RIAL
-    (``avg_q``: :func:`bootstrap_maxima`)."""
-    b, n = trace.q_taken.shape[1:]
-    env_max, msg_max = bootstrap_maxima(trace, avg_q)
-    loss = td_error_sq(trace.q_taken, env_max, trace, gamma)
-    if trace.qm_taken is not None:
-        loss = loss + td_error_sq(trace.qm_taken, msg_max, trace, gamma)
-    return loss / (b * n)
+from protocolscope.population import (
+    _StateDict,
+    clip_per_member,
+    member_network,
+    member_optimizer_state,
+    stack_networks,
+    stack_optimizer_states,
+)
+from protocolscope.rollout import rollout
+from protocolscope.streams import Generators
 
 
 def apply_update(config: TrainConfig, optimizer: torch.optim.Optimizer, loss: Tensor,
                  params: list[torch.nn.Parameter], clip_norm) -> None:
     """Backpropagate ``loss`` (times ``loss_scale``), clip, take one optimiser step.
 
-    ``clip_norm(params, max_norm)`` clips the global gradient norm: one run's, or each
-    population member's (:func:`protocolscope.population.clip_per_member`).
+    ``clip_norm(params, max_norm)`` clips the global gradient norm of each run
+    (:func:`protocolscope.population.clip_per_member`).
     """
     optimizer.zero_grad(set_to_none=True)
     (loss * config.loss_scale if config.loss_scale != 1 else loss).backward()
@@ -89,72 +71,81 @@ def make_optimizer(config: TrainConfig, params) -> torch.optim.Optimizer:
                                eps=config.rms_eps, momentum=config.momentum, foreach=True)
 
 
-def make_target(net: torch.nn.Module, target_bn: str) -> torch.nn.Module:
-    """The target network theta^- of ``net`` (a copy, no gradients).
-
-    ``target_bn="batch"``: it runs in training mode, as the online network, so it is a
-    lagged copy of the same function.  ``"initial"`` (the original code, comm.lua):
-    it stays in evaluation mode with every batch norm's running statistics at their
-    initial values (mean 0, variance 1), so each batch norm is the fixed affine map
-    ``gamma * x / sqrt(1 + eps) + beta``; :func:`sync_target` copies parameters only.
-    """
-    target = copy.deepcopy(net)
-    target.requires_grad_(False)
-    if target_bn == "initial":
-        for module in target.modules():
-            if hasattr(module, "running_mean"):
-                module.running_mean.zero_()
-                module.running_var.fill_(1.0)
-        target.set_bn_eval("running")  # eval mode on running statistics, whatever bn_eval
-        target.eval()
-    return target
-
-
-def target_mode(target: torch.nn.Module, target_bn: str) -> None:
-    """Put the target in the mode its ``target_bn`` plays an epoch in."""
-    target.train(target_bn == "batch")
-
-
-def sync_target(target: torch.nn.Module, net: torch.nn.Module, target_bn: str) -> None:
-    """theta^- <- theta.  ``"batch"``: parameters and batch norm buffers (the whole
-    state).  ``"initial"``: parameters only, as ``params_target:copy(params)`` of the
-    flattened ``getParameters()`` vector in comm.lua, which holds no buffers."""
-    if target_bn == "batch":
-        target.load_state_dict(net.state_dict())
-        return
-    with torch.no_grad():
-        for p_target, p in zip(target.parameters(), net.parameters(), strict=True):
-            p_target.copy_(p)
-
-
 class Learner:
-    """Online and target C-Nets, the DRU and the optimiser of one run."""
+    """The online C-Net of S >= 1 runs, their algorithm, DRU and one optimiser.
 
-    def __init__(self, config: TrainConfig, game: Game) -> None:
-        self.config, self.game = config, game
-        self.net = build_network(config, game)
-        self.target = make_target(self.net, config.target_bn)
-        self.dru = DRU(config.sigma, config.threshold)
-        self.optimizer = make_optimizer(config, self.net.parameters())
+    ``configs`` is one config (a single run) or one per run; they may differ only in
+    ``seed``.  Member k starts from the weights that ``torch.manual_seed(seed_k)``
+    draws, as the single run of that seed does.
+    """
 
-    def train_epoch(self, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        """Play one batch with exploration and the noisy channel, take one step.
+    def __init__(self, configs: TrainConfig | Sequence[TrainConfig], game: Game) -> None:
+        configs = [configs] if isinstance(configs, TrainConfig) else list(configs)
+        base = configs[0]
+        for cfg in configs:
+            require(dataclasses.replace(cfg, seed=base.seed) == base,
+                    "population members may differ only in their seed")
+        self.configs, self.game, self.config = configs, game, base
+        self.size = len(configs)
+        nets = []
+        for cfg in configs:
+            torch.manual_seed(cfg.seed)  # member k starts as the single run of seed k
+            nets.append(build_network(cfg, game))
+        self.net = stack_networks(nets)
+        self.algorithm = algorithm_class(base.method)(base)
+        self.algorithm.setup(self.net)
+        self.dru = DRU(base.sigma, base.threshold)
+        self.optimizer = make_optimizer(base, self.net.parameters())
+        self.active = torch.ones(self.size, dtype=torch.bool)
 
-        Returns (loss, mean episode reward) as 0-d tensors: no host sync here.
-        """
-        cfg = self.config
+    @property
+    def target(self) -> torch.nn.Module | None:
+        """The target network of a Q-learning algorithm (None for others)."""
+        return getattr(self.algorithm, "target", None)
+
+    def train_epoch(self, generators: Generators, epoch: int | None = None
+                    ) -> tuple[Tensor, Tensor]:
+        """Play one batch per run with exploration and the training channel, take one
+        step; ``epoch`` (0-based) runs the algorithm's between-epoch hook first (the
+        target network's reset).  Returns (S,) losses and (S,) mean episode rewards,
+        as tensors: no host sync here."""
+        cfg, algo = self.config, self.algorithm
+        if epoch is not None:
+            algo.before_epoch(self.net, epoch)
         self.net.train()
-        target_mode(self.target, cfg.target_bn)
-        trace = rollout(
-            self.net, self.game, cfg.batch_size, generator,
-            method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
-            noisy_channel=True, target=self.target, target_messages=cfg.target_messages,
-        )
-        loss = td_loss(trace, cfg.gamma, avg_q=cfg.rial_avg_q)
-        apply_update(cfg, self.optimizer, loss, list(self.net.parameters()),
-                     lambda ps, norm: torch.nn.utils.clip_grad_norm_(ps, norm, foreach=True))
-        return loss.detach(), trace.episode_reward.mean()
+        trace = rollout(self.net, self.game, cfg.batch_size, generators, method=algo,
+                        dru=self.dru, epsilon=cfg.epsilon, noisy_channel=True, explore=True,
+                        companion=algo.companion(self.net))
+        losses = algo.loss(trace, self.size)
+        # a diverged member leaves the loss: where() gives it an exact zero gradient
+        total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
+        apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
+                     lambda ps, norm: clip_per_member(ps, self.size, norm))
+        rewards = trace.episode_reward.view(self.size, -1).mean(1)
+        return losses.detach(), rewards
 
     def sync_target(self) -> None:
-        """theta^- <- theta (every ``target_update`` epochs; :func:`sync_target`)."""
-        sync_target(self.target, self.net, self.config.target_bn)
+        """theta^- <- theta for every run now (Q-learning algorithms)."""
+        self.algorithm.sync_target(self.net)
+
+    # -------------------------------------------------------------- checkpoints
+    def member(self, k: int) -> tuple[Any, Any, _StateDict]:
+        """Run k alone: (online network, its extra networks, optimiser state) copies."""
+        online = member_network(self.net, k)
+        extra = self.algorithm.extra_state(k)
+        opt = member_optimizer_state(self.optimizer, self.net, k, online)
+        return online, extra, _StateDict(opt)
+
+    def load_members(self, states: Sequence[dict[str, Any]]) -> None:
+        """Restore every run from its checkpoint's raw dict (model, extras, optimizer)."""
+        template = member_network(self.net, 0)
+        members = []
+        for data in states:
+            single = copy.deepcopy(template)
+            single.load_state_dict(data["model"])
+            members.append(single)
+        self.net.load_state_dict(stack_networks(members).state_dict())
+        self.algorithm.load_extra_state(list(states))
+        self.optimizer.load_state_dict(
+            stack_optimizer_states([d["optimizer"] for d in states], self.net))
+

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from protocolscope.algorithms import algorithm_class
 from protocolscope.cnet import CNet, CNetSpec
 from protocolscope.config import TrainConfig
 from protocolscope.games.base import Game
-from protocolscope.methods import get_method
 
 
 def build_network(config: TrainConfig, game: Game) -> CNet:
     """The C-Net that ``config.method`` needs for ``game``; weights from torch's global RNG."""
-    method = get_method(config.method, game.message_bits)
+    algorithm = algorithm_class(config.method)
+    method = algorithm.channel(game.message_bits, config)
     spec = CNetSpec(
         n_agents=game.n_agents,
         n_actions=game.n_actions,
@@ -28,5 +29,6 @@ def build_network(config: TrainConfig, game: Game) -> CNet:
         bn_eval=config.bn_eval,
         listens=method.listens,
         own_message_input=method.own_message_input,
+        extra_outputs=algorithm.extra_outputs,
     )
     return CNet(spec)

@@ -18,6 +18,9 @@ Nothing mixes across members: every layer is per group, batch norm is per featur
 column, and the loss is a sum of per-member losses over disjoint parameters.  A
 member whose loss becomes NaN is dropped from the loss (its gradient is zero) and
 reported; the others go on.
+
+This module holds the stacking; :class:`protocolscope.learner.Learner` trains any
+number of runs with it, a single run being a population of one.
 """
 
 from __future__ import annotations
@@ -31,21 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from protocolscope.cnet import CNet
-from protocolscope.config import TrainConfig
-from protocolscope.dru import DRU
 from protocolscope.errors import require
-from protocolscope.games import Game
-from protocolscope.learner import (
-    apply_update,
-    bootstrap_maxima,
-    make_optimizer,
-    make_target,
-    sync_target,
-    target_mode,
-    td_errors_sq,
-)
-from protocolscope.network import build_network
-from protocolscope.rollout import Trace, rollout
 
 
 def _group_axis(full_shape: torch.Size, single_shape: torch.Size) -> int | None:
@@ -62,10 +51,13 @@ def _member_slice(full: Tensor, single_shape: torch.Size, k: int) -> Tensor:
 
 
 def stack_networks(nets: Sequence[CNet]) -> CNet:
-    """One population C-Net holding ``nets`` (same spec, population 1) as its members."""
+    """One population C-Net holding ``nets`` (same spec, population 1) as its members
+    (one net is its own population of one)."""
     spec = nets[0].spec
     require(all(n.spec == spec for n in nets), "population members need one spec")
     require(spec.population == 1, "stack single runs, not populations")
+    if len(nets) == 1:
+        return nets[0]
     with torch.device("meta"):  # shapes only: the members' tensors fill it
         pop = CNet(dataclasses.replace(spec, population=len(nets)))
     single = nets[0].state_dict()
@@ -133,93 +125,19 @@ class _StateDict:
         return self._state
 
 
-def td_loss_per_member(trace: Trace, gamma: float, members: int,
-                       avg_q: bool = False) -> Tensor:
-    """(S,) losses: each member's :func:`protocolscope.learner.td_loss` on its rows."""
-    t, rows, n = trace.q_taken.shape
-    env_max, msg_max = bootstrap_maxima(trace, avg_q)
-    sq = td_errors_sq(trace.q_taken, env_max, trace, gamma)
-    if trace.qm_taken is not None:
-        sq = sq + td_errors_sq(trace.qm_taken, msg_max, trace, gamma)
-    b = rows // members
-    return sq.view(t, members, b, n).sum(dim=(0, 2, 3)) / (b * n)
-
-
 def clip_per_member(params: Sequence[nn.Parameter], members: int, max_norm: float) -> Tensor:
     """Clip each member's global gradient L2 norm to ``max_norm``, as
     ``clip_grad_norm_`` does for a single run; returns the (S,) norms before clipping.
 
     Every parameter is group-major on its first axis, so ``grad.view(S, -1)`` is
-    member k's gradient in row k.
+    member k's gradient in row k.  One member is ``clip_grad_norm_`` itself, so that a
+    run of one rounds exactly as it always did (tests/golden_curves.py).
     """
+    if members == 1:
+        return torch.nn.utils.clip_grad_norm_(params, max_norm, foreach=True).reshape(1)
     grads = [p.grad for p in params if p.grad is not None]
     norms = torch.stack([g.reshape(members, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
     coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
     for g in grads:
         g.view(members, -1).mul_(coef.unsqueeze(1))
     return norms
-
-
-class PopulationLearner:
-    """Online and target population C-Nets, the DRU and one optimiser for S runs.
-
-    ``configs[k]`` is member k's config; they may differ only in ``seed``.
-    """
-
-    def __init__(self, configs: Sequence[TrainConfig], game: Game) -> None:
-        base = configs[0]
-        for cfg in configs:
-            require(dataclasses.replace(cfg, seed=base.seed) == base,
-                    "population members may differ only in their seed")
-        self.configs, self.game, self.config = list(configs), game, base
-        self.size = len(configs)
-        nets = []
-        for cfg in configs:
-            torch.manual_seed(cfg.seed)  # member k starts as the single run of seed k
-            nets.append(build_network(cfg, game))
-        self.net = stack_networks(nets)
-        self.target = make_target(self.net, base.target_bn)
-        self.dru = DRU(base.sigma, base.threshold)
-        self.optimizer = make_optimizer(base, self.net.parameters())
-        self.active = torch.ones(self.size, dtype=torch.bool)
-
-    def train_epoch(self, generators: Sequence[torch.Generator]) -> tuple[Tensor, Tensor]:
-        """One batch per member, one update; returns (S,) losses and (S,) mean rewards."""
-        cfg = self.config
-        self.net.train()
-        target_mode(self.target, cfg.target_bn)
-        trace = rollout(self.net, self.game, cfg.batch_size, generators,
-                        method=cfg.method, dru=self.dru, epsilon=cfg.epsilon,
-                        noisy_channel=True, target=self.target,
-                        target_messages=cfg.target_messages)
-        losses = td_loss_per_member(trace, cfg.gamma, self.size, avg_q=cfg.rial_avg_q)
-        # a diverged member leaves the loss: where() gives it an exact zero gradient
-        total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
-        apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
-                     lambda ps, norm: clip_per_member(ps, self.size, norm))
-        rewards = trace.episode_reward.view(self.size, -1).mean(1)
-        return losses.detach(), rewards
-
-    def sync_target(self) -> None:
-        """theta^- <- theta for every member (they share ``target_update``)."""
-        sync_target(self.target, self.net, self.config.target_bn)
-
-    def member(self, k: int) -> tuple[CNet, CNet, _StateDict]:
-        """Member k as a single run: (online, target, optimiser state) copies."""
-        online = member_network(self.net, k)
-        target = member_network(self.target, k)
-        opt = member_optimizer_state(self.optimizer, self.net, k, online)
-        return online, target, _StateDict(opt)
-
-    def load_members(self, states: Sequence[dict[str, Any]]) -> None:
-        """Restore every member from its checkpoint's raw dict (model, target, optimizer)."""
-        template = build_network(self.config, self.game)
-        for key, net in (("model", self.net), ("target", self.target)):
-            members = []
-            for data in states:
-                single = copy.deepcopy(template)
-                single.load_state_dict(data[key])
-                members.append(single)
-            net.load_state_dict(stack_networks(members).state_dict())
-        self.optimizer.load_state_dict(
-            stack_optimizer_states([d["optimizer"] for d in states], self.net))

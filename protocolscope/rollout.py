@@ -2,10 +2,10 @@
 evaluation and episode sampling.
 
 All agents of all ``B`` episodes go through the network in one call per step.
-What is sent on the channel depends on the method
-(:mod:`protocolscope.methods`): DIAL's goes through the DRU, noisy when
-``noisy_channel`` (training); RIAL's is an epsilon-greedy message index sent as bits;
-NoComm sends zeros.
+What is sent on the channel, and how actions are chosen while learning, is the
+algorithm's (:mod:`protocolscope.algorithms`): DIAL's messages go through the DRU, noisy
+when ``noisy_channel`` (training); RIAL's are an epsilon-greedy message index sent as
+bits; NoComm sends zeros; policy gradient samples words and actions.
 
 Episodes that have ended are masked (``alive``), not removed.
 """
@@ -18,11 +18,13 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from protocolscope.algorithms import Algorithm, algorithm_class, greedy_action
+from protocolscope.algorithms.base import StepCompanion
+from protocolscope.algorithms.qlearning import TargetStep
 from protocolscope.cnet import CNet
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games.base import Game, GameBatch, concat_batches
-from protocolscope.methods import epsilon_greedy, get_method
 from protocolscope.streams import Generators, members
 
 
@@ -34,10 +36,17 @@ class Trace:
     rewards: Tensor  # (T, B)
     alive: Tensor  # (T, B) bool: the step happened
     terminal: Tensor  # (T, B) bool: the episode ended at this step
-    q_taken: Tensor  # (T, B, n) online Q of the action taken
+    q_taken: Tensor  # (T, B, n) online Q (action score) of the action taken
+    scores: Tensor | None = None  # (T, B, n, |U|) online action scores (Q or logits)
+    actions: Tensor | None = None  # (T, B, n) the actions taken
     target_max: Tensor | None = None  # (T, B, n) max over legal actions of the target's Q
     qm_taken: Tensor | None = None  # RIAL: online Q of the message sent
     qm_target_max: Tensor | None = None  # RIAL: max over messages of the target's Q_m
+    # what an algorithm with ``needs_scores`` reads (policy gradient)
+    masks: Tensor | None = None  # (T, B, n, |U|) legal actions
+    message_scores: Tensor | None = None  # (T, B, n, M) the message head's outputs
+    words: Tensor | None = None  # (T, B, n) the word each agent sent
+    extra: Tensor | None = None  # (T, B, n, k) the outputs after the message head (V)
     records: dict[str, Tensor] = field(default_factory=dict)  # see ``record=True``
 
     @property
@@ -52,22 +61,29 @@ def rollout(
     batch_size: int,
     generator: Generators,
     *,
-    method: str,
+    method: str | Algorithm,
     dru: DRU,
     epsilon: float,
     noisy_channel: bool,
+    explore: bool | None = None,
+    companion: StepCompanion | None = None,
     target: CNet | None = None,
     target_messages: str = "online",
     split: str = "train",
     record: bool = False,
     channel_hook: Callable[[int, Tensor], Tensor] | None = None,
 ) -> Trace:
-    """Play ``batch_size`` episodes; with ``target`` also run the target network alongside.
+    """Play ``batch_size`` episodes with ``method``'s channel (a name, or the training
+    :class:`~protocolscope.algorithms.Algorithm` with its options).
 
-    ``target_messages`` says what the target network receives: the messages the
-    online network sent (``"online"``), or, for DIAL, the messages that the target's
-    own senders put through their own DRU (``"own"``, the original code; for RIAL and
-    NoComm the two are the same: the bits that were sent).
+    ``explore`` (default: ``epsilon > 0``) chooses actions as the algorithm does while
+    learning (epsilon-greedy, or sampled from a policy); otherwise the legal action of
+    highest score.  ``noisy_channel`` sends through the training channel (DIAL's noisy
+    DRU, a sampled word).  ``companion`` steps beside the network (the algorithm's
+    target network, :meth:`Algorithm.companion`); ``target`` is the older way to ask
+    for a Q-learning target network, ``target_messages`` saying what it receives: the
+    messages the online network sent (``"online"``) or, for a channel whose gradient
+    crosses, those its own senders put through their own channel (``"own"``).
 
     ``channel_hook(t, incoming) -> incoming`` may replace the (B, n, bits) messages
     the agents receive at step ``t`` (interventions such as message ablations).
@@ -81,30 +97,34 @@ def rollout(
     else:
         batch = concat_batches([game.reset(batch_size, g, split=split) for g in generator])
     b, n, n_act = batch.size, game.n_agents, game.n_actions
-    channel = get_method(method, game.message_bits)
+    algo = method if isinstance(method, Algorithm) else algorithm_class(method)(None)
+    channel = algo.channel(game.message_bits, algo.config)
+    explore = epsilon > 0 if explore is None else explore
     population = getattr(getattr(net, "spec", None), "population", 1)  # a scripted net: 1
     require(members(generator) == population,
             f"{members(generator)} random streams for a population of {population}")
-    h = h_target = None  # the zero state: the first step skips the recurrent matmuls
+    if companion is None and target is not None:
+        companion = TargetStep(target, channel, target_messages == "own",
+                               getattr(algo, "message_q", False))
+    extra_outputs = algo.extra_outputs
+    h = None  # the zero state: the first step skips the recurrent matmuls
     prev_action = torch.full((b, n), n_act, dtype=torch.long)
     prev_message = channel.initial_message_input(b, n)
     sent: Tensor | None = None
-    sent_target: Tensor | None = None  # DIAL with target_messages="own"
-    own_target = target_messages == "own" and channel.differentiable
-    task = task_target = None  # image embeddings, computed once per episode
+    task = None  # image embeddings, computed once per episode
     embed_once = game.static_observation and game.obs_kind == "image"
     run = net.stepper() if hasattr(net, "stepper") else net  # weights prepared once
-    run_target = None if target is None else (
-        target.stepper() if hasattr(target, "stepper") else target)
+    send_kwargs = dict(dru=dru, epsilon=epsilon, noisy_channel=noisy_channel,
+                       generator=generator)
     cols: dict[str, list[Tensor]] = {
-        k: [] for k in ("rewards", "alive", "terminal", "q", "target_q", "masks", "qm_taken",
-                        "qm_target_max", "actions", "messages", "messages_raw", "q_values",
-                        "received", "heard", "observations")
+        k: [] for k in ("rewards", "alive", "terminal", "q", "masks", "qm_taken", "actions",
+                        "messages", "messages_raw", "q_values", "received", "heard",
+                        "observations", "message_scores", "words", "extra")
     }
     for t in range(game.n_steps):
         alive = ~batch.done
         obs = game.observe(batch, t)
-        incoming = game.receive(batch, t, sent)
+        incoming = game.receive(batch, t, None if sent is None else channel.deliver(sent))
         if channel_hook is not None:
             incoming = channel_hook(t, incoming)
         if record:  # before step: a game's state may move on in step
@@ -115,29 +135,25 @@ def rollout(
         if embed_once and t == 0:
             task = run.task_gates(obs)
         q, m_out, h = run(obs, incoming, prev_action, h, prev_message, task, step=t)
-        if run_target is not None:
-            with torch.no_grad():
-                if embed_once and t == 0:
-                    task_target = run_target.task_gates(obs)
-                incoming_t = (game.receive(batch, t, sent_target) if own_target
-                              else incoming.detach())
-                q_t, m_t, h_target = run_target(obs, incoming_t, prev_action, h_target,
-                                                prev_message, task_target, step=t)
-                if own_target:
-                    sent_target = channel.send(m_t, dru=dru, epsilon=epsilon,
-                                               noisy_channel=noisy_channel,
-                                               generator=generator).channel
-                cols["target_q"].append(q_t)
-                cols["masks"].append(mask)
-                qm_max = channel.message_target_max(m_t)
-                if qm_max is not None:
-                    cols["qm_target_max"].append(qm_max)
-        actions = epsilon_greedy(q.detach(), mask, epsilon, generator)
-        out = channel.send(m_out, dru=dru, epsilon=epsilon, noisy_channel=noisy_channel,
-                           generator=generator)
+        if extra_outputs:  # outputs after the message head (a value baseline)
+            cols["extra"].append(m_out[..., -extra_outputs:])
+            m_out = m_out[..., :-extra_outputs]
+        if companion is not None:
+            companion.step(t, obs=obs, incoming=incoming, prev_action=prev_action,
+                           prev_message=prev_message, mask=mask,
+                           receive=lambda s, t=t: game.receive(batch, t, s),
+                           embed_once=embed_once, send_kwargs=send_kwargs)
+        actions = (algo.act(q.detach(), mask, epsilon, generator) if explore
+                   else greedy_action(q.detach(), mask))
+        out = channel.send(m_out, **send_kwargs)
         sent, discrete, raw, prev_message = out.channel, out.discrete, out.raw, out.message_input
         if out.q_taken is not None:
             cols["qm_taken"].append(out.q_taken)
+        if algo.needs_scores:
+            cols["masks"].append(mask)
+            if channel.per_word and out.message_input is not None:
+                cols["message_scores"].append(m_out)
+                cols["words"].append(out.message_input)
         reward, terminal = game.step(batch, t, actions, discrete)
         cols["rewards"].append(reward)
         cols["alive"].append(alive)
@@ -156,10 +172,9 @@ def rollout(
 
     # once over all steps, not once per step: 2 kernels (and graph nodes) instead of 2T
     actions_taken = stacked("actions")
-    q_taken = stacked("q").gather(-1, actions_taken.unsqueeze(-1)).squeeze(-1)
-    target_max = None
-    if cols["target_q"]:
-        target_max = stacked("target_q").masked_fill_(~stacked("masks"), float("-inf")).amax(-1)
+    scores = stacked("q")
+    q_taken = scores.gather(-1, actions_taken.unsqueeze(-1)).squeeze(-1)
+    beside = companion.finish() if companion is not None else {}
 
     trace = Trace(
         batch=batch,
@@ -167,9 +182,15 @@ def rollout(
         alive=stacked("alive"),
         terminal=stacked("terminal"),
         q_taken=q_taken,
-        target_max=target_max,
+        scores=scores,
+        actions=actions_taken,
+        target_max=beside.get("target_max"),
         qm_taken=stacked("qm_taken"),
-        qm_target_max=stacked("qm_target_max"),
+        qm_target_max=beside.get("qm_target_max"),
+        masks=stacked("masks"),
+        message_scores=stacked("message_scores"),
+        words=stacked("words"),
+        extra=stacked("extra"),
     )
     if record:
         names = ("actions", "messages", "messages_raw", "q_values", "received", "heard",

@@ -27,10 +27,9 @@ from protocolscope.checkpoint import Checkpoint, save_checkpoint
 from protocolscope.config import TrainConfig
 from protocolscope.device import generator, on_device, resolve
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.evaluate import evaluate_members, evaluate_network
+from protocolscope.evaluate import evaluate_members
 from protocolscope.learner import Learner
 from protocolscope.memory import check_memory
-from protocolscope.population import PopulationLearner
 from protocolscope.rundir import (  # noqa: F401 - also importable from here, as before
     METRICS_FIELDS,
     RUN_FILES,
@@ -90,40 +89,65 @@ class TrainResult:
         return self.history[-1] if self.history else {}
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How :func:`train` runs and keeps a run, apart from what it trains (the config).
+
+    ``checkpoint_every`` (epochs) is rounded up to a multiple of ``eval_every``; a
+    checkpoint is also written at the end and at least every ``checkpoint_seconds``.
+    ``snapshot_every`` (epochs, 0: off) keeps an inference-only checkpoint of every
+    evaluation whose epoch is a multiple of it, in ``snapshots/``.  ``progress`` shows a
+    tqdm bar (default: only when stderr is a terminal and not ``quiet``).
+    ``tensorboard`` also logs the metrics.csv scalars to ``tensorboard/``.  ``force``
+    starts a configuration whose estimated peak memory exceeds the available memory.
+    """
+
+    resume: bool = False
+    overwrite: bool = False
+    checkpoint_every: int = 1000
+    snapshot_every: int = 0
+    quiet: bool = False
+    progress: bool | None = None
+    tensorboard: bool = False
+    checkpoint_seconds: float = CHECKPOINT_SECONDS
+    force: bool = False
+
+    def validate(self, has_out: bool) -> None:
+        require(isinstance(self.checkpoint_every, int) and self.checkpoint_every > 0,
+                f"checkpoint_every must be a positive integer, got {self.checkpoint_every!r}")
+        require(isinstance(self.snapshot_every, int) and self.snapshot_every >= 0,
+                f"snapshot_every must be a non-negative integer, got {self.snapshot_every!r}")
+        seconds = self.checkpoint_seconds
+        require(isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
+                and math.isfinite(seconds) and seconds > 0,
+                f"checkpoint_seconds must be a finite number > 0, got {seconds!r}")
+        require(not self.snapshot_every or has_out, "snapshots need an output directory")
+        require(has_out or not self.resume, "resume needs an output directory")
+        require(has_out or not self.tensorboard, "tensorboard needs an output directory")
+
+
 def train(
     config: TrainConfig,
     out_dir: str | Path | None = None,
-    *,
-    resume: bool = False,
-    overwrite: bool = False,
-    checkpoint_every: int = 1000,
-    snapshot_every: int = 0,
-    quiet: bool = False,
-    progress: bool | None = None,
-    tensorboard: bool = False,
-    checkpoint_seconds: float = CHECKPOINT_SECONDS,
-    force: bool = False,
+    **options: Any,
 ) -> TrainResult:
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
 
-    ``checkpoint_every`` (epochs) is rounded up to a multiple of ``eval_every``;
-    a checkpoint is also written at the end.  ``snapshot_every`` (epochs, 0: off) also
-    keeps an inference-only checkpoint of every evaluation whose epoch is a multiple of
-    it, as ``out_dir/snapshots/epoch<NNNNNNN>.pt``, to analyse the protocol over
-    training.  ``progress`` shows a tqdm bar (default:
-    only when stderr is a terminal and not ``quiet``).  ``tensorboard`` also logs the
-    metrics.csv scalars to TensorBoard event files in ``out_dir/tensorboard``.
-
-    ``checkpoint_seconds`` also bounds the wall time between two checkpoints (a
-    checkpoint between evaluations carries the sums of the next row, so resuming from it
-    is exact).  The configuration's estimated peak memory
+    ``options`` are the fields of :class:`RunOptions` (``resume``, ``overwrite``,
+    ``checkpoint_every``, ...).  The configuration's estimated peak memory
     (:func:`protocolscope.memory.check_memory`) must fit in the memory available now,
     unless ``force``.  :func:`request_stop` makes a running call checkpoint and raise
     :class:`TrainingStopped`.
     """
     outs = [Path(out_dir)] if out_dir is not None else [None]
-    return _train_runs([config], outs, resume, overwrite, checkpoint_every, snapshot_every,
-                       quiet, progress, tensorboard, checkpoint_seconds, force)[0]
+    return _train_runs([config], outs, _run_options(options, "train"))[0]
+
+
+def _run_options(options: dict[str, Any], caller: str) -> RunOptions:
+    known = {f.name for f in dataclasses.fields(RunOptions)}
+    unknown = sorted(set(options) - known)
+    require(not unknown, f"{caller}() got an unknown option {unknown[:1]}")
+    return RunOptions(**options)
 
 
 def train_population(
@@ -156,48 +180,28 @@ def train_population(
         outs = [member_dir(out_dir, s) for s in seeds]
     else:
         outs = [None] * len(seeds)
-    defaults = dict(resume=False, overwrite=False, checkpoint_every=1000, snapshot_every=0,
-                    quiet=False, progress=None, tensorboard=False,
-                    checkpoint_seconds=CHECKPOINT_SECONDS, force=False)
-    unknown = sorted(set(options) - set(defaults))
-    require(not unknown, f"train_population() got an unknown option {unknown[:1]}")
-    o = {**defaults, **options}
-    return _train_runs(configs, outs, o["resume"], o["overwrite"], o["checkpoint_every"],
-                       o["snapshot_every"], o["quiet"], o["progress"], o["tensorboard"],
-                       o["checkpoint_seconds"], o["force"])
+    return _train_runs(configs, outs, _run_options(options, "train_population"))
 
 
-def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
-                overwrite: bool, checkpoint_every: int, snapshot_every: int, quiet: bool,
-                progress: bool | None, tensorboard: bool, checkpoint_seconds: float,
-                force: bool) -> list[TrainResult]:
+def _train_runs(configs: list[TrainConfig], outs: list[Path | None],
+                options: RunOptions) -> list[TrainResult]:
     """Check the arguments, lock every run directory, then :func:`_train`."""
     for config in configs:
         config.validate()
     device = resolve(configs[0].device)  # a missing CUDA device: before anything is written
-    require(isinstance(checkpoint_every, int) and checkpoint_every > 0,
-            f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
-    require(isinstance(snapshot_every, int) and snapshot_every >= 0,
-            f"snapshot_every must be a non-negative integer, got {snapshot_every!r}")
-    require(isinstance(checkpoint_seconds, (int, float))
-            and not isinstance(checkpoint_seconds, bool)
-            and math.isfinite(checkpoint_seconds) and checkpoint_seconds > 0,
-            f"checkpoint_seconds must be a finite number > 0, got {checkpoint_seconds!r}")
-    has_out = outs[0] is not None
-    require(not snapshot_every or has_out, "snapshots need an output directory")
-    summary_writer = rundir.summary_writer_class() if tensorboard else None
-    check_memory(configs[0], force=force, members=len(configs))  # before anything is written
+    options.validate(has_out=outs[0] is not None)
+    summary_writer = rundir.summary_writer_class() if options.tensorboard else None
+    check_memory(configs[0], force=options.force, members=len(configs))  # before any write
     locks: list[RunLock] = []
     resumes = []
     try:
         for config, out in zip(configs, outs, strict=True):
             if out is not None:
-                lock, member_resume = rundir.open_run_dir(out, resume, overwrite, config)
+                lock, member_resume = rundir.open_run_dir(out, options.resume,
+                                                          options.overwrite, config)
                 locks.append(lock)
                 resumes.append(member_resume)
             else:
-                require(not resume, "resume needs an output directory")
-                require(not tensorboard, "tensorboard needs an output directory")
                 resumes.append(False)
         require(len(set(resumes)) == 1,
                 "some members of the population have a checkpoint and some not: resume "
@@ -205,8 +209,7 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], resume: boo
         _active[0] += 1
         try:
             with on_device(device):  # every tensor of the runs is created there
-                return _train(configs, outs, resumes[0], checkpoint_every, snapshot_every,
-                              quiet, progress, summary_writer, float(checkpoint_seconds))
+                return _train(configs, outs, resumes[0], options, summary_writer)
         finally:
             _active[0] -= 1
     finally:
@@ -219,9 +222,6 @@ def _evaluate(learner: Any, game: Any, method: str, episodes: int, seeds: list[i
     """Greedy evaluation of every run (one record each) on ``split``; None for 0 episodes."""
     if not episodes:
         return None
-    if len(seeds) == 1:
-        return [evaluate_network(learner.net, game, method, learner.dru, episodes=episodes,
-                                 seed=seeds[0], split=split)]
     return evaluate_members(learner.net, game, method, learner.dru, episodes=episodes,
                             seeds=seeds, split=split)
 
@@ -233,8 +233,7 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
 
 
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
-           checkpoint_every: int, snapshot_every: int, quiet: bool, progress: bool | None,
-           summary_writer: Any, checkpoint_seconds: float) -> list[TrainResult]:
+           options: RunOptions, summary_writer: Any) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
     locked: an epoch of the algorithm, every ``eval_every`` epochs an evaluation that is
     logged, and a checkpoint when one is due.  The run directories' files are
@@ -242,8 +241,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
     config = configs[0]
     torch.set_num_threads(config.threads)
     runs = _start(configs, outs, resume)
-    every = max(1, math.ceil(checkpoint_every / config.eval_every)) * config.eval_every
-    bar = _progress_bar(config, len(configs), runs.epoch, quiet, progress)
+    every = max(1, math.ceil(options.checkpoint_every / config.eval_every)) * config.eval_every
+    bar = _progress_bar(config, len(configs), runs.epoch, options.quiet, options.progress)
     writers = [rundir.open_summary_writer(summary_writer, out, runs.epoch + 1)
                if summary_writer is not None else None for out in outs]
     t0, last_save, stopped_at = time.perf_counter(), _clock(), None
@@ -252,14 +251,12 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
         return runs.wall_before + time.perf_counter() - t0
 
     for epoch in range(runs.epoch, config.epochs):
-        if epoch > 0 and epoch % config.target_update == 0:
-            runs.learner.sync_target()
-        runs.tally.add(*runs.learner.train_epoch(runs.streams))
+        runs.tally.add(*runs.learner.train_epoch(runs.gens, epoch))
         done = epoch + 1
         if done % config.eval_every == 0 or done == config.epochs:
             rows = _evaluation(runs, done, wall)
-            _log(runs, rows, writers, snapshot_every, bar)
-        overdue = _stop.is_set() or _clock() - last_save >= checkpoint_seconds
+            _log(runs, rows, writers, options.snapshot_every, bar)
+        overdue = _stop.is_set() or _clock() - last_save >= options.checkpoint_seconds
         if outs[0] is not None and (done % every == 0 or done == config.epochs or overdue):
             _checkpoint(runs, done, wall())
             last_save = _clock()
@@ -317,9 +314,8 @@ class _Tally:
 
 @dataclass
 class _Runs:
-    """The S runs being trained: one learner (:class:`Learner`, or a
-    :class:`~protocolscope.population.PopulationLearner` for S > 1) and, per run, its
-    generator, run directory (or None), history, best validation and state."""
+    """The S >= 1 runs being trained: one :class:`Learner` and, per run, its generator,
+    run directory (or None), history, best validation and state."""
 
     configs: list[TrainConfig]
     outs: list[Path | None]
@@ -344,14 +340,8 @@ class _Runs:
     def size(self) -> int:
         return len(self.configs)
 
-    @property
-    def streams(self) -> Any:
-        return self.gens[0] if self.size == 1 else self.gens
-
     def member(self, k: int) -> tuple[Any, Any, Any]:
-        """(online, target, optimiser) of run k, as a single run's."""
-        if self.size == 1:
-            return self.learner.net, self.learner.target, self.learner.optimizer
+        """(online network, extra networks, optimiser state) of run k, as a single run's."""
         return self.learner.member(k)
 
 
@@ -360,11 +350,7 @@ def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) ->
     and its run directory's files for this sitting."""
     config, size = configs[0], len(configs)
     game = config.make_game()
-    if size == 1:
-        torch.manual_seed(config.seed)  # network initialisation
-        learner: Any = Learner(config, game)
-    else:
-        learner = PopulationLearner(configs, game)  # seeds each member's initialisation
+    learner = Learner(configs, game)  # seeds each member's initialisation
     runs = _Runs(configs, outs, game, learner,
                  [generator(c.seed) for c in configs])
     partials = _restore(runs) if resume else [None] * size
@@ -388,12 +374,7 @@ def _restore(runs: _Runs) -> list[Any]:
     require(len(epochs) == 1, f"the members' checkpoints are at different epochs "
                               f"({', '.join(map(str, sorted(epochs)))}): resume them one "
                               "by one (each member directory is a run of its own)")
-    if runs.size == 1:
-        runs.learner.net.load_state_dict(datas[0]["model"])
-        runs.learner.target.load_state_dict(datas[0]["target"])
-        runs.learner.optimizer.load_state_dict(datas[0]["optimizer"])
-    else:
-        runs.learner.load_members(datas)
+    runs.learner.load_members(datas)
     for gen, data in zip(runs.gens, datas, strict=True):
         gen.set_state(data["rng"])
     runs.epoch = epochs.pop()
@@ -409,7 +390,7 @@ def _restore(runs: _Runs) -> list[Any]:
 def _evaluation(runs: _Runs, done: int, wall: Callable[[], float]) -> list[dict | None]:
     """Every run's row of ``metrics.csv`` after epoch ``done`` (None for a stopped run):
     the means since the last row, the test and the validation evaluation.  A run whose
-    loss is no longer finite is stopped first (raised for a single run)."""
+    loss is no longer finite is stopped first (raised when none is left)."""
     config = runs.configs[0]
     mean_loss, rewards = runs.tally.means()
     _stop_diverged(runs, mean_loss, done)
@@ -439,14 +420,15 @@ def _stop_diverged(runs: _Runs, mean_loss: list[float], done: int) -> None:
             where = (f"; the last good checkpoint is {out / rundir.CHECKPOINT_FILE}"
                      if out is not None else "")
             message = f"training diverged: loss is {mean_loss[k]} at epoch {done}{where}"
-            if runs.size == 1:
-                raise TrainingDiverged(message)
             runs.alive[k], runs.diverged[k] = False, message
             runs.learner.active[k] = False
-            print(f"protocolscope: warning: seed {runs.configs[k].seed}: {message}; the other "
-                  "members go on", file=sys.stderr, flush=True)
+            if any(runs.alive):
+                print(f"protocolscope: warning: seed {runs.configs[k].seed}: {message}; the "
+                      "other members go on", file=sys.stderr, flush=True)
     if not any(runs.alive):
-        raise TrainingDiverged(f"every member of the population diverged by epoch {done}")
+        stopped = [m for m in runs.diverged if m]
+        raise TrainingDiverged(stopped[0] if len(stopped) == 1 else
+                               f"every member of the population diverged by epoch {done}")
 
 
 def _log(runs: _Runs, rows: list[dict | None], writers: list[Any], snapshot_every: int,
@@ -482,9 +464,9 @@ def _checkpoint(runs: _Runs, done: int, wall: float) -> None:
     for k, out in enumerate(runs.outs):
         if out is None or not runs.alive[k]:
             continue
-        net, target, optimizer = runs.member(k)
+        net, extra, optimizer = runs.member(k)
         save_checkpoint(out / rundir.CHECKPOINT_FILE, runs.configs[k], net, done,
-                        target=target, optimizer=optimizer, generator=runs.gens[k],
+                        target=extra.get("target"), optimizer=optimizer, generator=runs.gens[k],
                         wall_s=wall, partial=runs.tally.partial(k), best=runs.bests[k])
     for hook in checkpoint_hooks:
         hook()

@@ -197,8 +197,8 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, mon
     original = Learner.train_epoch
     calls = []
 
-    def poisoned(self, generator):
-        loss, reward = original(self, generator)
+    def poisoned(self, generator, epoch=None):
+        loss, reward = original(self, generator, epoch)
         calls.append(1)
         return (loss * float("nan") if len(calls) > 25 else loss), reward
 

@@ -351,12 +351,12 @@ class _FakeClock:
         self.now, self.epochs, self.crash_at = 0.0, 0, crash_at
         real = Learner.train_epoch
 
-        def epoch(learner, generator):
+        def epoch(learner, generator, number=None):
             self.epochs += 1
             if self.epochs == self.crash_at:
                 raise RuntimeError("power cut")
             self.now += 50.0
-            return real(learner, generator)
+            return real(learner, generator, number)
 
         monkeypatch.setattr(Learner, "train_epoch", epoch)
         monkeypatch.setattr(train_module, "_clock", lambda: self.now)
@@ -396,11 +396,11 @@ def test_request_stop_checkpoints_and_the_resume_is_exact(tmp_path, monkeypatch)
     real = Learner.train_epoch
     calls = []
 
-    def epoch(learner, generator):
+    def epoch(learner, generator, number=None):
         calls.append(1)
         if len(calls) == 13:
             request_stop()  # as the SIGTERM handler of a sweep worker does
-        return real(learner, generator)
+        return real(learner, generator, number)
 
     monkeypatch.setattr(Learner, "train_epoch", epoch)
     with pytest.raises(TrainingStopped, match="stopped on request at epoch 13"):

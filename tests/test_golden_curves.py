@@ -3,7 +3,6 @@
 import json
 
 import pytest
-
 from golden_curves import DATA, curves
 
 

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from protocolscope.algorithms.qlearning import QLearning
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.learner import Learner, td_loss
@@ -140,13 +141,13 @@ def test_td_target_gamma_one_with_terminal_masking():
 
 def test_target_network_resets_every_100_epochs(monkeypatch):
     calls = []
-    original = Learner.sync_target
+    original = QLearning.sync_target
 
-    def counting(self):
+    def counting(self, net):
         calls.append(True)
-        original(self)
+        original(self, net)
 
-    monkeypatch.setattr(Learner, "sync_target", counting)
+    monkeypatch.setattr(QLearning, "sync_target", counting)
     train(_small(epochs=250, eval_every=250), quiet=True)
     assert len(calls) == 2  # before epochs 100 and 200
 

@@ -23,8 +23,8 @@ def _head(method, seed: int = 0) -> torch.Tensor:
 
 
 def test_names_widths_and_inputs():
-    assert METHODS == ("dial", "rial", "nocomm")
-    dial, rial, nocomm = (get_method(m, BITS) for m in METHODS)
+    assert METHODS == ("dial", "rial", "nocomm", "pg", "gumbel")
+    dial, rial, nocomm = (get_method(m, BITS) for m in METHODS[:3])
     assert (type(dial), type(rial), type(nocomm)) == (DIAL, RIAL, NoComm)
     assert [m.message_outputs for m in (dial, rial, nocomm)] == [BITS, 2**BITS, 0]
     assert [m.listens for m in (dial, rial, nocomm)] == [True, True, False]
@@ -103,7 +103,6 @@ def test_rial_sends_the_bits_of_an_epsilon_greedy_index():
                 assert torch.equal(sent.discrete, sent.channel)
                 assert float(sent.q_taken[b, a]) == float(m[b, a, index])
     assert not torch.equal(greedy.message_input, explored.message_input)  # it explored
-    assert torch.equal(channel.message_target_max(m), m.amax(-1))
 
 
 def test_nocomm_sends_zeros():
@@ -113,4 +112,3 @@ def test_nocomm_sends_zeros():
                               generator=torch.Generator()), channel.greedy(m, 0.0)):
         assert sent.channel.shape == (B, N, BITS) and not sent.channel.any()
         assert sent.message_input is None and sent.q_taken is None
-    assert channel.message_target_max(m) is None

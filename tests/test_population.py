@@ -9,7 +9,6 @@ from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
 from protocolscope.network import build_network
 from protocolscope.population import (
-    PopulationLearner,
     clip_per_member,
     member_network,
     stack_networks,
@@ -40,7 +39,7 @@ def test_members_match_single_runs(game, method, share):
     (three updates, so the optimiser, the clipping and the target path agree too)."""
     base = _config(game=game, method=method, share_parameters=share)
     configs = [dataclasses.replace(base, seed=s) for s in SEEDS]
-    pop = PopulationLearner(configs, base.make_game())
+    pop = Learner(configs, base.make_game())
     gens = [torch.Generator().manual_seed(s) for s in SEEDS]
     pop_losses = torch.stack([pop.train_epoch(gens)[0] for _ in range(3)])  # (3, S)
     for k, cfg in enumerate(configs):
@@ -70,7 +69,7 @@ def test_members_are_independent():
     """Changing member 1's weights changes nothing in member 0's or 2's outputs."""
     cfg = _config(share_parameters=False)
     game = cfg.make_game()
-    pop = PopulationLearner([dataclasses.replace(cfg, seed=s) for s in SEEDS], game).net.eval()
+    pop = Learner([dataclasses.replace(cfg, seed=s) for s in SEEDS], game).net.eval()
     b, n = 4, game.n_agents
     obs = torch.randint(0, game.obs_size, (3 * b, n))
     incoming = torch.rand(3 * b, n, 1)
@@ -104,7 +103,7 @@ def test_clipping_is_per_member():
 def test_a_diverged_member_leaves_the_others_alone():
     cfg = _config()
     configs = [dataclasses.replace(cfg, seed=s) for s in SEEDS]
-    pop = PopulationLearner(configs, cfg.make_game())
+    pop = Learner(configs, cfg.make_game())
     gens = [torch.Generator().manual_seed(s) for s in SEEDS]
     with torch.no_grad():
         pop.net.out_fc2.weight[1].fill_(float("nan"))  # member 1 (shared: one group each)
@@ -120,7 +119,7 @@ def test_population_members_must_share_the_config():
     from protocolscope.errors import ProtocolscopeError
 
     with pytest.raises(ProtocolscopeError, match="differ only in their seed"):
-        PopulationLearner([_config(seed=0), _config(seed=1, lr=1e-3)], _config().make_game())
+        Learner([_config(seed=0), _config(seed=1, lr=1e-3)], _config().make_game())
 
 
 # ----------------------------------------------------------------- the training loop
@@ -173,21 +172,20 @@ def test_population_resume_is_exact(tmp_path):
 
 
 def test_population_with_a_diverging_member_goes_on(tmp_path, monkeypatch, capsys):
-    from protocolscope.population import PopulationLearner
     from protocolscope.train import member_dir, train_population
 
-    real = PopulationLearner.train_epoch
+    real = Learner.train_epoch
     calls = [0]
 
-    def poisoned(self, generators):
-        losses, rewards = real(self, generators)
+    def poisoned(self, generators, epoch=None):
+        losses, rewards = real(self, generators, epoch)
         calls[0] += 1
         if calls[0] > 60:  # member 1 diverges in the second evaluation window
             losses = losses.clone()
             losses[1] = float("nan")
         return losses, rewards
 
-    monkeypatch.setattr(PopulationLearner, "train_epoch", poisoned)
+    monkeypatch.setattr(Learner, "train_epoch", poisoned)
     results = train_population(_config(epochs=150, eval_every=50), [0, 1, 2], tmp_path / "p",
                                quiet=True)
     assert "diverged" in results[1].extra and "diverged" not in results[0].extra

@@ -9,7 +9,6 @@ import torch
 from protocolscope import TrainConfig, train
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.learner import Learner
-from protocolscope.population import PopulationLearner
 from protocolscope.train import read_metrics
 
 
@@ -112,7 +111,7 @@ def test_population_members_match_single_runs_with_the_initial_target():
                 learner.sync_target()
             singles[-1].append(float(learner.train_epoch(gen)[0]))
     configs = [TrainConfig(**{**cfg.to_dict(), "seed": s}) for s in (0, 1)]
-    pop = PopulationLearner(configs, configs[0].make_game())
+    pop = Learner(configs, configs[0].make_game())
     gens = [torch.Generator().manual_seed(s) for s in (0, 1)]
     pops = [[], []]
     for epoch in range(4):

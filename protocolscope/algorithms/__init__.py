@@ -1,0 +1,56 @@
+"""The learning algorithms, one file each (docs/learners.md, "Algorithms").
+
+=========  ==========================================  ===============================
+name       file                                        channel
+=========  ==========================================  ===============================
+dial       :mod:`~protocolscope.algorithms.dial`       DRU, the gradient crosses
+rial       :mod:`~protocolscope.algorithms.rial`       a word chosen from Q-values
+nocomm     :mod:`~protocolscope.algorithms.nocomm`     silent
+pg         :mod:`~protocolscope.algorithms.pg`         a word sampled from a policy
+gumbel     :mod:`~protocolscope.algorithms.gumbel`     straight-through Gumbel-softmax
+=========  ==========================================  ===============================
+
+What they share: :mod:`~protocolscope.algorithms.base` (the interface) and
+:mod:`~protocolscope.algorithms.qlearning` (TD target and target network).
+"""
+
+from __future__ import annotations
+
+from protocolscope.algorithms.base import (
+    Algorithm,
+    Channel,
+    Sent,
+    epsilon_greedy,
+    greedy_action,
+    index_to_bits,
+)
+from protocolscope.algorithms.dial import DIAL, DRUChannel
+from protocolscope.algorithms.gumbel import Gumbel, GumbelChannel
+from protocolscope.algorithms.nocomm import NoComm, SilentChannel
+from protocolscope.algorithms.pg import PolicyGradient, PolicyWordChannel
+from protocolscope.algorithms.rial import RIAL, QWordChannel
+from protocolscope.errors import require
+
+#: name -> algorithm class (the CLI's ``--method`` choices, in this order)
+ALGORITHMS: dict[str, type[Algorithm]] = {
+    cls.name: cls for cls in (DIAL, RIAL, NoComm, PolicyGradient, Gumbel)}
+METHODS = tuple(ALGORITHMS)
+
+
+def algorithm_class(name: str) -> type[Algorithm]:
+    """The :class:`Algorithm` called ``name``."""
+    require(name in ALGORITHMS,
+            f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
+    return ALGORITHMS[name]
+
+
+def get_channel(name: str, message_bits: int) -> Channel:
+    """The channel of algorithm ``name`` for messages of ``message_bits`` digits (its
+    training options at their defaults: what execution and analysis need)."""
+    return algorithm_class(name).channel(message_bits)
+
+
+__all__ = ["ALGORITHMS", "METHODS", "Algorithm", "Channel", "DIAL", "DRUChannel", "Gumbel",
+           "GumbelChannel", "NoComm", "PolicyGradient", "PolicyWordChannel", "QWordChannel",
+           "RIAL", "Sent", "SilentChannel", "algorithm_class", "epsilon_greedy",
+           "get_channel", "greedy_action", "index_to_bits"]

@@ -1,0 +1,114 @@
+"""Actor-critic policy gradient: REINFORCE with a learned value baseline (Williams
+1992; for emergent communication, Lazaridou, Peysakhovich and Baroni 2017).
+
+Each agent's C-Net outputs logits for its environment actions, logits for its
+``2**message_bits`` words and one value ``V``.  Actions and words are sampled from
+the softmax policies (illegal actions have probability 0); the word is sent as its
+binary digits.  No gradient crosses the channel: each agent learns from the team's
+return alone.  Per agent and step, with ``G_t = r_t + gamma G_{t+1}`` and the
+advantage ``A_t = G_t - V_t`` (no gradient through ``A``)::
+
+    L = sum alive * [ -A_t (log pi(u_t) + log pi(m_t))          (policy gradient)
+                      + value_coef (G_t - V_t)^2                 (the baseline)
+                      - entropy_coef (H(pi_u) + H(pi_m)) ] / (B * n)
+
+At execution the agents take the most likely action and word.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from protocolscope.algorithms.base import Algorithm, Channel, Sent, per_member_sum
+from protocolscope.dru import DRU
+from protocolscope.streams import Generators, per_member
+
+#: what illegal actions' logits become: exp() underflows to exactly 0, and unlike
+#: -inf it keeps 0 * log(0) and its gradient finite
+MASKED = -1e9
+
+
+def sample_categorical(probs: Tensor, generator: Generators) -> Tensor:
+    """One index per row of ``probs`` (..., K), drawn by inverting the cumulative sum
+    with one uniform number per row from each member's generator; an index of
+    probability 0 is never drawn."""
+    cdf = probs.cumsum(-1)
+    u = per_member(generator, cdf[..., :1], lambda g, x: torch.rand(x.shape, generator=g))
+    return (cdf <= u * cdf[..., -1:]).sum(-1).clamp_(max=probs.shape[-1] - 1)
+
+
+def log_policy(logits: Tensor, mask: Tensor | None) -> Tensor:
+    """log softmax of ``logits`` over the legal entries of ``mask``."""
+    if mask is not None:
+        logits = logits.masked_fill(~mask, MASKED)
+    return torch.log_softmax(logits, dim=-1)
+
+
+def entropy(logp: Tensor) -> Tensor:
+    """The entropy of each row of a log-policy."""
+    return -(logp.exp() * logp).sum(-1)
+
+
+def returns(rewards: Tensor, gamma: float) -> Tensor:
+    """(T, B) discounted returns ``G_t = r_t + gamma G_{t+1}`` (steps after the end
+    have zero reward)."""
+    out = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[0])
+    for t in range(rewards.shape[0] - 1, -1, -1):  # T steps, not episodes
+        running = rewards[t] + gamma * running
+        out[t] = running
+    return out
+
+
+@dataclass(frozen=True)
+class PolicyWordChannel(Channel):
+    """A word sampled from a softmax policy over ``2**message_bits`` words in training
+    (its most likely word at execution), sent as binary digits."""
+
+    name: ClassVar[str] = "pg"
+    per_word: ClassVar[bool] = True
+
+    def send(self, m: Tensor, *, dru: DRU, epsilon: float, noisy_channel: bool,
+             generator: Generators) -> Sent:
+        if not noisy_channel:
+            return self.greedy(m, dru.threshold)
+        return self._word(sample_categorical(torch.softmax(m.detach(), -1), generator))
+
+    def greedy(self, m: Tensor, threshold: float) -> Sent:
+        return self._word(m.argmax(dim=-1))
+
+
+class PolicyGradient(Algorithm):
+    """Actor-critic: sampled actions and words, REINFORCE with a value baseline."""
+
+    name: ClassVar[str] = "pg"
+    channel_class: ClassVar[type[Channel]] = PolicyWordChannel
+    extra_outputs: ClassVar[int] = 1  # V
+    needs_scores: ClassVar[bool] = True
+
+    def act(self, scores: Tensor, mask: Tensor, epsilon: float,
+            generator: Generators) -> Tensor:
+        # epsilon is not used: the policy's own sampling explores
+        return sample_categorical(log_policy(scores, mask).exp(), generator)
+
+    def loss(self, trace: Any, members: int) -> Tensor:
+        cfg = self.config
+        alive = trace.alive.unsqueeze(-1).to(trace.scores.dtype)  # (T, B, 1)
+        g = returns(trace.rewards, cfg.gamma).unsqueeze(-1)  # (T, B, 1): the team's return
+        value = trace.extra[..., 0]  # (T, B, n)
+        logp_u = log_policy(trace.scores, trace.masks)
+        log_prob = logp_u.gather(-1, trace.actions.unsqueeze(-1)).squeeze(-1)
+        ent = entropy(logp_u)
+        if trace.words is not None:  # the word each agent sent, scored by its policy
+            logp_m = log_policy(trace.message_scores, None)
+            log_prob = log_prob + logp_m.gather(-1, trace.words.unsqueeze(-1)).squeeze(-1)
+            ent = ent + entropy(logp_m)
+        advantage = (g - value).detach()
+        per_step = (-advantage * log_prob + cfg.value_coef * (g - value).pow(2)
+                    - cfg.entropy_coef * ent) * alive
+        t, rows, n = per_step.shape
+        return per_member_sum(per_step, members) / (rows // members * n)

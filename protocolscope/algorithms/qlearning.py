@@ -1,0 +1,209 @@
+"""Deep recurrent Q-learning with a target network: what DIAL, RIAL, NoComm and the
+Gumbel-softmax channel share (section 5 of the paper; docs/learners.md, "Loss").
+
+Read top to bottom: the TD target, the target network (made, stepped beside the
+online network, synced), then :class:`QLearning`, the algorithm that puts them
+together.  Each subclass adds only its channel and, for RIAL, the message head's own
+TD loss::
+
+    y_t = r_t + gamma * (1 - terminal_t) * max_u' Q^-(t+1, u')      (legal u' only)
+    L   = sum_{t, b, a} alive_t,b * (y_t - Q(t, u^a_t))^2 / (B * n)
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from protocolscope.algorithms.base import (
+    Algorithm,
+    StepCompanion,
+    epsilon_greedy,
+    per_member_sum,
+)
+from protocolscope.population import member_network, stack_networks
+from protocolscope.streams import Generators
+
+# ------------------------------------------------------------------- the TD target
+
+
+def td_errors_sq(q_taken: Tensor, target_max: Tensor, trace: Any, gamma: float) -> Tensor:
+    """(T, B, n) masked squared TD errors of one Q-head."""
+    bootstrap = torch.zeros_like(target_max)
+    bootstrap[:-1] = target_max[1:]
+    not_terminal = (~trace.terminal).unsqueeze(-1)
+    y = trace.rewards.unsqueeze(-1) + gamma * not_terminal * bootstrap
+    err = (y - q_taken) * trace.alive.unsqueeze(-1)
+    return err.pow(2)
+
+
+def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Any, gamma: float) -> Tensor:
+    """Sum over (t, b, a) of the masked squared TD error, for one Q-head."""
+    return td_errors_sq(q_taken, target_max, trace, gamma).sum()
+
+
+def bootstrap_maxima(trace: Any, avg_q: bool = False) -> tuple[Tensor, Tensor | None]:
+    """The target maxima each head bootstraps on: (environment, message or None).
+
+    ``avg_q`` (RIAL): both heads bootstrap on the mean of the two target maxima,
+    ``(max_u' Q_u^- + max_m' Q_m^-) / 2``, as the original code's ``model_avg_q``.
+    """
+    env_max, msg_max = trace.target_max, trace.qm_target_max
+    if avg_q and msg_max is not None:
+        env_max = msg_max = (env_max + msg_max) / 2
+    return env_max, msg_max
+
+
+def td_loss_per_member(trace: Any, gamma: float, members: int, avg_q: bool = False) -> Tensor:
+    """(S,) losses: each member's TD loss on its rows, environment head plus, for RIAL,
+    the message head.  The two heads are summed apart, then added, so that one member
+    rounds exactly as the single run always did."""
+    t, rows, n = trace.q_taken.shape
+    env_max, msg_max = bootstrap_maxima(trace, avg_q)
+    loss = per_member_sum(td_errors_sq(trace.q_taken, env_max, trace, gamma), members)
+    if trace.qm_taken is not None:
+        loss = loss + per_member_sum(td_errors_sq(trace.qm_taken, msg_max, trace, gamma),
+                                     members)
+    return loss / (rows // members * n)
+
+
+def td_loss(trace: Any, gamma: float, avg_q: bool = False) -> Tensor:
+    """The loss of one run's batch (0-d): :func:`td_loss_per_member` of one member."""
+    return td_loss_per_member(trace, gamma, 1, avg_q)[0]
+
+
+# --------------------------------------------------------------- the target network
+
+
+def make_target(net: torch.nn.Module, target_bn: str) -> torch.nn.Module:
+    """The target network theta^- of ``net`` (a copy, no gradients).
+
+    ``target_bn="batch"``: it runs in training mode, as the online network, so it is a
+    lagged copy of the same function.  ``"initial"`` (the original code, comm.lua):
+    it stays in evaluation mode with every batch norm's running statistics at their
+    initial values (mean 0, variance 1), so each batch norm is the fixed affine map
+    ``gamma * x / sqrt(1 + eps) + beta``; :func:`sync_target` copies parameters only.
+    """
+    target = copy.deepcopy(net)
+    target.requires_grad_(False)
+    if target_bn == "initial":
+        for module in target.modules():
+            if hasattr(module, "running_mean"):
+                module.running_mean.zero_()
+                module.running_var.fill_(1.0)
+        target.set_bn_eval("running")  # eval mode on running statistics, whatever bn_eval
+        target.eval()
+    return target
+
+
+def target_mode(target: torch.nn.Module, target_bn: str) -> None:
+    """Put the target in the mode its ``target_bn`` plays an epoch in."""
+    target.train(target_bn == "batch")
+
+
+def sync_target(target: torch.nn.Module, net: torch.nn.Module, target_bn: str) -> None:
+    """theta^- <- theta.  ``"batch"``: parameters and batch norm buffers (the whole
+    state).  ``"initial"``: parameters only, as ``params_target:copy(params)`` of the
+    flattened ``getParameters()`` vector in comm.lua, which holds no buffers."""
+    if target_bn == "batch":
+        target.load_state_dict(net.state_dict())
+        return
+    with torch.no_grad():
+        for p_target, p in zip(target.parameters(), net.parameters(), strict=True):
+            p_target.copy_(p)
+
+
+class TargetStep(StepCompanion):
+    """The target network played beside the online network, step by step, without
+    gradients: its Q-values give the bootstrap ``max_u' Q^-(t, u')``.
+
+    ``own_messages`` (DIAL's ``target_messages="own"``, the original code): the target
+    receives the messages that its own senders put through their own channel, instead
+    of the online network's (detached) ones.
+    """
+
+    def __init__(self, target: torch.nn.Module, channel: Any, own_messages: bool,
+                 message_q: bool) -> None:
+        self.run = target.stepper() if hasattr(target, "stepper") else target
+        self.channel, self.own = channel, own_messages and channel.gradient_crosses
+        self.message_q = message_q
+        self.h = self.task = self.sent = None
+        self.q: list[Tensor] = []
+        self.masks: list[Tensor] = []
+        self.qm_max: list[Tensor] = []
+
+    def step(self, t: int, *, obs: Tensor, incoming: Tensor, prev_action: Tensor,
+             prev_message: Tensor | None, mask: Tensor, receive: Any, embed_once: bool,
+             send_kwargs: dict[str, Any]) -> None:
+        with torch.no_grad():
+            if embed_once and t == 0:
+                self.task = self.run.task_gates(obs)
+            heard = receive(self.sent) if self.own else incoming.detach()
+            q, m, self.h = self.run(obs, heard, prev_action, self.h, prev_message, self.task,
+                                    step=t)
+            if self.own:
+                self.sent = self.channel.send(m, **send_kwargs).channel
+            self.q.append(q)
+            self.masks.append(mask)
+            if self.message_q:  # RIAL: the message head's bootstrap, max_m' Q_m^-
+                self.qm_max.append(m.amax(-1))
+
+    def finish(self) -> dict[str, Tensor | None]:
+        # once over all steps, not once per step: 2 kernels (and graph nodes) instead of 2T
+        target_max = torch.stack(self.q).masked_fill_(~torch.stack(self.masks),
+                                                      float("-inf")).amax(-1)
+        return {"target_max": target_max,
+                "qm_target_max": torch.stack(self.qm_max) if self.qm_max else None}
+
+
+# ----------------------------------------------------------------- the algorithm
+
+
+class QLearning(Algorithm):
+    """Epsilon-greedy Q-learning of the environment head with a target network, reset
+    to the online network every ``target_update`` epochs.  A subclass names its channel;
+    the message head learns through that channel (DIAL, Gumbel) or from a loss of its
+    own (RIAL, :meth:`loss`)."""
+
+    has_target: ClassVar[bool] = True
+    #: the message head has Q-values with a TD loss of their own (RIAL)
+    message_q: ClassVar[bool] = False
+
+    def setup(self, net: torch.nn.Module) -> None:
+        self.target = make_target(net, self.config.target_bn)
+
+    def before_epoch(self, net: torch.nn.Module, epoch: int) -> None:
+        if epoch > 0 and epoch % self.config.target_update == 0:
+            self.sync_target(net)
+
+    def sync_target(self, net: torch.nn.Module) -> None:
+        """theta^- <- theta now (:func:`sync_target`)."""
+        sync_target(self.target, net, self.config.target_bn)
+
+    def act(self, scores: Tensor, mask: Tensor, epsilon: float,
+            generator: Generators) -> Tensor:
+        return epsilon_greedy(scores, mask, epsilon, generator)
+
+    def companion(self, net: torch.nn.Module) -> TargetStep:
+        target_mode(self.target, self.config.target_bn)
+        channel = self.channel(net.spec.message_bits, self.config)
+        return TargetStep(self.target, channel, self.config.target_messages == "own",
+                          self.message_q)
+
+    def loss(self, trace: Any, members: int) -> Tensor:
+        return td_loss_per_member(trace, self.config.gamma, members)
+
+    def extra_state(self, k: int) -> dict[str, Any]:
+        return {"target": member_network(self.target, k)}
+
+    def load_extra_state(self, states: list[dict[str, Any]]) -> None:
+        template = member_network(self.target, 0)
+        members = []
+        for data in states:
+            single = copy.deepcopy(template)
+            single.load_state_dict(data["target"])
+            members.append(single)
+        self.target.load_state_dict(stack_networks(members).state_dict())
