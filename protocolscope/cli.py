@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,6 +38,68 @@ def seed_value(text: str) -> int:
     if not 0 <= value < 2**63:
         raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**63), got {value}")
     return value
+
+
+@dataclasses.dataclass(frozen=True)
+class PathArg:
+    """argparse type of a path argument: the text unchanged, plus what the path is for.
+
+    ``role`` is ``"input"`` (read) or ``"output"`` (written); ``holds`` names what the
+    path must be or will be (``"checkpoint"``, ``"run"``, ``"record"``, ``"spec"``,
+    ``"mnist"``, ``"file"``, ``"dir"``).  tests/test_error_matrix.py finds every path
+    argument of every command by this type and tries each kind of bad path on it.
+    """
+
+    role: str
+    holds: str
+
+    @property
+    def __name__(self) -> str:  # argparse names a type in its messages
+        return f"{self.role} path"
+
+    def __call__(self, text: str) -> str:
+        return text
+
+
+def machine_cores() -> int:
+    """The cores this process may run on (its CPU affinity; else ``os.cpu_count()``)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def check_threads(threads: int) -> None:
+    """Refuse ``--threads`` above the machine's cores: the threads would take turns on the
+    cores and every matrix product would wait for the slowest (2 epochs of switch took 19.7 s
+    with 999 threads on 2 cores, against well under a second with one)."""
+    cores = machine_cores()
+    require(threads <= cores, f"--threads {threads} is more than the {cores} cores of this "
+                              "machine: the threads would take turns on the cores and training "
+                              "would slow down many times over; use at most "
+                              f"--threads {cores}")
+
+
+def check_output(path: str | Path, overwrite: bool) -> None:
+    """Refuse an output file that exists unless ``overwrite``; then check it can be written."""
+    from protocolscope.storage import check_writable
+
+    require(overwrite or not os.path.lexists(path),
+            f"{path} already exists; use --overwrite to replace it")
+    check_writable(path)
+
+
+def check_output_dir(path: str | Path, overwrite: bool) -> None:
+    """Refuse an output directory that holds files unless ``overwrite``."""
+    path = Path(path)
+    require(not path.exists() or path.is_dir(), f"cannot create output directory {path}: "
+                                                "it is a file")
+    try:
+        full = path.is_dir() and any(path.iterdir())
+    except OSError as err:
+        raise ProtocolscopeError(f"cannot read output directory {path}: {err.strerror}") from None
+    require(overwrite or not full,
+            f"{path} already holds files; use --overwrite to replace them")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -104,14 +167,15 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
                            default=argparse.SUPPRESS, help=text)
             continue
-        p.add_argument(flag, dest=f.name, type=types[str(f.type)], default=argparse.SUPPRESS,
+        kind = PathArg("input", "mnist") if f.name == "mnist_dir" else types[str(f.type)]
+        p.add_argument(flag, dest=f.name, type=kind, default=argparse.SUPPRESS,
                        choices=CHOICES.get(f.name), metavar=f.name.split("_")[-1].upper(),
                        help=text)
 
 
 def add_rollout_flags(p: argparse.ArgumentParser) -> None:
     """What ``evaluate`` and ``sample`` share: a checkpoint and which episodes to play."""
-    p.add_argument("checkpoint", metavar="CKPT")
+    p.add_argument("checkpoint", metavar="CKPT", type=PathArg("input", "checkpoint"))
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--split", choices=("train", "test"), default="test",
@@ -168,6 +232,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from protocolscope.train import member_dir, train, train_population
 
     config = config_from_args(args)
+    check_threads(config.threads)
     options = dict(resume=args.resume, overwrite=args.overwrite,
                    checkpoint_every=args.checkpoint_every, snapshot_every=args.snapshot_every,
                    quiet=args.quiet, tensorboard=args.tensorboard,
@@ -194,8 +259,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Every run of a TOML spec; exit status 1 when a run failed or was held by another
     process (see summary.csv)."""
-    from protocolscope.sweep import run_sweep
+    from protocolscope.sweep import load_spec, run_sweep
 
+    if args.dry_run:
+        spec = load_spec(args.spec)
+        for run in spec.runs:
+            print(f"{Path(args.out) / run.name}: {json.dumps(run.values)}")
+        print(f"{args.spec}: {len(spec.runs)} runs (dry run: nothing trained or written)")
+        return 0
     result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
                        address=args.address, checkpoint_every=args.checkpoint_every,
                        tensorboard=args.tensorboard, quiet=args.quiet,
@@ -210,9 +281,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from protocolscope.plot import plot_runs, save_figure
-    from protocolscope.storage import check_writable
 
-    check_writable(args.out)  # before reading every run
+    check_output(args.out, args.overwrite)  # before reading every run
     plot = plot_runs(args.runs, metric=args.metric)
     save_figure(plot.figure, args.out)
     for path in plot.skipped:
@@ -237,9 +307,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_sample(args: argparse.Namespace) -> int:
     from protocolscope.checkpoint import load_checkpoint
     from protocolscope.episodes import sample_episodes
-    from protocolscope.storage import check_writable
 
-    check_writable(args.out)  # before sampling: a bad --out would lose the episodes
+    check_output(args.out, args.overwrite)  # before sampling: a bad --out would lose them
     ckpt = load_checkpoint(args.checkpoint)
     episodes = sample_episodes(ckpt, n_episodes=args.episodes, seed=args.seed,
                                channel=args.channel, split=args.split, device=args.device)
@@ -257,12 +326,12 @@ def cmd_capacity(args: argparse.Namespace) -> int:
         distinguishable_levels,
         plot_dru_density,
     )
-    from protocolscope.storage import atomic_save_figure, check_writable
+    from protocolscope.storage import atomic_save_figure
 
     for sigma in args.sigma:  # every sigma, before any result is printed
         _check_sigma(sigma)
     if args.plot:
-        check_writable(args.plot)
+        check_output(args.plot, args.overwrite)
     rows = []
     for sigma in args.sigma:
         levels = distinguishable_levels(sigma, eps=args.eps, m_range=args.m_range)
@@ -282,15 +351,16 @@ def cmd_capacity(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from protocolscope.bench import format_table, run_bench, write_json
-    from protocolscope.storage import check_writable
 
     for name in ("threads", "repeats"):
         if getattr(args, name) < 1:
-            raise ProtocolscopeError(f"--{name} must be a positive integer")
+            raise ProtocolscopeError(f"--{name} must be a positive integer, "
+                                     f"got {getattr(args, name)}")
     if args.warmup < 0:
-        raise ProtocolscopeError("--warmup must be a non-negative integer")
+        raise ProtocolscopeError(f"--warmup must be a non-negative integer, got {args.warmup}")
+    check_threads(args.threads)
     if args.json:
-        check_writable(args.json)  # before the minutes of benchmarking
+        check_output(args.json, args.overwrite)  # before the minutes of benchmarking
     result = run_bench(quick=args.quick, threads=args.threads, warmup=args.warmup,
                        repeats=args.repeats,
                        sections=tuple(args.sections) if args.sections else None)
@@ -305,6 +375,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from protocolscope.analysis.report import analyze_checkpoint
     from protocolscope.checkpoint import load_checkpoint
 
+    check_output_dir(args.out, args.overwrite)
     ckpt = load_checkpoint(args.checkpoint)
     metrics = analyze_checkpoint(ckpt, args.out, n_episodes=args.episodes, seed=args.seed,
                                  causal=not args.no_causal, device=args.device)
@@ -323,6 +394,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     """One self-contained HTML page of a run, sweep, analysis directory or .npz record."""
     from protocolscope.analysis.html_report import write_report
 
+    check_output(args.out, args.overwrite)
     report = write_report(args.path, args.out, n_episodes=args.episodes, seed=args.seed,
                           n_shuffles=args.shuffles, timeline_episodes=args.timeline_episodes)
     print(f"wrote {args.out}: {report.kind} report, {len(report.sections)} sections "
@@ -354,6 +426,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     config = TrainConfig(game="switch", method="dial", n_agents=3, epochs=args.epochs,
                          eval_every=100, seed=args.seed, threads=args.threads)
+    check_threads(config.threads)
     print(f"training switch n=3 with DIAL for {args.epochs} epochs (B=32) ...", flush=True)
     result = train(config, args.out, overwrite=args.overwrite, quiet=False)
     final = result.final
@@ -381,13 +454,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("games", nargs="*", metavar="GAME", help="games to roll out (default: all)")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=seed_value, default=0)
-    p.add_argument("--mnist-dir", default=None, help="directory of MNIST IDX files")
+    p.add_argument("--mnist-dir", default=None, type=PathArg("input", "mnist"),
+                   help="directory of MNIST IDX files")
     p.add_argument("--json", action="store_true", help="also print the results as JSON")
     p.set_defaults(func=cmd_rollout)
 
     p = sub.add_parser("train", help="train agents with DIAL, RIAL or NoComm")
     add_config_flags(p)
-    p.add_argument("--out", required=True, metavar="DIR",
+    p.add_argument("--out", required=True, metavar="DIR", type=PathArg("output", "run"),
                    help="run directory (with --seeds: one DIR/seed-K per seed)")
     p.add_argument("--seeds", type=seed_list, default=None, metavar="LIST",
                    help="train a population, one run per seed, in one process: "
@@ -408,8 +482,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("sweep", help="train every run of a TOML sweep spec (docs/sweeps.md)")
-    p.add_argument("spec", metavar="SPEC.toml")
-    p.add_argument("--out", required=True, metavar="DIR", help="one run directory per run")
+    p.add_argument("spec", metavar="SPEC.toml", type=PathArg("input", "spec"))
+    p.add_argument("--out", required=True, metavar="DIR", type=PathArg("output", "sweep"),
+                   help="one run directory per run (an existing sweep is resumed)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="read and check the spec, list its runs; train and write nothing")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: a process pool; ray: one Ray task per run")
     p.add_argument("--workers", type=int, default=None, metavar="N",
@@ -430,8 +507,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("plot", help="learning curves: mean +- std over seeds per config")
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run or sweep directories")
-    p.add_argument("--out", required=True, metavar="FIG.png")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR", type=PathArg("input", "run"),
+                   help="run or sweep directories")
+    p.add_argument("--out", required=True, metavar="FIG.png", type=PathArg("output", "file"))
+    p.add_argument("--overwrite", action="store_true", help="replace an existing FIG.png")
     p.add_argument("--metric", default="test_normalised",
                    choices=("train_reward", "test_reward", "test_normalised", "loss", "wall_s",
                             "valid_reward", "valid_normalised"))
@@ -448,14 +527,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sample", help="record greedy episodes of a checkpoint to .npz")
     add_rollout_flags(p)
-    p.add_argument("--out", required=True, metavar="FILE.npz")
+    p.add_argument("--out", required=True, metavar="FILE.npz", type=PathArg("output", "file"))
+    p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.npz")
     p.set_defaults(func=cmd_sample)
 
     p = sub.add_parser("capacity", help="DRU channel: distinguishable levels and capacity")
     p.add_argument("--sigma", type=float, nargs="+", default=[0.5, 1.0, 2.0])
     p.add_argument("--eps", type=float, default=0.1)
     p.add_argument("--m-range", type=float, default=10.0)
-    p.add_argument("--plot", metavar="FILE.png", default=None)
+    p.add_argument("--plot", metavar="FILE.png", default=None, type=PathArg("output", "file"))
+    p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.png")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_capacity)
 
@@ -464,15 +545,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--json", metavar="FILE", default=None)
+    p.add_argument("--json", metavar="FILE", default=None, type=PathArg("output", "file"))
+    p.add_argument("--overwrite", action="store_true", help="replace an existing FILE")
     p.add_argument("--section", action="append", dest="sections",
                    choices=("methods", "agents", "batch", "population"),
                    help="run only this section (repeatable; default: all)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("analyze", help="protocol, figures and metrics of a checkpoint")
-    p.add_argument("checkpoint", metavar="CKPT")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("checkpoint", metavar="CKPT", type=PathArg("input", "checkpoint"))
+    p.add_argument("--out", required=True, metavar="DIR", type=PathArg("output", "dir"))
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into DIR even if it already holds files")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--no-causal", action="store_true", help="skip the intervention metrics")
@@ -481,23 +565,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("report", help="one self-contained HTML page of a run, sweep or record")
-    p.add_argument("path", metavar="PATH",
+    p.add_argument("path", metavar="PATH", type=PathArg("input", "run"),
                    help="a run directory, a sweep directory, an analyze directory or an "
                         "episodes .npz")
-    p.add_argument("--out", required=True, metavar="REPORT.html")
+    p.add_argument("--out", required=True, metavar="REPORT.html",
+                   type=PathArg("output", "file"))
+    p.add_argument("--overwrite", action="store_true", help="replace an existing REPORT.html")
     p.add_argument("--episodes", type=int, default=1000,
                    help="greedy episodes sampled from each checkpoint")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--shuffles", type=int, default=20, help="permutations per baseline")
     p.add_argument("--timeline-episodes", type=int, default=300,
                    help="episodes sampled from each snapshot of a run")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("compare", help="group runs or records by protocol, up to relabelling")
-    p.add_argument("paths", nargs="+", metavar="PATH",
+    p.add_argument("paths", nargs="+", metavar="PATH", type=PathArg("input", "run"),
                    help="run directories, checkpoints or episodes .npz of one game")
     p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--agents", choices=("match", "same", "pool"), default="match",
                    help="pair the senders of two runs to agree best (match), by index "
                         "(same), or pool them (shared parameters)")
@@ -507,7 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("demo", help="train switch n=3 with DIAL, then open its protocol up")
-    p.add_argument("--out", default="demo_run", metavar="DIR")
+    p.add_argument("--out", default="demo_run", metavar="DIR", type=PathArg("output", "run"))
     p.add_argument("--epochs", type=int, default=600)
     p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--threads", type=int, default=1)

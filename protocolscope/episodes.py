@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -216,7 +217,7 @@ class Episodes:
                     features = {k: data[f"feature_{k}"] for k in header.get("feature_keys", ())}
                     routing = data["received_from"] if "received_from" in names else None
         except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError,
-                EOFError) as err:
+                EOFError, zipfile.BadZipFile) as err:  # a torn or foreign zip: BadZipFile
             raise ProtocolscopeError(f"{path}: not a protocolscope episodes file ({err})") from None
         if header is None:
             require("messages" in arrays,

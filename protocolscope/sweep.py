@@ -220,9 +220,11 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>", text: str = "") -> 
         effective = {**defaults, **point}
         try:
             config = TrainConfig.from_dict({**base, **point})
-        except ProtocolscopeError as err:
+        except ProtocolscopeError as err:  # a spec of one run is its [base]: no "run run"
+            if not point:
+                raise ProtocolscopeError(f"{source}: [base] {err}") from None
             name = _run_name(template, {k: effective[k] for k in keys}, effective, source)
-            raise ProtocolscopeError(f"{source}: run {name}: {err}") from None
+            raise ProtocolscopeError(f"{source}: run {name!r}: {err}") from None
         resolved = {**config.to_dict(), "preset": effective["preset"]}  # sigma resolved
         values = {k: resolved[k] for k in keys}
         name = _run_name(template, values, resolved, source)

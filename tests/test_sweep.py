@@ -158,7 +158,7 @@ BAD_SPECS = [
     ("not-a-list", TINY + "[grid]\nseed = 0\n", "[grid] seed must be a non-empty list"),
     ("wrong-type", TINY + "[grid]\nseed = ['a']\n", "[grid] seed must be an integer, got 'a'"),
     ("invalid-run", TINY + "[grid]\nepsilon = [0.1, 2.0]\n",
-     "run epsilon=2: epsilon must be in [0, 1], got 2.0"),
+     "run 'epsilon=2': epsilon must be in [0, 1], got 2.0"),
     ("exclude-nothing", SPEC + "[[exclude]]\nmethod = 'nocomm'\n",
      "[[exclude]] #1 matches no run"),
     ("same-name", 'name = "{method}"\n' + SPEC, "two runs share the directory name 'dial'"),
