@@ -233,6 +233,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     check_threads(config.threads)
+    if config.mnist_dir is not None:  # its files are read now, before DIR is created
+        config.make_game()
     options = dict(resume=args.resume, overwrite=args.overwrite,
                    checkpoint_every=args.checkpoint_every, snapshot_every=args.snapshot_every,
                    quiet=args.quiet, tensorboard=args.tensorboard,

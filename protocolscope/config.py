@@ -18,6 +18,8 @@ OPTIMIZERS = ("rmsprop", "graves")
 BN_EVALS = ("running", "batch")
 TARGET_MESSAGES = ("online", "own")
 TARGET_BNS = ("batch", "initial")
+#: the largest float a TrainConfig field may hold: the networks and optimisers are float32
+FLOAT32_MAX = 3.4028234663852886e38
 #: the TrainConfig fields that a field's value must be one of (a CLI ``choices=``)
 CHOICES = {"method": METHODS, "ns_init": NS_INITS, "optimizer": OPTIMIZERS,
            "bn_eval": BN_EVALS, "target_messages": TARGET_MESSAGES,
@@ -161,7 +163,8 @@ class TrainConfig:
         Why first: NaN compares False with everything and infinity passes every lower
         bound, so ``sigma = inf`` would pass ``sigma >= 0`` below and ``lr = nan`` would be
         reported as "lr must be > 0"; and a config read from a checkpoint's JSON may hold
-        a NaN or a string where a number belongs.
+        a NaN or a string where a number belongs.  A float must also fit a float32
+        (:data:`FLOAT32_MAX`): ``lr = 1e308`` made torch's optimiser raise an overflow.
         """
         for f in dataclasses.fields(self):
             kind = str(f.type).split(" | ")[0]
@@ -172,6 +175,9 @@ class TrainConfig:
                     f"{f.name} must be a number, got {value!r}")
             require(isinstance(value, int) or math.isfinite(value),
                     f"{f.name} must be a finite number, got {value!r}")
+            require(kind != "float" or abs(value) <= FLOAT32_MAX,
+                    f"{f.name} must be at most {FLOAT32_MAX:.4g} in size (the networks "
+                    f"compute in float32), got {value!r}")
 
     def validate(self) -> None:
         self._check_numbers()

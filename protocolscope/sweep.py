@@ -121,10 +121,13 @@ def load_spec(path: str | Path) -> SweepSpec:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ProtocolscopeError(f"cannot read sweep spec {path}: {err.strerror}") from None
+    except UnicodeDecodeError:
+        raise ProtocolscopeError(f"{path}: not a valid TOML file (not UTF-8 text)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ProtocolscopeError(f"{path}: not a valid TOML file: {err}") from None
+    require(data, f"{path}: the sweep spec is empty (docs/sweeps.md gives its tables)")
     return parse_spec(data, source=str(path), text=text)
 
 

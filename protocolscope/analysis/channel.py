@@ -157,6 +157,21 @@ def _log_excess(
     )
 
 
+#: the largest ``m_range`` accepted: the level chain bisects in float64 logits, whose
+#: spacing near 1e308 is larger than any support (an IndexError there), and at 1e5 the
+#: count already takes seconds
+M_RANGE_MAX = 1e6
+
+
+def _check_m_range(m_range: float) -> None:
+    require(
+        isinstance(m_range, (int, float, np.floating, np.integer))
+        and math.isfinite(m_range)
+        and 0 < m_range <= M_RANGE_MAX,
+        f"m_range must be a finite number in (0, {M_RANGE_MAX:g}], got {m_range!r}",
+    )
+
+
 def _check_eps(eps: float, sigma: float) -> float:
     require(
         isinstance(eps, (int, float, np.floating, np.integer)) and math.isfinite(eps) and eps > 0,
@@ -291,12 +306,7 @@ def distinguishable_levels(sigma: float, eps: float = 0.1, m_range: float = 10.0
     """
     sigma = _check_sigma(sigma)
     eps = _check_eps(eps, sigma)
-    require(
-        isinstance(m_range, (int, float, np.floating, np.integer))
-        and math.isfinite(m_range)
-        and m_range > 0,
-        f"m_range must be a finite number > 0, got {m_range!r}",
-    )
+    _check_m_range(m_range)
     a = float(m_range)
     m_values = [-a]
     ends = [_support_logit(-a, sigma, eps)]
@@ -462,12 +472,7 @@ def channel_capacity(
         the output bin edges, the iteration count and whether it converged.
     """
     sigma = _check_sigma(sigma)
-    require(
-        isinstance(m_range, (int, float, np.floating, np.integer))
-        and math.isfinite(m_range)
-        and m_range > 0,
-        f"m_range must be a finite number > 0, got {m_range!r}",
-    )
+    _check_m_range(m_range)
     require(isinstance(tol, (int, float, np.floating)) and tol > 0, f"tol must be > 0, got {tol!r}")
     require(
         isinstance(max_iter, (int, np.integer)) and max_iter >= 1,

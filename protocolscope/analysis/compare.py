@@ -282,7 +282,7 @@ def compare_protocols(
     """
     require(agents in AGENT_MODES, f"agents must be one of {', '.join(AGENT_MODES)}, "
                                    f"got {agents!r}")
-    require(0 < threshold <= 1, f"threshold must be in (0, 1], got {threshold!r}")
+    _check_threshold(threshold)
     names = _common_features(a, b, features)
     if agents == "pool":
         pair = code_agreement(sender_code(a, None, names, with_heard),
@@ -404,6 +404,7 @@ def cluster_protocols(
 
     names = tuple(records)
     require(len(names) >= 1, "cluster_protocols needs at least one record")
+    _check_threshold(threshold)  # also with one record, which is compared with nothing
     eps = [records[n] for n in names]
     r = len(names)
     kappa = np.eye(r)
@@ -426,6 +427,11 @@ def cluster_protocols(
         labels = np.array([first.setdefault(int(x), len(first)) for x in raw], dtype=np.int64)
     return ProtocolClusters(names=names, labels=labels, kappa=kappa, same=same,
                             comparisons=comparisons, threshold=threshold)
+
+
+def _check_threshold(threshold: float) -> None:
+    require(isinstance(threshold, (int, float, np.floating, np.integer))
+            and 0 < threshold <= 1, f"threshold must be in (0, 1], got {threshold!r}")
 
 
 def compare_runs(

@@ -540,6 +540,12 @@ def build_report(
     -------
     Report
     """
+    for name, value, low in (("episodes", n_episodes, 1), ("timeline_episodes",
+                                                           timeline_episodes, 1),
+                             ("n_shuffles", n_shuffles, 0)):  # before any input is read
+        require(isinstance(value, int) and not isinstance(value, bool) and value >= low,
+                f"{name} must be {'a positive' if low else 'a non-negative'} integer, "
+                f"got {value!r}")
     path = Path(path)
     kind = report_kind(path)
     if kind == "record":

@@ -27,7 +27,7 @@ import numpy as np
 from protocolscope.checkpoint import Checkpoint
 from protocolscope.device import resolve
 from protocolscope.episodes import Episodes, sample_episodes
-from protocolscope.errors import ProtocolscopeError
+from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import evaluate
 from protocolscope.methods import get_method
 from protocolscope.storage import atomic_save_figure, atomic_write_text
@@ -111,6 +111,8 @@ def analyze_checkpoint(
     from protocolscope.analysis.channel import plot_dru_density
 
     resolve(device)  # a missing CUDA device: before the output directory is made
+    require(isinstance(n_episodes, int) and not isinstance(n_episodes, bool) and n_episodes > 0,
+            f"episodes must be a positive integer, got {n_episodes!r}")  # and this
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
