@@ -120,6 +120,12 @@ def cmd_games(args: argparse.Namespace) -> int:
 def cmd_rollout(args: argparse.Namespace) -> int:
     """Random-policy baseline of every game, normalised by its oracle."""
     names = args.games or list(GAMES)
+    if args.mnist_dir:  # read first, and refused where no game would read it
+        from protocolscope.mnist import load_mnist
+
+        load_mnist(args.mnist_dir)
+        require(any(hasattr(make_game(name), "mnist_dir") for name in names),
+                f"--mnist-dir {args.mnist_dir}: none of {', '.join(names)} reads MNIST digits")
     rows = []
     for name in names:
         game = make_game(name)
@@ -233,8 +239,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     check_threads(config.threads)
-    if config.mnist_dir is not None:  # its files are read now, before DIR is created
-        config.make_game()
+    if config.mnist_dir is not None:  # its files are read now (and kept), before DIR is made
+        from protocolscope.mnist import load_mnist
+
+        load_mnist(config.mnist_dir)
     options = dict(resume=args.resume, overwrite=args.overwrite,
                    checkpoint_every=args.checkpoint_every, snapshot_every=args.snapshot_every,
                    quiet=args.quiet, tensorboard=args.tensorboard,
@@ -394,8 +402,9 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """One self-contained HTML page of a run, sweep, analysis directory or .npz record."""
-    from protocolscope.analysis.html_report import write_report
+    from protocolscope.analysis.html_report import report_kind, write_report
 
+    report_kind(args.path)  # a bad PATH first: it is the likelier mistake
     check_output(args.out, args.overwrite)
     report = write_report(args.path, args.out, n_episodes=args.episodes, seed=args.seed,
                           n_shuffles=args.shuffles, timeline_episodes=args.timeline_episodes)

@@ -251,7 +251,7 @@ def _base(p: argparse.ArgumentParser, fx: Fixtures, scratch: Path, game: str
                 values[action] = [_valid_input(action.type.holds, fx)]
         elif isinstance(action.type, PathArg) and (action.required or action.default):
             values[action] = [str(_output_path(action, scratch))]  # never the default
-        elif action.dest == "game" and not action.option_strings:
+        elif action.dest in ("game", "games") and not action.option_strings:
             values[action] = [game]
         elif action.dest in CHEAP and action.option_strings:
             values[action] = [CHEAP[action.dest]]
@@ -270,7 +270,7 @@ def argv_for(cell: Cell, fx: Fixtures, scratch: Path) -> tuple[list[str], str]:
         return ["sweep", str(spec), "--out", str(scratch / "out"), "--dry-run"], value
     p = subcommands()[cell.command]
     (action,) = [a for a in _arguments(p) if flag(a) == cell.arg]
-    game = _game_for(action.dest) if cell.command == "train" else GAME
+    game = _game_for(action.dest)  # the game a game option needs, else the cheapest
     values = _base(p, fx, scratch, game)
     if cell.group == "input":
         values[action] = [_bad_input(cell.bad, action.type.holds, fx, scratch)]
@@ -334,8 +334,9 @@ def _bad_output(bad: str, action: argparse.Action, fx: Fixtures, scratch: Path) 
 def _spec_text(cell: Cell) -> str:
     if cell.bad == "not TOML":
         return "[base\ngame = parity\n"
-    value = {"abc": '"abc"'}.get(cell.bad, cell.bad)
-    return f'[base]\ngame = "{_game_for(cell.arg)}"\nepochs = 1\n{cell.arg} = {value}\n'
+    fields = {"game": f'"{_game_for(cell.arg)}"', "epochs": "1",
+              cell.arg: {"abc": '"abc"'}.get(cell.bad, cell.bad)}
+    return "[base]\n" + "".join(f"{k} = {v}\n" for k, v in fields.items())
 
 
 # --------------------------------------------------------------------------- running

@@ -95,3 +95,41 @@ def test_the_docs_table_is_the_matrix(fx, tmp_path):
         rows.append((cell, RESPONSES[cell.id]))
     assert em.committed_table(DOC) == em.table(rows), (
         "docs/reliability.md is out of date: run python analysis/error_matrix_table.py")
+
+
+ISSUE_CASES = [  # the five cases that issue 30 found by hand, and what each says now
+    (em.Cell("report", "PATH", "zip not ours", "input"),
+     "foreign.npz: not a protocolscope episodes file (no header and no 'messages' array"),
+    (em.Cell("compare", "PATH", "zip not ours", "input"),
+     "foreign.npz: not a protocolscope episodes file (no header and no 'messages' array"),
+    (em.Cell("sample", "--out", "already exists", "output"),
+     "out.npz already exists; use --overwrite to replace it"),
+    (em.Cell("train", "--threads", "999", "threads"),
+     "--threads 999 is more than the"),
+    (em.Cell("sweep", "epochs", "-1", "spec"),
+     "spec.toml: [base] epochs must be a positive integer, got -1"),
+]
+
+
+@pytest.mark.parametrize("cell,fragment", ISSUE_CASES, ids=[c.id for c, _ in ISSUE_CASES])
+def test_the_cases_of_issue_30(cell, fragment, fx, tmp_path):
+    outcome = em.run_cell(cell, fx, tmp_path)
+    assert outcome.status == 2 and len(outcome.stderr) == 1, outcome
+    assert fragment in outcome.stderr[0], outcome.stderr[0]
+    assert "run run" not in outcome.stderr[0]
+    if cell.bad == "already exists":
+        assert (tmp_path / "out.npz").read_text() == "an earlier output\n"
+
+
+def test_a_torn_zip_is_one_line(fx, tmp_path, capsys):
+    """A file that starts like a zip and is not one (zipfile.BadZipFile inside numpy)."""
+    from protocolscope.cli import main
+
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"PK\x03\x04" + b"\x00" * 40)
+    for argv in (["report", str(bad), "--out", str(tmp_path / "r.html")],
+                 ["compare", str(bad), str(fx.record)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err == f"protocolscope: error: {bad}: not a protocolscope episodes file " \
+                      "(File is not a zip file)\n", err

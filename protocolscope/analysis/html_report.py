@@ -233,6 +233,9 @@ def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
     if not episodes.features:
         parts.append(note("The record has no features: nothing to tabulate the messages by."))
         return Section("Protocol", "".join(parts))
+    if not senders:
+        parts.append(note("No message is heard in these episodes: nothing to tabulate."))
+        return Section("Protocol", "".join(parts))
     for agent in who:
         feature = most_informative_feature(episodes, agent)
         tab = message_table(episodes, feature, agent)

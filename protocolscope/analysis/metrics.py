@@ -1031,6 +1031,11 @@ def _varying_features(samples: MessageSamples, names: Sequence[str]) -> list[str
             if np.unique(samples.features[n].reshape(samples.n, -1), axis=0).shape[0] > 1]
 
 
+#: what :func:`protocol_metrics` skips when no message is heard
+SILENT_SKIPS = ("message_entropy", "distinct_messages", "speaker_consistency",
+                "instantaneous_coordination", "signalling_information", "compositionality")
+
+
 def protocol_metrics(
     episodes: Episodes,
     features: Sequence[str] | None = None,
@@ -1050,6 +1055,9 @@ def protocol_metrics(
       (:func:`resolve_unit`) and the varying features give at least two attributes
       (topographic similarity needs only one).
 
+    When no message is heard (every sender silent, or every episode over before one is
+    heard) nothing applies: every entry of :data:`SILENT_SKIPS` is skipped with that reason.
+
     Parameters
     ----------
     episodes : Episodes
@@ -1066,6 +1074,11 @@ def protocol_metrics(
     """
     results: dict[str, MetricResult] = {}
     skipped: dict[str, str] = {}
+    _check_agent(episodes, agent)
+    if not _sent_mask(episodes)[:, :, slice(None) if agent is None else agent].any():
+        silent = "no message is heard in these episodes" + (
+            "" if agent is None else f" from agent {agent}")  # an untrained or mute sender
+        return ProtocolMetrics({}, dict.fromkeys(SILENT_SKIPS, silent))
     kw = {"n_shuffles": n_shuffles, "seed": seed}
     results["message_entropy"] = message_entropy(episodes, agent)
     results["distinct_messages"] = distinct_messages(episodes, agent)

@@ -81,7 +81,11 @@ def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str,
     (:func:`protocol_views`) or the message table of its meaning, and the message-state
     information."""
     from protocolscope.analysis.information import message_state_information
+    from protocolscope.analysis.metrics import _sent_mask
 
+    if not _sent_mask(episodes).any():  # e.g. an early checkpoint: nothing to describe
+        return ("No message is heard in these episodes: the agents do not communicate (yet), "
+                "so there is no protocol to describe.\n", {"mutual_information": None}, {})
     info = message_state_information(episodes)
     metrics: dict[str, Any] = {"mutual_information": {
         "state": info.state, "bits": info.mi_bits, "baseline_mean_bits": info.baseline_mean_bits,
@@ -126,7 +130,7 @@ def analyze_checkpoint(
     metrics["evaluation"] = evaluate(checkpoint, episodes=n_episodes, seed=seed)
     metrics["checkpoint"] = {"path": str(checkpoint.path), "epoch": checkpoint.epoch,
                              "config": cfg.to_dict(), **checkpoint.meta}
-    if method.differentiable:
+    if method.differentiable and metrics["mutual_information"] is not None:  # heard ones
         hist = activation_histogram(episodes)
         metrics["activations"] = {"bimodality": bimodality(hist.values),
                                   "n": int(len(hist.values))}
