@@ -45,9 +45,11 @@ class PathArg:
     """argparse type of a path argument: the text unchanged, plus what the path is for.
 
     ``role`` is ``"input"`` (read) or ``"output"`` (written); ``holds`` names what the
-    path must be or will be (``"checkpoint"``, ``"run"``, ``"record"``, ``"spec"``,
-    ``"mnist"``, ``"file"``, ``"dir"``).  tests/test_error_matrix.py finds every path
-    argument of every command by this type and tries each kind of bad path on it.
+    path is: an input ``"checkpoint"``, ``"run"`` (a run, sweep or analysis directory, a
+    checkpoint or an episodes ``.npz``), ``"spec"`` or ``"mnist"`` (a directory of IDX
+    files); an output ``"file"``, ``"dir"``, ``"run"`` (a run directory) or ``"sweep"``.
+    tests/error_matrix.py finds every path argument of every command by this type and
+    tries each kind of bad path on it.
     """
 
     role: str
@@ -71,8 +73,8 @@ def machine_cores() -> int:
 
 def check_threads(threads: int) -> None:
     """Refuse ``--threads`` above the machine's cores: the threads would take turns on the
-    cores and every matrix product would wait for the slowest (2 epochs of switch took 19.7 s
-    with 999 threads on 2 cores, against well under a second with one)."""
+    cores and every matrix product would wait for the slowest (2 epochs of switch took
+    19.7 s with 999 threads on 2 cores, issue 30)."""
     cores = machine_cores()
     require(threads <= cores, f"--threads {threads} is more than the {cores} cores of this "
                               "machine: the threads would take turns on the cores and training "

@@ -123,7 +123,8 @@ def _find(directory: Path, stem: str) -> Path:
 
 
 def _load_idx_dir(directory: Path) -> MNIST:
-    require(directory.is_dir(), f"MNIST directory {directory} does not exist")
+    require(directory.exists(), f"MNIST directory {directory} does not exist")
+    require(directory.is_dir(), f"MNIST directory {directory} is a file, not a directory")
     arrays = {key: read_idx(_find(directory, stem)) for key, stem in IDX_FILES.items()}
     for part in ("train", "test"):
         images, labels = arrays[f"{part}_images"], arrays[f"{part}_labels"]

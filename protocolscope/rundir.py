@@ -158,7 +158,8 @@ def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
         if is_run(path):
             out.append(path)
             continue
-        require(path.is_dir(), f"{path}: no such run or sweep directory")
+        require(path.is_dir(), f"{path}: {'not a' if path.exists() else 'no such'} run or "
+                               "sweep directory")
         runs = sorted(p for p in path.iterdir() if p.is_dir() and is_run(p))
         require(runs, f"{path}: not a run directory (no metrics.csv and config.json) "
                       "and no run directories in it")
