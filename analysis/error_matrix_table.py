@@ -1,8 +1,7 @@
 """Write the bad-input matrix of tests/error_matrix.py into docs/reliability.md.
 
-Runs every cell (except those about permission bits, which root cannot see) through the
-CLI in this process, as tests/test_error_matrix.py does, and replaces the table between
-the markers; that test fails when the committed table differs.
+Runs every cell through the CLI in this process, as tests/test_error_matrix.py does, and
+replaces the table between the markers; that test fails when the committed table differs.
 
     python analysis/error_matrix_table.py
 """
@@ -24,9 +23,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="error-matrix-") as tmp:
         fx = em.make_fixtures(Path(tmp) / "fixtures")
         rows = []
-        for i, cell in enumerate(c for c in em.cells() if not c.needs_permissions):
-            scratch = Path(tmp) / f"cell{i}"
-            rows.append((cell, em.response(cell, em.run_cell(cell, fx, scratch), fx, scratch)))
+        for i, cell in enumerate(em.cells()):
+            rows.append((cell, em.response(em.run_cell(cell, fx, Path(tmp) / f"cell{i}"))))
     em.write_table(DOC, em.table(rows))
     print(f"wrote {len(rows)} rows to {DOC}")
     return 0

@@ -13,14 +13,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import io
 import json
 import math
+import os
 import shutil
+import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -93,7 +97,8 @@ class Cell:
 
     @property
     def needs_permissions(self) -> bool:
-        """Cells that root cannot see: it reads and writes whatever the mode bits say."""
+        """Cells about mode bits, which root ignores: :func:`run_cell` runs them as
+        ``nobody`` when it is root."""
         return self.bad in ("no read permission", "read-only directory")
 
 
@@ -108,6 +113,7 @@ class Outcome:
     stderr: tuple[str, ...]
     changed: tuple[str, ...]
     created: tuple[str, ...]
+    roots: tuple[str, str]  # the fixtures' directory and the scratch directory it used
 
 
 def subcommands(parser: argparse.ArgumentParser | None = None
@@ -375,14 +381,26 @@ def no_benchmark() -> Iterator[None]:
 
 
 def run_cell(cell: Cell, fx: Fixtures, scratch: Path) -> Outcome:
-    """Run ``cell`` through :func:`protocolscope.cli.main` in this process."""
+    """Run ``cell`` through :func:`protocolscope.cli.main` in this process.
+
+    A cell about mode bits run by root (which ignores them) runs as ``nobody`` instead,
+    on a copy of the fixtures that ``nobody`` may read (:func:`as_nobody`).
+    """
+    if cell.needs_permissions and os.geteuid() == 0:
+        with as_nobody(fx) as (fx_copy, scratch_copy, become):
+            return _run(cell, fx_copy, scratch_copy, become)
+    return _run(cell, fx, scratch, contextlib.nullcontext)
+
+
+def _run(cell: Cell, fx: Fixtures, scratch: Path, become: Any) -> Outcome:
     scratch.mkdir(parents=True, exist_ok=True)
     argv, value = argv_for(cell, fx, scratch)
     before, scratch_before = snapshot(fx.root), snapshot(scratch)
     err, out = io.StringIO(), io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out), no_benchmark():
         try:
-            status = cli.main(argv)
+            with become():
+                status = cli.main(argv)
         except SystemExit as stop:  # argparse's own errors
             status = stop.code if isinstance(stop.code, int) else 1
     for path in scratch.rglob("*"):  # let the cleanup remove what a cell made read-only
@@ -393,7 +411,50 @@ def run_cell(cell: Cell, fx: Fixtures, scratch: Path) -> Outcome:
     created = tuple(k for k in sorted(set(scratch_before) | set(scratch_after))
                     if scratch_before.get(k) != scratch_after.get(k))
     return Outcome(value=value, status=status, stderr=tuple(err.getvalue().splitlines()),
-                   changed=changed, created=created)
+                   changed=changed, created=created, roots=(str(fx.root), str(scratch)))
+
+
+#: what a command may import before it reads its input: imported before becoming nobody
+NOBODY_IMPORTS = ("html.entities", "matplotlib.figure", "matplotlib.backends.backend_agg",
+                  "protocolscope.plot", "protocolscope.sweep", "protocolscope.train",
+                  "protocolscope.evaluate", "protocolscope.bench", "protocolscope.episodes",
+                  "protocolscope.analysis.report", "protocolscope.analysis.html_report",
+                  "protocolscope.analysis.compare", "protocolscope.analysis.channel")
+
+
+@contextlib.contextmanager
+def as_nobody(fx: Fixtures) -> Iterator[tuple[Fixtures, Path, Any]]:
+    """A copy of the fixtures and a scratch directory that ``nobody`` may use, and a
+    context manager that makes this process ``nobody`` (its effective uid and gid: root
+    gets them back after)."""
+    import pwd
+
+    nobody = pwd.getpwnam("nobody")
+    base = Path(tempfile.mkdtemp(prefix="error-matrix-nobody-"))
+    try:
+        base.chmod(0o755)
+        shutil.copytree(fx.root, base / "fixtures")
+        for path in [base / "fixtures", *(base / "fixtures").rglob("*")]:
+            path.chmod(0o755 if path.is_dir() else 0o644)
+        scratch = base / "scratch"
+        scratch.mkdir(mode=0o777)
+        scratch.chmod(0o777)
+
+        @contextlib.contextmanager
+        def become() -> Iterator[None]:
+            for name in NOBODY_IMPORTS:  # nobody may not read the interpreter's own files
+                importlib.import_module(name)
+            os.setegid(nobody.pw_gid)
+            os.seteuid(nobody.pw_uid)
+            try:
+                yield
+            finally:
+                os.seteuid(0)
+                os.setegid(0)
+
+        yield Fixtures(base / "fixtures"), scratch, become
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
 
 
 def value_forms(text: str) -> set[str]:
@@ -416,12 +477,13 @@ def names(cell: Cell) -> set[str]:
     return {cell.arg, action.dest, *action.option_strings}
 
 
-def response(cell: Cell, outcome: Outcome, fx: Fixtures, scratch: Path) -> str:
+def response(outcome: Outcome) -> str:
     """The outcome in one line for docs/reliability.md: paths and core counts made generic."""
     if outcome.status == 0:
         return "accepted (exit 0)"
     line = outcome.stderr[-1] if outcome.stderr else ""
-    line = line.replace(str(scratch), "OUT").replace(str(fx.root), "FIX")
+    fixtures, scratch = outcome.roots
+    line = line.replace(scratch, "OUT").replace(fixtures, "FIX")
     line = line.replace("n" * 300, "N*300")
     cores = machine_cores()
     line = line.replace(f"--threads {cores + 1} ", "--threads CORES+1 ")

@@ -8,7 +8,6 @@ names the argument), and must leave every file as it was; an accepted cell
 checks that docs/reliability.md's table is what these cells do.
 """
 
-import os
 from pathlib import Path
 
 import error_matrix as em
@@ -18,7 +17,6 @@ CELLS = em.cells()
 DOC = Path(__file__).resolve().parent.parent / "docs" / "reliability.md"
 #: each cell's response line, as the docs table gives it, filled in as the cells run
 RESPONSES: dict[str, str] = {}
-AS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 
 
 @pytest.fixture(scope="module")
@@ -48,11 +46,8 @@ def check(cell, outcome):
 
 @pytest.mark.parametrize("cell", CELLS, ids=[c.id for c in CELLS])
 def test_cell(cell, fx, tmp_path):
-    if cell.needs_permissions and AS_ROOT:
-        pytest.skip("running as root: root reads and writes whatever the mode bits say")
-    scratch = tmp_path / "scratch"
-    outcome = em.run_cell(cell, fx, scratch)
-    RESPONSES[cell.id] = em.response(cell, outcome, fx, scratch)
+    outcome = em.run_cell(cell, fx, tmp_path / "scratch")
+    RESPONSES[cell.id] = em.response(outcome)
     check(cell, outcome)
 
 
@@ -88,10 +83,9 @@ def test_the_docs_table_is_the_matrix(fx, tmp_path):
     """docs/reliability.md's table equals what the cells do (run here, those that did not
     run above); ``python analysis/error_matrix_table.py`` rewrites it."""
     rows = []
-    for i, cell in enumerate(c for c in CELLS if not c.needs_permissions):
+    for i, cell in enumerate(CELLS):
         if cell.id not in RESPONSES:
-            scratch = tmp_path / f"s{i}"
-            RESPONSES[cell.id] = em.response(cell, em.run_cell(cell, fx, scratch), fx, scratch)
+            RESPONSES[cell.id] = em.response(em.run_cell(cell, fx, tmp_path / f"s{i}"))
         rows.append((cell, RESPONSES[cell.id]))
     assert em.committed_table(DOC) == em.table(rows), (
         "docs/reliability.md is out of date: run python analysis/error_matrix_table.py")
