@@ -194,3 +194,24 @@ def test_one_agent_silent_the_other_heard():
     assert pm.results["message_entropy"].value == pytest.approx(1.0)  # 0 and 1, equally often
     assert pm.results["distinct_messages"].value == 2
     assert protocol_metrics(ep, agent=1, n_shuffles=2).results == {}
+
+
+def test_a_silent_record_is_described_not_refused(tmp_path):
+    """``analyze``'s summary and ``report`` of a record where no message is heard (an
+    early checkpoint whose agents end every episode at once) say so instead of failing."""
+    from protocolscope.analysis.report import protocol_summary
+    from protocolscope.cli import main
+
+    e, t, n = 4, 3, 2
+    ep = Episodes.from_arrays(np.ones((e, t, n), dtype=int), actions=np.zeros((e, t, n), int),
+                              received_from=np.full((e, t, n), -1),
+                              features={"f": np.arange(e * n).reshape(e, n) % 2})
+    text, metrics, figures = protocol_summary(ep)
+    assert text.startswith("No message is heard in these episodes")
+    assert metrics == {"mutual_information": None} and figures == {}
+    ep.save(tmp_path / "silent.npz")
+    assert main(["report", str(tmp_path / "silent.npz"), "--out", str(tmp_path / "r.html"),
+                 "--shuffles", "2"]) == 0
+    page = (tmp_path / "r.html").read_text()
+    assert "No message is heard in these episodes: nothing to tabulate." in page
+    assert "no message is heard in these episodes" in page  # the metrics' skip reason
