@@ -151,8 +151,9 @@ def cells() -> list[Cell]:
                 if action.dest == "threads":
                     out += [Cell(command, flag(action), bad, "threads")
                             for bad in ("cores + 1", "999")]
-    spec_fields = [name for name in FIELD_TYPES if numeric_field(name)]
-    out += [Cell("sweep", name, bad, "spec") for name in spec_fields for bad in NUMBERS]
+    for name in FIELD_TYPES:
+        bads = NUMBERS if numeric_field(name) else ("wrong type",)
+        out += [Cell("sweep", name, bad, "spec") for bad in bads]
     out += [Cell("sweep", "SPEC.toml", "not TOML", "spec")]
     return out
 
@@ -272,7 +273,12 @@ def argv_for(cell: Cell, fx: Fixtures, scratch: Path) -> tuple[list[str], str]:
     if cell.group == "spec":
         spec = scratch / "spec.toml"
         spec.write_text(_spec_text(cell))
-        value = str(spec) if cell.bad == "not TOML" else cell.bad
+        if cell.bad == "not TOML":
+            value = str(spec)
+        elif cell.bad == "wrong type":
+            value = _wrong_type(cell.arg).strip('"')
+        else:
+            value = cell.bad
         return ["sweep", str(spec), "--out", str(scratch / "out"), "--dry-run"], value
     p = subcommands()[cell.command]
     (action,) = [a for a in _arguments(p) if flag(a) == cell.arg]
@@ -337,11 +343,17 @@ def _bad_output(bad: str, action: argparse.Action, fx: Fixtures, scratch: Path) 
     return str(readonly / fresh.name)
 
 
+def _wrong_type(name: str) -> str:
+    """A TOML value of another type than the field's: a number for text, text otherwise."""
+    return "5" if FIELD_TYPES[name] == "str" else '"abc"'
+
+
 def _spec_text(cell: Cell) -> str:
     if cell.bad == "not TOML":
         return "[base\ngame = parity\n"
     fields = {"game": f'"{_game_for(cell.arg)}"', "epochs": "1",
-              cell.arg: {"abc": '"abc"'}.get(cell.bad, cell.bad)}
+              cell.arg: {"abc": '"abc"', "wrong type": _wrong_type(cell.arg)}.get(
+                  cell.bad, cell.bad)}
     return "[base]\n" + "".join(f"{k} = {v}\n" for k, v in fields.items())
 
 
