@@ -121,10 +121,13 @@ def load_spec(path: str | Path) -> SweepSpec:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ProtocolscopeError(f"cannot read sweep spec {path}: {err.strerror}") from None
+    except UnicodeDecodeError:
+        raise ProtocolscopeError(f"{path}: not a valid TOML file (not UTF-8 text)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ProtocolscopeError(f"{path}: not a valid TOML file: {err}") from None
+    require(data, f"{path}: the sweep spec is empty (docs/sweeps.md gives its tables)")
     return parse_spec(data, source=str(path), text=text)
 
 
@@ -220,9 +223,11 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>", text: str = "") -> 
         effective = {**defaults, **point}
         try:
             config = TrainConfig.from_dict({**base, **point})
-        except ProtocolscopeError as err:
+        except ProtocolscopeError as err:  # a spec of one run is its [base]: no "run run"
+            if not point:
+                raise ProtocolscopeError(f"{source}: [base] {err}") from None
             name = _run_name(template, {k: effective[k] for k in keys}, effective, source)
-            raise ProtocolscopeError(f"{source}: run {name}: {err}") from None
+            raise ProtocolscopeError(f"{source}: run {name!r}: {err}") from None
         resolved = {**config.to_dict(), "preset": effective["preset"]}  # sigma resolved
         values = {k: resolved[k] for k in keys}
         name = _run_name(template, values, resolved, source)

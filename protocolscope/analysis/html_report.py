@@ -233,6 +233,9 @@ def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
     if not episodes.features:
         parts.append(note("The record has no features: nothing to tabulate the messages by."))
         return Section("Protocol", "".join(parts))
+    if not senders:
+        parts.append(note("No message is heard in these episodes: nothing to tabulate."))
+        return Section("Protocol", "".join(parts))
     for agent in who:
         feature = most_informative_feature(episodes, agent)
         tab = message_table(episodes, feature, agent)
@@ -540,6 +543,12 @@ def build_report(
     -------
     Report
     """
+    for name, value, low in (("episodes", n_episodes, 1), ("timeline_episodes",
+                                                           timeline_episodes, 1),
+                             ("n_shuffles", n_shuffles, 0)):  # before any input is read
+        require(isinstance(value, int) and not isinstance(value, bool) and value >= low,
+                f"{name} must be {'a positive' if low else 'a non-negative'} integer, "
+                f"got {value!r}")
     path = Path(path)
     kind = report_kind(path)
     if kind == "record":

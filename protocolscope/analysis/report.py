@@ -27,7 +27,7 @@ import numpy as np
 from protocolscope.checkpoint import Checkpoint
 from protocolscope.device import resolve
 from protocolscope.episodes import Episodes, sample_episodes
-from protocolscope.errors import ProtocolscopeError
+from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import evaluate
 from protocolscope.methods import get_method
 from protocolscope.storage import atomic_save_figure, atomic_write_text
@@ -81,7 +81,11 @@ def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str,
     (:func:`protocol_views`) or the message table of its meaning, and the message-state
     information."""
     from protocolscope.analysis.information import message_state_information
+    from protocolscope.analysis.metrics import _sent_mask
 
+    if not _sent_mask(episodes).any():  # e.g. an early checkpoint: nothing to describe
+        return ("No message is heard in these episodes: the agents do not communicate (yet), "
+                "so there is no protocol to describe.\n", {"mutual_information": None}, {})
     info = message_state_information(episodes)
     metrics: dict[str, Any] = {"mutual_information": {
         "state": info.state, "bits": info.mi_bits, "baseline_mean_bits": info.baseline_mean_bits,
@@ -111,6 +115,8 @@ def analyze_checkpoint(
     from protocolscope.analysis.channel import plot_dru_density
 
     resolve(device)  # a missing CUDA device: before the output directory is made
+    require(isinstance(n_episodes, int) and not isinstance(n_episodes, bool) and n_episodes > 0,
+            f"episodes must be a positive integer, got {n_episodes!r}")  # and this
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -124,7 +130,7 @@ def analyze_checkpoint(
     metrics["evaluation"] = evaluate(checkpoint, episodes=n_episodes, seed=seed)
     metrics["checkpoint"] = {"path": str(checkpoint.path), "epoch": checkpoint.epoch,
                              "config": cfg.to_dict(), **checkpoint.meta}
-    if method.differentiable:
+    if method.differentiable and metrics["mutual_information"] is not None:  # heard ones
         hist = activation_histogram(episodes)
         metrics["activations"] = {"bimodality": bimodality(hist.values),
                                   "n": int(len(hist.values))}
