@@ -23,6 +23,9 @@ from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainCon
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import GAMES, make_game
 from protocolscope.games.base import random_policy_reward
+from protocolscope.runoptions import RunOptions
+from protocolscope.signals import Interrupted, stopped_message
+from protocolscope.sweep.backends import BACKENDS, DEFAULT_BACKEND, SlurmOptions
 
 #: TrainConfig fields whose flag is not simply --field-name
 FLAG_NAMES = {"n_agents": "--agents", "n_steps": "--steps", "message_bits": "--bits"}
@@ -165,21 +168,32 @@ def seed_list(text: str) -> list[int]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from protocolscope.train import member_dir, train, train_population
+    """Train one run or a population; a stop signal (SIGTERM, SIGINT, SIGUSR1) checkpoints
+    the current epoch and exits with 128 + signum (:mod:`protocolscope.signals`)."""
+    from protocolscope import signals
+    from protocolscope.train import TrainingStopped, member_dir, train, train_population
 
     config = config_from_args(args)
-    options = dict(resume=args.resume, overwrite=args.overwrite,
-                   checkpoint_every=args.checkpoint_every, snapshot_every=args.snapshot_every,
-                   quiet=args.quiet, tensorboard=args.tensorboard,
-                   checkpoint_seconds=args.checkpoint_seconds, force=args.force)
-    if args.seeds is None:
-        results = [train(config, args.out, **options)]
-        outs = [args.out]
-    else:
-        if hasattr(args, "seed"):
-            raise ProtocolscopeError("choose one of --seed and --seeds")
-        results = train_population(config, args.seeds, args.out, **options)
-        outs = [member_dir(args.out, s) for s in args.seeds]
+    options = dict(resume=args.resume, overwrite=args.overwrite, quiet=args.quiet,
+                   **RunOptions.from_args(args).train_kwargs())
+    if args.seeds is not None and hasattr(args, "seed"):
+        raise ProtocolscopeError("choose one of --seed and --seeds")
+    restore = signals.install(idle="raise")
+    try:
+        if args.seeds is None:
+            results = [train(config, args.out, **options)]
+            outs = [args.out]
+        else:
+            results = train_population(config, args.seeds, args.out, **options)
+            outs = [member_dir(args.out, s) for s in args.seeds]
+    except TrainingStopped as err:
+        signum = signals.received()
+        if signum is None:  # request_stop() from elsewhere in this process
+            raise
+        print(f"protocolscope: {signals.stopped_message(signum, str(err))}", file=sys.stderr)
+        return 128 + signum
+    finally:
+        restore()
     if not args.quiet:
         for result, out in zip(results, outs, strict=True):
             final = result.final
@@ -191,20 +205,45 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``protocolscope sweep``'s Slurm flags: SlurmOptions field -> (flag, type, metavar, help)
+SLURM_FLAGS = {
+    "partition": ("--partition", str, "NAME", "Slurm partition (default: the cluster's)"),
+    "time": ("--time", str, "TIME", "time limit of a task, minutes or [D-]HH:MM:SS; a task "
+             "that reaches it requeues itself from its checkpoint"),
+    "cpus_per_task": ("--cpus-per-task", int, "N", "CPUs of a task (default: threads)"),
+    "mem": ("--mem", str, "SIZE", "memory of a task, e.g. 4G (default: the cluster's)"),
+    "array_parallelism": ("--array-parallelism", int, "N",
+                          "array tasks running at once (default: --workers, else all)"),
+    "signal_delay_s": ("--signal-delay", int, "S",
+                       "ask a task to checkpoint and requeue S seconds before its limit"),
+}
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Every run of a TOML spec; exit status 1 when a run failed or was held by another
-    process (see summary.csv)."""
+    process (see summary.csv), 128 + signum when a stop signal ended the sweep."""
+    from protocolscope import signals
     from protocolscope.sweep import run_sweep
 
-    result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
-                       address=args.address, checkpoint_every=args.checkpoint_every,
-                       tensorboard=args.tensorboard, quiet=args.quiet,
-                       checkpoint_seconds=args.checkpoint_seconds, force=args.force,
-                       population=args.population)
+    slurm = {name: getattr(args, name) for name in SLURM_FLAGS}
+    slurm["sbatch_args"] = tuple(args.sbatch_args) if args.sbatch_args else None
+    slurm["wait"] = False if args.no_wait else None
+    require(args.backend == "slurm" or not any(v is not None for v in slurm.values()),
+            "--partition, --time, --cpus-per-task, --mem, --array-parallelism, "
+            "--signal-delay, --sbatch-arg and --no-wait are for the slurm backend")
+    restore = signals.install(idle="raise")
+    try:
+        result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
+                           address=args.address, quiet=args.quiet, population=args.population,
+                           options=RunOptions.from_args(args), slurm=slurm)
+    finally:
+        restore()
     held = result.count("held") + result.count("stopped")
+    waiting = result.count("pending") + result.count("running")
     print(f"wrote {result.summary_path}: {result.count('done')} done, "
           f"{result.count('skipped')} skipped, {result.count('failed')} failed"
-          + (f", {held} held by another process" if held else ""))
+          + (f", {held} held by another process or stopped" if held else "")
+          + (f", {waiting} still queued or running on Slurm" if waiting else ""))
     return 1 if result.count("failed") or held else 0
 
 
@@ -394,35 +433,35 @@ def build_parser() -> argparse.ArgumentParser:
                         "0-7 or 0,3,5 (docs/population.md)")
     p.add_argument("--resume", action="store_true", help="continue the run in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
-    p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
-    p.add_argument("--checkpoint-seconds", type=float, default=120.0, metavar="S",
-                   help="also checkpoint at least every S seconds of wall time (default: 120)")
-    p.add_argument("--force", action="store_true",
-                   help="train even if the estimated peak memory exceeds the available memory")
-    p.add_argument("--snapshot-every", type=int, default=0, metavar="N",
-                   help="also keep an inference-only checkpoint every N epochs in "
-                        "DIR/snapshots/ (0: off)")
+    RunOptions.add_flags(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
-    p.add_argument("--tensorboard", action="store_true",
-                   help="also write TensorBoard event files to DIR/tensorboard")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("sweep", help="train every run of a TOML sweep spec (docs/sweeps.md)")
     p.add_argument("spec", metavar="SPEC.toml")
     p.add_argument("--out", required=True, metavar="DIR", help="one run directory per run")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local: a process pool; ray: one Ray task per run")
+    p.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND,
+                   help="local: a process pool; ray: one Ray task per task; slurm: one "
+                        "Slurm array task per task, through submitit (default: "
+                        f"{DEFAULT_BACKEND}; docs/sweeps.md)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="runs at a time (default: one per core)")
+                   help="tasks at a time (default: one run per core)")
     p.add_argument("--address", default=None, metavar="ADDR",
                    help="Ray cluster to use (auto, ray://HOST:10001); default: a local one")
-    p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
-    p.add_argument("--checkpoint-seconds", type=float, default=120.0, metavar="S",
-                   help="each run also checkpoints at least every S seconds (default: 120)")
-    p.add_argument("--force", action="store_true",
-                   help="start runs whose estimated peak memory exceeds the available memory")
-    p.add_argument("--tensorboard", action="store_true",
-                   help="each run also writes TensorBoard event files")
+    RunOptions.add_flags(p)
+    slurm = p.add_argument_group("slurm backend (also a [slurm] table in the spec; "
+                                 "flags win)")
+    defaults = SlurmOptions()
+    for name, (flag, kind, metavar, text) in SLURM_FLAGS.items():
+        default = getattr(defaults, name)
+        shown = f" [default: {default}]" if default is not None else ""
+        slurm.add_argument(flag, dest=name, type=kind, default=None, metavar=metavar,
+                           help=text + shown)
+    slurm.add_argument("--sbatch-arg", dest="sbatch_args", action="append", default=None,
+                       metavar="ARG", help="an extra sbatch argument, --name=value or --flag "
+                                           "(repeatable)")
+    slurm.add_argument("--no-wait", action="store_true",
+                       help="submit and return; rerun the sweep to collect the jobs")
     p.add_argument("--no-population", dest="population", action="store_false",
                    help="one run per worker; by default the runs that differ only in their "
                         "seed train as one population (docs/population.md)")
@@ -544,6 +583,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("protocolscope: interrupted", file=sys.stderr)
         return 130
+    except Interrupted as stop:  # a stop signal before or after training: nothing to save
+        print(f"protocolscope: {stopped_message(stop.signum, 'nothing to checkpoint')}",
+              file=sys.stderr)
+        return 128 + stop.signum
 
 
 if __name__ == "__main__":

@@ -8,6 +8,11 @@ greedy evaluation batch.  :func:`check_memory` refuses a configuration whose est
 exceeds the memory the machine has available, before anything is written, so a typo
 like ``--batch-size 10000000`` fails in a second instead of swapping the machine to
 a halt or being killed by the OOM killer hours into a sweep.
+
+Runs that share a machine share its memory: :func:`check_held_at_once` refuses a set of
+runs held at once (a local pool's workers, a Slurm task's population) whose estimates
+add up to more than the memory they have.  Inside a Slurm job that memory is also
+bounded by the job's allocation (``SLURM_MEM_PER_NODE``, :func:`slurm_allocation`).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from protocolscope.errors import require
+from protocolscope.errors import ProtocolscopeError, require
 
 if TYPE_CHECKING:
     from protocolscope.config import TrainConfig
@@ -121,12 +126,51 @@ def _cgroup_room() -> int | None:
     return None
 
 
+def parse_mem(text: str | int) -> int:
+    """Bytes of a Slurm memory size: ``4G``, ``500M``, ``1T``, ``2048`` (megabytes)."""
+    units = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+    raw = str(text).strip().upper()
+    unit = raw[-1] if raw and raw[-1] in units else "M"
+    number = raw[:-1] if raw and raw[-1] in units else raw
+    require(number.isdigit() and int(number) > 0,
+            f"memory must be a size such as 4G, 500M or 2048 (megabytes), got {text!r}")
+    return int(number) * units[unit]
+
+
+def _own_rss() -> int:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
+def slurm_allocation(environ: dict[str, str] | None = None) -> int | None:
+    """Bytes left of this Slurm job's memory allocation (``SLURM_MEM_PER_NODE``, else
+    ``SLURM_MEM_PER_CPU`` x ``SLURM_CPUS_ON_NODE``, in megabytes) less what this process
+    holds already; None outside a job or without a memory request."""
+    env = os.environ if environ is None else environ
+    try:
+        if env.get("SLURM_MEM_PER_NODE"):
+            total = int(env["SLURM_MEM_PER_NODE"]) * 2**20
+        elif env.get("SLURM_MEM_PER_CPU"):
+            total = int(env["SLURM_MEM_PER_CPU"]) * int(env.get("SLURM_CPUS_ON_NODE", "1")) \
+                * 2**20
+        else:
+            return None
+    except ValueError:
+        return None
+    return max(0, total - _own_rss())
+
+
 def available_memory() -> int | None:
     """Bytes of memory available to a new allocation now (None: unknown).
 
     ``MemAvailable`` of /proc/meminfo (free memory plus reclaimable caches), else
-    ``os.sysconf`` free pages; the smaller of that and the room under a container's
-    cgroup limit.
+    ``os.sysconf`` free pages; the smallest of that, the room under a container's
+    cgroup limit and, in a Slurm job, what is left of the job's allocation.
     """
     room = None
     try:
@@ -141,9 +185,9 @@ def available_memory() -> int | None:
             room = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         except (OSError, ValueError, AttributeError):
             room = None
-    cgroup = _cgroup_room()
-    if cgroup is not None:
-        room = cgroup if room is None else min(room, cgroup)
+    for bound in (_cgroup_room(), slurm_allocation()):
+        if bound is not None:
+            room = bound if room is None else min(room, bound)
     return room
 
 
@@ -167,3 +211,25 @@ def check_memory(config: TrainConfig, force: bool = False,
                 f"{config.eval_episodes}) but {_gb(limit)} is available; use a smaller "
                 "one, or --force (force=True) to try anyway")
     return estimate
+
+
+def check_held_at_once(needs: list[tuple[str, int]], limit: int | None, where: str,
+                       force: bool = False) -> int:
+    """Refuse the tasks of ``needs`` (name, estimated bytes), held at once, when their sum
+    exceeds ``limit`` bytes (None: unknown, no check); ``force`` skips the refusal.
+
+    Returns the sum.  The message names the sum, the largest tasks and the limit, e.g.
+    ``the 2 tasks held at once on 2 local workers need about 3.1 GiB of memory (a 2.0 GiB,
+    b 1.1 GiB) but 2.5 GiB is available; ...``.
+    """
+    total = sum(need for _, need in needs)
+    if force or limit is None or total <= limit:
+        return total
+    largest = sorted(needs, key=lambda item: -item[1])
+    parts = ", ".join(f"{name} {_gb(need)}" for name, need in largest[:3])
+    more = f", and {len(needs) - 3} more" if len(needs) > 3 else ""
+    raise ProtocolscopeError(
+        f"the {len(needs)} task{'s' if len(needs) > 1 else ''} held at once {where} "
+        f"need{'' if len(needs) > 1 else 's'} about {_gb(total)} of memory "
+        f"({parts}{more}) but {_gb(limit)} is available; "
+        "run fewer at a time (--workers) or smaller ones, or --force to try anyway")

@@ -20,6 +20,7 @@ import pytest
 
 import protocolscope.storage as storage
 import protocolscope.sweep as sweep
+import protocolscope.sweep.backends.ray as ray_backend
 from protocolscope import TrainConfig, train
 from protocolscope.checkpoint import read_checkpoint_file
 from protocolscope.errors import ProtocolscopeError
@@ -109,11 +110,11 @@ def test_run_files_travel_whole_and_the_checkpoint_is_written_last(tmp_path, mon
 
 
 def test_a_remote_task_carries_no_driver_path(tmp_path):
-    task = {"name": "a+b", "members": [
-        {"name": n, "out": str(tmp_path / "out" / n), "config": {}} for n in ("a", "b")]}
+    task = sweep.Task(runs=tuple(sweep.RunTask(name=n, config={}, out=str(tmp_path / "out" / n))
+                                 for n in ("a", "b")))
     remote = sweep._remote_task(task, "k")
-    assert str(tmp_path) not in json.dumps(remote)
-    assert [m["key"] for m in remote["members"]] == ["k", "k"]
+    assert str(tmp_path) not in repr(remote)
+    assert [(r.out, r.key) for r in remote.runs] == [("", "k"), ("", "k")]
 
 
 # ------------------------------------------------------------ a cluster of three nodes
@@ -186,7 +187,7 @@ def test_killed_ray_workers_lose_no_run_and_the_runs_come_home(cluster, tmp_path
     machine takes its disk along; (2) the population's worker process is SIGKILLed; then
     a fresh node joins.  Every run finishes, resumed from the driver's copy, and its
     metrics.csv equals an uninterrupted run's, wall time aside."""
-    monkeypatch.setattr(sweep, "SYNC_SECONDS", 0.3)
+    monkeypatch.setattr(ray_backend, "SYNC_SECONDS", 0.3)
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC, encoding="utf-8")
     out = tmp_path / "out"

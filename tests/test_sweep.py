@@ -12,7 +12,7 @@ import pytest
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.sweep import group_populations, load_spec, run_one, run_sweep
+from protocolscope.sweep import RunTask, group_populations, load_spec, run_one, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -33,7 +33,7 @@ NAMES = ["method=dial,seed=0", "method=dial,seed=1", "method=rial,seed=0", "meth
 SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.toml": 15,
            "fig4b_colourdigit.toml": 17, "fig5_sigma.toml": 6, "appc_sigma_sweep.toml": 20,
            "mnist_original_multistep.toml": 24, "mnist_original_colourdigit.toml": 24,
-           "fig3b_switch4_50k.toml": 6}
+           "fig3b_switch4_50k.toml": 6, "fig4_target.toml": 24}
 
 
 def _summary(path):
@@ -273,10 +273,8 @@ def test_a_worker_skips_a_finished_run_it_sees(local_sweep):
     """With Ray the driver may not see the run directories; the worker plans each run."""
     spec, out, _ = local_sweep
     run = load_spec(spec).runs[1]
-    result = run_one({"name": run.name, "config": run.config.to_dict(),
-                      "out": str(out / run.name), "checkpoint_every": 1000,
-                      "tensorboard": False})
-    assert (result["status"], result["final_epoch"], result["error"]) == ("skipped", 20, "")
+    result = run_one(RunTask(name=run.name, config=run.config.to_dict(), out=str(out / run.name)))
+    assert (result.status, result.summary["final_epoch"], result.error) == ("skipped", 20, "")
 
 
 def test_the_spec_in_the_docs_parses(tmp_path):

@@ -1,0 +1,113 @@
+"""The options of a training run that are not its config: one typed record.
+
+``protocolscope train``, ``protocolscope sweep``, :func:`protocolscope.sweep.run_sweep`
+and every sweep backend pass the same few options to
+:func:`protocolscope.train.train`: how often to checkpoint, TensorBoard, the memory
+override.  :class:`RunOptions` holds them once, with the defaults of ``train()`` itself
+(read from its signature, so they are written in one place), checks them, and gives the
+CLI flags and the keyword arguments of ``train()``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocolscope.errors import require
+
+
+def _train_default(name: str) -> Any:
+    from protocolscope.train import train
+
+    return inspect.signature(train).parameters[name].default
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run trains, beside its :class:`~protocolscope.config.TrainConfig`.
+
+    Attributes
+    ----------
+    checkpoint_every : int
+        Epochs between two checkpoints (rounded up to a multiple of ``eval_every``).
+    checkpoint_seconds : float
+        Wall seconds after which a checkpoint is written anyway.
+    snapshot_every : int
+        Keep an inference-only checkpoint every N epochs in ``snapshots/`` (0: off).
+    tensorboard : bool
+        Also write TensorBoard event files to ``RUN/tensorboard``.
+    force : bool
+        Train even when the estimated peak memory exceeds the available memory.
+    """
+
+    checkpoint_every: int = field(default=_train_default("checkpoint_every"), metadata={
+        "flag": "--checkpoint-every", "metavar": "N",
+        "help": "checkpoint every N epochs (default: {default})"})
+    checkpoint_seconds: float = field(default=_train_default("checkpoint_seconds"), metadata={
+        "flag": "--checkpoint-seconds", "metavar": "S",
+        "help": "also checkpoint at least every S seconds of wall time (default: {default:g})"})
+    snapshot_every: int = field(default=_train_default("snapshot_every"), metadata={
+        "flag": "--snapshot-every", "metavar": "N",
+        "help": "also keep an inference-only checkpoint every N epochs in DIR/snapshots/ "
+                "(0: off)"})
+    tensorboard: bool = field(default=_train_default("tensorboard"), metadata={
+        "flag": "--tensorboard",
+        "help": "also write TensorBoard event files to DIR/tensorboard"})
+    force: bool = field(default=_train_default("force"), metadata={
+        "flag": "--force",
+        "help": "train even if the estimated peak memory (of the runs held at once) exceeds "
+                "the available memory"})
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """One line (:class:`~protocolscope.errors.ProtocolscopeError`) per bad value."""
+        for name in ("checkpoint_every", "snapshot_every"):
+            value = getattr(self, name)
+            low = 1 if name == "checkpoint_every" else 0
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= low,
+                    f"{name} must be a {'positive' if low else 'non-negative'} integer, "
+                    f"got {value!r}")
+        value = self.checkpoint_seconds
+        require(isinstance(value, (int, float)) and not isinstance(value, bool)
+                and math.isfinite(value) and value > 0,
+                f"checkpoint_seconds must be a finite number > 0, got {value!r}")
+        for name in ("tensorboard", "force"):
+            require(isinstance(getattr(self, name), bool), f"{name} must be true or false")
+
+    def train_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`protocolscope.train.train` they stand for."""
+        return {**dataclasses.asdict(self), "checkpoint_seconds": float(self.checkpoint_seconds)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunOptions:
+        return cls(**data)
+
+    @classmethod
+    def add_flags(cls, parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+        """One flag per field (defaults and help from the fields), ``skip`` left out."""
+        for f in dataclasses.fields(cls):
+            if f.name in skip:
+                continue
+            meta = f.metadata
+            text = meta["help"].format(default=f.default)
+            if f.type == "bool":
+                parser.add_argument(meta["flag"], dest=f.name, action="store_true", help=text)
+            else:
+                kind = int if f.type == "int" else float
+                parser.add_argument(meta["flag"], dest=f.name, type=kind, default=f.default,
+                                    metavar=meta["metavar"], help=text)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> RunOptions:
+        """The record of the flags :meth:`add_flags` defined (absent ones: the default)."""
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
+                      if hasattr(args, f.name)})
