@@ -419,3 +419,95 @@ def test_a_sweep_worker_exits_at_once_on_sigterm_when_idle(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], timeout=60)
     assert proc.returncode == 128 + signal.SIGTERM
     assert time.perf_counter() - start < 20
+
+
+# ------------------------------------------------------ stop signals: preemption loses nothing
+
+
+@posix_only
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGUSR1],
+                         ids=["TERM", "INT", "USR1"])
+def test_a_stop_signal_checkpoints_the_current_epoch_and_the_resume_is_exact(
+        tmp_path, monkeypatch, capsys, signum):
+    """The signal arrives during epoch 13: epoch 13 is finished and checkpointed (nothing
+    lost), the lock released, one line, exit 128 + signum; the resume matches."""
+    train(TINY, tmp_path / "ref", quiet=True)
+    real = Learner.train_epoch
+    calls = []
+
+    def epoch(learner, generator):
+        calls.append(1)
+        if len(calls) == 13:
+            os.kill(os.getpid(), signum)  # delivered to the main thread, mid-epoch
+        return real(learner, generator)
+
+    monkeypatch.setattr(Learner, "train_epoch", epoch)
+    out = tmp_path / "run"
+    before = signal.getsignal(signum)
+    assert main(["train", *TINY_ARGS, "--out", str(out)]) == 128 + signum
+    err = capsys.readouterr().err.strip()
+    name = signal.Signals(signum).name
+    assert err == (f"protocolscope: stopped by {name}: training stopped on request at epoch 13; "
+                   f"{out} holds epoch 13, continue with --resume")
+    assert load_checkpoint(out / "checkpoint.pt").epoch == 13
+    assert [r["epoch"] for r in read_metrics(out / "metrics.csv")] == [10]
+    assert len(calls) == 13  # no epoch after it
+    assert signal.getsignal(signum) is before  # the handler is put back
+    with train_module.lock_run_dir(out):  # the lock was given back
+        pass
+    monkeypatch.setattr(Learner, "train_epoch", real)
+    assert main(["train", *TINY_ARGS, "--out", str(out), "--resume"]) == 0
+    assert _without_wall(read_metrics(out / "metrics.csv")) == _without_wall(
+        read_metrics(tmp_path / "ref" / "metrics.csv"))
+
+
+@posix_only
+def test_a_stop_signal_before_training_exits_at_once_with_one_line(tmp_path, monkeypatch,
+                                                                    capsys):
+    def memory_check(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(train_module, "check_memory", memory_check)
+    assert main(["train", *TINY_ARGS, "--out", str(tmp_path / "run")]) == 143
+    assert capsys.readouterr().err.strip() == (
+        "protocolscope: stopped by SIGTERM: nothing to checkpoint")
+    assert not (tmp_path / "run").exists()
+
+
+@posix_only
+def test_sigterm_to_a_training_process_loses_nothing_and_the_resume_matches(tmp_path):
+    """A real ``protocolscope train`` process, SIGTERMed mid-run before any periodic
+    checkpoint (every 5,000 epochs or 1,000 s): it checkpoints the epoch it was in, exits
+    with 143 and one line; every epoch it trained is in the checkpoint, and the resumed
+    run's metrics.csv equals an uninterrupted run's, wall time aside."""
+    args = ["parity", "--hidden", "16", "--epochs", "600", "--eval-every", "10",
+            "--eval-episodes", "20", "--checkpoint-every", "5000", "--checkpoint-seconds",
+            "1000", "--quiet"]
+    out = tmp_path / "live"
+    proc = subprocess.Popen(_cli("train", *args, "--out", str(out)), stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 120
+    seen = []
+    while len(seen) < 5:  # 50 epochs trained, no checkpoint yet
+        assert time.time() < deadline and proc.poll() is None, proc.poll()
+        seen = read_metrics(out / "metrics.csv") if (out / "metrics.csv").exists() else []
+        time.sleep(0.02)
+    assert not (out / "checkpoint.pt").exists()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143
+    stopped = load_checkpoint(out / "checkpoint.pt").epoch
+    assert err.strip() == (f"protocolscope: stopped by SIGTERM: training stopped on request "
+                           f"at epoch {stopped}; {out} holds epoch {stopped}, continue with "
+                           "--resume")
+    rows = read_metrics(out / "metrics.csv")
+    # every evaluation written before the signal is covered, and no epoch was trained past
+    # the checkpoint (the process stopped right after it): nothing is trained twice
+    assert seen[-1]["epoch"] <= stopped < 600 and rows[-1]["epoch"] <= stopped
+    assert subprocess.run(_cli("train", *args, "--out", str(out), "--resume")).returncode == 0
+    ref = tmp_path / "ref"
+    assert subprocess.run(_cli("train", *args, "--out", str(ref))).returncode == 0
+    assert _without_wall(read_metrics(out / "metrics.csv")) == _without_wall(
+        read_metrics(ref / "metrics.csv"))
+    segments = json.loads((out / "run.json").read_text())["segments"]
+    assert [s["resumed_from_epoch"] for s in segments] == [None, stopped]

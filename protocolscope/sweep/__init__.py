@@ -176,9 +176,10 @@ def run_sweep(
         runs.append(RunTask(name=run.name, config=run.config.to_dict(),
                             out=str((out / run.name).absolute()), options=opts))
     n_workers = workers or default_workers(spec)
-    tasks = group_populations(runs, n_workers) if population else single_tasks(runs)
     chosen = cls(BackendContext(out=out, workers=n_workers, workers_given=workers is not None,
                                 address=address, options=slurm_opts, say=say))
+    tasks = group_populations(runs, chosen.population_split()) if population else \
+        single_tasks(runs)
     chosen.check_memory(tasks, opts.force)  # before anything is written
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -76,6 +76,11 @@ class Backend(abc.ABC):
         """Where the tasks run, for the sweep's first line (``2 local workers``)."""
         return self.name
 
+    def population_split(self) -> int:
+        """Split populations while there are fewer tasks than this
+        (:func:`~protocolscope.sweep.task.group_populations`): the workers by default."""
+        return self.context.workers
+
     def check_memory(self, tasks: Sequence[Task], force: bool) -> None:
         """Refuse tasks whose runs held at once do not fit (default: no check here; each
         run checks the memory it sees when it starts)."""

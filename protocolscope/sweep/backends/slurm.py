@@ -382,6 +382,10 @@ class SlurmBackend(Backend):
         mem = f", {o.mem} each" if o.mem else ""
         return f"Slurm, {n_tasks} array tasks on {where}, time limit {o.time}{mem}"
 
+    def population_split(self) -> int:
+        """One Slurm task per population, unless ``--workers`` asks for that many tasks."""
+        return self.context.workers if self.context.workers_given else 1
+
     def check_memory(self, tasks: Sequence[Task], force: bool) -> None:
         """Each task holds its population's runs at once: each must fit in ``mem``."""
         from protocolscope.memory import check_held_at_once, parse_mem
