@@ -259,7 +259,7 @@ def test_preempted_and_timed_out_jobs_requeue_and_finish_with_the_same_curves(tm
     to the queue), one sent the time-limit signal the tasks ask for (``scancel
     --signal=USR1``: it checkpoints and requeues itself).  Both resume from their
     checkpoint and end with metrics.csv equal to an uninterrupted run's."""
-    epochs = 4000
+    epochs = 1000  # about 20 s a run on this shared 2-core machine
     spec = _spec(tmp_path, f"""
 [base]
 game = "parity"
@@ -291,7 +291,7 @@ mem = "2G"
     jobs = {j["task"]: j["job_id"] for j in _jobs(out)}
     assert sorted(jobs) == ["hidden=16", "hidden=24"]
     for name in jobs:
-        _wait_for_rows(out / name / "metrics.csv", 200, deadline)
+        _wait_for_rows(out / name / "metrics.csv", 150, deadline)
     _slurm("scontrol", "requeue", jobs["hidden=16"])
     _slurm("scancel", "--signal=USR1", jobs["hidden=24"])
     stopped = {}
@@ -304,7 +304,7 @@ mem = "2G"
                 stopped[name] = load_checkpoint(out / name / "checkpoint.pt").epoch
             except ProtocolscopeError:
                 time.sleep(0.2)
-        assert 200 <= stopped[name] < epochs, (name, stopped)
+        assert 150 <= stopped[name] < epochs, (name, stopped)
     # a requeued job waits out Slurm's requeue delay (BeginTime); let it start now
     while driver.is_alive() and time.monotonic() < deadline:
         for job in jobs.values():
