@@ -236,6 +236,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         result = run_sweep(args.spec, args.out, backend=args.backend, workers=args.workers,
                            address=args.address, quiet=args.quiet, population=args.population,
                            options=RunOptions.from_args(args), slurm=slurm)
+    except signals.Interrupted as stop:  # the backend cancelled its tasks (they checkpoint)
+        print("protocolscope: " + signals.stopped_message(
+            stop.signum, "the runs in flight checkpoint their epoch and stop; run the sweep "
+                         "again to resume them"), file=sys.stderr)
+        return 128 + stop.signum
     finally:
         restore()
     held = result.count("held") + result.count("stopped")

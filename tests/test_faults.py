@@ -511,3 +511,49 @@ def test_sigterm_to_a_training_process_loses_nothing_and_the_resume_matches(tmp_
         read_metrics(ref / "metrics.csv"))
     segments = json.loads((out / "run.json").read_text())["segments"]
     assert [s["resumed_from_epoch"] for s in segments] == [None, stopped]
+
+
+@linux_only
+def test_a_sigtermed_sweep_driver_stops_its_workers_after_a_checkpoint_and_the_rerun_matches(
+        tmp_path):
+    """SIGTERM to the driver of a local sweep (no periodic checkpoint before it): the
+    driver cancels its workers, each checkpoints the epoch it was in and exits; the driver
+    exits with 143 and one line; the rerun resumes both runs to an uninterrupted run's
+    metrics.csv."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(KILL_SPEC)
+    crashed = tmp_path / "stopped"
+    sweep = ["sweep", str(spec), "--workers", "2", "--checkpoint-every", "100000",
+             "--checkpoint-seconds", "1000", "--quiet", "--out", str(crashed)]
+    driver = subprocess.Popen(_cli(*sweep), stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 90
+    seen = {}
+    while len(seen) < len(RUNS):
+        assert time.time() < deadline and driver.poll() is None
+        for run in RUNS:
+            path = crashed / run / "metrics.csv"
+            if path.exists() and read_metrics(path):
+                seen[run] = read_metrics(path)[-1]["epoch"]
+        time.sleep(0.05)
+    assert not any((crashed / r / "checkpoint.pt").exists() for r in RUNS)
+    family = _descendants(driver.pid)
+    driver.send_signal(signal.SIGTERM)
+    _, err = driver.communicate(timeout=60)
+    assert driver.returncode == 143
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == (
+        "protocolscope: stopped by SIGTERM: the runs in flight checkpoint their epoch and "
+        "stop; run the sweep again to resume them")
+    deadline = time.time() + 15
+    while any(_running(pid) for pid in family) and time.time() < deadline:
+        time.sleep(0.1)
+    assert [pid for pid in family if _running(pid)] == []
+    for run in RUNS:
+        epoch = load_checkpoint(crashed / run / "checkpoint.pt").epoch
+        assert seen[run] <= epoch < KILL_BASE["epochs"], (run, seen, epoch)
+    rerun = subprocess.Popen(_cli(*sweep))
+    for hidden, run in zip((8, 12), RUNS, strict=True):
+        train(TrainConfig(**KILL_BASE, hidden=hidden), tmp_path / run, quiet=True)
+    assert rerun.wait() == 0
+    for run in RUNS:
+        assert _without_wall(read_metrics(crashed / run / "metrics.csv")) == _without_wall(
+            read_metrics(tmp_path / run / "metrics.csv"))

@@ -368,6 +368,38 @@ mem = "1500M"
     assert load_spec(out / "spec.toml").slurm == {"time": "10", "mem": "1500M"}
 
 
+@cluster
+def test_no_wait_leaves_the_jobs_queued_and_a_rerun_collects_them(tmp_path, capsys):
+    """``--no-wait`` submits and writes a summary of pending or running runs; the sweep run
+    again submits nothing new: it collects the job still queued or running."""
+    spec = _spec(tmp_path, """
+[base]
+game = "parity"
+hidden = 16
+epochs = 1000
+eval_every = 50
+eval_episodes = 20
+[grid]
+seed = [0, 1]
+[slurm]
+time = "10"
+""")
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--out", str(out), "--backend", "slurm",
+                 "--no-wait"]) == 0
+    assert "2 still queued or running on Slurm" in capsys.readouterr().out
+    rows = _summary(out / "summary.csv")
+    assert {r["status"] for r in rows.values()} <= {"pending", "running"}, rows
+    job = [j["job_id"] for j in _jobs(out)]
+    assert len(job) == 1  # one task: the population of both seeds
+    assert main(["sweep", str(spec), "--out", str(out), "--backend", "slurm"]) == 0
+    captured = capsys.readouterr()
+    assert f"slurm job {job[0]} of an earlier sitting is" in captured.err
+    assert "2 done, 0 skipped, 0 failed" in captured.out
+    assert [j["job_id"] for j in _jobs(out)] == job
+    assert {r["final_epoch"] for r in _summary(out / "summary.csv").values()} == {"1000"}
+
+
 if __name__ == "__main__":  # pragma: no cover - why the cluster tests would skip
     print(_REASON or "a Slurm cluster answers")
     sys.exit(0)

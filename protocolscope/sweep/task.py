@@ -13,16 +13,9 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from protocolscope.runoptions import RunOptions
-
-#: the statuses of a run in ``summary.csv``: done (trained or resumed now), skipped
-#: (already finished), failed, held (another process holds its directory), stopped (a
-#: signal stopped it after a checkpoint); pending and running: a Slurm job not finished
-#: when the sweep stopped waiting
-STATUSES = ("done", "skipped", "failed", "held", "stopped", "pending", "running")
 
 
 @dataclass(frozen=True)
@@ -82,17 +75,6 @@ class RunResult:
     error: str = ""
     summary: dict[str, Any] = field(default_factory=dict)
 
-    def __getitem__(self, key: str) -> Any:  # result["status"], as the rows of summary.csv
-        if key in ("name", "status", "error"):
-            return getattr(self, key)
-        return self.summary[key]
-
-    def get(self, key: str, default: Any = None) -> Any:
-        try:
-            return self[key]
-        except KeyError:
-            return default
-
 
 def _config_key(config: dict[str, Any]) -> str:
     return json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True)
@@ -126,6 +108,3 @@ def single_tasks(runs: list[RunTask]) -> list[Task]:
     """One task per run (``--no-population``)."""
     return [Task(runs=(run,)) for run in runs]
 
-
-def run_dir(run: RunTask) -> Path:
-    return Path(run.out)

@@ -162,6 +162,14 @@ class LocalBackend(Backend):
         return {task.name: state(f) for f, task in getattr(self, "_futures", {}).items()}
 
     def cancel(self) -> None:
+        """SIGTERM to every worker (each checkpoints the epoch it is in and exits,
+        :func:`_worker_init`), then the pool is shut down without waiting."""
         pool = getattr(self, "_pool", None)
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+        if pool is None:
+            return
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            try:  # the executor keeps no public list of its processes
+                process.terminate()
+            except (OSError, ValueError, AttributeError):
+                pass
+        pool.shutdown(wait=False, cancel_futures=True)

@@ -199,9 +199,11 @@ class SlurmTask:
 
     def __call__(self) -> list[RunResult]:
         extra = (signal.SIGUSR2,) if hasattr(signal, "SIGUSR2") else ()
-        restore = signals.install(idle="exit", signals=(*signals.STOP_SIGNALS, *extra))
+        restore = signals.install(idle="raise", signals=(*signals.STOP_SIGNALS, *extra))
         try:
             results = run_task(self.task)
+        except signals.Interrupted:  # between two runs, or before one: nothing to save
+            results = []
         finally:
             restore()
         signum = signals.received()
