@@ -66,11 +66,15 @@ def install(idle: str = "raise", grace_s: float | None = None,
     grace_s : float, optional
         Exit (``os._exit``) this many seconds after the signal even if the epoch has not
         finished: a sweep worker must never outlive its driver by much.
+
+    Called outside the main thread (where Python allows no handler) it changes nothing.
     signals : tuple of int
         The signals to catch.
     """
     if idle not in ("raise", "exit"):
         raise ValueError(f"idle must be 'raise' or 'exit', got {idle!r}")
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None  # only the main thread may set handlers: leave them as they are
     _received.clear()
 
     def handler(signum: int, frame: Any) -> None:

@@ -305,13 +305,20 @@ mem = "2G"
             except ProtocolscopeError:
                 time.sleep(0.2)
         assert 150 <= stopped[name] < epochs, (name, stopped)
-    # a requeued job waits out Slurm's requeue delay (BeginTime); let it start now
+    # A requeued job waits out Slurm's requeue delay (pending, reason BeginTime); let it
+    # start now, a few seconds after its first sitting has stopped (released sooner, Slurm
+    # may allocate it while the node still ends the old one: "Job credential revoked").
+    pending_since: dict[str, float] = {}
     while driver.is_alive() and time.monotonic() < deadline:
         for job in jobs.values():
             info = _slurm("scontrol", "show", "job", "-o", job.split("_")[0])
-            if "JobState=PENDING" in info and "Reason=BeginTime" in info:
-                subprocess.run(["scontrol", "update", f"jobid={job}", "StartTime=now"],
-                               capture_output=True, timeout=60)
+            record = next((line for line in info.splitlines()
+                           if f"ArrayTaskId={job.split('_')[1]} " in line), "")
+            if "JobState=PENDING" in record and "Reason=BeginTime" in record:
+                pending_since.setdefault(job, time.monotonic())
+                if time.monotonic() - pending_since[job] > 5:
+                    subprocess.run(["scontrol", "update", f"jobid={job}", "StartTime=now"],
+                                   capture_output=True, timeout=60)
         time.sleep(1.0)
     driver.join(timeout=1.0)
     assert not driver.is_alive(), "the sweep did not finish in time"

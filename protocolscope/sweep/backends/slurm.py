@@ -52,6 +52,9 @@ SLURM_DIR = "slurm"
 JOBS_FILE = "jobs.json"
 #: seconds between two looks of the driver at its jobs
 POLL_S = 2.0
+#: seconds a job Slurm calls COMPLETED has to show its result file (a shared filesystem
+#: may show it late) before it counts as failed
+RESULT_WAIT_S = 60.0
 #: Slurm job states, by what they mean for a task
 _RUNNING = {"RUNNING", "CONFIGURING", "COMPLETING", "SUSPENDED", "STAGE_OUT", "SIGNALING",
             "RESIZING"}
@@ -352,6 +355,7 @@ class _Job:
     state: str = "pending"
     restarts: int = 0
     seen_at: float = field(default_factory=time.monotonic)
+    completed_at: float | None = None  # when Slurm first said COMPLETED without a result
 
     @property
     def job_id(self) -> str:
@@ -382,7 +386,8 @@ class SlurmBackend(Backend):
         o = self.options
         where = f"partition {o.partition}" if o.partition else "the default partition"
         mem = f", {o.mem} each" if o.mem else ""
-        return f"Slurm, {n_tasks} array tasks on {where}, time limit {o.time}{mem}"
+        return (f"Slurm, {n_tasks} array tasks on {where}, time limit "
+                f"{parse_time(o.time)} min{mem}")
 
     def population_split(self) -> int:
         """One Slurm task per population, unless ``--workers`` asks for that many tasks."""
@@ -465,6 +470,10 @@ class SlurmBackend(Backend):
                 if state == "failed" and info is None and \
                         time.monotonic() - job.seen_at < 3 * POLL_S:
                     continue  # just submitted: Slurm may not list it for a moment
+                if info is not None and info.state == "COMPLETED" and not has_result:
+                    job.completed_at = job.completed_at or time.monotonic()
+                    if time.monotonic() - job.completed_at > RESULT_WAIT_S:
+                        state = "failed"  # it ended well but left no result
                 restarts = info.restarts if info is not None else job.restarts
                 if (state, restarts) != (job.state, job.restarts):
                     job.state, job.restarts = state, restarts
