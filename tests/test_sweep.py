@@ -302,3 +302,33 @@ def test_resumed_tensorboard_run_drops_events_after_its_checkpoint(tmp_path):
     scalars = events.Scalars("test_normalised")
     assert [e.step for e in scalars] == [10, 20, 30]
     assert scalars[-1].value != 999.0
+
+
+def test_backend_choices_and_run_option_defaults_come_from_the_code(monkeypatch, capsys):
+    import inspect
+
+    from protocolscope.cli import build_parser
+    from protocolscope.runoptions import RunOptions
+    from protocolscope.sweep.backends import BACKENDS, LocalBackend
+
+    args = build_parser().parse_args(["sweep", "s.toml", "--out", "o"])
+    assert (args.backend, args.workers, args.address) == ("local", None, None)
+    defaults = {name: inspect.signature(train).parameters[name].default
+                for name in ("checkpoint_every", "checkpoint_seconds", "snapshot_every",
+                             "tensorboard", "force")}
+    assert RunOptions.from_args(args).to_dict() == RunOptions().to_dict() == defaults
+    train_args = build_parser().parse_args(["train", "parity", "--out", "o",
+                                            "--checkpoint-seconds", "5", "--force"])
+    assert RunOptions.from_args(train_args) == RunOptions(checkpoint_seconds=5.0, force=True)
+
+    class Elsewhere(LocalBackend):
+        name = "elsewhere"
+
+    monkeypatch.setitem(BACKENDS, "elsewhere", Elsewhere)
+    assert build_parser().parse_args(["sweep", "s.toml", "--out", "o", "--backend",
+                                      "elsewhere"]).backend == "elsewhere"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["sweep", "s.toml", "--out", "o", "--backend", "nope"])
+    assert capsys.readouterr().err.strip() == (
+        "protocolscope: error: argument --backend: invalid choice: 'nope' (choose from "
+        "'local', 'ray', 'slurm', 'elsewhere')")
