@@ -24,13 +24,8 @@ from protocolscope.errors import ProtocolscopeError
 from protocolscope.memory import check_held_at_once, parse_mem, slurm_allocation
 from protocolscope.rundir import read_metrics
 from protocolscope.sweep import load_spec, parse_spec, run_sweep
-from protocolscope.sweep.backends.slurm import (
-    JobInfo,
-    SlurmOptions,
-    _log_reason,
-    parse_time,
-    task_state,
-)
+from protocolscope.sweep.backends.slurm import JobInfo, _log_reason, task_state
+from protocolscope.sweep.slurm_options import SlurmOptions, parse_time
 from protocolscope.sweep.task import RunTask, Task
 
 BASE = {"game": "parity", "hidden": 16, "eval_every": 50, "eval_episodes": 20}

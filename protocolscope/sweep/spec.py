@@ -6,7 +6,7 @@ base, less the runs an ``[[exclude]]`` table matches, plus the runs of each
 ``[[include]]`` table.  Every run gets a deterministic directory under the sweep
 directory, named by its grid values (or the spec's ``name`` template).  An optional
 ``[slurm]`` table holds the Slurm backend's options
-(:class:`~protocolscope.sweep.backends.slurm.SlurmOptions`).
+(:class:`~protocolscope.sweep.slurm_options.SlurmOptions`).
 """
 
 from __future__ import annotations
@@ -199,7 +199,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>", text: str = "") -> 
     slurm = data.get("slurm", {})
     require(isinstance(slurm, dict), f"{source}: slurm must be a table ([slurm])")
     if slurm:
-        from protocolscope.sweep.backends.slurm import SlurmOptions
+        from protocolscope.sweep.slurm_options import SlurmOptions
 
         SlurmOptions.from_table(slurm, source)  # checked now, used by --backend slurm
     return SweepSpec(source=source, keys=tuple(keys), runs=tuple(runs), text=text,

@@ -11,7 +11,8 @@ from protocolscope.errors import require
 from protocolscope.sweep.backends.base import STATES, Backend, BackendContext
 from protocolscope.sweep.backends.local import LocalBackend
 from protocolscope.sweep.backends.ray import RayBackend
-from protocolscope.sweep.backends.slurm import SlurmBackend, SlurmOptions
+from protocolscope.sweep.backends.slurm import SlurmBackend
+from protocolscope.sweep.slurm_options import SlurmOptions
 
 #: name -> backend class, the default first
 BACKENDS: dict[str, type[Backend]] = {cls.name: cls for cls in (LocalBackend, RayBackend,
