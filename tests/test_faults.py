@@ -540,9 +540,12 @@ def test_a_sigtermed_sweep_driver_stops_its_workers_after_a_checkpoint_and_the_r
     driver.send_signal(signal.SIGTERM)
     _, err = driver.communicate(timeout=60)
     assert driver.returncode == 143
-    assert "Traceback" not in err and err.strip().splitlines()[-1] == (
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and (
         "protocolscope: stopped by SIGTERM: the runs in flight checkpoint their epoch and "
-        "stop; run the sweep again to resume them")
+        "stop; run the sweep again to resume them") in lines
+    stops = sorted(line for line in lines if "training stopped on request" in line)
+    assert [line.split(":")[1].strip() for line in stops] == sorted(RUNS)  # one per worker
     deadline = time.time() + 15
     while any(_running(pid) for pid in family) and time.time() < deadline:
         time.sleep(0.1)
@@ -550,6 +553,9 @@ def test_a_sigtermed_sweep_driver_stops_its_workers_after_a_checkpoint_and_the_r
     for run in RUNS:
         epoch = load_checkpoint(crashed / run / "checkpoint.pt").epoch
         assert seen[run] <= epoch < KILL_BASE["epochs"], (run, seen, epoch)
+        assert f"protocolscope: {run}: stopped by SIGTERM: training stopped on request at " \
+               f"epoch {epoch}; {crashed / run} holds epoch {epoch}, continue with --resume" \
+               in lines
     rerun = subprocess.Popen(_cli(*sweep))
     for hidden, run in zip((8, 12), RUNS, strict=True):
         train(TrainConfig(**KILL_BASE, hidden=hidden), tmp_path / run, quiet=True)

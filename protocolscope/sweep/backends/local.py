@@ -94,10 +94,15 @@ def _watch_driver(driver_pid: int, start: str | None) -> None:
 
 
 def _local_task(task: Task) -> list[RunResult]:
-    """A task in a pool worker; a worker whose stop signal came in exits (checkpointed)."""
+    """A task in a pool worker; a worker whose stop signal came in exits (checkpointed),
+    with one line per stopped run."""
     results = run_task(task)
     status = signals.exit_status()
     if status is not None:
+        for result in results:
+            if result.status == "stopped":
+                print(f"protocolscope: {result.name}: {result.error}", file=sys.stderr,
+                      flush=True)
         os._exit(status)
     return results
 
