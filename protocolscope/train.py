@@ -38,6 +38,7 @@ from protocolscope.rundir import (  # noqa: F401 - also importable from here, as
     member_dir,
     read_metrics,
 )
+from protocolscope.runoptions import CHECKPOINT_SECONDS, RunOptions  # noqa: F401 - as before
 from protocolscope.storage import git_revision
 from protocolscope.version import __version__
 
@@ -46,8 +47,6 @@ EVAL_SEED_OFFSET = 1_000_003
 #: validation episodes too: another generator, on the training split (docs/rundir.md)
 VALID_SEED_OFFSET = 2_000_029
 VALID_SPLIT = "train"
-#: default bound on the wall time between two checkpoints: a crash loses at most this much
-CHECKPOINT_SECONDS = 120.0
 _clock = time.monotonic  # the checkpoint cadence's clock (a test may replace it)
 _stop = threading.Event()  # set by request_stop(), e.g. from a signal handler
 _active = [0]  # train() calls in progress in this process
@@ -89,58 +88,30 @@ class TrainResult:
         return self.history[-1] if self.history else {}
 
 
-@dataclass(frozen=True)
-class RunOptions:
-    """How :func:`train` runs and keeps a run, apart from what it trains (the config).
-
-    ``checkpoint_every`` (epochs) is rounded up to a multiple of ``eval_every``; a
-    checkpoint is also written at the end and at least every ``checkpoint_seconds``.
-    ``snapshot_every`` (epochs, 0: off) keeps an inference-only checkpoint of every
-    evaluation whose epoch is a multiple of it, in ``snapshots/``.  ``progress`` shows a
-    tqdm bar (default: only when stderr is a terminal and not ``quiet``).
-    ``tensorboard`` also logs the metrics.csv scalars to ``tensorboard/``.  ``force``
-    starts a configuration whose estimated peak memory exceeds the available memory.
-    """
-
-    resume: bool = False
-    overwrite: bool = False
-    checkpoint_every: int = 1000
-    snapshot_every: int = 0
-    quiet: bool = False
-    progress: bool | None = None
-    tensorboard: bool = False
-    checkpoint_seconds: float = CHECKPOINT_SECONDS
-    force: bool = False
-
-    def validate(self, has_out: bool) -> None:
-        require(isinstance(self.checkpoint_every, int) and self.checkpoint_every > 0,
-                f"checkpoint_every must be a positive integer, got {self.checkpoint_every!r}")
-        require(isinstance(self.snapshot_every, int) and self.snapshot_every >= 0,
-                f"snapshot_every must be a non-negative integer, got {self.snapshot_every!r}")
-        seconds = self.checkpoint_seconds
-        require(isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
-                and math.isfinite(seconds) and seconds > 0,
-                f"checkpoint_seconds must be a finite number > 0, got {seconds!r}")
-        require(not self.snapshot_every or has_out, "snapshots need an output directory")
-        require(has_out or not self.resume, "resume needs an output directory")
-        require(has_out or not self.tensorboard, "tensorboard needs an output directory")
-
-
 def train(
     config: TrainConfig,
     out_dir: str | Path | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    quiet: bool = False,
+    progress: bool | None = None,
     **options: Any,
 ) -> TrainResult:
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
 
-    ``options`` are the fields of :class:`RunOptions` (``resume``, ``overwrite``,
-    ``checkpoint_every``, ...).  The configuration's estimated peak memory
-    (:func:`protocolscope.memory.check_memory`) must fit in the memory available now,
-    unless ``force``.  :func:`request_stop` makes a running call checkpoint and raise
-    :class:`TrainingStopped`.
+    ``resume`` continues from ``out_dir``'s checkpoint, ``overwrite`` replaces what is
+    there; ``progress`` shows a tqdm bar (default: only when stderr is a terminal and
+    not ``quiet``).  ``options`` are the fields of
+    :class:`~protocolscope.runoptions.RunOptions` (``checkpoint_every``,
+    ``checkpoint_seconds``, ``snapshot_every``, ``tensorboard``, ``force``).  The
+    configuration's estimated peak memory (:func:`protocolscope.memory.check_memory`)
+    must fit in the memory available now, unless ``force``.  :func:`request_stop` makes
+    a running call checkpoint and raise :class:`TrainingStopped`.
     """
     outs = [Path(out_dir)] if out_dir is not None else [None]
-    return _train_runs([config], outs, _run_options(options, "train"))[0]
+    return _train_runs([config], outs, _run_options(options, "train"), resume=resume,
+                       overwrite=overwrite, quiet=quiet, progress=progress)[0]
 
 
 def _run_options(options: dict[str, Any], caller: str) -> RunOptions:
@@ -156,6 +127,10 @@ def train_population(
     out_dir: str | Path | None = None,
     *,
     out_dirs: Sequence[str | Path] | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    quiet: bool = False,
+    progress: bool | None = None,
     **options: Any,
 ) -> list[TrainResult]:
     """Train ``config`` once per seed, as one population (docs/population.md).
@@ -180,16 +155,21 @@ def train_population(
         outs = [member_dir(out_dir, s) for s in seeds]
     else:
         outs = [None] * len(seeds)
-    return _train_runs(configs, outs, _run_options(options, "train_population"))
+    return _train_runs(configs, outs, _run_options(options, "train_population"),
+                       resume=resume, overwrite=overwrite, quiet=quiet, progress=progress)
 
 
-def _train_runs(configs: list[TrainConfig], outs: list[Path | None],
-                options: RunOptions) -> list[TrainResult]:
+def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: RunOptions, *,
+                resume: bool, overwrite: bool, quiet: bool,
+                progress: bool | None) -> list[TrainResult]:
     """Check the arguments, lock every run directory, then :func:`_train`."""
     for config in configs:
         config.validate()
     device = resolve(configs[0].device)  # a missing CUDA device: before anything is written
-    options.validate(has_out=outs[0] is not None)
+    has_out = outs[0] is not None
+    require(not options.snapshot_every or has_out, "snapshots need an output directory")
+    require(has_out or not resume, "resume needs an output directory")
+    require(has_out or not options.tensorboard, "tensorboard needs an output directory")
     summary_writer = rundir.summary_writer_class() if options.tensorboard else None
     check_memory(configs[0], force=options.force, members=len(configs))  # before any write
     locks: list[RunLock] = []
@@ -197,8 +177,7 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None],
     try:
         for config, out in zip(configs, outs, strict=True):
             if out is not None:
-                lock, member_resume = rundir.open_run_dir(out, options.resume,
-                                                          options.overwrite, config)
+                lock, member_resume = rundir.open_run_dir(out, resume, overwrite, config)
                 locks.append(lock)
                 resumes.append(member_resume)
             else:
@@ -209,7 +188,8 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None],
         _active[0] += 1
         try:
             with on_device(device):  # every tensor of the runs is created there
-                return _train(configs, outs, resumes[0], options, summary_writer)
+                return _train(configs, outs, resumes[0], options, summary_writer,
+                              quiet=quiet, progress=progress)
         finally:
             _active[0] -= 1
     finally:
@@ -233,7 +213,8 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
 
 
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
-           options: RunOptions, summary_writer: Any) -> list[TrainResult]:
+           options: RunOptions, summary_writer: Any, *, quiet: bool,
+           progress: bool | None) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
     locked: an epoch of the algorithm, every ``eval_every`` epochs an evaluation that is
     logged, and a checkpoint when one is due.  The run directories' files are
@@ -242,7 +223,7 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
     torch.set_num_threads(config.threads)
     runs = _start(configs, outs, resume)
     every = max(1, math.ceil(options.checkpoint_every / config.eval_every)) * config.eval_every
-    bar = _progress_bar(config, len(configs), runs.epoch, options.quiet, options.progress)
+    bar = _progress_bar(config, len(configs), runs.epoch, quiet, progress)
     writers = [rundir.open_summary_writer(summary_writer, out, runs.epoch + 1)
                if summary_writer is not None else None for out in outs]
     t0, last_save, stopped_at = time.perf_counter(), _clock(), None

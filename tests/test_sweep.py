@@ -12,7 +12,7 @@ import pytest
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.sweep import group_populations, load_spec, run_one, run_sweep
+from protocolscope.sweep import RunTask, group_populations, load_spec, run_one, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -273,10 +273,8 @@ def test_a_worker_skips_a_finished_run_it_sees(local_sweep):
     """With Ray the driver may not see the run directories; the worker plans each run."""
     spec, out, _ = local_sweep
     run = load_spec(spec).runs[1]
-    result = run_one({"name": run.name, "config": run.config.to_dict(),
-                      "out": str(out / run.name), "checkpoint_every": 1000,
-                      "tensorboard": False})
-    assert (result["status"], result["final_epoch"], result["error"]) == ("skipped", 20, "")
+    result = run_one(RunTask(name=run.name, config=run.config.to_dict(), out=str(out / run.name)))
+    assert (result.status, result.summary["final_epoch"], result.error) == ("skipped", 20, "")
 
 
 def test_the_spec_in_the_docs_parses(tmp_path):
@@ -304,3 +302,30 @@ def test_resumed_tensorboard_run_drops_events_after_its_checkpoint(tmp_path):
     scalars = events.Scalars("test_normalised")
     assert [e.step for e in scalars] == [10, 20, 30]
     assert scalars[-1].value != 999.0
+
+
+def test_backend_choices_and_run_option_defaults_come_from_the_code(monkeypatch, capsys):
+    from protocolscope.cli import build_parser
+    from protocolscope.runoptions import RunOptions
+    from protocolscope.sweep.backends import BACKENDS, LocalBackend
+
+    args = build_parser().parse_args(["sweep", "s.toml", "--out", "o"])
+    assert (args.backend, args.workers, args.address) == ("local", None, None)
+    assert RunOptions.from_args(args) == RunOptions()  # the flags' defaults are the record's
+    assert set(RunOptions().to_dict()) == {"checkpoint_every", "checkpoint_seconds",
+                                           "snapshot_every", "tensorboard", "force"}
+    train_args = build_parser().parse_args(["train", "parity", "--out", "o",
+                                            "--checkpoint-seconds", "5", "--force"])
+    assert RunOptions.from_args(train_args) == RunOptions(checkpoint_seconds=5.0, force=True)
+
+    class Elsewhere(LocalBackend):
+        name = "elsewhere"
+
+    monkeypatch.setitem(BACKENDS, "elsewhere", Elsewhere)
+    assert build_parser().parse_args(["sweep", "s.toml", "--out", "o", "--backend",
+                                      "elsewhere"]).backend == "elsewhere"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["sweep", "s.toml", "--out", "o", "--backend", "nope"])
+    assert capsys.readouterr().err.strip() == (
+        "protocolscope: error: argument --backend: invalid choice: 'nope' (choose from "
+        "'local', 'ray', 'slurm', 'elsewhere')")
