@@ -83,8 +83,9 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("game", metavar="GAME", help=f"one of: {', '.join(GAMES)}")
     p.add_argument("--preset", choices=tuple(PRESETS), default=None,
                    help="a named combination of the fields below, explicit flags win: "
-                        "'paper' (the paper's text), 'original' (the original code's first "
-                        "public release); docs/learners.md")
+                        "'paper' (the paper's text), 'original' (the original code's final "
+                        "release), 'first-release' (its first public commit); "
+                        "docs/learners.md")
     p.add_argument("--method", choices=METHODS, default=argparse.SUPPRESS,
                    help="dial, rial or nocomm (default: dial)")
     p.add_argument("--no-sharing", dest="share_parameters", action="store_false",
@@ -109,15 +110,22 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
                        help=text)
 
 
-def add_rollout_flags(p: argparse.ArgumentParser) -> None:
+def add_rollout_flags(p: argparse.ArgumentParser, evaluate: bool = False) -> None:
     """What ``evaluate`` and ``sample`` share: a checkpoint and which episodes to play."""
     p.add_argument("checkpoint", metavar="CKPT")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=seed_value, default=0)
     p.add_argument("--split", choices=("train", "test"), default="test",
                    help="MNIST digits: held-out (test, default) or training")
-    p.add_argument("--channel", choices=("discrete", "training"), default="discrete",
-                   help="DIAL channel: thresholded (execution) or noisy (training)")
+    if evaluate:
+        p.add_argument("--channel", choices=("discrete", "training", "continuous"),
+                       default=None,
+                       help="DIAL channel: thresholded (execution), noisy (training) or "
+                            "the noiseless training channel ('continuous', the original's "
+                            "first release); default: the checkpoint's test_channel")
+    else:
+        p.add_argument("--channel", choices=("discrete", "training"), default="discrete",
+                       help="DIAL channel: thresholded (execution) or noisy (training)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default: cpu)")
 
 
@@ -438,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("evaluate", help="greedy evaluation of a checkpoint, as JSON")
-    add_rollout_flags(p)
+    add_rollout_flags(p, evaluate=True)
     p.add_argument("--bn-eval", choices=("running", "batch"), default=None,
                    help="batch norm statistics at evaluation (default: the checkpoint's)")
     p.add_argument("--recalibrate", action="store_true",

@@ -77,6 +77,24 @@ class CNetSpec:
     input_bn: bool = False  # batch norm on the image pixels before TaskNet (the original's)
     bn_eval: str = "running"  # "batch": eval mode normalises with the batch's statistics
     population: int = 1  # S independent runs stacked on the group axis (population.py)
+    # the original code's network (docs/learners.md, "Where the original code differs")
+    bn_gamma_init: str = "one"  # "uniform": every batch norm scale starts U(0, 1) (Torch7)
+    bn_stats: str = "pooled"  # "per-agent": statistics over each agent's B rows (shared mode)
+    receiver_layout: str = "slot"  # "full": the n x bits channel, own slot zeroed (2 agents)
+    message_one_hot: bool = False  # RIAL: MsgNet = Linear(one-hot(message)), no batch norm
+    gru: str = "pytorch"  # "torch7": candidate tanh(W x + U (r * h)), code/module/GRU.lua
+
+    @property
+    def bn_split(self) -> int:
+        """Row-interleaved sub-batches each batch norm keeps apart: n agents with
+        ``bn_stats="per-agent"`` in shared mode, else 1 (NS groups are per agent already)."""
+        return self.n_agents if self.bn_stats == "per-agent" and self.share_parameters else 1
+
+    @property
+    def message_width(self) -> int:
+        """Features of MsgNet's input: bits (or 2**bits one-hot) per slot, n slots "full"."""
+        per_slot = 2**self.message_bits if self.message_one_hot else self.message_bits
+        return per_slot * (self.n_agents if self.receiver_layout == "full" else 1)
 
     @property
     def member_groups(self) -> int:
@@ -137,24 +155,53 @@ def _batch_norm(x: Tensor, mean: Tensor, var: Tensor, weight: Tensor, bias: Tens
     return F.batch_norm(x, mean, var, weight, bias, training, momentum, eps)
 
 
-class GroupBatchNorm(nn.Module):
-    """Batch norm with separate statistics and affine parameters per group."""
+def split_columns(x: Tensor, split: int) -> Tensor:
+    """(G, R, F) rows -> (R / split, G * split * F) columns: each group's rows hold
+    ``split`` interleaved sub-batches (shared mode: row b * n + a is agent a), and every
+    (group, sub-batch, feature) gets its own column, so batch norm keeps them apart."""
+    g, r, f = x.shape
+    return x.view(g, r // split, split, f).permute(1, 0, 2, 3).reshape(r // split, -1)
 
-    def __init__(self, groups: int, features: int, batch_stats_at_eval: bool = False) -> None:
+
+def merge_columns(y: Tensor, groups: int, split: int) -> Tensor:
+    """The inverse of :func:`split_columns`: (R / split, G * split * F) -> (G, R, F)."""
+    rows = y.shape[0]
+    return y.view(rows, groups, split, -1).permute(1, 0, 2, 3).reshape(groups, rows * split, -1)
+
+
+def shared_affine(p: Tensor, groups: int, split: int) -> Tensor:
+    """A (G * F) scale or shift repeated over ``split`` sub-batches: (G * split * F)."""
+    return p if split == 1 else p.view(groups, 1, -1).expand(-1, split, -1).reshape(-1)
+
+
+class GroupBatchNorm(nn.Module):
+    """Batch norm with separate statistics and affine parameters per group.
+
+    ``split > 1`` (``bn_stats="per-agent"``) keeps separate statistics for each of the
+    ``split`` row-interleaved sub-batches of a group (each agent's B rows), with the
+    scale and shift shared, as the original code's per-(step, agent) network copies.
+    """
+
+    def __init__(self, groups: int, features: int, batch_stats_at_eval: bool = False,
+                 split: int = 1) -> None:
         super().__init__()
-        self.groups, self.features = groups, features
+        self.groups, self.features, self.split = groups, features, split
         self.batch_stats_at_eval = batch_stats_at_eval
         self.bn = nn.BatchNorm1d(groups * features)
+        if split > 1:  # statistics per (group, sub-batch, feature); parameters per group
+            self.bn.running_mean = torch.zeros(groups * split * features)
+            self.bn.running_var = torch.ones(groups * split * features)
 
     def forward(self, x: Tensor) -> Tensor:  # (G, R, F)
         g, r, f = x.shape
-        bn = self.bn
-        y = _batch_norm(x.transpose(0, 1).reshape(r, g * f), bn.running_mean, bn.running_var,
-                        bn.weight, bn.bias, self.training, self.batch_stats_at_eval,
+        bn, k = self.bn, self.split
+        cols = x.transpose(0, 1).reshape(r, g * f) if k == 1 else split_columns(x, k)
+        y = _batch_norm(cols, bn.running_mean, bn.running_var, shared_affine(bn.weight, g, k),
+                        shared_affine(bn.bias, g, k), self.training, self.batch_stats_at_eval,
                         bn.momentum, bn.eps)
         if self.training:  # what nn.BatchNorm1d counts (unused: momentum is set)
             bn.num_batches_tracked.add_(1)
-        return y.view(r, g, f).transpose(0, 1)
+        return y.view(r, g, f).transpose(0, 1) if k == 1 else merge_columns(y, g, k)
 
 
 class StepBatchNorm(nn.Module):
@@ -170,26 +217,33 @@ class StepBatchNorm(nn.Module):
     """
 
     def __init__(self, groups: int, features: int, n_steps: int,
-                 batch_stats_at_eval: bool = False) -> None:
+                 batch_stats_at_eval: bool = False, split: int = 1) -> None:
         super().__init__()
         self.momentum, self.eps = 0.1, 1e-5
+        self.groups, self.split = groups, split  # split: as GroupBatchNorm's
         self.batch_stats_at_eval = batch_stats_at_eval
         self.weight = nn.Parameter(torch.ones(groups * features))
         self.bias = nn.Parameter(torch.zeros(groups * features))
-        self.register_buffer("running_mean", torch.zeros(n_steps, groups * features))
-        self.register_buffer("running_var", torch.ones(n_steps, groups * features))
+        columns = groups * split * features
+        self.register_buffer("running_mean", torch.zeros(n_steps, columns))
+        self.register_buffer("running_var", torch.ones(n_steps, columns))
 
     def forward(self, x: Tensor, step: int) -> Tensor:  # (G, R, F)
         g, r, f = x.shape
+        if self.split > 1:
+            return merge_columns(self.normalise(split_columns(x, self.split), step), g,
+                                 self.split)
         return self.normalise(x.transpose(0, 1).reshape(r, g * f), step).view(
             r, g, f).transpose(0, 1)
 
     def normalise(self, x: Tensor, step: int) -> Tensor:
-        """One step's (R, G*F) messages, groups side by side in the columns."""
+        """One step's (R, G*F) messages, groups side by side in the columns (with
+        ``split > 1``: (R / split, G*split*F), :func:`split_columns`)."""
         step = min(step, self.running_mean.shape[0] - 1)
-        return _batch_norm(x, self.running_mean[step], self.running_var[step], self.weight,
-                           self.bias, self.training, self.batch_stats_at_eval,
-                           self.momentum, self.eps)
+        g, k = self.groups, self.split
+        return _batch_norm(x, self.running_mean[step], self.running_var[step],
+                           shared_affine(self.weight, g, k), shared_affine(self.bias, g, k),
+                           self.training, self.batch_stats_at_eval, self.momentum, self.eps)
 
 
 def gru_gates(gi: Tensor, gh: Tensor, h: Tensor | None) -> Tensor:
@@ -211,12 +265,37 @@ def gru_gates(gi: Tensor, gh: Tensor, h: Tensor | None) -> Tensor:
     return torch.lerp(n, n.new_zeros(()) if h is None else h, z)
 
 
-class GroupGRUCell(nn.Module):
-    """A GRU cell (PyTorch's gate order r, z, n) with per-group weights."""
+def gru_gates_torch7(gi: Tensor, h: Tensor | None, w_rz: Tensor, b_rz: Tensor, w_n: Tensor,
+                     b_n: Tensor) -> Tensor:
+    """The original code's GRU cell (code/module/GRU.lua): the reset gate acts on the
+    state before the recurrent matmul, ``n = tanh(i_n + W_hn (r * h) + b_hn)``, where
+    PyTorch's computes ``tanh(i_n + r * (W_hn h + b_hn))`` (:func:`gru_gates`).
 
-    def __init__(self, groups: int, d_in: int, hidden: int) -> None:
+    ``gi`` is the input projection (biases included, gate order r, z, n); ``w_rz`` /
+    ``b_rz`` are the recurrent weights and bias of r and z, ``w_n`` / ``b_n`` those of
+    the candidate.  ``h=None`` is the zero state: ``r * h = 0``, so the candidate gets
+    ``b_hn`` whole (PyTorch's gets ``r * b_hn``).  GRU.lua's ``z * n + (1 - z) * h`` is
+    this cell with the update gate's sign flipped, a relabelling of its weights, so
+    PyTorch's interpolation is kept.
+    """
+    i_rz, i_n = gi.split([2 * w_n.shape[-1], w_n.shape[-1]], dim=-1)
+    if h is None:
+        r_and_z = torch.sigmoid(i_rz + b_rz)
+        z = r_and_z.chunk(2, dim=-1)[1]
+        n = torch.tanh(i_n + b_n)
+        return torch.lerp(n, n.new_zeros(()), z)
+    r, z = torch.sigmoid(i_rz + group_affine(b_rz, h, w_rz)).chunk(2, dim=-1)
+    n = torch.tanh(i_n + group_affine(b_n, r * h, w_n))
+    return torch.lerp(n, h, z)
+
+
+class GroupGRUCell(nn.Module):
+    """A GRU cell (PyTorch's gate order r, z, n) with per-group weights; ``variant``
+    ``"torch7"`` is the original code's cell (:func:`gru_gates_torch7`)."""
+
+    def __init__(self, groups: int, d_in: int, hidden: int, variant: str = "pytorch") -> None:
         super().__init__()
-        self.hidden = hidden
+        self.hidden, self.variant = hidden, variant
         self.w_ih = _uniform((groups, d_in, 3 * hidden), hidden)
         self.w_hh = _uniform((groups, hidden, 3 * hidden), hidden)
         self.b_ih = _uniform((groups, 1, 3 * hidden), hidden)
@@ -232,8 +311,18 @@ class GroupGRUCell(nn.Module):
         zero and its matmul (forward and backward) is skipped, ~7 % of a Switch n=3
         epoch's FLOPs (docs/performance.md).
         """
+        if self.variant == "torch7":
+            return gru_gates_torch7(gi, h, *self.torch7_weights())
         gh = self.b_hh if h is None else group_affine(self.b_hh, h, self.w_hh)
         return gru_gates(gi, gh, h)
+
+    def torch7_weights(self, squeeze: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(w_rz, b_rz, w_n, b_n): the recurrent weights split for :func:`gru_gates_torch7`;
+        ``squeeze`` drops the group axis (one group, :class:`CNetStepper`'s rows)."""
+        two = 2 * self.hidden
+        w, b = (self.w_hh.squeeze(0), self.b_hh.squeeze(0)) if squeeze else (self.w_hh,
+                                                                            self.b_hh)
+        return w[..., :two], b[..., :two], w[..., two:], b[..., two:]
 
 
 class CNet(nn.Module):
@@ -258,22 +347,39 @@ class CNet(nn.Module):
         self.lookup = nn.Parameter(torch.randn(g * total, hdim))
         require(spec.bn_eval in ("running", "batch"),
                 f"bn_eval must be 'running' or 'batch', got {spec.bn_eval!r}")
-        batch_stats = spec.bn_eval == "batch"
+        for name, allowed in (("bn_gamma_init", ("one", "uniform")),
+                              ("bn_stats", ("pooled", "per-agent")),
+                              ("receiver_layout", ("slot", "full")),
+                              ("gru", ("pytorch", "torch7"))):
+            require(getattr(spec, name) in allowed, f"{name} must be one of "
+                    f"{', '.join(allowed)}, got {getattr(spec, name)!r}")
+        require(spec.receiver_layout == "slot" or spec.n_agents == 2,
+                "receiver_layout 'full' needs a two-agent game (each agent hears the other)")
+        batch_stats, split = spec.bn_eval == "batch", spec.bn_split
         if spec.obs_kind == "image":
             d_img = math.prod(spec.obs_shape)
             if spec.input_bn:
-                self.input_bn = GroupBatchNorm(g, d_img, batch_stats)
+                self.input_bn = GroupBatchNorm(g, d_img, batch_stats, split)
             self.task_fc1 = GroupLinear(g, d_img, hdim)
-            self.task_bn = GroupBatchNorm(g, hdim, batch_stats)
+            self.task_bn = GroupBatchNorm(g, hdim, batch_stats, split)
             self.task_fc2 = GroupLinear(g, hdim, hdim)
         if spec.listens:
-            self.msg_bn = StepBatchNorm(g, spec.message_bits, spec.n_steps, batch_stats)
-            self.msg_fc = GroupLinear(g, spec.message_bits, hdim)
-        self.gru1 = GroupGRUCell(g, hdim, hdim)
-        self.gru2 = GroupGRUCell(g, hdim, hdim)
+            if not spec.message_one_hot:
+                self.msg_bn = StepBatchNorm(g, spec.message_width, spec.n_steps, batch_stats,
+                                            split)
+            self.msg_fc = GroupLinear(g, spec.message_width, hdim)
+        self.gru1 = GroupGRUCell(g, hdim, hdim, spec.gru)
+        self.gru2 = GroupGRUCell(g, hdim, hdim, spec.gru)
         self.out_fc1 = GroupLinear(g, hdim, hdim)
         self.out_fc2 = GroupLinear(g, hdim, spec.n_actions + spec.message_outputs)
         self._agent_index: dict[int, Tensor] = {}
+        if spec.bn_gamma_init == "uniform":  # Torch7's BatchNormalization:reset()
+            with torch.no_grad():
+                for module in self.modules():
+                    if isinstance(module, GroupBatchNorm):
+                        module.bn.weight.uniform_(0.0, 1.0)
+                    elif isinstance(module, StepBatchNorm):
+                        module.weight.uniform_(0.0, 1.0)
         if spec.identical_init:
             self._copy_group_zero()
 
@@ -369,6 +475,29 @@ class CNet(nn.Module):
             else:
                 module._buffers[leaf] = view
         return single.train(self.training)
+
+    def message_features(self, incoming: Tensor, step: int) -> Tensor:
+        """MsgNet's input from the (B, n, bits) messages received: the bits as they are
+        (default); with ``message_one_hot`` the one-hot of the message index (zeros at
+        step 0, when nothing was sent: comm.lua's RIAL channel); with
+        ``receiver_layout="full"`` agent a's (B, 2, n * width) row holds its partner's
+        message in the partner's slot and zeros in its own (comm.lua zeroes
+        ``comm[{{}, {i}}]``), so each agent reads through its own Linear columns."""
+        spec = self.spec
+        x = incoming
+        if spec.message_one_hot:
+            size = 2**spec.message_bits
+            if step == 0:
+                x = incoming.new_zeros(*incoming.shape[:-1], size)
+            else:
+                weights = 2 ** torch.arange(spec.message_bits, device=incoming.device)
+                index = (incoming.round().long() * weights).sum(-1)
+                x = F.one_hot(index, size).to(incoming.dtype)
+        if spec.receiver_layout == "full":  # slot j of agent a: x_a if j is a's partner
+            b, n, w = x.shape
+            partner = 1.0 - torch.eye(n, dtype=x.dtype, device=x.device)
+            x = (x.unsqueeze(2) * partner.view(1, n, n, 1)).reshape(b, n, n * w)
+        return x
 
     # ----------------------------------------------------------------- forward
     def stepper(self) -> CNetStepper:
@@ -470,9 +599,14 @@ class CNetStepper:
         self.offsets = torch.tensor(offsets, device=device)
         if not flat:
             self.offsets = self.offsets + (torch.arange(g, device=device) * vocab).view(g, 1, 1)
-        self.gru1 = (lay(net.gru1.w_hh), lay(net.gru1.b_hh))
+        self.torch7 = spec.gru == "torch7"
+        if self.torch7:  # the recurrent weights split once per rollout, not per step
+            self.gru1 = net.gru1.torch7_weights(squeeze=flat)
+            self.gru2 = net.gru2.torch7_weights(squeeze=flat)
+        else:
+            self.gru1 = (lay(net.gru1.w_hh), lay(net.gru1.b_hh))
+            self.gru2 = (lay(net.gru2.w_hh), lay(net.gru2.b_hh))
         self.gru2_in = (lay(net.gru2.w_ih), lay(net.gru2.b_ih))
-        self.gru2 = (lay(net.gru2.w_hh), lay(net.gru2.b_hh))
         self.out1 = (lay(net.out_fc1.weight), lay(net.out_fc1.bias))
         self.out2 = (lay(net.out_fc2.weight), lay(net.out_fc2.bias))
 
@@ -542,24 +676,39 @@ class CNetStepper:
             agents = net._agents(b)
         else:
             require(spec.share_parameters, "agents= needs one group of weights: use for_agent(a)")
+        require(spec.bn_split == 1 or agents.shape[1] == spec.n_agents,
+                "bn_stats 'per-agent' normalises every agent's rows apart: run all agents")
         incoming_rows = None
         if spec.listens:
-            if self.flat:
-                incoming_rows = net.msg_bn.normalise(incoming.reshape(-1, incoming.shape[-1]),
-                                                     step)
+            x = incoming
+            if spec.message_one_hot or spec.receiver_layout != "slot":
+                x = net.message_features(incoming, step)
+            width = x.shape[-1]
+            if spec.message_one_hot:  # no batch norm: Linear(one-hot) as comm.lua's RIAL
+                incoming_rows = x.reshape(-1, width) if self.flat else net.to_groups(x)
+            elif self.flat and spec.bn_split > 1:  # (B, n * F): agents in the columns
+                incoming_rows = net.msg_bn.normalise(x.reshape(b, -1), step).view(-1, width)
+            elif self.flat:
+                incoming_rows = net.msg_bn.normalise(x.reshape(-1, width), step)
             else:
-                incoming_rows = net.msg_bn(net.to_groups(incoming), step)
+                incoming_rows = net.msg_bn(net.to_groups(x), step)
         gi = self._input_gates(self._rows(self._columns(obs, prev_action, prev_message, agents)),
                                incoming_rows)
         if spec.obs_kind == "image":
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
         h1_prev, h2_prev = (None, None) if h is None else h
-        w_hh, b_hh = self.gru1
-        gh1 = b_hh if h1_prev is None else group_affine(b_hh, h1_prev, w_hh)
-        h1 = gru_gates(gi, gh1, h1_prev)
-        w_hh, b_hh = self.gru2
-        gi2 = group_affine(self.gru2_in[1], h1, self.gru2_in[0])
-        gh2 = b_hh if h2_prev is None else group_affine(b_hh, h2_prev, w_hh)
-        h2 = gru_gates(gi2, gh2, h2_prev)
+        gi2_weights = self.gru2_in
+        if self.torch7:
+            h1 = gru_gates_torch7(gi, h1_prev, *self.gru1)
+            h2 = gru_gates_torch7(group_affine(gi2_weights[1], h1, gi2_weights[0]), h2_prev,
+                                  *self.gru2)
+        else:
+            w_hh, b_hh = self.gru1
+            gh1 = b_hh if h1_prev is None else group_affine(b_hh, h1_prev, w_hh)
+            h1 = gru_gates(gi, gh1, h1_prev)
+            w_hh, b_hh = self.gru2
+            gi2 = group_affine(gi2_weights[1], h1, gi2_weights[0])
+            gh2 = b_hh if h2_prev is None else group_affine(b_hh, h2_prev, w_hh)
+            h2 = gru_gates(gi2, gh2, h2_prev)
         q, m = self._split(self._unrows(self._head(h2), b))
         return q, m, (h1, h2)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocolscope.device import check_device_name
+from protocolscope.dru import DRU, EXECUTIONS
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
 from protocolscope.methods import METHODS, get_method
@@ -21,27 +22,48 @@ TARGET_BNS = ("batch", "initial")
 #: the TrainConfig fields that a field's value must be one of (a CLI ``choices=``)
 CHOICES = {"method": METHODS, "ns_init": NS_INITS, "optimizer": OPTIMIZERS,
            "bn_eval": BN_EVALS, "target_messages": TARGET_MESSAGES,
-           "target_bn": TARGET_BNS}
+           "target_bn": TARGET_BNS, "bn_gamma_init": ("one", "uniform"),
+           "bn_stats": ("pooled", "per-agent"), "receiver_layout": ("slot", "full"),
+           "gru": ("pytorch", "torch7"), "rial_receiver": ("bits", "one-hot"),
+           "first_actions": ("zero", "all"), "test_channel": EXECUTIONS}
+#: preset fields that only some games take: a preset sets them where the game does
+#: (the original's Switch model read one message slot and had no pixels)
+GAME_FIELDS = ("pixel_scale", "first_actions", "receiver_layout")
+
+#: the original code's final release as a whole (iassael/learning-to-communicate at
+#: 09a60e8 / 6416add): plain RMSProp, as its model files call optim.rmsprop
+_FINAL_RELEASE: dict[str, Any] = {
+    "optimizer": "rmsprop",
+    "bn_eval": "batch",
+    "message_relu": True,
+    "input_bn": True,
+    "target_messages": "own",
+    "rial_avg_q": True,
+    "grad_clip": 0.0,
+    "grad_clip_value": 10.0,
+    "loss_scale": 0.5,
+    "threshold": 0.5,
+    "target_bn": "initial",
+    "pixel_scale": 255.0,
+    "bn_gamma_init": "uniform",
+    "bn_stats": "per-agent",
+    "receiver_layout": "full",
+    "gru": "torch7",
+    "rial_receiver": "one-hot",
+    "first_actions": "all",
+}
 
 #: Named combinations of fields (``--preset``; explicit fields win).  "paper" is the
 #: paper's text, with "RMSProp with momentum 0.95" read as Graves' RMSProp with decay
-#: 0.95 (the optimiser of the original code's first public release for the MNIST
-#: model); "original" is the original code's first public release as a whole.  Where
-#: each setting comes from, and why neither is the default: docs/learners.md.
+#: 0.95; "original" is the original code's final release as a whole, "first-release"
+#: its first public commit (Graves' RMSProp, a 1-bit receiver without a logistic, a
+#: test channel never discretised).  Where each setting comes from, and why none is
+#: the default: docs/learners.md.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"optimizer": "graves"},
-    "original": {
-        "optimizer": "graves",
-        "bn_eval": "batch",
-        "message_relu": True,
-        "input_bn": True,
-        "target_messages": "own",
-        "rial_avg_q": True,
-        "grad_clip": 0.0,
-        "grad_clip_value": 10.0,
-        "loss_scale": 0.5,
-        "threshold": 0.5,
-    },
+    "original": _FINAL_RELEASE,
+    "first-release": {**_FINAL_RELEASE, "optimizer": "graves", "message_logistic": False,
+                      "test_channel": "continuous"},
 }
 #: sigma used when a config leaves it unset: the paper uses 0.5 on multi-step MNIST
 DEFAULT_SIGMA = {"multi-step": 0.5}
@@ -83,6 +105,22 @@ FIELD_HELP = {
                  "of the online network) or 'initial' (eval mode on the initial statistics "
                  "0 / 1, synced parameters only: the original code)",
     "pixel_scale": "MNIST games: pixels in [0, pixel_scale] (1; the original: 255, raw bytes)",
+    "bn_gamma_init": "every batch norm scale starts at 'one' (PyTorch) or 'uniform' in "
+                     "[0, 1] (Torch7, the original)",
+    "bn_stats": "shared agents' batch norm statistics: 'pooled' over all B*n rows, or "
+                "'per-agent' over each agent's B rows (the original's per-agent copies)",
+    "receiver_layout": "two-agent games: MsgNet reads one message 'slot', or the 'full' "
+                       "n x bits channel with its own slot zeroed (the original)",
+    "gru": "GRU cell: 'pytorch' r * (W h + b), or 'torch7' W (r * h) + b inside the "
+           "candidate (the original's module/GRU.lua)",
+    "rial_receiver": "RIAL's MsgNet: batch norm and Linear on the 'bits', or Linear on the "
+                     "message's 'one-hot' with no batch norm and no ReLU (the original)",
+    "message_logistic": "DIAL: the channel applies the logistic (off: m + noise reaches the "
+                        "receiver, the original's first release)",
+    "first_actions": "colour-digit: the steps before the last allow action 'zero' only, or "
+                     "'all' actions, unrewarded (the original)",
+    "test_channel": "DIAL at evaluation: 'discrete' (thresholded) or 'continuous' (the "
+                    "noiseless training channel, the original's first release)",
     "rial_avg_q": "RIAL: both heads bootstrap on the mean of the two target maxima "
                   "(the original's model_avg_q)",
     "loss_scale": "factor on the TD loss (the original's 0.5 * delta^2: 0.5)",
@@ -140,6 +178,14 @@ class TrainConfig:
     target_messages: str = "online"
     target_bn: str = "batch"
     pixel_scale: float = 1.0
+    bn_gamma_init: str = "one"
+    bn_stats: str = "pooled"
+    receiver_layout: str = "slot"
+    gru: str = "pytorch"
+    rial_receiver: str = "bits"
+    message_logistic: bool = True
+    first_actions: str = "zero"
+    test_channel: str = "discrete"
     rial_avg_q: bool = False
     target_update: int = 100  # epochs between target network resets
     # evaluation and bookkeeping
@@ -206,7 +252,7 @@ class TrainConfig:
         require(0 <= self.graves_decay < 1,
                 f"graves_decay must be in [0, 1), got {self.graves_decay!r}")
         require(self.graves_eps > 0, f"graves_eps must be > 0, got {self.graves_eps!r}")
-        for name in ("message_relu", "input_bn", "rial_avg_q"):
+        for name in ("message_relu", "input_bn", "rial_avg_q", "message_logistic"):
             value = getattr(self, name)
             require(isinstance(value, bool), f"{name} must be true or false, got {value!r}")
         for name, allowed in CHOICES.items():
@@ -223,7 +269,10 @@ class TrainConfig:
         if width > bits:  # one output per message, not per bit (RIAL's Q-values): 2**bits
             require(bits <= 8, f"{self.method} needs {width} message outputs (2**message_bits): "
                                f"message_bits <= 8, got {bits}")
-        self.make_game()  # validates the game options
+        game = self.make_game()  # validates the game options
+        require(self.receiver_layout == "slot" or game.n_agents == 2,
+                f"receiver_layout 'full' needs a two-agent game (each agent hears the "
+                f"other); {self.game} has {game.n_agents}")
 
     @property
     def validation_episodes(self) -> int:
@@ -235,7 +284,8 @@ class TrainConfig:
         known = {spec.name for spec in game_class(self.game).options}
         require(isinstance(self.game_params, dict),
                 f"game_params must be a table of options, got {self.game_params!r}")
-        fields = ("n_agents", "n_steps", "message_bits", "mnist_dir", "pixel_scale")
+        fields = ("n_agents", "n_steps", "message_bits", "mnist_dir", "pixel_scale",
+                  "first_actions")
         twice = sorted(set(self.game_params) & set(fields))
         require(not twice, f"game_params: set {twice[0] if twice else ''} with its own "
                            "field (flag), not in game_params")
@@ -251,6 +301,11 @@ class TrainConfig:
         else:
             require(self.pixel_scale == 1.0,
                     f"game {self.game!r} has no pixels: pixel_scale must stay 1")
+        if "first_actions" in known:
+            given["first_actions"] = self.first_actions
+        else:
+            require(self.first_actions == "zero",
+                    f"game {self.game!r} has no first_actions option: it must stay 'zero'")
         given.update(self.game_params)
         unknown = sorted(set(given) - known)
         if unknown:
@@ -259,6 +314,11 @@ class TrainConfig:
 
     def make_game(self) -> Game:
         return make_game(self.game, **self.game_options())
+
+    def make_dru(self, execution: str | None = None) -> DRU:
+        """The DIAL channel of this config; ``execution`` overrides ``test_channel``."""
+        return DRU(self.sigma, self.threshold, logistic=self.message_logistic,
+                   execution=self.test_channel if execution is None else execution)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -283,4 +343,14 @@ class TrainConfig:
         """The :data:`PRESETS` combination ``name``; the given ``fields`` win over it."""
         require(isinstance(name, str) and name in PRESETS,
                 f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-        return cls(**{**PRESETS[name], **fields})
+        preset = dict(PRESETS[name])
+        game = fields.get("game", cls.game)
+        if isinstance(game, str):
+            cls_game = game_class(game)
+            known = {spec.name for spec in cls_game.options}
+            for key in GAME_FIELDS:  # a setting this game does not have is left out
+                applies = (getattr(cls_game, "n_agents", None) == 2 if key == "receiver_layout"
+                           else key in known)
+                if not applies:
+                    preset.pop(key, None)
+        return cls(**{**preset, **fields})

@@ -7,6 +7,12 @@ The paper's rule is followed.  The original Lua code differs: it thresholds at 0
 and applies the logistic in the receiver; ``threshold`` exposes the first
 difference (see docs/learners.md).  With ``sigma = 0`` training is the plain
 logistic (no noise), as in the paper's Figure 5 ablation.
+
+Two options reproduce the original code's first public release: ``logistic=False``
+(its 1-bit receiver had no logistic, so training sends ``m + noise``) and
+``execution="continuous"`` (its test channel was never discretised: execution sends
+the training channel without noise, ``Logistic(m)``, or the raw ``m`` without the
+logistic).
 """
 
 from __future__ import annotations
@@ -17,25 +23,42 @@ from torch import Tensor, nn
 from protocolscope.errors import require
 from protocolscope.streams import Generators, per_member
 
+#: what the channel carries at execution: the paper's threshold, or the noiseless
+#: training channel (the original code's first release)
+EXECUTIONS = ("discrete", "continuous")
+
 
 class DRU(nn.Module):
-    def __init__(self, sigma: float = 2.0, threshold: float = 0.0) -> None:
+    def __init__(self, sigma: float = 2.0, threshold: float = 0.0, logistic: bool = True,
+                 execution: str = "discrete") -> None:
         super().__init__()
         require(sigma >= 0, f"sigma must be >= 0, got {sigma!r}")
+        require(execution in EXECUTIONS, f"execution must be one of {', '.join(EXECUTIONS)}, "
+                                         f"got {execution!r}")
         self.sigma = float(sigma)
         self.threshold = float(threshold)
+        self.logistic = bool(logistic)
+        self.execution = execution
+
+    def with_execution(self, execution: str) -> DRU:
+        """This DRU with another execution channel (the same training channel)."""
+        return DRU(self.sigma, self.threshold, self.logistic, execution)
 
     def forward(self, m: Tensor, training: bool, generator: Generators | None = None) -> Tensor:
         if not training:
+            if self.execution == "continuous":
+                return torch.sigmoid(m) if self.logistic else m
             return (m > self.threshold).to(m.dtype)
         if self.sigma == 0:
-            return torch.sigmoid(m)
+            return torch.sigmoid(m) if self.logistic else m
         if generator is None:
             noise = torch.randn(m.shape, dtype=m.dtype)
         else:
             noise = per_member(generator, m,
                                lambda g, x: torch.randn(x.shape, generator=g, dtype=x.dtype))
-        return torch.sigmoid(m + self.sigma * noise)
+        noisy = m + self.sigma * noise
+        return torch.sigmoid(noisy) if self.logistic else noisy
 
     def extra_repr(self) -> str:
-        return f"sigma={self.sigma}, threshold={self.threshold}"
+        return (f"sigma={self.sigma}, threshold={self.threshold}, logistic={self.logistic}, "
+                f"execution={self.execution}")

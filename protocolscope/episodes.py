@@ -37,7 +37,6 @@ import torch
 from numpy.typing import ArrayLike
 
 from protocolscope.device import generator, network_on, on_device
-from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import check_rollout_request
 from protocolscope.games import GAMES, Game, make_game
@@ -586,7 +585,7 @@ def sample_episodes(
     net.eval()
     with torch.inference_mode(), on_device(target):
         trace = rollout(net, game, n_episodes, generator(seed),
-                        method=cfg.method, dru=DRU(cfg.sigma, cfg.threshold), epsilon=0.0,
+                        method=cfg.method, dru=cfg.make_dru("discrete"), epsilon=0.0,
                         noisy_channel=channel == "training", split=split, record=True)
     rec = trace.records
 

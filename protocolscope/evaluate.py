@@ -20,12 +20,28 @@ if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
 
 
-def check_rollout_request(episodes: int, channel: str) -> None:
+#: the channels an evaluation plays DIAL's messages through: thresholded, the noisy
+#: training channel, or the noiseless training channel (the original's first release)
+EVAL_CHANNELS = ("discrete", "training", "continuous")
+
+
+def check_rollout_request(episodes: int, channel: str,
+                          allowed: tuple[str, ...] = ("discrete", "training")) -> None:
     """Validate the episode count and channel of an evaluation or sampling request."""
     require(isinstance(episodes, int) and episodes > 0,
             f"episodes must be a positive integer, got {episodes!r}")
-    require(channel in ("discrete", "training"),
-            f"channel must be 'discrete' or 'training', got {channel!r}")
+    require(channel in allowed,
+            f"channel must be one of {', '.join(map(repr, allowed))}, got {channel!r}")
+
+
+def _execution_dru(dru: DRU, channel: str | None) -> tuple[DRU, str]:
+    """The DRU an evaluation plays and the name of its channel: ``None`` keeps the
+    DRU's own execution channel (a run's ``test_channel``)."""
+    if channel is None:
+        return dru, dru.execution
+    if channel != "training" and channel != dru.execution:
+        return dru.with_execution(channel), channel
+    return dru, channel
 
 
 def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
@@ -50,8 +66,10 @@ def evaluate_members(net: CNet, game: Game, method: str, dru: DRU, episodes: int
                      seeds: Sequence[int], split: str = "test") -> list[dict[str, float]]:
     """:func:`evaluate_network` of every member of a population network at once:
     member k plays ``episodes`` greedy episodes from its own generator ``seeds[k]``,
-    the episodes that the single run of that member evaluates on."""
+    the episodes that the single run of that member evaluates on (through ``dru``'s
+    execution channel)."""
     check_rollout_request(episodes, "discrete")
+    channel = dru.execution
     was_training = net.training
     net.eval()
     try:
@@ -60,7 +78,7 @@ def evaluate_members(net: CNet, game: Game, method: str, dru: DRU, episodes: int
     finally:
         net.train(was_training)
     means = trace.episode_reward.view(len(seeds), episodes).mean(1).tolist()
-    return [_reward_record(m, game, episodes, s, split, "discrete")
+    return [_reward_record(m, game, episodes, s, split, channel)
             for m, s in zip(means, seeds, strict=True)]
 
 
@@ -72,14 +90,17 @@ def evaluate_network(
     episodes: int = 1000,
     seed: int = 0,
     split: str = "test",
-    channel: str = "discrete",
+    channel: str | None = None,
 ) -> dict[str, float]:
     """Mean and oracle-normalised reward of greedy play (epsilon = 0).
 
     ``channel="discrete"`` thresholds DIAL messages (execution); ``"training"`` uses
-    the noisy DRU of training instead.  Batch norm uses its running statistics.
+    the noisy DRU of training instead; ``"continuous"`` the noiseless training channel
+    (the original's first release, whose test messages were never discretised);
+    ``None`` the DRU's own execution channel.  Batch norm uses its running statistics.
     """
-    check_rollout_request(episodes, channel)
+    check_rollout_request(episodes, channel or dru.execution, EVAL_CHANNELS)
+    dru, channel = _execution_dru(dru, channel)
     was_training = net.training
     net.eval()
     try:
@@ -131,7 +152,7 @@ def evaluate(
     episodes: int = 1000,
     seed: int = 0,
     split: str = "test",
-    channel: str = "discrete",
+    channel: str | None = None,
     recalibrate: bool = False,
     bn_eval: str | None = None,
     device: str = "cpu",
@@ -139,6 +160,9 @@ def evaluate(
     """Evaluate a loaded checkpoint (see :func:`protocolscope.load_checkpoint`).
 
     ``device`` ("cpu", "cuda") runs the evaluation there, on a copy of the network.
+
+    ``channel`` (:func:`evaluate_network`) defaults to the checkpoint's
+    ``test_channel``: "discrete" unless it was trained to be tested on "continuous".
 
     ``bn_eval`` ("running" or "batch") overrides the checkpoint's batch norm
     statistics at evaluation (``TrainConfig.bn_eval``) for this call only.
@@ -148,7 +172,9 @@ def evaluate(
     training split, seed ``seed + 1``); it applies to ``channel="discrete"`` only.
     """
     cfg = checkpoint.config
-    dru = DRU(cfg.sigma, cfg.threshold)
+    channel = cfg.test_channel if channel is None else channel
+    check_rollout_request(episodes, channel, EVAL_CHANNELS)
+    dru = cfg.make_dru(None if channel == "training" else channel)
     require(isinstance(recalibrate, bool), f"recalibrate must be True or False, got "
             f"{recalibrate!r}")
     require(not (recalibrate and channel != "discrete"),

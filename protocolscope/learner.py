@@ -20,7 +20,6 @@ import torch
 from torch import Tensor
 
 from protocolscope.config import TrainConfig
-from protocolscope.dru import DRU
 from protocolscope.games import Game
 from protocolscope.network import build_network
 from protocolscope.optim import Graves
@@ -134,7 +133,7 @@ class Learner:
         self.config, self.game = config, game
         self.net = build_network(config, game)
         self.target = make_target(self.net, config.target_bn)
-        self.dru = DRU(config.sigma, config.threshold)
+        self.dru = config.make_dru()
         self.optimizer = make_optimizer(config, self.net.parameters())
 
     def train_epoch(self, generator: torch.Generator) -> tuple[Tensor, Tensor]:

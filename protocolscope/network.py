@@ -11,6 +11,10 @@ from protocolscope.methods import get_method
 def build_network(config: TrainConfig, game: Game) -> CNet:
     """The C-Net that ``config.method`` needs for ``game``; weights from torch's global RNG."""
     method = get_method(config.method, game.message_bits)
+    # the original's RIAL receiver is Linear(one-hot): batch norm and ReLU are DIAL's
+    # alone there (comm.lua sets model_comm_narrow = model_dial), so --message-relu
+    # does not reach it
+    one_hot = method.name == "rial" and config.rial_receiver == "one-hot"
     spec = CNetSpec(
         n_agents=game.n_agents,
         n_actions=game.n_actions,
@@ -23,9 +27,14 @@ def build_network(config: TrainConfig, game: Game) -> CNet:
         n_steps=game.n_steps,
         share_parameters=config.share_parameters,
         identical_init=config.ns_init == "copy",
-        message_relu=config.message_relu,
+        message_relu=config.message_relu and not one_hot,
         input_bn=config.input_bn,
         bn_eval=config.bn_eval,
+        bn_gamma_init=config.bn_gamma_init,
+        bn_stats=config.bn_stats,
+        receiver_layout=config.receiver_layout,
+        message_one_hot=one_hot,
+        gru=config.gru,
         listens=method.listens,
         own_message_input=method.own_message_input,
     )

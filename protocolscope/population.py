@@ -32,7 +32,6 @@ from torch import Tensor, nn
 
 from protocolscope.cnet import CNet
 from protocolscope.config import TrainConfig
-from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
 from protocolscope.learner import (
@@ -179,7 +178,7 @@ class PopulationLearner:
             nets.append(build_network(cfg, game))
         self.net = stack_networks(nets)
         self.target = make_target(self.net, base.target_bn)
-        self.dru = DRU(base.sigma, base.threshold)
+        self.dru = base.make_dru()
         self.optimizer = make_optimizer(base, self.net.parameters())
         self.active = torch.ones(self.size, dtype=torch.bool)
 

@@ -276,11 +276,16 @@ def test_defaults_are_unchanged_by_the_new_fields():
 
 
 def test_preset_original_sets_the_combination_and_explicit_fields_win():
-    cfg = TrainConfig.from_preset("original", game="multi-step", optimizer="rmsprop")
-    assert cfg.optimizer == "rmsprop"  # explicit
+    cfg = TrainConfig.from_preset("original", game="colour-digit", optimizer="graves")
+    assert cfg.optimizer == "graves"  # explicit
     for key, value in PRESETS["original"].items():
         if key != "optimizer":
             assert getattr(cfg, key) == value
+    # a game without a setting keeps its default: multi-step allows every action anyway
+    # and Switch has no pixels and more than two agents
+    assert TrainConfig.from_preset("original", game="multi-step").first_actions == "zero"
+    switch = TrainConfig.from_preset("original", game="switch")
+    assert (switch.pixel_scale, switch.receiver_layout, switch.gru) == (1.0, "slot", "torch7")
     assert TrainConfig.from_preset("paper").optimizer == "graves"
     assert TrainConfig.from_dict({"preset": "paper", "lr": 1e-3}).lr == 1e-3
     with pytest.raises(ProtocolscopeError, match="unknown preset"):
@@ -294,7 +299,7 @@ def test_cli_preset_records_every_field(tmp_path, capsys):
                  "--eval-episodes", "50", "--hidden", "8", "--out", str(out), "--quiet"])
     assert code == 0
     saved = json.loads((out / "config.json").read_text())
-    assert saved["optimizer"] == "graves" and saved["bn_eval"] == "batch"
+    assert saved["optimizer"] == "rmsprop" and saved["bn_eval"] == "batch"
     assert saved["message_relu"] is False  # explicit --no-message-relu wins over the preset
     assert saved["loss_scale"] == 0.5 and saved["threshold"] == 0.5
     # and the same run resumes from its config.json's fields, with or without the preset

@@ -32,7 +32,6 @@ import torch
 from torch import Tensor
 
 from protocolscope.device import generator, network_on, on_device
-from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.methods import get_method, index_to_bits
 from protocolscope.rollout import rollout
@@ -465,7 +464,7 @@ def _greedy_mean_reward(checkpoint: Checkpoint, n_episodes: int, seed: int,
         game = _ReceiverProbe(checkpoint.game)
         hook = _ablation_hook(mode, game, seed)
     trace = rollout(checkpoint.net, game, n_episodes, generator(seed),
-                    method=cfg.method, dru=DRU(cfg.sigma, cfg.threshold), epsilon=0.0,
+                    method=cfg.method, dru=cfg.make_dru("discrete"), epsilon=0.0,
                     noisy_channel=False, split=SPLIT, channel_hook=hook)
     return float(trace.episode_reward.mean())
 

@@ -3,7 +3,9 @@
 Two agents each see a random digit ``d^a`` in a random colour ``c^a`` (a 2x28x28
 image with the digit in channel ``c^a``).  On every step but the last both send
 ``message_bits`` bits; on the last step each receives the other's previous message
-and chooses ``u^a`` in {0, 1} (earlier steps allow only action 0).  The reward,
+and chooses ``u^a`` in {0, 1} (earlier steps allow only action 0; with
+``first_actions="all"`` both, unrewarded, as the original code, whose
+game/ColorDigit.lua ``getActionRange`` returns nil: every action on every step).  The reward,
 given at the last step, is ``r(1) + r(2)`` with
 
     r(a) = 2 (-1)^(u^a + c^a + d^a') + (-1)^(u^a + d^a + c^a')
@@ -19,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from protocolscope.errors import require
 from protocolscope.games.base import FeatureSpec, GameBatch, OptionSpec, StateSpec
 from protocolscope.games.mnist_game import TwoAgentMnistGame
 
@@ -44,13 +47,18 @@ class ColourDigit(TwoAgentMnistGame):
         OptionSpec("mnist_dir", None, "directory of MNIST IDX files; default: embedded"),
         OptionSpec("pixel_scale", 1.0, "pixels in [0, pixel_scale]; 255: raw bytes (the "
                                        "original)"),
+        OptionSpec("first_actions", "zero", "the steps before the last allow action 'zero' "
+                                            "only, or 'all' (unrewarded; the original)"),
     )
     n_actions = 2
     obs_shape = (2, 28, 28)
 
     def __init__(self, n_steps: int = 2, message_bits: int = 1, mnist_dir: str | None = None,
-                 pixel_scale: float = 1.0):
+                 pixel_scale: float = 1.0, first_actions: str = "zero"):
         super().__init__(n_steps, message_bits, mnist_dir, pixel_scale)
+        require(first_actions in ("zero", "all"),
+                f"{self.name}: first_actions must be 'zero' or 'all', got {first_actions!r}")
+        self.first_actions = first_actions
 
     def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:
         batch = self._new_mnist_batch(batch_size, generator, split)
@@ -65,7 +73,7 @@ class ColourDigit(TwoAgentMnistGame):
     def action_mask(self, batch: GameBatch, t: int) -> Tensor:
         mask = torch.zeros(batch.size, 2, 2, dtype=torch.bool)
         mask[..., 0] = True
-        if t == self.n_steps - 1:
+        if t == self.n_steps - 1 or self.first_actions == "all":
             mask[..., 1] = True
         return mask
 
