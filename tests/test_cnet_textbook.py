@@ -29,7 +29,8 @@ def _textbook(net, obs, incoming, prev_action, h, prev_message, step):
     if spec.own_message_input:
         z = z + rows(prev_message + off["own_message"])
     if spec.listens:
-        z = z + net.msg_fc(net.msg_bn(net.to_groups(incoming), step))
+        x = net.to_groups(net.message_features(incoming, step))
+        z = z + net.msg_fc(x if spec.message_one_hot else net.msg_bn(x, step))
     gi = torch.bmm(z, net.gru1.w_ih) + net.gru1.b_ih  # the textbook input projection
     h1 = net.gru1.from_input_gates(gi, None if h is None else h[0])
     h2 = net.gru2(h1, None if h is None else h[1])
@@ -37,12 +38,19 @@ def _textbook(net, obs, incoming, prev_action, h, prev_message, step):
     return out[..., : spec.n_actions], out[..., spec.n_actions:], (h1, h2)
 
 
-@pytest.mark.parametrize("game,method,share", [
-    ("switch", "dial", True), ("switch", "dial", False), ("switch", "rial", True),
-    ("multi-step", "dial", True), ("colour-digit", "rial", False),
+ORIGINAL = {"bn_stats": "per-agent", "receiver_layout": "full", "gru": "torch7",
+            "bn_gamma_init": "uniform", "input_bn": True}
+
+
+@pytest.mark.parametrize("game,method,share,extra", [
+    ("switch", "dial", True, {}), ("switch", "dial", False, {}), ("switch", "rial", True, {}),
+    ("multi-step", "dial", True, {}), ("colour-digit", "rial", False, {}),
+    ("switch", "dial", False, {"gru": "torch7"}),
+    ("multi-step", "dial", True, ORIGINAL),  # per-agent statistics: columns vs rows
+    ("colour-digit", "rial", True, {**ORIGINAL, "rial_receiver": "one-hot"}),
 ])
-def test_folded_cnet_equals_the_textbook_one(game, method, share):
-    cfg = TrainConfig(game=game, method=method, share_parameters=share, hidden=16)
+def test_folded_cnet_equals_the_textbook_one(game, method, share, extra):
+    cfg = TrainConfig(game=game, method=method, share_parameters=share, hidden=16, **extra)
     g = cfg.make_game()
     torch.manual_seed(0)
     net = build_network(cfg, g).double().eval()

@@ -17,6 +17,14 @@ CASES = [
     ("switch", "rial", True, {}), ("switch", "nocomm", False, {}),
     ("switch", "dial", True, {"message_relu": True}),
     ("multi-step", "dial", True, {}), ("colour-digit", "rial", False, {}),
+    # the original code's network (issue 24): GRU.lua's cell, per-agent statistics, the
+    # full channel, RIAL's one-hot receiver
+    ("switch", "dial", False, {"gru": "torch7"}),
+    ("colour-digit", "dial", True, {"gru": "torch7", "bn_stats": "per-agent",
+                                    "receiver_layout": "full", "message_relu": True,
+                                    "bn_gamma_init": "uniform", "input_bn": True}),
+    ("colour-digit", "rial", True, {"rial_receiver": "one-hot", "receiver_layout": "full",
+                                    "bn_stats": "per-agent"}),
 ]
 
 
