@@ -12,8 +12,13 @@ ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
 #: the scripts that write a figure or a table, each declaring its OUTPUTS
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
            "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
-           "channel_gap.py", "summary.py", "mnist_original.py", "trained_metrics.py"]
-STDOUT_ONLY = ("summary.py", "trained_metrics.py")  # tables on stdout, no --out
+           "channel_gap.py", "summary.py", "mnist_original.py", "trained_metrics.py",
+           "target_diagnostic.py", "mnist_eval_channels.py"]
+STDOUT_ONLY = ("summary.py", "trained_metrics.py", "target_diagnostic.py",
+               "mnist_eval_channels.py")  # tables on stdout, no --out
+#: fewer episodes than the scripts' defaults (1,000 and 2,000), to keep the test short
+FAST_ARGS = {"target_diagnostic.py": ["--episodes", "50"],
+             "mnist_eval_channels.py": ["--episodes", "50"]}
 
 
 def _module(name, monkeypatch):
@@ -36,6 +41,7 @@ def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
     args = [sys.executable, str(ANALYSIS / script)]
     if script not in STDOUT_ONLY:
         args += ["--out", str(tmp_path)]
+    args += FAST_ARGS.get(script, [])
     done = subprocess.run(args, cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "skipped" not in done.stderr
@@ -45,6 +51,12 @@ def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(outputs)
     if script == "summary.py":
         assert "| configuration |" in done.stdout
+    if script == "target_diagnostic.py":  # 3 targets x 4 flipped steps, both checkpoints
+        for name in ("multistep_rial", "multistep_dial"):
+            assert sum(line.startswith(f"| {name} |") for line in done.stdout.splitlines()) == 12
+    if script == "mnist_eval_channels.py":
+        assert "| colourdigit_dial | colour-digit | dial |" in done.stdout
+        assert "| multistep_rial | multi-step | rial |" in done.stdout
 
 
 def test_a_missing_input_is_one_line_unless_allowed(tmp_path, monkeypatch, capsys):

@@ -1,0 +1,84 @@
+"""Every shipped MNIST DIAL checkpoint through the threshold and the continuous test
+channel, beside RIAL on the same episodes (issue 24, item 4).  Evaluation only.
+
+    python analysis/mnist_eval_channels.py [--episodes 2000]
+
+For every checkpoint in trained/ of Multi-Step or Colour-Digit, DIAL or RIAL: greedy
+play on ``--episodes`` episodes (seed 0; every checkpoint of a game plays the same
+episodes) of the training and of the held-out digits.  DIAL is played through the
+``discrete`` channel (the threshold, as ``protocolscope evaluate``) and through the
+``continuous`` one (the noiseless training channel, ``Logistic(m)``: the channel the
+original code's first release tested on, which never discretised).  RIAL's channel is
+discrete whatever the setting, so it has one figure per split.  Rewards are
+normalised by the oracle's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from protocolscope import evaluate, load_checkpoint
+
+TRAINED = Path(__file__).resolve().parent.parent / "trained"
+OUTPUTS = ()  # the table goes to stdout; no checkpoint at all is a one-line error
+GAMES = ("multi-step", "colour-digit")
+METHODS = ("dial", "rial")
+
+
+def checkpoints() -> list[tuple[str, object]]:
+    """(name, checkpoint) of every shipped MNIST DIAL and RIAL run, game then method."""
+    found = []
+    for path in sorted(TRAINED.glob("*/checkpoint.pt")):
+        ckpt = load_checkpoint(path)
+        if ckpt.config.game in GAMES and ckpt.config.method in METHODS:
+            found.append((path.parent.name, ckpt))
+    found.sort(key=lambda item: (GAMES.index(item[1].config.game),
+                                 METHODS.index(item[1].config.method), item[0]))
+    return found
+
+
+def measure(ckpt, episodes: int) -> dict[str, float]:
+    """Normalised reward per (split, channel); RIAL's continuous is its discrete."""
+    row = {}
+    for split in ("train", "test"):
+        for channel in ("discrete", "continuous"):
+            if channel == "continuous" and ckpt.config.method != "dial":
+                row[f"{split}_{channel}"] = row[f"{split}_discrete"]
+                continue
+            result = evaluate(ckpt, episodes=episodes, seed=0, split=split, channel=channel)
+            row[f"{split}_{channel}"] = result["normalised_reward"]
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=2000)
+    args = parser.parse_args(argv)
+    found = checkpoints()
+    if not found:
+        print("mnist_eval_channels: error: no multi-step or colour-digit checkpoint in "
+              "trained/", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    print(f"{args.episodes} greedy episodes per split, seed 0; normalised reward")
+    print("| checkpoint | game | method | epoch | sigma | train: threshold | train: "
+          "continuous | test: threshold | test: continuous |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, ckpt in found:
+        cfg = ckpt.config
+        r = measure(ckpt, args.episodes)
+        cells = " | ".join(
+            f"{r[key]:.3f}" if cfg.method == "dial" or key.endswith("discrete") else "(same)"
+            for key in ("train_discrete", "train_continuous", "test_discrete",
+                        "test_continuous"))
+        print(f"| {name} | {cfg.game} | {cfg.method}{'' if cfg.share_parameters else '-NS'} "
+              f"| {ckpt.epoch} | {cfg.sigma:g} | {cells} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
