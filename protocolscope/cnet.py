@@ -476,13 +476,15 @@ class CNet(nn.Module):
                 module._buffers[leaf] = view
         return single.train(self.training)
 
-    def message_features(self, incoming: Tensor, step: int) -> Tensor:
-        """MsgNet's input from the (B, n, bits) messages received: the bits as they are
+    def message_features(self, incoming: Tensor, step: int,
+                         agents: Tensor | None = None) -> Tensor:
+        """MsgNet's input from the (B, k, bits) messages received: the bits as they are
         (default); with ``message_one_hot`` the one-hot of the message index (zeros at
         step 0, when nothing was sent: comm.lua's RIAL channel); with
-        ``receiver_layout="full"`` agent a's (B, 2, n * width) row holds its partner's
-        message in the partner's slot and zeros in its own (comm.lua zeroes
-        ``comm[{{}, {i}}]``), so each agent reads through its own Linear columns."""
+        ``receiver_layout="full"`` agent a's (B, k, 2 * width) row holds its partner's
+        message in the partner's slot (1 - a) and zeros in its own (comm.lua zeroes
+        ``comm[{{}, {i}}]``), so each agent reads through its own Linear columns.
+        ``agents`` (B, k) names the agent of each column (default: all, in order)."""
         spec = self.spec
         x = incoming
         if spec.message_one_hot:
@@ -494,9 +496,11 @@ class CNet(nn.Module):
                 index = (incoming.round().long() * weights).sum(-1)
                 x = F.one_hot(index, size).to(incoming.dtype)
         if spec.receiver_layout == "full":  # slot j of agent a: x_a if j is a's partner
-            b, n, w = x.shape
-            partner = 1.0 - torch.eye(n, dtype=x.dtype, device=x.device)
-            x = (x.unsqueeze(2) * partner.view(1, n, n, 1)).reshape(b, n, n * w)
+            b, k, w = x.shape
+            if agents is None:
+                agents = self._agents(b)
+            slot = F.one_hot(1 - agents, 2).to(x.dtype)  # (B, k, 2): the partner's slot
+            x = (x.unsqueeze(-2) * slot.unsqueeze(-1)).reshape(b, k, 2 * w)
         return x
 
     # ----------------------------------------------------------------- forward
@@ -682,7 +686,7 @@ class CNetStepper:
         if spec.listens:
             x = incoming
             if spec.message_one_hot or spec.receiver_layout != "slot":
-                x = net.message_features(incoming, step)
+                x = net.message_features(incoming, step, agents)
             width = x.shape[-1]
             if spec.message_one_hot:  # no batch norm: Linear(one-hot) as comm.lua's RIAL
                 incoming_rows = x.reshape(-1, width) if self.flat else net.to_groups(x)

@@ -316,3 +316,20 @@ def test_colour_digit_first_step_allows_both_actions_unrewarded():
     assert free.action_mask(batch, 1).all() and zero.action_mask(batch, 1).all()
     reward, terminal = free.step(batch, 0, torch.ones(3, 2, dtype=torch.long))
     assert reward.tolist() == [0.0, 0.0, 0.0] and not terminal.any()
+
+
+@pytest.mark.parametrize("method", ["dial", "rial"])
+def test_full_layout_agent_alone_computes_what_it_computes_in_the_batch(method):
+    """Decentralised execution (``agents=``): agent a alone still reads slot 1 - a."""
+    extra = {"rial_receiver": "one-hot"} if method == "rial" else {}
+    net = _net(method=method, receiver_layout="full", **extra).eval()
+    gen = torch.Generator().manual_seed(2)
+    obs = torch.rand(3, 2, 2, 28, 28, dtype=torch.float64, generator=gen)
+    incoming = torch.randint(0, 2, (3, 2, 1), generator=gen).double()
+    prev, pm = torch.full((3, 2), 2), torch.full((3, 2), 1)
+    together = net(obs, incoming, prev, None, pm if method == "rial" else None, step=1)[0]
+    for a in (0, 1):
+        alone = net(obs[:, a:a + 1], incoming[:, a:a + 1], prev[:, a:a + 1], None,
+                    pm[:, a:a + 1] if method == "rial" else None, step=1,
+                    agents=torch.full((3, 1), a))[0]
+        torch.testing.assert_close(alone[:, 0], together[:, a])
