@@ -97,7 +97,8 @@ FIELD_HELP = {
     "graves_eps": "graves: epsilon inside the square root",
     "bn_eval": "batch norm at evaluation: 'running' statistics, or each evaluation "
                "batch's own statistics ('batch', as the original code)",
-    "message_relu": "ReLU after the message layer, MsgNet = ReLU(Linear(BN(m))) (the original)",
+    "message_relu": "ReLU after the message layer, MsgNet = ReLU(Linear(BN(m))) (the original; "
+                    "DIAL only there: RIAL with --rial-receiver one-hot has none)",
     "input_bn": "MNIST games: batch norm on the input pixels before the task MLP (the original)",
     "target_messages": "DIAL: the target network receives the online network's messages "
                        "('online') or its own, through its own DRU ('own', the original)",

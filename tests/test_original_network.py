@@ -333,3 +333,22 @@ def test_full_layout_agent_alone_computes_what_it_computes_in_the_batch(method):
                     pm[:, a:a + 1] if method == "rial" else None, step=1,
                     agents=torch.full((3, 1), a))[0]
         torch.testing.assert_close(alone[:, 0], together[:, a])
+
+
+@pytest.mark.parametrize("preset,method", [("original", "rial"), ("first-release", "dial")])
+def test_resume_with_a_preset_of_the_original_is_exact(tmp_path, preset, method):
+    """Per-agent statistics, the full layout and GRU.lua's cell survive a checkpoint."""
+    cfg = TrainConfig.from_preset(preset, game="colour-digit", method=method, hidden=8,
+                                  batch_size=8, epochs=4, eval_every=2, eval_episodes=20,
+                                  valid_episodes=0, target_update=3)
+    train(cfg, tmp_path / "full", quiet=True)
+    train(dataclasses.replace(cfg, epochs=2), tmp_path / "part", quiet=True)
+    train(cfg, tmp_path / "part", resume=True, quiet=True)
+
+    def rows(path):
+        lines = (path / "metrics.csv").read_text().splitlines()
+        return [line.split(",")[:1] + line.split(",")[2:] for line in lines]  # no wall_s
+
+    assert rows(tmp_path / "part") == rows(tmp_path / "full")
+    saved = json.loads((tmp_path / "full" / "config.json").read_text())
+    assert all(saved[k] == v for k, v in PRESETS[preset].items())
