@@ -22,7 +22,9 @@ Three targets, the same weights:
   (``--target-bn initial --pixel-scale 255``).
 
 A bootstrap that hardly moves when the bit is flipped cannot teach RIAL's earlier
-steps which message was worth sending.
+steps which message was worth sending.  Measured (1,000 episodes): flipping the bit
+multistep_rial receives at the last step moves its bootstrap by 0.137 with batch
+statistics, 0.057 with the initial ones and 0.004 with the initial ones on raw pixels.
 """
 
 from __future__ import annotations

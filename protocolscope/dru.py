@@ -12,7 +12,9 @@ Two options reproduce the original code's first public release: ``logistic=False
 (its 1-bit receiver had no logistic, so training sends ``m + noise``) and
 ``execution="continuous"`` (its test channel was never discretised: execution sends
 the training channel without noise, ``Logistic(m)``, or the raw ``m`` without the
-logistic).
+logistic).  The discrete channel sends the bits 1{m > threshold} either way: the
+first release never discretised, so nothing says what a receiver without a logistic
+got at a threshold.
 """
 
 from __future__ import annotations
