@@ -9,7 +9,7 @@ returns ``{"action": int, "message": bits}``.  It runs the checkpoint's C-Net on
 batch of one agent row (:meth:`CNet.for_agent` and ``forward(agents=)``); batch
 norm is in eval mode, so that row computes what it computes inside the batched
 evaluator, and play is greedy exactly as in :func:`protocolscope.rollout.rollout`
-with ``epsilon=0`` and the discrete channel (:meth:`protocolscope.methods.Method.greedy`).
+with ``epsilon=0`` and the discrete channel (:meth:`protocolscope.algorithms.Channel.greedy`).
 
 :func:`play_decentralised` drives the PettingZoo environment with these agents
 (tests/test_pettingzoo.py checks it step by step against the batched rollout).
@@ -22,9 +22,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from protocolscope.algorithms import get_channel as get_method
 from protocolscope.cnet import CNet
 from protocolscope.errors import require
-from protocolscope.methods import get_method
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint

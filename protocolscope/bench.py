@@ -26,9 +26,9 @@ from typing import Any
 
 import torch
 
+from protocolscope.algorithms import get_channel as get_method
 from protocolscope.config import TrainConfig
 from protocolscope.learner import Learner
-from protocolscope.methods import get_method
 
 
 @dataclass

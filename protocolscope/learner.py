@@ -30,7 +30,6 @@ from protocolscope.algorithms.qlearning import (  # noqa: F401 - importable from
     td_loss_per_member,
 )
 from protocolscope.config import TrainConfig
-from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
 from protocolscope.network import build_network
@@ -94,7 +93,7 @@ class Learner:
         self.net = stack_networks(nets)
         self.algorithm = algorithm_class(base.method)(base)
         self.algorithm.setup(self.net)
-        self.dru = DRU(base.sigma, base.threshold)
+        self.dru = base.make_dru()
         self.optimizer = make_optimizer(base, self.net.parameters())
         self.active = torch.ones(self.size, dtype=torch.bool)
 

@@ -66,7 +66,8 @@ ACCEPTED = {
     ("rollout", "--seed", "0"), ("evaluate", "--seed", "0"), ("sample", "--seed", "0"),
     ("analyze", "--seed", "0"), ("report", "--seed", "0"), ("report", "--shuffles", "0"),
     ("compare", "--seed", "0"), ("demo", "--seed", "0"), ("bench", "--warmup", "0"),
-    ("sweep", "--checkpoint-seconds", "1e308"), ("sweep", "--snapshot-every", "0"), ("sweep", "--out", "already exists"),
+    ("sweep", "--checkpoint-seconds", "1e308"), ("sweep", "--snapshot-every", "0"),
+    ("sweep", "--out", "already exists"),
 }
 #: spec fields whose value is valid (as :data:`ACCEPTED`)
 ACCEPTED_SPEC = {

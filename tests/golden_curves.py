@@ -26,7 +26,11 @@ CASES = [
     ("switch_rial_ns", dict(game="switch", method="rial", share_parameters=False), None),
     ("colourdigit_dial", dict(game="colour-digit", method="dial"), None),
     ("multistep_rial", dict(game="multi-step", method="rial"), None),
-    ("parity_dial_original", dict(game="parity", method="dial", preset="original"), None),
+    # what --preset original meant at fdc7f62 (the first release's combination)
+    ("parity_dial_original", dict(game="parity", method="dial", optimizer="graves",
+                                  bn_eval="batch", message_relu=True, target_messages="own",
+                                  rial_avg_q=True, grad_clip=0.0, grad_clip_value=10.0,
+                                  loss_scale=0.5, threshold=0.5), None),
     ("switch_dial_pop", dict(game="switch", method="dial"), [0, 1]),
     ("colourdigit_rial_pop", dict(game="colour-digit", method="rial"), [0, 1]),
 ]

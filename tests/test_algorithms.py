@@ -189,9 +189,11 @@ def test_pg_checkpoint_holds_no_target_and_still_resumes(tmp_path):
 
 @pytest.mark.parametrize("method", ["pg", "gumbel"])
 def test_new_methods_learn_the_lewis_game(method):
-    """Two objects, one bit: both methods find the protocol within 400 epochs (measured:
-    pg and gumbel reach 1.0 of the oracle, seed 0)."""
-    cfg = TrainConfig(game="lewis", method=method, game_params={"n_objects": 2}, epochs=400,
-                      eval_every=100, eval_episodes=200, hidden=32)
+    """Two objects, one bit, lr 2e-3: measured (seed 0), pg is at 1.0 of the oracle from
+    epoch 100 and gumbel from epoch 400 on.  (At lr 5e-4 gumbel found the protocol at
+    epoch 200 and lost it again; docs/learners.md.)"""
+    cfg = TrainConfig(game="lewis", method=method, game_params={"n_objects": 2},
+                      message_bits=1, epochs=600, eval_every=100, eval_episodes=200,
+                      hidden=32, lr=2e-3)
     result = train(cfg, quiet=True)
     assert result.history[-1]["test_normalised"] >= 0.9

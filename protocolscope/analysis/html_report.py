@@ -36,9 +36,10 @@ from typing import Any
 
 import numpy as np
 
+from protocolscope.algorithms import ALGORITHMS
+from protocolscope.algorithms import get_channel as get_method
 from protocolscope.episodes import Episodes, load_episodes
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.methods import METHOD_CLASSES, get_method
 from protocolscope.rundir import CHECKPOINT_FILE, METRICS_FILE, is_run, read_config
 from protocolscope.storage import atomic_write_text, check_writable
 
@@ -290,7 +291,7 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
 
     parts = []
     # a record of another trainer may name a method of its own, with no DRU known of it
-    dru = (method is not None and method in METHOD_CLASSES
+    dru = (method is not None and method in ALGORITHMS
            and get_method(method, episodes.message_length).differentiable)
     if dru and sigma is not None and sigma > 0:
         from protocolscope.analysis.channel import plot_dru_density
