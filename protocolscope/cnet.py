@@ -9,7 +9,8 @@ Per agent and step::
 ``M`` is ``message_bits`` real values for DIAL, ``2**message_bits`` Q-values for
 RIAL and 0 for NoComm.  TaskNet is a lookup for discrete observations (switch,
 parity) and a 2-layer MLP [C*28*28 -> H -> H] with batch norm after the first layer
-for images.  MsgNet is batch norm on the incoming bits (statistics per time step, see
+for images, and the same MLP [d -> H -> H] for float vectors (``obs_kind="vector"``,
+someone else's environment: protocolscope/games/parallel_env.py).  MsgNet is batch norm on the incoming bits (statistics per time step, see
 :class:`StepBatchNorm`), then a linear layer to H.
 
 Parameter sharing and the paper's "-NS" variant are the same code: every weight
@@ -55,6 +56,10 @@ from torch import Tensor, nn
 
 from protocolscope.errors import require
 
+#: observation kinds that go through the task MLP: images, and the float vectors of
+#: environments such as PettingZoo's MPE (``obs_shape = (d,)``); "discrete" is a lookup
+TASK_MLP_KINDS = ("image", "vector")
+
 
 @dataclass(frozen=True)
 class CNetSpec:
@@ -64,9 +69,9 @@ class CNetSpec:
     n_actions: int
     message_bits: int
     message_outputs: int  # DIAL: bits, RIAL: 2**bits, NoComm: 0
-    obs_kind: str  # "discrete" or "image"
+    obs_kind: str  # "discrete", "image" or "vector"
     obs_size: int = 0  # discrete observations
-    obs_shape: tuple[int, ...] = ()  # image observations
+    obs_shape: tuple[int, ...] = ()  # image and vector observations
     hidden: int = 128
     n_steps: int = 1  # episode length: the message batch norm keeps statistics per step
     share_parameters: bool = True
@@ -259,7 +264,7 @@ class CNet(nn.Module):
         require(spec.bn_eval in ("running", "batch"),
                 f"bn_eval must be 'running' or 'batch', got {spec.bn_eval!r}")
         batch_stats = spec.bn_eval == "batch"
-        if spec.obs_kind == "image":
+        if spec.obs_kind in TASK_MLP_KINDS:
             d_img = math.prod(spec.obs_shape)
             if spec.input_bn:
                 self.input_bn = GroupBatchNorm(g, d_img, batch_stats)
@@ -376,7 +381,7 @@ class CNet(nn.Module):
         return CNetStepper(self)
 
     def embed_task(self, obs: Tensor) -> Tensor:
-        """TaskNet of image observations (B, n, C, 28, 28) -> (G, R, H)."""
+        """TaskNet of image (B, n, C, 28, 28) or vector (B, n, d) observations -> (G, R, H)."""
         x = self.to_groups(obs.flatten(2))
         if self.spec.input_bn:
             x = self.input_bn(x)
@@ -551,7 +556,7 @@ class CNetStepper:
                 incoming_rows = net.msg_bn(net.to_groups(incoming), step)
         gi = self._input_gates(self._rows(self._columns(obs, prev_action, prev_message, agents)),
                                incoming_rows)
-        if spec.obs_kind == "image":
+        if spec.obs_kind in TASK_MLP_KINDS:
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
         h1_prev, h2_prev = (None, None) if h is None else h
         w_hh, b_hh = self.gru1

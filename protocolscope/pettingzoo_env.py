@@ -140,6 +140,8 @@ class ProtocolscopeParallelEnv(ParallelEnv):
         game = self.game
         if game.obs_kind == "discrete":
             private: spaces.Space = spaces.Discrete(game.obs_size)
+        elif game.obs_kind == "vector":  # unbounded floats (an MPE environment's)
+            private = spaces.Box(-np.inf, np.inf, tuple(game.obs_shape), np.float32)
         else:
             private = spaces.Box(0.0, 1.0, tuple(game.obs_shape), np.float32)
         return spaces.Dict({

@@ -25,6 +25,7 @@ from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games.base import FeatureSpec, Game, GameBatch, OptionSpec, StateSpec
 from protocolscope.games.colour_digit import ColourDigit
 from protocolscope.games.lewis import Lewis
+from protocolscope.games.mpe import MPEReference, MPESpeakerListener
 from protocolscope.games.multi_step import MultiStep
 from protocolscope.games.parity import Parity
 from protocolscope.games.switch import Switch
@@ -33,7 +34,8 @@ from protocolscope.games.switch import Switch
 ENTRY_POINT_GROUP = "protocolscope.games"
 #: the environment variable listing modules or .py files that register games
 GAMES_VARIABLE = "PROTOCOLSCOPE_GAMES"
-BUILTIN = (Switch, ColourDigit, MultiStep, Parity, Lewis)
+#: the MPE tasks need mpe2 (the optional extra ``mpe``) only when one is built
+BUILTIN = (Switch, ColourDigit, MultiStep, Parity, Lewis, MPESpeakerListener, MPEReference)
 
 
 def _identity(cls: type) -> str:

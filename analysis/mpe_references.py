@@ -1,0 +1,40 @@
+"""Measure the MPE games' normalisation references (docs/games.md, "mpe-speaker-listener").
+
+    python analysis/mpe_references.py                 # the references: 1,000 test episodes
+    python analysis/mpe_references.py --tune 200      # the controller's LEAD on 200 episodes
+
+Prints, per game, the mean and sample std of the environment's own team return of the
+scripted low reference (movers go to the landmarks' centroid, speakers say word 0) and
+high reference (speakers name the landmark, movers go to the landmark they hear of).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from protocolscope.games import mpe
+from protocolscope.games.mpe import MPEReference, MPESpeakerListener, reference_returns
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--episodes", type=int, default=mpe.REFERENCE_EPISODES)
+    parser.add_argument("--tune", type=int, default=0, help="episodes per LEAD tried")
+    args = parser.parse_args()
+    for cls in (MPESpeakerListener, MPEReference):
+        game = cls.__new__(cls)  # no references yet: measure them
+        game._setup(25)
+        game.reference_low = game.reference_high = 0.0
+        if args.tune:
+            for lead in (0.0, 0.2, 0.35, 0.5, 0.7):
+                mpe.LEAD = lead
+                low, high = reference_returns(game, args.tune, seed=1)
+                print(f"{cls.name} LEAD={lead}: low {low.mean:.3f} high {high.mean:.3f}")
+            continue
+        low, high = reference_returns(game, args.episodes, seed=0)
+        print(f"{cls.name}: low {low.mean:.6f} (std {low.std:.3f}), "
+              f"high {high.mean:.6f} (std {high.std:.3f}), {args.episodes} episodes")
+
+
+if __name__ == "__main__":
+    main()

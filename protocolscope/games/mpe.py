@@ -1,0 +1,226 @@
+"""The communication tasks of the multi-agent particle environments (PettingZoo's ``mpe2``).
+
+``mpe-speaker-listener`` is ``simple_speaker_listener_v4``: a static speaker sees the goal
+landmark's colour and says one of 3 words; the listener sees its velocity, the three
+landmarks' positions and the word, and is rewarded by minus its squared distance to the
+goal at every step.  ``mpe-reference`` is ``simple_reference_v3``: each of two agents sees
+the colour of its partner's goal, says one of 10 words and moves (50 actions = 5 moves x
+10 words); the team reward is minus the mean of the two distances to the goals.  Both run
+``n_steps`` (the environments' ``max_cycles``, 25) steps, truncated, never terminated.
+
+Both are :class:`~protocolscope.games.parallel_env.ParallelEnvGame` s: the environments'
+own code plays every step.  Their normalisation (docs/games.md) runs from a scripted
+listener that goes to the landmarks' centroid without listening (``reference_low``, the
+best a listener can do without the goal, to a first approximation) to one that goes to the
+goal named by a scripted speaker (``reference_high``); both are measured by
+:func:`reference_returns` with the environment's own code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from protocolscope.errors import require
+from protocolscope.games.base import FeatureSpec, OptionSpec, StateSpec
+from protocolscope.games.parallel_env import EnvDeclaration, MessageRoute, ParallelEnvGame
+
+INSTALL_HINT = "pip install 'protocolscope[mpe]' (or pip install mpe2)"
+N_LANDMARKS = 3
+#: the scripted controller: push along the axis of the larger error ``target - LEAD * vel``
+#: (LEAD anticipates the glide: MPE velocities decay by 0.25 a step), idle within DEADBAND.
+#: LEAD is the best of 0, 0.2, 0.35, 0.5, 0.7 on 200 test episodes of each game (seed 1,
+#: analysis/mpe_references.py --tune 200: high -9.16 / -8.33 against -9.24 / -8.75 at 0.35).
+LEAD, DEADBAND = 0.2, 0.04
+
+
+def _speaker_listener(**kwargs: Any) -> Any:
+    from mpe2 import simple_speaker_listener_v4
+
+    return simple_speaker_listener_v4.parallel_env(**kwargs)
+
+
+def _reference(**kwargs: Any) -> Any:
+    from mpe2 import simple_reference_v3
+
+    return simple_reference_v3.parallel_env(**kwargs)
+
+
+class MPEGame(ParallelEnvGame):
+    """An MPE communication task: the options, the goals and the scripted references."""
+
+    options = ()  # set by the subclasses
+    #: where each agent's raw observation holds the goal colour it sees ("colour": agent ->
+    #: slice) and, for a mover, its velocity and the landmarks' relative positions
+    #: ("moves": agent -> (velocity start, landmarks start))
+    layout: ClassVar[dict[str, Any]]
+    #: the measured references at the default n_steps (``REFERENCE_DEFAULTS``)
+    _measured: ClassVar[tuple[float, float] | None] = None
+
+    def __init__(self, n_steps: int = 25) -> None:
+        self._setup(n_steps)
+        if n_steps == 25 and self._measured is not None:
+            self.reference_low, self.reference_high = self._measured
+        else:  # another horizon: measure the references now (deterministic, a few seconds)
+            self.reference_low = self.reference_high = 0.0
+            low, high = reference_returns(self, episodes=REFERENCE_EPISODES, seed=0)
+            self.reference_low, self.reference_high = low.mean, high.mean
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {"max_cycles": self.n_steps}
+
+    def goals(self, raw: Tensor) -> Tensor:
+        """(B, n) the landmark whose colour each agent sees (-1: none), from the first
+        observations: the landmark colours are distinct in their largest channel."""
+        seen = torch.full(raw.shape[:2], -1, dtype=torch.long)
+        for a, (start, stop) in self.layout["colour"].items():
+            seen[:, a] = raw[:, a, start:stop].argmax(-1)
+        return seen
+
+    def targets(self, goals: Tensor) -> Tensor:
+        """(B, n) the landmark each agent must reach (-1: it does not move)."""
+        raise NotImplementedError
+
+    def reset_state(self, raw: Tensor) -> dict[str, Tensor]:
+        goals = self.goals(raw)
+        return {"goal": goals, "target": self.targets(goals)}
+
+    def reset_state_names(self) -> tuple[str, ...]:
+        return ("goal", "target")
+
+    # ------------------------------------------------------- descriptions for analysis
+    def state_specs(self) -> tuple[StateSpec, ...]:
+        n, t = self.n_agents, self.n_steps
+        return (StateSpec("seed", (), n_values=None, help="the environment seed"),
+                StateSpec("words", (t, n), n_values=None, per_step=True,
+                          help="the word each agent said (-1: it has no words)"),
+                StateSpec("goal", (n,), n_values=N_LANDMARKS,
+                          help="the landmark whose colour each agent sees (-1: none)"),
+                StateSpec("target", (n,), n_values=N_LANDMARKS,
+                          help="the landmark each agent must reach (-1: it does not move)"))
+
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        return (FeatureSpec("goal", n_values=N_LANDMARKS,
+                            help="the landmark whose colour the agent sees (-1: none)"),
+                FeatureSpec("target", observed=False, n_values=N_LANDMARKS,
+                            help="the landmark the agent must reach (-1: it does not move)"))
+
+    def features(
+        self,
+        state: Mapping[str, np.ndarray],
+        shape: tuple[int, int, int],
+        observations: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        e, t, n = shape
+        out = {}
+        for name in ("goal", "target"):
+            value = np.asarray(state.get(name, np.zeros((0,))))
+            if value.shape == (e, n):
+                out[name] = np.broadcast_to(value.astype(np.int64)[:, None, :], (e, t, n))
+        return out
+
+
+class MPESpeakerListener(MPEGame):
+    name = "mpe-speaker-listener"
+    description = ("mpe2 simple_speaker_listener_v4: a speaker names the goal colour in 1 of "
+                   "3 words, a listener moves to it (needs mpe2)")
+    options = (OptionSpec("n_steps", 25, "steps per episode (the environment's max_cycles)"),)
+    declaration = EnvDeclaration(
+        make=_speaker_listener,
+        routes=(MessageRoute("speaker_0", "listener_0", vocab=3, obs_slice=(8, 11)),),
+        install_hint=INSTALL_HINT)
+    layout: ClassVar[dict[str, Any]] = {"colour": {0: (0, 3)}, "moves": {1: (0, 2)}}
+
+    def targets(self, goals: Tensor) -> Tensor:
+        return torch.stack([torch.full_like(goals[:, 0], -1), goals[:, 0]], dim=1)
+
+
+class MPEReference(MPEGame):
+    name = "mpe-reference"
+    description = ("mpe2 simple_reference_v3: two agents, each names its partner's goal "
+                   "colour in 1 of 10 words and moves to its own (needs mpe2)")
+    options = MPESpeakerListener.options
+    declaration = EnvDeclaration(
+        make=_reference,
+        routes=(MessageRoute("agent_0", "agent_1", vocab=10, obs_slice=(11, 21)),
+                MessageRoute("agent_1", "agent_0", vocab=10, obs_slice=(11, 21))),
+        install_hint=INSTALL_HINT)
+    layout: ClassVar[dict[str, Any]] = {"colour": {0: (8, 11), 1: (8, 11)},
+                                        "moves": {0: (0, 2), 1: (0, 2)}}
+
+    def targets(self, goals: Tensor) -> Tensor:
+        return goals.flip(1)  # each agent sees its partner's goal
+
+
+# --------------------------------------------------------------------- the references
+REFERENCE_EPISODES = 1000
+
+
+class Returns:
+    """Mean and sample standard deviation of some episodes' team returns."""
+
+    def __init__(self, returns: Tensor) -> None:
+        self.returns = returns
+        self.mean = float(returns.mean())
+        self.std = float(returns.std()) if returns.numel() > 1 else 0.0
+
+    def __repr__(self) -> str:
+        return f"Returns(mean={self.mean:.4f}, std={self.std:.4f}, n={self.returns.numel()})"
+
+
+def _controller(rel: Tensor, vel: Tensor) -> Tensor:
+    """(B, 2) target position relative to the agent, (B, 2) velocity -> (B,) MPE move
+    (0 idle, 1 -x, 2 +x, 3 -y, 4 +y)."""
+    err = rel - LEAD * vel
+    along_x = err[:, 0].abs() >= err[:, 1].abs()
+    move = torch.where(along_x, torch.where(err[:, 0] > 0, 2, 1),
+                       torch.where(err[:, 1] > 0, 4, 3))
+    return torch.where(err.abs().amax(-1) < DEADBAND, 0, move)
+
+
+def reference_returns(game: MPEGame, episodes: int = REFERENCE_EPISODES,
+                      seed: int = 0) -> tuple[Returns, Returns]:
+    """The environment's own team returns of the two scripted references.
+
+    ``low``: every mover goes to the centroid of the landmarks and every speaker says
+    word 0 (no information).  ``high``: every speaker says the landmark it sees (word =
+    landmark index) and every mover goes to the landmark it hears of.  Episode ``i`` is the
+    ``i``-th of ``game.reset(episodes, torch.Generator().manual_seed(seed), "test")``.
+    """
+    require(isinstance(episodes, int) and episodes > 0,
+            f"episodes must be a positive integer, got {episodes!r}")
+    out = []
+    for informed in (False, True):
+        gen = torch.Generator().manual_seed(seed)
+        batch = game.reset(episodes, gen, split="test")
+        total = torch.zeros(episodes)
+        goals = batch.state["goal"]
+        for t in range(game.n_steps):
+            raw = batch.state["raw"]
+            actions = torch.zeros(episodes, game.n_agents, dtype=torch.long)
+            for a, (vel, lm) in game.layout["moves"].items():
+                rel = raw[:, a, lm:lm + 2 * N_LANDMARKS].reshape(episodes, N_LANDMARKS, 2)
+                if informed:  # the word heard is the landmark: the listener's heard bits
+                    word = (game.heard_bits(raw)[:, a] * (2 ** torch.arange(
+                        game.message_bits))).sum(-1).long().clamp(max=N_LANDMARKS - 1)
+                    target = rel[torch.arange(episodes), word]
+                    if t == 0:  # nothing heard yet: stay put
+                        target = torch.zeros_like(target)
+                else:
+                    target = rel.mean(1)
+                actions[:, a] = _controller(target, raw[:, a, vel:vel + 2])
+            said = goals.clamp(min=0) if informed else torch.zeros_like(goals)
+            bits = ((said.unsqueeze(-1) >> torch.arange(game.message_bits)) & 1).float()
+            reward, terminal = game.step(batch, t, actions, bits)
+            total += reward + terminal.float() * game.reference_low  # the env's own reward
+        out.append(Returns(total))
+    return out[0], out[1]
+
+
+#: reference_returns(make_game(NAME), 1000, seed=0) at n_steps=25, measured by
+#: analysis/mpe_references.py (the std over episodes is beside each in docs/games.md)
+REFERENCE_DEFAULTS = {"mpe-speaker-listener": None, "mpe-reference": None}
