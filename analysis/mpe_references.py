@@ -1,6 +1,7 @@
 """Measure the MPE games' normalisation references (docs/games.md, "mpe-speaker-listener").
 
     python analysis/mpe_references.py                 # the references: 1,000 test episodes
+    python analysis/mpe_references.py --steps 10 --games mpe-speaker-listener
     python analysis/mpe_references.py --tune 200      # the controller's LEAD on 200 episodes
 
 Prints, per game, the mean and sample std of the environment's own team return of the
@@ -20,10 +21,14 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--episodes", type=int, default=mpe.REFERENCE_EPISODES)
     parser.add_argument("--tune", type=int, default=0, help="episodes per LEAD tried")
+    parser.add_argument("--steps", type=int, default=25, help="the horizon, n_steps")
+    parser.add_argument("--games", nargs="*", default=["mpe-speaker-listener", "mpe-reference"])
     args = parser.parse_args()
     for cls in (MPESpeakerListener, MPEReference):
+        if cls.name not in args.games:
+            continue
         game = cls.__new__(cls)  # no references yet: measure them
-        game._setup(25)
+        game._setup(args.steps)
         game.reference_low = game.reference_high = 0.0
         if args.tune:
             for lead in (0.0, 0.2, 0.35, 0.5, 0.7):
@@ -32,7 +37,7 @@ def main() -> None:
                 print(f"{cls.name} LEAD={lead}: low {low.mean:.3f} high {high.mean:.3f}")
             continue
         low, high = reference_returns(game, args.episodes, seed=0)
-        print(f"{cls.name}: low {low.mean:.6f} (std {low.std:.3f}), "
+        print(f"{cls.name} n_steps={args.steps}: low {low.mean:.6f} (std {low.std:.3f}), "
               f"high {high.mean:.6f} (std {high.std:.3f}), {args.episodes} episodes")
 
 

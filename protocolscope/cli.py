@@ -56,7 +56,8 @@ def cmd_games(args: argparse.Namespace) -> int:
 
 def cmd_rollout(args: argparse.Namespace) -> int:
     """Random-policy baseline of every game, normalised by its oracle."""
-    names = args.games or list(GAMES)
+    # every game whose package is installed (the MPE games need mpe2)
+    names = args.games or [n for n in GAMES if getattr(GAMES[n], "available", lambda: True)()]
     rows = []
     for name in names:
         game = make_game(name)

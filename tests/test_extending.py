@@ -241,6 +241,8 @@ def test_lewis_masks_and_routes():
 def test_heard_agrees_with_the_routing_from_the_state(name):
     """Game.heard (recorded by rollouts) and Game.received_from (records without a rollout)
     say the same for every registered game that has both."""
+    if name.startswith("mpe-"):
+        pytest.importorskip("mpe2", reason="pip install 'protocolscope[mpe]'")
     game = make_game(name, **({"n_steps": 3} if name == "multi-step" else {}))
     batch = game.reset(32, torch.Generator().manual_seed(3), split="test")
     alive = np.ones((32, game.n_steps), dtype=bool)

@@ -609,7 +609,8 @@ def test_config_rebuilds_the_game(name):
 
 
 def test_registry_lists_every_builtin_game():
-    assert tuple(GAMES) == ALL_GAMES
+    # the MPE games need mpe2 to be built, and are tested in tests/test_mpe*.py
+    assert tuple(GAMES) == (*ALL_GAMES, "mpe-speaker-listener", "mpe-reference")
 
 
 @pytest.mark.parametrize(

@@ -178,3 +178,28 @@ def test_continuous_actions_are_undeclarable():
 
     with pytest.raises(ProtocolscopeError, match="only Discrete actions"):
         Bad()
+
+
+def test_vector_observations_go_through_the_task_mlp():
+    """CNet's "vector" kind: TaskNet = ReLU(fc2(ReLU(BN(fc1(o))))), by hand in eval mode
+    (running statistics 0 and 1), and the whole step equals the image path's on the same
+    weights with observations of shape (d,)."""
+    from protocolscope.cnet import CNet, CNetSpec
+
+    torch.manual_seed(0)
+    spec = CNetSpec(n_agents=2, n_actions=3, message_bits=2, message_outputs=2,
+                    obs_kind="vector", obs_shape=(4,), hidden=8, n_steps=2)
+    net = CNet(spec).eval()
+    obs = torch.randn(5, 2, 4)
+    w1, b1 = net.task_fc1.weight[0], net.task_fc1.bias[0]
+    w2, b2 = net.task_fc2.weight[0], net.task_fc2.bias[0]
+    by_hand = torch.relu(torch.relu((obs @ w1 + b1) / (1 + 1e-5) ** 0.5) @ w2 + b2)
+    torch.testing.assert_close(net.embed_task(obs)[0], by_hand.reshape(10, 8))
+    image = CNet(CNetSpec(**{**spec.__dict__, "obs_kind": "image"})).eval()
+    image.load_state_dict(net.state_dict())
+    args = (torch.rand(5, 2, 2), torch.zeros(5, 2, dtype=torch.long), None)
+    q, m, _ = net(obs, *args)
+    q_img, m_img, _ = image(obs, *args)
+    assert torch.equal(q, q_img) and torch.equal(m, m_img)
+    q_other, _, _ = net(obs + 1, *args)
+    assert not torch.equal(q, q_other)  # the observation matters

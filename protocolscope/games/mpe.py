@@ -18,6 +18,7 @@ goal named by a scripted speaker (``reference_high``); both are measured by
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -58,17 +59,20 @@ class MPEGame(ParallelEnvGame):
     #: slice) and, for a mover, its velocity and the landmarks' relative positions
     #: ("moves": agent -> (velocity start, landmarks start))
     layout: ClassVar[dict[str, Any]]
-    #: the measured references at the default n_steps (``REFERENCE_DEFAULTS``)
-    _measured: ClassVar[tuple[float, float] | None] = None
-
     def __init__(self, n_steps: int = 25) -> None:
         self._setup(n_steps)
-        if n_steps == 25 and self._measured is not None:
-            self.reference_low, self.reference_high = self._measured
+        measured = REFERENCE_DEFAULTS.get((self.name, n_steps))
+        if measured is not None:
+            self.reference_low, self.reference_high = measured
         else:  # another horizon: measure the references now (deterministic, a few seconds)
             self.reference_low = self.reference_high = 0.0
             low, high = reference_returns(self, episodes=REFERENCE_EPISODES, seed=0)
             self.reference_low, self.reference_high = low.mean, high.mean
+
+    @classmethod
+    def available(cls) -> bool:
+        """Whether mpe2 is installed (``protocolscope rollout`` skips the game without it)."""
+        return importlib.util.find_spec("mpe2") is not None
 
     def env_kwargs(self) -> dict[str, Any]:
         return {"max_cycles": self.n_steps}
@@ -215,12 +219,17 @@ def reference_returns(game: MPEGame, episodes: int = REFERENCE_EPISODES,
                 actions[:, a] = _controller(target, raw[:, a, vel:vel + 2])
             said = goals.clamp(min=0) if informed else torch.zeros_like(goals)
             bits = ((said.unsqueeze(-1) >> torch.arange(game.message_bits)) & 1).float()
-            reward, terminal = game.step(batch, t, actions, bits)
-            total += reward + terminal.float() * game.reference_low  # the env's own reward
+            reward, _ = game.step(batch, t, actions, bits)
+            total += reward
+        total += game.reference_low  # the environment's own return: undo the shift
         out.append(Returns(total))
     return out[0], out[1]
 
 
-#: reference_returns(make_game(NAME), 1000, seed=0) at n_steps=25, measured by
-#: analysis/mpe_references.py (the std over episodes is beside each in docs/games.md)
-REFERENCE_DEFAULTS = {"mpe-speaker-listener": None, "mpe-reference": None}
+#: (name, n_steps) -> the (low, high) means of reference_returns(game, 1000, seed=0), measured
+#: by analysis/mpe_references.py (their std over episodes: docs/games.md); another horizon
+#: is measured when its game is built
+REFERENCE_DEFAULTS: dict[tuple[str, int], tuple[float, float]] = {
+    ("mpe-speaker-listener", 25): (-14.916627, -8.237120),
+    ("mpe-reference", 25): (-17.117109, -8.332098),
+}

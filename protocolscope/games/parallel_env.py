@@ -22,8 +22,8 @@ vocabulary name the last word, and a listener that hears a discrete pattern hear
 word's bits (what the environment delivered), so evaluation and the unwrapped
 environment agree.  Observations are vectors (``obs_kind = "vector"``): each agent's raw
 observation without its heard slices, zero-padded to the longest.  The team reward is
-the mean of the agents' rewards; at each episode's terminal step it is shifted by
-``-reference_low`` so that ``oracle_reward()`` can be ``reference_high - reference_low``
+the mean of the agents' rewards, shifted by ``-reference_low / n_steps`` a step (the
+rest of ``-reference_low`` at an episode's early end), so that ``oracle_reward()`` can be ``reference_high - reference_low``
 (docs/games.md, "Someone else's environment").
 """
 
@@ -356,7 +356,11 @@ class ParallelEnvGame(Game):
         if messages is not None and running:
             self._check_words(batch, raw[running], batch.state["words"][running, t])
         ended = (ended | (t == self.n_steps - 1)) & ~batch.done
-        reward = torch.where(ended, reward - self.reference_low, reward)
+        # the shift: -reference_low / T on every step, the rest of it on an early last step
+        # (a constant per step keeps the TD targets free of a jump at the horizon)
+        share = self.reference_low / self.n_steps
+        reward = torch.where(~batch.done, reward - share, reward)
+        reward = torch.where(ended, reward - share * (self.n_steps - 1 - t), reward)
         batch.done = batch.done | ended
         if bool(batch.done.all()) and bool(ended.any()):  # the copies are free again
             self._free.extend(slots)
