@@ -2,21 +2,37 @@
 
     python analysis/mpe_epoch_cost.py [GAME] [--epochs 10] [--method dial] [--batch 32]
 
-Trains ``--epochs`` epochs (no evaluation) under cProfile and splits the wall time into
-the environment (every ``env.step`` and ``env.reset`` of the copies, their ParallelEnv
-wrapper included), the adapter around it (``ParallelEnvGame.step``/``reset`` less the
-environment) and the rest (the network forward and backward, the optimiser).
+Trains ``--epochs`` epochs (no evaluation) after one warm-up epoch, with wall-clock
+timers around the environment copies' ``step`` and ``reset`` (PettingZoo's ParallelEnv
+wrapper and the environment's own code), around the adapter's ``step`` and ``reset``
+(``ParallelEnvGame``: the environment plus the translation), and around the whole run;
+the network (forward, backward, optimiser) is the rest.  Prints the shares as ratios.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import pstats
-import tempfile
 import time
+from collections import defaultdict
 
 import protocolscope as ps
+from protocolscope.games.parallel_env import ParallelEnvGame
+
+SPENT: dict[str, float] = defaultdict(float)
+
+
+def timed(owner: type, name: str, key: str) -> None:
+    """Wrap ``owner.name`` so that its wall time adds up in ``SPENT[key]``."""
+    inner = getattr(owner, name)
+
+    def wrapper(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            SPENT[key] += time.perf_counter() - start
+
+    setattr(owner, name, wrapper)
 
 
 def main() -> None:
@@ -26,28 +42,30 @@ def main() -> None:
     parser.add_argument("--method", default="dial")
     parser.add_argument("--batch", type=int, default=32)
     args = parser.parse_args()
-    config = ps.TrainConfig(game=args.game, method=args.method, epochs=args.epochs,
-                            batch_size=args.batch, eval_every=10**6, valid_episodes=0,
-                            eval_episodes=1)
-    ps.train(config, None, quiet=True)  # warm up: the copies exist, imports are done
-    profile = cProfile.Profile()
+    game = ps.make_game(args.game)
+    env_type = type(game._envs[0])  # the ParallelEnv class of the copies
+    timed(env_type, "step", "environment")
+    timed(env_type, "reset", "environment")
+    timed(ParallelEnvGame, "step", "adapter")
+    timed(ParallelEnvGame, "reset", "adapter")
+
+    def config(epochs: int) -> ps.TrainConfig:
+        return ps.TrainConfig(game=args.game, method=args.method, epochs=epochs,
+                              batch_size=args.batch, eval_every=10**6, valid_episodes=0,
+                              eval_episodes=1)
+
+    ps.train(config(1), None, quiet=True)  # warm-up: the copies exist, imports are done
+    SPENT.clear()
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory():
-        profile.runcall(ps.train, config, None, quiet=True)
+    ps.train(config(args.epochs), None, quiet=True)
     wall = time.perf_counter() - start
-    stats = pstats.Stats(profile)
-    cumulative = {f"{func[0].rsplit('/', 1)[-1]}:{func[2]}": value[3]
-                  for func, value in stats.stats.items()}
-
-    def total(suffix: str) -> float:
-        return sum(v for k, v in cumulative.items() if k.endswith(suffix))
-
-    env = total("conversions.py:step") + total("conversions.py:reset")
-    adapter = total("parallel_env.py:step") + total("parallel_env.py:reset") - env
-    rest = wall - env - adapter
-    print(f"{args.game} {args.method} B={args.batch}: {wall / args.epochs:.3f} s/epoch "
-          f"(profiled): environment {env / wall:.0%}, adapter {adapter / wall:.0%}, "
-          f"network and the rest {rest / wall:.0%}")
+    env, adapter = SPENT["environment"], SPENT["adapter"] - SPENT["environment"]
+    rest = wall - SPENT["adapter"]
+    steps = args.epochs * args.batch * game.n_steps
+    print(f"{args.game} {args.method} B={args.batch}, {args.epochs} epochs: "
+          f"{wall / args.epochs:.3f} s/epoch; environment {env / wall:.2f} "
+          f"({env / steps * 1e6:.0f} us per copy-step), adapter {adapter / wall:.2f}, "
+          f"network and the rest {rest / wall:.2f}")
 
 
 if __name__ == "__main__":

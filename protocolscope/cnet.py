@@ -10,7 +10,8 @@ Per agent and step::
 RIAL and 0 for NoComm.  TaskNet is a lookup for discrete observations (switch,
 parity) and a 2-layer MLP [C*28*28 -> H -> H] with batch norm after the first layer
 for images, and the same MLP [d -> H -> H] for float vectors (``obs_kind="vector"``,
-someone else's environment: protocolscope/games/parallel_env.py).  MsgNet is batch norm on the incoming bits (statistics per time step, see
+someone else's environment: protocolscope/games/parallel_env.py).  MsgNet is batch norm
+on the incoming bits (statistics per time step, see
 :class:`StepBatchNorm`), then a linear layer to H.
 
 Parameter sharing and the paper's "-NS" variant are the same code: every weight

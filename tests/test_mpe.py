@@ -83,7 +83,7 @@ def test_parallel_api_test_passes_on_the_wrapped_game():
 def test_the_references_are_the_stored_ones():
     game = ps.make_game("mpe-speaker-listener")
     low, high = reference_returns(game, episodes=100, seed=0)
-    stored_low, stored_high = REFERENCE_DEFAULTS["mpe-speaker-listener"]
+    stored_low, stored_high = REFERENCE_DEFAULTS[("mpe-speaker-listener", 25)]
     # the stored figures are the means of 1,000 episodes of the same seed; 4 standard errors
     assert abs(low.mean - stored_low) < 4 * low.std / 10
     assert abs(high.mean - stored_high) < 4 * high.std / 10

@@ -23,8 +23,8 @@ word's bits (what the environment delivered), so evaluation and the unwrapped
 environment agree.  Observations are vectors (``obs_kind = "vector"``): each agent's raw
 observation without its heard slices, zero-padded to the longest.  The team reward is
 the mean of the agents' rewards, shifted by ``-reference_low / n_steps`` a step (the
-rest of ``-reference_low`` at an episode's early end), so that ``oracle_reward()`` can be ``reference_high - reference_low``
-(docs/games.md, "Someone else's environment").
+rest of ``-reference_low`` at an episode's early end), so that ``oracle_reward()`` can be
+``reference_high - reference_low`` (docs/games.md, "mpe-speaker-listener and mpe-reference").
 """
 
 from __future__ import annotations
@@ -326,7 +326,7 @@ class ParallelEnvGame(Game):
     def step(
         self, batch: GameBatch, t: int, actions: Tensor, messages: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        b, n = batch.size, self.n_agents
+        b = batch.size
         if messages is not None:
             batch.state["messages"][:, t] = messages.detach().float()
             said = self.words(messages.detach())
