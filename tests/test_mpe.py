@@ -46,6 +46,11 @@ def test_each_copy_is_the_original_environment_with_its_seed():
         goal = env.unwrapped.world.landmarks.index(env.unwrapped.world.agents[0].goal_b)
         assert batch.state["goal"][i].tolist() == [goal, -1]
         assert batch.state["target"][i].tolist() == [-1, goal]
+    state = {k: v.numpy() for k, v in game.record_state(batch).items()}
+    features = game.features(state, (3, game.n_steps, 2))
+    assert [spec.name for spec in game.feature_specs()] == ["goal", "target", "step"]
+    assert np.array_equal(features["goal"][:, 7], batch.state["goal"].numpy())
+    assert features["step"][2, 7].tolist() == [7, 7]
     again = game.reset(3, torch.Generator().manual_seed(5), split="test")
     assert torch.equal(again.state["raw"], batch.state["raw"])
 

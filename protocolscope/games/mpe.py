@@ -111,7 +111,10 @@ class MPEGame(ParallelEnvGame):
         return (FeatureSpec("goal", n_values=N_LANDMARKS,
                             help="the landmark whose colour the agent sees (-1: none)"),
                 FeatureSpec("target", observed=False, n_values=N_LANDMARKS,
-                            help="the landmark the agent must reach (-1: it does not move)"))
+                            help="the landmark the agent must reach (-1: it does not move)"),
+                # a feature that changes within an episode makes the analyses count one
+                # sample per heard word ("step"), not a 24-word code per episode
+                FeatureSpec("step", n_values=self.n_steps, help="the time step"))
 
     def features(
         self,
@@ -125,6 +128,8 @@ class MPEGame(ParallelEnvGame):
             value = np.asarray(state.get(name, np.zeros((0,))))
             if value.shape == (e, n):
                 out[name] = np.broadcast_to(value.astype(np.int64)[:, None, :], (e, t, n))
+        if out:
+            out["step"] = np.broadcast_to(np.arange(t)[None, :, None], (e, t, n))
         return out
 
 
