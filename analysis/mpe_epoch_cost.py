@@ -4,8 +4,8 @@
 
 Trains ``--epochs`` epochs (no evaluation) after one warm-up epoch, with wall-clock
 timers around the environment copies' ``step`` and ``reset`` (PettingZoo's ParallelEnv
-wrapper and the environment's own code), around the adapter's ``step`` and ``reset``
-(``ParallelEnvGame``: the environment plus the translation), and around the whole run;
+wrapper and the environment's own code), around the adapter's ``step``, ``reset``, ``observe``, ``receive`` and
+``action_mask`` (``ParallelEnvGame``: the environment plus the translation), and around the whole run;
 the network (forward, backward, optimiser) is the rest.  Prints the shares as ratios.
 """
 
@@ -46,8 +46,8 @@ def main() -> None:
     env_type = type(game._envs[0])  # the ParallelEnv class of the copies
     timed(env_type, "step", "environment")
     timed(env_type, "reset", "environment")
-    timed(ParallelEnvGame, "step", "adapter")
-    timed(ParallelEnvGame, "reset", "adapter")
+    for name in ("step", "reset", "observe", "receive", "action_mask"):
+        timed(ParallelEnvGame, name, "adapter")
 
     def config(epochs: int) -> ps.TrainConfig:
         return ps.TrainConfig(game=args.game, method=args.method, epochs=epochs,

@@ -22,6 +22,8 @@ def test_trained_directory_is_listed():
 
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=[p.parent.name for p in CHECKPOINTS])
 def test_checkpoint_reproduces_its_final_evaluation(path):
+    if path.parent.name.startswith("mpe_"):
+        pytest.importorskip("mpe2", reason="pip install 'protocolscope[mpe]'")
     ckpt = load_checkpoint(path)
     with open(path.parent / "metrics.csv", encoding="utf-8") as fh:
         last = list(csv.DictReader(fh))[-1]
