@@ -4,9 +4,10 @@
 
 Trains ``--epochs`` epochs (no evaluation) after one warm-up epoch, with wall-clock
 timers around the environment copies' ``step`` and ``reset`` (PettingZoo's ParallelEnv
-wrapper and the environment's own code), around the adapter's ``step``, ``reset``, ``observe``, ``receive`` and
-``action_mask`` (``ParallelEnvGame``: the environment plus the translation), and around the whole run;
-the network (forward, backward, optimiser) is the rest.  Prints the shares as ratios.
+wrapper and the environment's own code), around the adapter's ``step``, ``reset``,
+``observe``, ``receive`` and ``action_mask`` (``ParallelEnvGame``: the environment plus the
+translation), and around the whole run; the network (forward, backward, optimiser) is the
+rest.  Prints the shares as ratios.
 """
 
 from __future__ import annotations

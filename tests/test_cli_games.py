@@ -69,7 +69,7 @@ def test_games_lists_every_game(capsys):
     assert main(["games"]) == 0
     lines = capsys.readouterr().out.splitlines()
     listed = [line.split(":")[0] for line in lines if not line.startswith(" ")]
-    assert listed == GAME_NAMES
+    assert listed == [*GAME_NAMES, "mpe-speaker-listener", "mpe-reference"]
     text = "\n".join(lines)
     assert "n_agents (default 3)" in text and "message_bits (default 1)" in text
 
@@ -96,7 +96,8 @@ def test_rollout_is_seeded(capsys):
     ("argv", "message"),
     [
         (["rollout", "nope"], "protocolscope: error: unknown game 'nope'; choose one of "
-                              "switch, colour-digit, multi-step, parity, lewis (a game from "
+                              "switch, colour-digit, multi-step, parity, lewis, "
+                              "mpe-speaker-listener, mpe-reference (a game from "
                               "outside protocolscope must be registered first: "
                               "protocolscope.games.register or an entry point of group "
                               "'protocolscope.games', docs/extending.md)"),
