@@ -203,3 +203,21 @@ def test_vector_observations_go_through_the_task_mlp():
     assert torch.equal(q, q_img) and torch.equal(m, m_img)
     q_other, _, _ = net(obs + 1, *args)
     assert not torch.equal(q, q_other)  # the observation matters
+
+
+def test_without_mpe2_the_games_say_how_to_install(monkeypatch, capsys, tmp_path):
+    import sys
+
+    from protocolscope.cli import main
+    from protocolscope.games import make_game
+
+    monkeypatch.setitem(sys.modules, "mpe2", None)  # as if it were not installed
+    with pytest.raises(ProtocolscopeError,
+                       match=r"^mpe-reference needs mpe2: pip install 'protocolscope\[mpe\]'"):
+        make_game("mpe-reference")
+    assert main(["train", "mpe-speaker-listener", "--epochs", "1", "--out",
+                 str(tmp_path / "run")]) == 2
+    assert "needs mpe2: pip install 'protocolscope[mpe]'" in capsys.readouterr().err
+    assert main(["rollout", "--episodes", "20"]) == 0  # the other games, without the MPE ones
+    out = capsys.readouterr().out
+    assert "lewis" in out and "mpe-" not in out
