@@ -10,9 +10,10 @@ Per agent and step::
 RIAL (word logits for policy gradient and Gumbel-softmax) and 0 for NoComm; policy
 gradient adds one output, its value baseline (``extra_outputs``), after them.
 TaskNet is a lookup for discrete observations (switch, parity) and a 2-layer MLP
-[C*28*28 -> H -> H] with batch norm after the first layer for images.  MsgNet is batch
-norm on the incoming bits (statistics per time step, see :class:`StepBatchNorm`), then a
-linear layer to H.
+[C*28*28 -> H -> H] with batch norm after the first layer for images, and the same MLP
+[d -> H -> H] for float vectors (``obs_kind="vector"``, someone else's environment:
+protocolscope/games/parallel_env.py).  MsgNet is batch norm on the incoming bits
+(statistics per time step, see :class:`StepBatchNorm`), then a linear layer to H.
 
 Parameter sharing and the paper's "-NS" variant are the same code: every weight
 carries a leading *group* dimension G, with G = 1 (shared: all B*n rows in one
@@ -57,6 +58,10 @@ from torch import Tensor, nn
 
 from protocolscope.errors import require
 
+#: observation kinds that go through the task MLP: images, and the float vectors of
+#: environments such as PettingZoo's MPE (``obs_shape = (d,)``); "discrete" is a lookup
+TASK_MLP_KINDS = ("image", "vector")
+
 
 @dataclass(frozen=True)
 class CNetSpec:
@@ -66,9 +71,9 @@ class CNetSpec:
     n_actions: int
     message_bits: int
     message_outputs: int  # DIAL: bits, RIAL: 2**bits, NoComm: 0
-    obs_kind: str  # "discrete" or "image"
+    obs_kind: str  # "discrete", "image" or "vector"
     obs_size: int = 0  # discrete observations
-    obs_shape: tuple[int, ...] = ()  # image observations
+    obs_shape: tuple[int, ...] = ()  # image and vector observations
     hidden: int = 128
     n_steps: int = 1  # episode length: the message batch norm keeps statistics per step
     share_parameters: bool = True
@@ -359,7 +364,7 @@ class CNet(nn.Module):
         require(spec.receiver_layout == "slot" or spec.n_agents == 2,
                 "receiver_layout 'full' needs a two-agent game (each agent hears the other)")
         batch_stats, split = spec.bn_eval == "batch", spec.bn_split
-        if spec.obs_kind == "image":
+        if spec.obs_kind in TASK_MLP_KINDS:
             d_img = math.prod(spec.obs_shape)
             if spec.input_bn:
                 self.input_bn = GroupBatchNorm(g, d_img, batch_stats, split)
@@ -513,7 +518,7 @@ class CNet(nn.Module):
         return CNetStepper(self)
 
     def embed_task(self, obs: Tensor) -> Tensor:
-        """TaskNet of image observations (B, n, C, 28, 28) -> (G, R, H)."""
+        """TaskNet of image (B, n, C, 28, 28) or vector (B, n, d) observations -> (G, R, H)."""
         x = self.to_groups(obs.flatten(2))
         if self.spec.input_bn:
             x = self.input_bn(x)
@@ -702,7 +707,7 @@ class CNetStepper:
                 incoming_rows = net.msg_bn(net.to_groups(x), step)
         gi = self._input_gates(self._rows(self._columns(obs, prev_action, prev_message, agents)),
                                incoming_rows)
-        if spec.obs_kind == "image":
+        if spec.obs_kind in TASK_MLP_KINDS:
             gi = gi + (self.task_gates(obs) if task_embedding is None else task_embedding)
         h1_prev, h2_prev = (None, None) if h is None else h
         gi2_weights = self.gru2_in
