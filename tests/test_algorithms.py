@@ -197,3 +197,26 @@ def test_new_methods_learn_the_lewis_game(method):
                       hidden=32, lr=2e-3)
     result = train(cfg, quiet=True)
     assert result.history[-1]["test_normalised"] >= 0.9
+
+
+@pytest.mark.parametrize("game,method", [("switch", "pg"), ("colour-digit", "gumbel")])
+def test_analyze_compare_and_report_read_the_new_methods(tmp_path, capsys, game, method):
+    from protocolscope.cli import main
+
+    cfg = _cfg(game, method, epochs=4, eval_every=2)
+    for seed in (0, 1):
+        train(TrainConfig(**{**cfg.to_dict(), "seed": seed}), tmp_path / f"run{seed}",
+              quiet=True)
+    ckpt = str(tmp_path / "run0" / "checkpoint.pt")
+    assert main(["analyze", ckpt, "--out", str(tmp_path / "analysis"),
+                 "--episodes", "64"]) == 0
+    assert (tmp_path / "analysis" / "metrics.json").is_file()
+    assert main(["report", str(tmp_path / "run0"), "--out", str(tmp_path / "r.html")]) == 0
+    assert "<html" in (tmp_path / "r.html").read_text().lower()
+    status = main(["compare", str(tmp_path / "run0"), str(tmp_path / "run1"),
+                   "--episodes", "64"])
+    err = capsys.readouterr().err
+    if game == "switch":  # untrained pg tells at once: no message is ever heard
+        assert status == 2 and err.count("\n") == 1 and "no message is heard" in err
+    else:
+        assert status == 0

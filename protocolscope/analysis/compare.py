@@ -291,6 +291,9 @@ def compare_protocols(
         same_count = True
     else:
         sa, sb = _senders(a), _senders(b)
+        require(sa and sb, "no message is heard in "
+                + ("either record" if not (sa or sb) else "one of the records")
+                + ": there is no code to compare (the agents do not communicate, or not yet)")
         codes_a = {s: sender_code(a, s, names, with_heard) for s in sa}
         codes_b = {s: sender_code(b, s, names, with_heard) for s in sb}
         table = {(i, j): code_agreement(codes_a[i], codes_b[j]) for i in sa for j in sb
