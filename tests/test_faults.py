@@ -435,11 +435,11 @@ def test_a_stop_signal_checkpoints_the_current_epoch_and_the_resume_is_exact(
     real = Learner.train_epoch
     calls = []
 
-    def epoch(learner, generator):
+    def epoch(learner, generator, number=None):
         calls.append(1)
         if len(calls) == 13:
             os.kill(os.getpid(), signum)  # delivered to the main thread, mid-epoch
-        return real(learner, generator)
+        return real(learner, generator, number)
 
     monkeypatch.setattr(Learner, "train_epoch", epoch)
     out = tmp_path / "run"

@@ -211,7 +211,7 @@ def test_load_mnist_missing_directory(tmp_path):
     assert str(missing) in str(err.value)
     a_file = tmp_path / "file"
     a_file.write_bytes(b"")
-    with pytest.raises(ProtocolscopeError, match="does not exist"):
+    with pytest.raises(ProtocolscopeError, match="is a file, not a directory"):
         load_mnist(a_file)
 
 
