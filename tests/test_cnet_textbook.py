@@ -1,42 +1,14 @@
-"""The folded C-Net against a textbook one on the same weights: z is materialised (the
-sum of the lookups, TaskNet and MsgNet), then projected by the first GRU's W_ih.
-Same outputs and same gradients, over two steps (so the recurrent path counts too)."""
+"""The folded C-Net against the paper's (protocolscope.cnet_reference) on the same
+weights: z is materialised (the sum of the lookups, TaskNet and MsgNet), then projected
+by the first GRU's W_ih.  Same outputs and same gradients, over two steps (so the
+recurrent path counts too)."""
 
 import pytest
 import torch
-import torch.nn.functional as F
 
+from protocolscope.cnet_reference import reference_step
 from protocolscope.config import TrainConfig
 from protocolscope.network import build_network
-
-
-def _textbook(net, obs, incoming, prev_action, h, prev_message, step):
-    spec, off = net.spec, net.lookup_offsets
-    g, hidden = spec.groups, spec.hidden
-    table = net.lookup.view(g, net.vocab, hidden)
-    b, n = prev_action.shape
-
-    def rows(index):  # (B, n) indices into one table block -> (G, R, H), per group
-        idx = net.to_groups(index)
-        return torch.stack([table[k][idx[k]] for k in range(g)])
-
-    agents = torch.arange(n).expand(b, n)
-    z = rows(prev_action + off["action"]) + rows(agents + off["agent"])
-    if spec.obs_kind == "discrete":
-        z = z + rows(obs + off["obs"])
-    else:
-        z = z + net.embed_task(obs)
-    if spec.own_message_input:
-        z = z + rows(prev_message + off["own_message"])
-    if spec.listens:
-        x = net.to_groups(net.message_features(incoming, step))
-        z = z + net.msg_fc(x if spec.message_one_hot else net.msg_bn(x, step))
-    gi = torch.bmm(z, net.gru1.w_ih) + net.gru1.b_ih  # the textbook input projection
-    h1 = net.gru1.from_input_gates(gi, None if h is None else h[0])
-    h2 = net.gru2(h1, None if h is None else h[1])
-    out = net.from_groups(net.out_fc2(F.relu(net.out_fc1(h2))), b)
-    return out[..., : spec.n_actions], out[..., spec.n_actions:], (h1, h2)
-
 
 ORIGINAL = {"bn_stats": "per-agent", "receiver_layout": "full", "gru": "torch7",
             "bn_gamma_init": "uniform", "input_bn": True}
@@ -84,7 +56,7 @@ def test_folded_cnet_equals_the_textbook_one(game, method, share, extra):
     folded_out, folded_grads = run(
         lambda o, i, p, h, pm, s: net(o, i, p, h, pm if method == "rial" else None, step=s))
     book_out, book_grads = run(
-        lambda o, i, p, h, pm, s: _textbook(net, o, i, p, h, pm, s))
+        lambda o, i, p, h, pm, s: reference_step(net, o, i, p, h, pm, s))
     torch.testing.assert_close(folded_out, book_out)
     assert folded_grads.keys() == book_grads.keys()
     for name, grad in folded_grads.items():
