@@ -119,6 +119,20 @@ def test_the_causal_analyses_see_its_listener(run):
     assert message_ablation(ckpt, "zero", n_episodes=200).drop > 0.3
 
 
+@pytest.mark.parametrize("method", ["pg", "gumbel"])
+def test_the_new_learning_rules_learn_it_and_the_analyses_read_them(tmp_path, registered,
+                                                                    method):
+    """pg and gumbel on CopyBit, lr 2e-3, seed 0: measured, pg is at 1.0 from epoch 100,
+    gumbel from epoch 400; CIC 1.0 bit and a 0.50 / 0.50 drop with the channel zeroed."""
+    cfg = TrainConfig(game="copy-bit", method=method, hidden=32, epochs=400, eval_every=100,
+                      eval_episodes=200, lr=2e-3)
+    train(cfg, tmp_path / "run", quiet=True)
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert evaluate(ckpt, episodes=500)["normalised_reward"] >= 0.9
+    assert causal_influence(ckpt, n_episodes=200, policy="greedy").cic_bits > 0.9
+    assert message_ablation(ckpt, "zero", n_episodes=200).drop > 0.3
+
+
 def test_the_command_line_works_for_it(run, tmp_path, capsys):
     ckpt = str(run / "checkpoint.pt")
     assert main(["games"]) == 0 and "copy-bit: Agent 1 must say" in capsys.readouterr().out
