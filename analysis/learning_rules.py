@@ -4,7 +4,7 @@ Gumbel-softmax channel on the same games (analysis/sweeps/learning_rules.toml).
     python analysis/learning_rules.py --collect runs/learning_rules
     python analysis/learning_rules.py
 
-``--collect DIR`` copies each finished run's curve to
+``--collect DIR`` copies each finished run's curve (one that reached its epochs) to
 ``analysis/results/rules_*.csv`` and measures its protocol on 1,000 greedy test
 episodes of its final checkpoint: signalling information about the game's meaning
 (the first feature), and, on Lewis, topographic similarity and positional
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import shutil
 import statistics
@@ -60,6 +61,9 @@ def collect(sweep: Path) -> int:
         metrics, checkpoint = run / "metrics.csv", run / "checkpoint.pt"
         if not (metrics.is_file() and checkpoint.is_file()):
             continue
+        config = json.loads((run / "config.json").read_text())
+        if int(_read_curve(metrics)[-1]["epoch"]) < int(config["epochs"]):
+            continue  # not finished: the table compares whole budgets
         shutil.copyfile(metrics, RESULTS / f"{run.name}.csv")
         rows.append({"run": run.name, **_measure(checkpoint)})
         print(f"collected {run.name}", flush=True)

@@ -13,9 +13,11 @@ ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
            "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
            "channel_gap.py", "summary.py", "mnist_original.py", "trained_metrics.py",
-           "target_diagnostic.py", "mnist_eval_channels.py"]
+           "target_diagnostic.py", "mnist_eval_channels.py", "fig4_target.py",
+           "learning_rules.py"]
 STDOUT_ONLY = ("summary.py", "trained_metrics.py", "target_diagnostic.py",
-               "mnist_eval_channels.py")  # tables on stdout, no --out
+               "mnist_eval_channels.py", "fig4_target.py",
+               "learning_rules.py")  # tables on stdout, no --out
 #: fewer episodes than the scripts' defaults (1,000 and 2,000), to keep the test short
 FAST_ARGS = {"target_diagnostic.py": ["--episodes", "50"],
              "mnist_eval_channels.py": ["--episodes", "50"]}
@@ -54,6 +56,10 @@ def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
     if script == "target_diagnostic.py":  # 3 targets x 4 flipped steps, both checkpoints
         for name in ("multistep_rial", "multistep_dial"):
             assert sum(line.startswith(f"| {name} |") for line in done.stdout.splitlines()) == 12
+    if script == "fig4_target.py":
+        assert "| multi-step | rial | (b) defaults + --target-bn initial" in done.stdout
+    if script == "learning_rules.py":
+        assert "| lewis | pg | 3 |" in done.stdout
     if script == "mnist_eval_channels.py":
         assert "| colourdigit_dial | colour-digit | dial |" in done.stdout
         assert "| multistep_rial | multi-step | rial |" in done.stdout
