@@ -10,7 +10,6 @@ algorithm's (:mod:`protocolscope.algorithms`); this file is the loop around it.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Sequence
 from typing import Any
@@ -37,6 +36,7 @@ from protocolscope.optim import Graves
 from protocolscope.population import (
     _StateDict,
     clip_per_member,
+    load_member_states,
     member_network,
     member_optimizer_state,
     stack_networks,
@@ -137,13 +137,7 @@ class Learner:
 
     def load_members(self, states: Sequence[dict[str, Any]]) -> None:
         """Restore every run from its checkpoint's raw dict (model, extras, optimizer)."""
-        template = member_network(self.net, 0)
-        members = []
-        for data in states:
-            single = copy.deepcopy(template)
-            single.load_state_dict(data["model"])
-            members.append(single)
-        self.net.load_state_dict(stack_networks(members).state_dict())
+        load_member_states(self.net, states, "model")
         self.algorithm.load_extra_state(list(states))
         self.optimizer.load_state_dict(
             stack_optimizer_states([d["optimizer"] for d in states], self.net))

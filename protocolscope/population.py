@@ -84,6 +84,18 @@ def member_network(pop: CNet, k: int) -> CNet:
     return single.train(pop.training)
 
 
+def load_member_states(pop: CNet, states: Sequence[dict[str, Any]], key: str) -> None:
+    """Load each member's single-run ``state_dict`` ``states[k][key]`` (a checkpoint's
+    ``"model"`` or ``"target"``) into the population network ``pop``."""
+    template = member_network(pop, 0)
+    members = []
+    for data in states:
+        single = copy.deepcopy(template)
+        single.load_state_dict(data[key])
+        members.append(single)
+    pop.load_state_dict(stack_networks(members).state_dict())
+
+
 def member_optimizer_state(optimizer: torch.optim.Optimizer, pop: CNet, k: int,
                            template: CNet) -> dict[str, Any]:
     """Member ``k``'s slice of a population optimiser's ``state_dict()``, in the layout

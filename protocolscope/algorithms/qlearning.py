@@ -24,7 +24,7 @@ from protocolscope.algorithms.base import (
     epsilon_greedy,
     per_member_sum,
 )
-from protocolscope.population import member_network, stack_networks
+from protocolscope.population import load_member_states, member_network
 from protocolscope.streams import Generators
 
 # ------------------------------------------------------------------- the TD target
@@ -200,10 +200,4 @@ class QLearning(Algorithm):
         return {"target": member_network(self.target, k)}
 
     def load_extra_state(self, states: list[dict[str, Any]]) -> None:
-        template = member_network(self.target, 0)
-        members = []
-        for data in states:
-            single = copy.deepcopy(template)
-            single.load_state_dict(data["target"])
-            members.append(single)
-        self.target.load_state_dict(stack_networks(members).state_dict())
+        load_member_states(self.target, states, "target")
