@@ -9,12 +9,21 @@ subprocess warms up, then times ``--epochs`` epochs; the ratio of a round is bas
 over this checkout's time (above 1: this checkout is faster).  Prints every round and
 the median ratio per setting, with the CPU (``lscpu``).  Benchmark on a quiet machine:
 a second process on the cores distorts every figure.
+
+``--in-process`` times both revisions in one process instead: the base's package is
+copied as ``protocolscope_base`` (its imports renamed) so both import side by side, and
+each round trains ``--epochs`` epochs of one, then of the other, alternating which goes
+first.  Subprocesses start fresh each time, so a round measures the machine of that
+moment; in one process both learners see the same machine state, which resolves
+differences of a few percent.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -60,6 +69,68 @@ def _time(tree: Path, members: int, epochs: int) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def _copy_renamed(tree: Path, dest: Path) -> None:
+    """Copy ``tree``'s package to ``dest/protocolscope_base``, its imports renamed."""
+    shutil.copytree(tree / "protocolscope", dest / "protocolscope_base")
+    pattern = re.compile(r"\bprotocolscope(?=\.|\s+import|\s*$|\s*,)", re.MULTILINE)
+    for path in (dest / "protocolscope_base").rglob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        lines = [pattern.sub("protocolscope_base", line)
+                 if re.match(r"\s*(from|import)\s", line) or "import_module" in line
+                 else line for line in text.splitlines(keepends=True)]
+        path.write_text("".join(lines), encoding="utf-8")
+
+
+def _learner(package: str, members: int):
+    """A Switch n = 3 DIAL learner of ``members`` runs from ``package``, its streams."""
+    import dataclasses
+    import importlib
+
+    import torch
+
+    config = importlib.import_module(f"{package}.config")
+    learner_mod = importlib.import_module(f"{package}.learner")
+    cfg = config.TrainConfig(game="switch", method="dial", n_agents=3)
+    game = cfg.make_game()
+    if members == 1:
+        torch.manual_seed(0)
+        return learner_mod.Learner(cfg, game), torch.Generator().manual_seed(0)
+    try:
+        many = importlib.import_module(f"{package}.population").PopulationLearner
+    except (ImportError, AttributeError):
+        many = learner_mod.Learner
+    configs = [dataclasses.replace(cfg, seed=k) for k in range(members)]
+    return many(configs, game), [torch.Generator().manual_seed(k) for k in range(members)]
+
+
+def _in_process(base: Path, members: int, rounds: int, epochs: int) -> list[float]:
+    """Per round, base seconds over this checkout's, trained alternately in one process."""
+    import time
+
+    import torch
+
+    torch.set_num_threads(1)
+    pair = {"base": _learner("protocolscope_base", members),
+            "this": _learner("protocolscope", members)}
+    for learner, gens in pair.values():  # warm-up
+        for _ in range(10):
+            learner.train_epoch(gens)
+    ratios = []
+    for k in range(rounds):
+        seconds = {}
+        for name in (("base", "this") if k % 2 == 0 else ("this", "base")):
+            learner, gens = pair[name]
+            start = time.perf_counter()
+            for _ in range(epochs):
+                learner.train_epoch(gens)
+            seconds[name] = (time.perf_counter() - start) / epochs
+        ratios.append(seconds["base"] / seconds["this"])
+        print(f"S={members} round {k + 1}: base {seconds['base'] * 1e3:.1f} ms/epoch, "
+              f"this {seconds['this'] * 1e3:.1f} ms/epoch, ratio {ratios[-1]:.3f}",
+              flush=True)
+    return ratios
+
+
 def _cpu() -> str:
     try:
         text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
@@ -75,16 +146,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--members", type=int, default=8)
+    parser.add_argument("--in-process", action="store_true",
+                        help="time both revisions in one process, alternating")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "base"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach",
                         str(base), args.base], check=True)
         try:
-            print(f"CPU: {_cpu()}; base {args.base} against this checkout; one thread")
+            how = "in one process" if args.in_process else "in subprocesses"
+            print(f"CPU: {_cpu()}; base {args.base} against this checkout; one thread, "
+                  f"alternating {how}")
+            if args.in_process:
+                _copy_renamed(base, Path(tmp))
+                sys.path.insert(0, tmp)
             for members in (1, args.members):
                 ratios = []
-                for k in range(args.rounds):
+                if args.in_process:
+                    ratios = _in_process(base, members, args.rounds, args.epochs)
+                for k in range(0 if args.in_process else args.rounds):
                     old = _time(base, members, args.epochs)
                     new = _time(ROOT, members, args.epochs)
                     ratios.append(old / new)
