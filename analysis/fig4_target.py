@@ -4,13 +4,17 @@ of analysis/sweeps/fig4_target.toml.
 
     python analysis/fig4_target.py --collect runs/fig4_target
     python analysis/fig4_target.py [--at 20000]
+    python analysis/fig4_target.py --figure analysis/figures/fig4_target.png
 
 ``--collect DIR`` copies each run's ``metrics.csv`` (finished or not) to
 ``analysis/results/fig4t_<run>.csv``; without flags the table is reprinted from those
 committed curves.  Per game, method and cell: the seeds, the epochs every seed has
 reached (the curves are cut there), the final test reward (the mean of the last five
 evaluations; mean +- sample std over the seeds, ddof = 1, and each seed's), how many
-seeds ever reached 0.9 and the median first epoch of those.
+seeds ever reached 0.9 and the median first epoch of those.  ``--figure PATH`` also
+draws the curves (mean +- sample std over the seeds): per game, DIAL and RIAL in cell (b)
+(solid) and in cell (a) (dashed; the sweep's own cell (a) runs where collected, else the
+Figure 4 runs ``analysis/results/{multistep,colourdigit}_{dial,rial}_s*.csv``).
 """
 
 from __future__ import annotations
@@ -25,10 +29,13 @@ from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
 PREFIX = "fig4t_"
-CELLS = {("initial", "255"): "(b) defaults + --target-bn initial --pixel-scale 255",
-         ("batch", "1"): "(a) today's defaults"}
-NAME = re.compile(r"fig4t_(?P<game>[a-z-]+)_(?P<method>[a-z]+)_tbn(?P<tbn>[a-z]+)"
-                  r"_px(?P<px>[0-9.]+)_s(?P<seed>\d+)")
+CELLS = {"tbninitial_px255": "(b) defaults + --target-bn initial --pixel-scale 255",
+         "tbnbatch_px1": "(a) today's defaults",
+         "presetoriginal": "(c) --preset original",
+         "presetfirst-release": "(d) --preset first-release"}
+#: a run of fig4_target.toml (cells a, b) or of fig4_presets.toml (cells c, d)
+NAME = re.compile(r"fig4t_(?P<game>[a-z-]+?)_(?P<method>dial|rial)_"
+                  r"(?P<cell>tbn[a-z]+_px[0-9.]+|preset[a-z-]+)_s(?P<seed>\d+)")
 OUTPUTS = ()  # the table goes to stdout; --collect writes analysis/results/fig4t_*.csv
 
 
@@ -38,7 +45,8 @@ def _curve(path: Path) -> list[dict[str, float]]:
 
 
 def collect(sweep: Path) -> int:
-    runs = sorted(p for p in sweep.glob("*_tbn*") if (p / "metrics.csv").is_file())
+    runs = sorted(p for p in sweep.iterdir()
+                  if NAME.fullmatch(PREFIX + p.name) and (p / "metrics.csv").is_file())
     if not runs:
         print(f"fig4_target: error: no run with a metrics.csv in {sweep}", file=sys.stderr)
         return 2
@@ -56,7 +64,7 @@ def table(at: int | None = None) -> int:
             continue
         rows = _curve(path)
         if rows:
-            key = (m["game"], m["method"], m["tbn"], m["px"])
+            key = (m["game"], m["method"], m["cell"])
             groups.setdefault(key, {})[int(m["seed"])] = rows
     if not groups:
         print(f"fig4_target: error: no curves {RESULTS}/{PREFIX}*.csv (run --collect)",
@@ -65,8 +73,10 @@ def table(at: int | None = None) -> int:
     print("| game | method | cell | seeds | epochs | final (mean +- std) | per seed "
           "| reach 0.9 | median epoch to 0.9 |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for (game, method, tbn, px), seeds in sorted(groups.items(), key=lambda kv: (
-            kv[0][0] != "multi-step", kv[0][2] != "initial", kv[0][1])):
+    order = list(CELLS)[1:2] + list(CELLS)[:1] + list(CELLS)[2:]  # (a), (b), (c), (d)
+    for (game, method, cellname), seeds in sorted(groups.items(), key=lambda kv: (
+            kv[0][0] != "multi-step", order.index(kv[0][2]) if kv[0][2] in order else 9,
+            kv[0][1])):
         budget = min(int(rows[-1]["epoch"]) for rows in seeds.values())
         budget = budget if at is None else min(budget, at)
         finals, reached = [], []
@@ -77,12 +87,45 @@ def table(at: int | None = None) -> int:
             if first is not None:
                 reached.append(first)
         spread = f" +- {statistics.stdev(finals):.3f}" if len(finals) > 1 else ""
-        cell = CELLS.get((tbn, px), f"target_bn {tbn}, pixel_scale {px}")
+        cell = CELLS.get(cellname, cellname)
         median = f"{statistics.median(reached):.0f}" if reached else "-"
         print(f"| {game} | {method} | {cell} | {len(seeds)} | {budget} "
               f"| {statistics.mean(finals):.3f}{spread} "
               f"| {' / '.join(f'{f:.2f}' for f in finals)} | {len(reached)} of {len(seeds)} "
               f"| {median} |")
+    return 0
+
+
+FIG4_RUNS = {"multi-step": "multistep", "colour-digit": "colourdigit"}
+
+
+def figure(path: Path) -> int:
+    from common import METHOD_STYLE, load_results, new_figure, plot_band, read_curve
+
+    fig, axes = new_figure(ncols=2)
+    for ax, (game, prefix) in zip(axes, FIG4_RUNS.items()):
+        fig4 = load_results(prefix + "_")
+        for method in ("dial", "rial"):
+            color = METHOD_STYLE[method]["color"]
+            for cellname, style, label in (("tbninitial_px255", "-", "(b) original target"),
+                                           ("tbnbatch_px1", "--", "(a) today's target"),
+                                           ("presetoriginal", ":", "(c) preset original")):
+                pattern = f"{PREFIX}{game}_{method}_{cellname}_s*.csv"
+                seeds = {int(c.stem.rsplit("_s", 1)[1]): read_curve(c)
+                         for c in sorted(RESULTS.glob(pattern))}
+                if not seeds and cellname == "tbnbatch_px1":
+                    seeds = fig4.get(f"{prefix}_{method}", {})
+                if seeds:
+                    plot_band(ax, seeds, f"{method.upper()} {label}", color=color,
+                              linestyle=style)
+        ax.set_title(f"{game}: cell (b) against cell (a)")
+        ax.set_xlabel("epoch (batches of 32 episodes)")
+        ax.set_ylabel("test reward / oracle")
+        ax.axhline(1.0, color="grey", lw=0.8, ls=":")
+        ax.legend(fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
     return 0
 
 
@@ -92,12 +135,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="copy every run's metrics.csv from the sweep directory first")
     parser.add_argument("--at", type=int, metavar="EPOCH",
                         help="cut every curve at EPOCH (compare with the 20,000-epoch runs)")
+    parser.add_argument("--figure", type=Path, metavar="PATH",
+                        help="also draw the curves into PATH (a PNG)")
     args = parser.parse_args(argv)
     if args.collect is not None:
         status = collect(args.collect)
         if status:
             return status
-    return table(args.at)
+    status = table(args.at)
+    if status == 0 and args.figure is not None:
+        status = figure(args.figure)
+    return status
 
 
 if __name__ == "__main__":
