@@ -9,7 +9,8 @@ Gumbel-softmax channel on the same games (analysis/sweeps/learning_rules.toml).
 episodes of its final checkpoint: signalling information about the game's meaning
 (the first feature), and, on Lewis, topographic similarity and positional
 disentanglement, each beside its shuffled baseline, into
-``analysis/results/rules_metrics.csv``.  Without flags it reprints the table from those
+``analysis/results/rules_metrics.csv`` (a run collected again replaces its row; the
+others stay).  Without flags it reprints the table from those
 committed files.  Final: the mean of the last five evaluations; mean +- sample std over
 the seeds (ddof = 1); reach 0.9: how many seeds ever reached 0.9 and the median first
 epoch of those that did.
@@ -70,10 +71,17 @@ def collect(sweep: Path) -> int:
     if not rows:
         print(f"learning_rules: error: no finished run in {sweep}", file=sys.stderr)
         return 2
-    with open(METRICS, "w", encoding="utf-8", newline="") as fh:
+    kept = {}  # the rows of runs collected before (other games, other sweeps), by name
+    if METRICS.is_file():
+        with open(METRICS, encoding="utf-8") as fh:
+            kept = {row["run"]: row for row in csv.DictReader(fh)}
+    kept.update({row["run"]: row for row in rows})
+    tmp = METRICS.with_suffix(".csv.tmp")
+    with open(tmp, "w", encoding="utf-8", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows(kept[name] for name in sorted(kept))
+    tmp.replace(METRICS)
     return 0
 
 
