@@ -1,9 +1,13 @@
 """Short training runs whose every number must not move when the training code is
 restructured (issue 25: "curves bit-identical before and after").
 
-``python tests/golden_curves.py`` rewrites ``tests/data/golden_curves.json`` from the
-current code; it was written at revision fdc7f62, before the algorithm-per-file
-change, and ``tests/test_golden_curves.py`` holds every later revision to it.
+``python tests/golden_curves.py`` writes this machine's entry of
+``tests/data/golden_curves.json`` from the current code; the entries were written at
+revision fdc7f62, before the algorithm-per-file change, and
+``tests/test_golden_curves.py`` holds every later revision to them.  Bit identity holds
+on one kind of CPU only (another vector width rounds differently, and a flipped greedy
+action changes a curve), so the file keeps one entry per :func:`cpu_key`: the 2-core
+AMD EPYC (AVX2) and Intel Xeon (AVX-512) machines this project runs on.
 """
 
 from __future__ import annotations
@@ -34,6 +38,19 @@ CASES = [
     ("switch_dial_pop", dict(game="switch", method="dial"), [0, 1]),
     ("colourdigit_rial_pop", dict(game="colour-digit", method="rial"), [0, 1]),
 ]
+
+
+def cpu_key() -> str:
+    """The CPU vendor and the vector width torch's kernels use here."""
+    vendor = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{vendor} {torch.backends.cpu.get_cpu_capability()}"
 
 
 def _config(fields: dict) -> TrainConfig:
@@ -68,5 +85,7 @@ def curves() -> dict[str, dict]:
 
 
 if __name__ == "__main__":
-    DATA.write_text(json.dumps(curves(), indent=1, sort_keys=True) + "\n")
-    print(f"wrote {DATA}")
+    entries = json.loads(DATA.read_text()) if DATA.is_file() else {}
+    entries[cpu_key()] = curves()
+    DATA.write_text(json.dumps(entries, indent=1, sort_keys=True) + "\n")
+    print(f"wrote the {cpu_key()!r} entry of {DATA}")
