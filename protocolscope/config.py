@@ -206,6 +206,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1
     device: str = "cpu"  # part of the config: a CUDA run draws from CUDA generators
+    compile: bool = False  # train with the compiled epoch (protocolscope.compiled)
 
     def __post_init__(self) -> None:
         if self.sigma is None:

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from protocolscope.errors import require
-from protocolscope.streams import Generators, per_member
+from protocolscope.streams import Generators, per_member, randn
 
 #: what the channel carries at execution: the paper's threshold, or the noiseless
 #: training channel (the original code's first release)
@@ -57,7 +57,7 @@ class DRU(nn.Module):
             noise = torch.randn(m.shape, dtype=m.dtype)
         else:
             noise = per_member(generator, m,
-                               lambda g, x: torch.randn(x.shape, generator=g, dtype=x.dtype))
+                               lambda g, x: randn(x.shape, g, dtype=x.dtype))
         noisy = m + self.sigma * noise
         return torch.sigmoid(noisy) if self.logistic else noisy
 

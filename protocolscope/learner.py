@@ -31,6 +31,7 @@ from protocolscope.algorithms.qlearning import (  # noqa: F401 - importable from
 from protocolscope.config import TrainConfig
 from protocolscope.errors import require
 from protocolscope.games import Game
+from protocolscope.games.base import GameBatch
 from protocolscope.network import build_network
 from protocolscope.optim import Graves
 from protocolscope.population import (
@@ -96,6 +97,11 @@ class Learner:
         self.dru = base.make_dru()
         self.optimizer = make_optimizer(base, self.net.parameters())
         self.active = torch.ones(self.size, dtype=torch.bool)
+        self.compiled = None
+        if base.compile:  # the same epoch as one compiled program (compiled.py)
+            from protocolscope.compiled import CompiledEpoch
+
+            self.compiled = CompiledEpoch(self)
 
     @property
     def target(self) -> torch.nn.Module | None:
@@ -112,16 +118,29 @@ class Learner:
         if epoch is not None:
             algo.before_epoch(self.net, epoch)
         self.net.train()
+        if self.compiled is not None:
+            total, losses, rewards = self.compiled.forward(generators)
+            self.compiled.update(total)
+        else:
+            total, losses, rewards = self.epoch_loss(generators)
+            apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
+                         lambda ps, norm: clip_per_member(ps, self.size, norm))
+        return losses.detach(), rewards
+
+    def epoch_loss(self, generators: Generators, batch: GameBatch | None = None
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+        """One batch per run played and scored: (the loss to minimise, (S,) losses,
+        (S,) mean episode rewards).  ``batch``: episodes already started (a compiled
+        epoch, whose ``generators`` are :class:`~protocolscope.streams.Tape` s)."""
+        cfg, algo = self.config, self.algorithm
         trace = rollout(self.net, self.game, cfg.batch_size, generators, method=algo,
                         dru=self.dru, epsilon=cfg.epsilon, noisy_channel=True, explore=True,
-                        companion=algo.companion(self.net))
+                        companion=algo.companion(self.net), batch=batch)
         losses = algo.loss(trace, self.size)
         # a diverged member leaves the loss: where() gives it an exact zero gradient
         total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
-        apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
-                     lambda ps, norm: clip_per_member(ps, self.size, norm))
         rewards = trace.episode_reward.view(self.size, -1).mean(1)
-        return losses.detach(), rewards
+        return total, losses, rewards
 
     def sync_target(self) -> None:
         """theta^- <- theta for every run now (Q-learning algorithms)."""

@@ -55,6 +55,14 @@ class Trace:
         return self.rewards.sum(dim=0)
 
 
+def reset_batch(game: Game, batch_size: int, generator: Generators,
+                split: str = "train") -> GameBatch:
+    """Start ``batch_size`` episodes per run (member-major for a population)."""
+    if isinstance(generator, torch.Generator):
+        return game.reset(batch_size, generator, split=split)
+    return concat_batches([game.reset(batch_size, g, split=split) for g in generator])
+
+
 def rollout(
     net: CNet,
     game: Game,
@@ -72,6 +80,7 @@ def rollout(
     split: str = "train",
     record: bool = False,
     channel_hook: Callable[[int, Tensor], Tensor] | None = None,
+    batch: GameBatch | None = None,
 ) -> Trace:
     """Play ``batch_size`` episodes with ``method``'s channel (a name, or the training
     :class:`~protocolscope.algorithms.Algorithm` with its options).
@@ -85,6 +94,9 @@ def rollout(
     messages the online network sent (``"online"``) or, for a channel whose gradient
     crosses, those its own senders put through their own channel (``"own"``).
 
+    ``batch`` plays episodes already started (:func:`reset_batch`, drawn from the same
+    generators before the epoch: a compiled epoch, :mod:`protocolscope.compiled`).
+
     ``channel_hook(t, incoming) -> incoming`` may replace the (B, n, bits) messages
     the agents receive at step ``t`` (interventions such as message ablations).
 
@@ -92,10 +104,8 @@ def rollout(
     member plays ``batch_size`` episodes from its own generator: the batch has
     ``S * batch_size`` rows, member-major, and ``net`` is a population network.
     """
-    if isinstance(generator, torch.Generator):
-        batch = game.reset(batch_size, generator, split=split)
-    else:
-        batch = concat_batches([game.reset(batch_size, g, split=split) for g in generator])
+    if batch is None:
+        batch = reset_batch(game, batch_size, generator, split)
     b, n, n_act = batch.size, game.n_agents, game.n_actions
     algo = method if isinstance(method, Algorithm) else algorithm_class(method)(None)
     channel = algo.channel(game.message_bits, algo.config)

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from protocolscope.dru import DRU
 from protocolscope.games.base import sample_legal
-from protocolscope.streams import Generators, per_member
+from protocolscope.streams import Generators, per_member, rand
 
 #: a :class:`protocolscope.config.TrainConfig` (not imported: config imports this package)
 TrainConfig = Any
@@ -45,7 +45,7 @@ def epsilon_greedy(q: Tensor, mask: Tensor | None, epsilon: float,
     if mask is None:
         mask = torch.ones_like(q, dtype=torch.bool)
     random = per_member(generator, mask, lambda g, x: sample_legal(x, g))
-    explore = per_member(generator, greedy, lambda g, x: torch.rand(x.shape, generator=g))
+    explore = per_member(generator, greedy, lambda g, x: rand(x.shape, g))
     explore = explore < epsilon
     return torch.where(explore, random, greedy)
 

@@ -28,7 +28,7 @@ from torch import Tensor
 from protocolscope.algorithms.base import Channel, Sent, TrainConfig, word_codebook
 from protocolscope.algorithms.qlearning import QLearning
 from protocolscope.dru import DRU
-from protocolscope.streams import Generators, per_member
+from protocolscope.streams import Generators, per_member, rand
 
 #: u is drawn in [TINY, 1): log(-log(u)) stays finite
 TINY = 1e-10
@@ -36,7 +36,7 @@ TINY = 1e-10
 
 def gumbel_noise(like: Tensor, generator: Generators) -> Tensor:
     """Standard Gumbel noise of ``like``'s shape, from each member's generator."""
-    u = per_member(generator, like, lambda g, x: torch.rand(x.shape, generator=g))
+    u = per_member(generator, like, lambda g, x: rand(x.shape, g))
     return -torch.log(-torch.log(u.clamp_(min=TINY)))
 
 

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from protocolscope.algorithms.base import Algorithm, Channel, Sent, per_member_sum
 from protocolscope.dru import DRU
-from protocolscope.streams import Generators, per_member
+from protocolscope.streams import Generators, per_member, rand
 
 #: what illegal actions' logits become: exp() underflows to exactly 0, and unlike
 #: -inf it keeps 0 * log(0) and its gradient finite
@@ -37,7 +37,7 @@ def sample_categorical(probs: Tensor, generator: Generators) -> Tensor:
     with one uniform number per row from each member's generator; an index of
     probability 0 is never drawn."""
     cdf = probs.cumsum(-1)
-    u = per_member(generator, cdf[..., :1], lambda g, x: torch.rand(x.shape, generator=g))
+    u = per_member(generator, cdf[..., :1], lambda g, x: rand(x.shape, g))
     return (cdf <= u * cdf[..., -1:]).sum(-1).clamp_(max=probs.shape[-1] - 1)
 
 

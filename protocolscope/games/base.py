@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from protocolscope.errors import require
+from protocolscope.streams import rand
 
 
 @dataclass
@@ -279,7 +280,7 @@ def swap_two_agents(sent: Tensor) -> Tensor:
 
 def sample_legal(mask: Tensor, generator: torch.Generator) -> Tensor:
     """A uniformly random legal action for every (episode, agent) of a (B, n, |U|) mask."""
-    scores = torch.rand(mask.shape, generator=generator).masked_fill_(~mask, -1.0)
+    scores = rand(mask.shape, generator).masked_fill_(~mask, -1.0)
     return scores.argmax(dim=-1)
 
 
