@@ -47,6 +47,9 @@ class BenchRow:
     flop_bound_ms: float
     ratio_to_bound: float
     matmul_gflops: float  # the addmm rate the bound is computed from
+    compiled_ms_per_epoch: float | None = None  # with --compile (TrainConfig.compile)
+    compiled_ratio_to_bound: float | None = None
+    compile_s: float | None = None  # its first epoch less an eager one
 
 
 def epoch_flops(config: TrainConfig) -> float:
@@ -78,32 +81,50 @@ def matmul_rate(rows: int, hidden: int, repeats: int = 200) -> float:
     return 2 * rows * hidden * 3 * hidden * repeats / (time.perf_counter() - t0)
 
 
-def bench_config(config: TrainConfig, warmup: int = 5, repeats: int = 20) -> BenchRow:
-    """Time ``repeats`` training epochs of ``config`` after ``warmup`` epochs."""
+def _epoch_step(learner: Learner, gen: torch.Generator):
+    def step() -> None:
+        float(learner.train_epoch(gen)[0])  # the epoch is done when its loss exists
+    return step
+
+
+def bench_config(config: TrainConfig, warmup: int = 5, repeats: int = 20,
+                 compile: bool = False) -> BenchRow:
+    """Time ``repeats`` training epochs of ``config`` after ``warmup`` epochs; with
+    ``compile``, the compiled epoch beside it, the two taking turns epoch by epoch."""
+    import dataclasses
+
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     game = config.make_game()
-    learner = Learner(config, game)
-    gen = torch.Generator().manual_seed(config.seed)
-    for _ in range(warmup):
-        learner.train_epoch(gen)
-    times = []
-    for _ in range(repeats):
+    learner = Learner(dataclasses.replace(config, compile=False), game)
+    eager = _epoch_step(learner, torch.Generator().manual_seed(config.seed))
+    compiled_ms = compiled_ratio = compile_s = None
+    if compile:
         t0 = time.perf_counter()
-        loss, _ = learner.train_epoch(gen)
-        float(loss)  # the epoch is done when its loss exists
-        times.append(time.perf_counter() - t0)
-    ms = 1000 * statistics.median(times)
+        eager()
+        eager_s = time.perf_counter() - t0
+        fast = _epoch_step(Learner(dataclasses.replace(config, compile=True), game),
+                           torch.Generator().manual_seed(config.seed))
+        t0 = time.perf_counter()
+        fast()  # records the draws, traces and compiles
+        compile_s = time.perf_counter() - t0 - eager_s
+        times = alternating_medians({"eager": eager, "compiled": fast}, 1, repeats, warmup)
+        ms, compiled_ms = 1000 * times["eager"][0], 1000 * times["compiled"][0]
+    else:
+        ms = 1000 * median_epoch_seconds(eager, warmup, repeats)
     flops = epoch_flops(config)
     rate = matmul_rate(config.batch_size * game.n_agents, config.hidden)
     bound_ms = 1000 * flops / rate
+    if compiled_ms is not None:
+        compiled_ratio = compiled_ms / bound_ms
     return BenchRow(
         game=config.game, method=config.method, share_parameters=config.share_parameters,
         n_agents=game.n_agents, n_steps=game.n_steps, batch_size=config.batch_size,
         threads=config.threads, ms_per_epoch=ms, episodes_per_s=config.batch_size / ms * 1000,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         gflop_per_epoch=flops / 1e9, flop_bound_ms=bound_ms, ratio_to_bound=ms / bound_ms,
-        matmul_gflops=rate / 1e9,
+        matmul_gflops=rate / 1e9, compiled_ms_per_epoch=compiled_ms,
+        compiled_ratio_to_bound=compiled_ratio, compile_s=compile_s,
     )
 
 
@@ -133,6 +154,9 @@ class PopulationRow:
     flop_bound_ms: float  # at the peak matmul rate
     ratio_to_bound: float
     peak_gflops: float
+    compiled_ms_per_epoch: float | None = None  # with --compile
+    compiled_speedup: float | None = None  # compiled population over eager single runs
+    compile_s: float | None = None
 
 
 def median_epoch_seconds(step, warmup: int, repeats: int) -> float:
@@ -170,13 +194,15 @@ def alternating_medians(steps: dict[str, Any], rounds: int, epochs: int,
 
 
 def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 3,
-                     repeats: int = 10, rounds: int = 3) -> list[PopulationRow]:
+                     repeats: int = 10, rounds: int = 3,
+                     compile: bool = False) -> list[PopulationRow]:
     """Throughput of populations of ``sizes`` members of ``config`` (seeds 0..S-1),
     against today's single run and the FLOP bound, all measured in this call.
 
     Each size is timed in ``rounds`` rounds of ``repeats`` epochs in which the single
     run and the population take turns epoch by epoch (:func:`alternating_medians`);
-    the speedup is the median of the rounds' ratios.
+    the speedup is the median of the rounds' ratios.  With ``compile`` the compiled
+    population takes its turn too, and its speedup is over the same eager single run.
     """
     import dataclasses
 
@@ -195,19 +221,36 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
     for s in sizes:
         pop = Learner([dataclasses.replace(config, seed=k) for k in range(s)], game)
         gens = [torch.Generator().manual_seed(k) for k in range(s)]
-        times = alternating_medians(
-            {"single": single_epoch,
-             "population": lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0])},
-            rounds, repeats, warmup)
-        secs = times["population"]
-        ratios = [s * one / sec for one, sec in zip(times["single"], secs, strict=True)]
-        sec = statistics.median(secs)
+        steps = {"single": single_epoch,
+                 "population": lambda pop=pop, gens=gens: float(pop.train_epoch(gens)[0][0])}
+        compile_s = None
+        if compile:
+            fast = Learner([dataclasses.replace(config, seed=k, compile=True)
+                            for k in range(s)], game)
+            fast_gens = [torch.Generator().manual_seed(k) for k in range(s)]
+            t0 = time.perf_counter()
+            steps["population"]()
+            eager_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            float(fast.train_epoch(fast_gens)[0][0])  # records, traces, compiles
+            compile_s = time.perf_counter() - t0 - eager_s
+            steps["compiled"] = lambda fast=fast, g=fast_gens: float(fast.train_epoch(g)[0][0])
+        times = alternating_medians(steps, rounds, repeats, warmup)
+
+        def speedup(name: str) -> float:
+            return statistics.median(s * one / sec for one, sec in
+                                     zip(times["single"], times[name], strict=True))
+
+        sec = statistics.median(times["population"])
         flops = s * epoch_flops(config)
         rows.append(PopulationRow(
             game=config.game, n_agents=game.n_agents, members=s, ms_per_epoch=1000 * sec,
-            run_epochs_per_s=s / sec, speedup=statistics.median(ratios),
+            run_epochs_per_s=s / sec, speedup=speedup("population"),
             gflop_per_epoch=flops / 1e9, flop_bound_ms=1000 * flops / peak,
-            ratio_to_bound=sec * peak / flops, peak_gflops=peak / 1e9))
+            ratio_to_bound=sec * peak / flops, peak_gflops=peak / 1e9,
+            compiled_ms_per_epoch=1000 * statistics.median(times["compiled"]) if compile
+            else None,
+            compiled_speedup=speedup("compiled") if compile else None, compile_s=compile_s))
     return rows
 
 
@@ -238,18 +281,22 @@ def default_suite(quick: bool = False) -> dict[str, list[TrainConfig]]:
 
 
 def run_bench(quick: bool = False, threads: int = 1, warmup: int = 5,
-              repeats: int = 20, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """Every section (``sections``: only these; "population" is :func:`bench_population`)."""
+              repeats: int = 20, sections: tuple[str, ...] | None = None,
+              compile: bool = False) -> dict[str, Any]:
+    """Every section (``sections``: only these; "population" is :func:`bench_population`;
+    ``compile``: every row timed compiled too)."""
     suite = default_suite(quick)
     wanted = sections or (*suite, "population")
-    out: dict[str, Any] = {"threads": threads, "torch": torch.__version__, "sections": {}}
+    out: dict[str, Any] = {"threads": threads, "torch": torch.__version__, "sections": {},
+                           "compile": compile}
     for section, configs in suite.items():
         if section not in wanted:
             continue
         rows = []
         for cfg in configs:
             cfg.threads = threads
-            rows.append(asdict(bench_config(cfg, warmup=warmup, repeats=repeats)))
+            rows.append(asdict(bench_config(cfg, warmup=warmup, repeats=repeats,
+                                            compile=compile)))
         out["sections"][section] = rows
     if "population" in wanted:
         sizes = (1, 2) if quick else (1, 2, 4, 8, 16)
@@ -258,16 +305,22 @@ def run_bench(quick: bool = False, threads: int = 1, warmup: int = 5,
             cfg.threads = threads
             rows += [asdict(r) for r in bench_population(
                 cfg, sizes, warmup=warmup, repeats=max(2, repeats // 2),
-                rounds=1 if quick else 3)]
+                rounds=1 if quick else 3, compile=compile)]
         out["population"] = rows
     return out
 
 
+def _cell(value: float | None, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:>{width}.{digits}f}"
+
+
 def format_table(result: dict[str, Any]) -> str:
+    """The sections as text; the compiled columns (``cms/ep``, its ``cratio`` to the same
+    bound, the compile seconds ``comp s``) are ``-`` when the run was not ``--compile``."""
     lines = []
     head = (f"{'game':>12} {'method':>6} {'share':>5} {'n':>2} {'T':>3} {'B':>4} "
             f"{'ms/ep':>8} {'ep/s':>8} {'GFLOP':>6} {'bound':>7} {'ratio':>5} {'GF/s':>5} "
-            f"{'RSS MB':>7}")
+            f"{'RSS MB':>7} {'cms/ep':>8} {'cratio':>6} {'comp s':>6}")
     for section, rows in result["sections"].items():
         lines += [f"== {section} (threads={result['threads']})", head]
         for r in rows:
@@ -276,17 +329,22 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{r['n_agents']:>2} {r['n_steps']:>3} {r['batch_size']:>4} "
                 f"{r['ms_per_epoch']:>8.2f} {r['episodes_per_s']:>8.0f} "
                 f"{r['gflop_per_epoch']:>6.2f} {r['flop_bound_ms']:>7.2f} "
-                f"{r['ratio_to_bound']:>5.2f} {r['matmul_gflops']:>5.1f} {r['peak_rss_mb']:>7.0f}")
+                f"{r['ratio_to_bound']:>5.2f} {r['matmul_gflops']:>5.1f} {r['peak_rss_mb']:>7.0f} "
+                f"{_cell(r.get('compiled_ms_per_epoch'), 8, 2)} "
+                f"{_cell(r.get('compiled_ratio_to_bound'), 6, 2)} {_cell(r.get('compile_s'), 6, 0)}")
     if result.get("population"):
         lines += [f"== population (threads={result['threads']}; speedup: over one single run "
-                  "at a time; bound: the FLOPs at the best 512^3 matmul rate)",
+                  "at a time; bound: the FLOPs at the best 512^3 matmul rate; c: compiled)",
                   f"{'game':>12} {'n':>2} {'S':>3} {'ms/ep':>8} {'runs*ep/s':>9} "
-                  f"{'speedup':>7} {'bound':>7} {'ratio':>5} {'GF/s':>5}"]
+                  f"{'speedup':>7} {'bound':>7} {'ratio':>5} {'GF/s':>5} {'cms/ep':>8} "
+                  f"{'cspeedup':>8} {'comp s':>6}"]
         for r in result["population"]:
             lines.append(
                 f"{r['game']:>12} {r['n_agents']:>2} {r['members']:>3} "
                 f"{r['ms_per_epoch']:>8.2f} {r['run_epochs_per_s']:>9.1f} {r['speedup']:>7.2f} "
-                f"{r['flop_bound_ms']:>7.2f} {r['ratio_to_bound']:>5.2f} {r['peak_gflops']:>5.1f}")
+                f"{r['flop_bound_ms']:>7.2f} {r['ratio_to_bound']:>5.2f} {r['peak_gflops']:>5.1f} "
+                f"{_cell(r.get('compiled_ms_per_epoch'), 8, 2)} "
+                f"{_cell(r.get('compiled_speedup'), 8, 2)} {_cell(r.get('compile_s'), 6, 0)}")
     return "\n".join(lines)
 
 

@@ -158,9 +158,32 @@ def _batch_norm(x: Tensor, mean: Tensor, var: Tensor, weight: Tensor, bias: Tens
     """``F.batch_norm``; in eval mode with ``batch_stats_at_eval`` the batch's own
     statistics normalise (as the original code, which never left training mode) and
     the running statistics are neither used nor updated."""
+    if torch.compiler.is_compiling():
+        return _batch_norm_ops(x, mean, var, weight, bias, training, batch_stats_at_eval,
+                               momentum, eps)
     if not training and batch_stats_at_eval:
         return F.batch_norm(x, None, None, weight, bias, True, 0.0, eps)
     return F.batch_norm(x, mean, var, weight, bias, training, momentum, eps)
+
+
+def _batch_norm_ops(x: Tensor, mean: Tensor, var: Tensor, weight: Tensor, bias: Tensor,
+                    training: bool, batch_stats_at_eval: bool, momentum: float,
+                    eps: float) -> Tensor:
+    """:func:`_batch_norm` as elementwise operations and reductions, for the compiled
+    epoch (protocolscope.compiled).  ``native_batch_norm_backward`` cannot be traced
+    here: its meta function gives its input gradient the output gradient's strides, the
+    CPU kernel gives it contiguous ones, and AOTAutograd's backward then fails to view
+    it ("view size is not compatible", every population); and written out, inductor
+    fuses it with its neighbours."""
+    if training or batch_stats_at_eval:
+        mu, v = x.mean(0), x.var(0, unbiased=False)
+        if training:  # as F.batch_norm: the running variance is the unbiased one
+            n = x.shape[0]
+            mean.mul_(1 - momentum).add_(mu.detach(), alpha=momentum)
+            var.mul_(1 - momentum).add_(v.detach() * (n / (n - 1)), alpha=momentum)
+    else:
+        mu, v = mean, var
+    return (x - mu) * torch.rsqrt(v + eps) * weight + bias
 
 
 def split_columns(x: Tensor, split: int) -> Tensor:

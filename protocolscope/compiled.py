@@ -31,6 +31,10 @@ from protocolscope.streams import Generators, Tape, draw_plan
 #: the games whose steps are tensor code (a wrapped Python environment's are not)
 UNCOMPILABLE_GAMES = ("mpe-reference", "mpe-speaker-listener")
 
+#: ``torch.compile``'s backend for ``TrainConfig.compile``: "inductor" (C++ kernels);
+#: the tests set "aot_eager" (the same capture and backward graph, no code generation)
+BACKEND = "inductor"
+
 
 def _copy_generator(g: torch.Generator) -> torch.Generator:
     copy = torch.Generator(device=g.device)
@@ -41,12 +45,13 @@ def _copy_generator(g: torch.Generator) -> torch.Generator:
 class CompiledEpoch:
     """A :class:`~protocolscope.learner.Learner`'s epoch, compiled (module docstring).
 
-    ``backend`` is ``torch.compile``'s: ``"inductor"`` (C++ kernels, what training
-    uses), or ``"aot_eager"`` / ``"eager"`` (the same capture without code generation:
-    the cheap check that the epoch is one graph).
+    ``backend`` is ``torch.compile``'s (default :data:`BACKEND`): ``"inductor"`` (C++
+    kernels, what training uses), or ``"aot_eager"`` / ``"eager"`` (the same capture
+    without code generation: the cheap check that the epoch is one graph).
     """
 
-    def __init__(self, learner, backend: str = "inductor") -> None:
+    def __init__(self, learner, backend: str | None = None) -> None:
+        backend = backend or BACKEND
         game = learner.game
         require(not hasattr(game, "env") and game.name not in UNCOMPILABLE_GAMES,
                 f"--compile: game {game.name!r} steps a Python environment, which cannot be "
@@ -60,7 +65,8 @@ class CompiledEpoch:
     # ------------------------------------------------------------------ forward
     def _epoch(self, done: Tensor, state: dict[str, Tensor], tapes: list[list[Tensor]]
                ) -> tuple[Tensor, Tensor, Tensor]:
-        batch = GameBatch(size=done.shape[0], generator=None, done=done, state=state)
+        batch = GameBatch(size=done.shape[0], generator=None, done=done, state=state,
+                          split="train")
         runs = [Tape(t) for t in tapes]
         return self.learner.epoch_loss(runs[0] if len(runs) == 1 else runs, batch)
 

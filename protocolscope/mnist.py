@@ -66,7 +66,10 @@ class MNIST:
             pair = self.test_images, self.test_labels
         else:
             raise ProtocolscopeError(f"split must be 'train' or 'test', got {name!r}")
-        device = torch.get_default_device()
+        # get_default_device() cannot be traced (the compiled epoch); an empty tensor's
+        # device is the same default device
+        device = (torch.empty(0).device if torch.compiler.is_compiling()
+                  else torch.get_default_device())
         if device.type == "cpu":
             return pair
         return _on_device(self, name, device)

@@ -248,11 +248,17 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
 _GAME_FIELDS = ("n_agents", "n_steps", "message_bits", "game_params")
 
 
+#: the fields a resume may change: how long, and whether the epoch is compiled (the
+#: same computation: protocolscope.compiled)
+RESUME_MAY_CHANGE = ("epochs", "compile")
+
+
 def changed_fields(saved: TrainConfig, config: TrainConfig) -> list[str]:
-    """The config fields in which ``config`` differs from a saved run's, less ``epochs``
-    (the one field a resume may change)."""
+    """The config fields in which ``config`` differs from a saved run's, less
+    :data:`RESUME_MAY_CHANGE`."""
     changed = [f.name for f in dataclasses.fields(TrainConfig)
-               if f.name != "epochs" and getattr(saved, f.name) != getattr(config, f.name)]
+               if f.name not in RESUME_MAY_CHANGE
+               and getattr(saved, f.name) != getattr(config, f.name)]
     if any(name in _GAME_FIELDS for name in changed) and saved.game == config.game:
         try:
             same_game = saved.make_game().config() == config.make_game().config()
@@ -266,7 +272,7 @@ def changed_fields(saved: TrainConfig, config: TrainConfig) -> list[str]:
 def _different(out: Path, saved: TrainConfig, config: TrainConfig) -> str:
     f = changed_fields(saved, config)[0]
     return (f"{out}: --resume with a different config than the saved run ({f}: saved "
-            f"{getattr(saved, f)!r}, now {getattr(config, f)!r}; only --epochs may change)")
+            f"{getattr(saved, f)!r}, now {getattr(config, f)!r}; only --epochs and --compile may change)")
 
 
 def require_same_config(out: Path, config: TrainConfig) -> None:

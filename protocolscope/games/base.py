@@ -41,6 +41,7 @@ class GameBatch:
     generator: torch.Generator
     done: Tensor  # (B,) bool: the episode has ended
     state: dict[str, Tensor] = field(default_factory=dict)  # the hidden state, for analysis
+    split: str = "train"  # the data split the episodes draw from ("train" or "test")
 
 
 @dataclass(frozen=True)
@@ -241,8 +242,8 @@ class Game(ABC):
         )
         require(split in ("train", "test"), f"split must be 'train' or 'test', got {split!r}")
         return GameBatch(
-            size=batch_size, generator=generator, done=torch.zeros(batch_size, dtype=torch.bool)
-        )
+            size=batch_size, generator=generator, done=torch.zeros(batch_size, dtype=torch.bool),
+            split=split)
 
     def config(self) -> dict[str, Any]:
         """The options that rebuild this game with :func:`protocolscope.make_game`."""
@@ -270,7 +271,7 @@ def concat_batches(batches: list[GameBatch]) -> GameBatch:
         else:
             state[key] = torch.cat([b.state[key] for b in batches])
     return GameBatch(size=sum(b.size for b in batches), generator=first.generator,
-                     done=torch.cat([b.done for b in batches]), state=state)
+                     done=torch.cat([b.done for b in batches]), state=state, split=first.split)
 
 
 def swap_two_agents(sent: Tensor) -> Tensor:

@@ -76,14 +76,13 @@ class TwoAgentMnistGame(Game):
         self, batch_size: int, generator: torch.Generator, split: str
     ) -> GameBatch:
         batch = self._new_batch(batch_size, generator, split)
-        batch.state["split_is_test"] = torch.tensor(split == "test")
         self._draw_digits(batch, split)
         batch.state["messages"] = torch.zeros(batch_size, self.n_steps, 2, self.message_bits)
         return batch
 
     @staticmethod
     def _split(batch: GameBatch) -> str:
-        return "test" if bool(batch.state["split_is_test"]) else "train"
+        return batch.split  # a Python string, not a tensor: the compiled epoch traces it
 
     # ------------------------------------------------------- descriptions for analysis
     def state_specs(self) -> tuple[StateSpec, ...]:
