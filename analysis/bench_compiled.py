@@ -3,6 +3,7 @@ FLOP bound, all timed in one process (issue 27's targets, docs/performance.md).
 
     python analysis/bench_compiled.py [--game switch|multi-step] [--members 8]
                                       [--epochs 10] [--rounds 5] [--profile]
+                                      [--backend inductor]
 
 Times, one thread, in alternating rounds (:func:`protocolscope.bench.alternating_medians`):
 the eager single run, the compiled single run, the plain ``nn.GRU`` baseline of
@@ -29,6 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from protocolscope import compiled as compiled_module  # noqa: E402
 from protocolscope.bench import alternating_medians, epoch_flops, peak_matmul_rate  # noqa: E402
 from protocolscope.config import TrainConfig  # noqa: E402
 from protocolscope.learner import Learner  # noqa: E402
@@ -40,6 +42,11 @@ METADATA = re.compile(r"aten::(view|_unsafe_view|reshape|as_strided|expand|selec
                       r"transpose|unsqueeze|squeeze|permute|alias|detach|empty|empty_like|"
                       r"empty_strided|resize_|lift_fresh|unbind|split|chunk|narrow|"
                       r"set_|_reshape_alias|numpy_T|result_type|item|_local_scalar_dense)$")
+
+#: the compiled program's own Python: the generated wrapper that calls its kernels, the
+#: guard check, AOTAutograd's runtime wrappers (dispatch, in the compiled epoch)
+WRAPPERS = re.compile(r"^## Call CompiledFxGraph|TorchDynamo Cache Lookup|AOTDispatcher|"
+                      r"^CompiledFunction|^Torch-Compiled Region")
 
 
 def _learner(config: TrainConfig, members: int, compile_: bool) -> tuple[Learner, object]:
@@ -60,7 +67,7 @@ def breakdown(step, epochs: int) -> dict[str, float]:
     matmul: the self time of matrix products; elementwise: of every other kernel (aten
     operations and the compiled program's fused C++ kernels, which inductor names when
     ``cpp.enable_kernel_profile`` is set); dispatch: of the operations that only make
-    views or metadata; other: the wall time that no operation accounts for (Python,
+    views or metadata and of the compiled program's Python wrappers; other: the wall time that no operation accounts for (Python,
     the autograd engine's scheduling, the optimiser's loop, the profiler itself).
     """
     from torch.profiler import ProfilerActivity, profile
@@ -77,9 +84,9 @@ def breakdown(step, epochs: int) -> dict[str, float]:
         name, us = event.key, event.self_cpu_time_total
         if MATMUL.search(name):
             shares["matmul"] += us
-        elif METADATA.search(name):
+        elif METADATA.search(name) or WRAPPERS.search(name):
             shares["dispatch"] += us
-        elif name.startswith(("aten::", "cpp_fused", "kernel_cpp")):
+        elif name.startswith("aten::") or "cpp_fused" in name:
             shares["elementwise"] += us
         else:  # record_function ranges (optimiser, compiled region wrappers): not kernels
             continue
@@ -100,15 +107,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--profile", action="store_true",
                         help="where the time goes, eager and compiled, S = 1 and --members")
+    parser.add_argument("--backend", default="inductor",
+                        help="torch.compile's backend (aot_eager: the capture alone, a check)")
     args = parser.parse_args(argv)
     if args.epochs < 1 or args.rounds < 1 or args.members < 0 or args.members == 1:
         parser.error("--epochs >= 1, --rounds >= 1, --members 0 or >= 2")
     torch.set_num_threads(1)
     torch.manual_seed(0)
+    compiled_module.BACKEND = args.backend
     if args.profile:  # name the fused kernels in the profile (before anything compiles)
-        import torch._inductor.config
+        from torch._inductor import config as inductor_config
 
-        torch._inductor.config.cpp.enable_kernel_profile = True
+        inductor_config.cpp.enable_kernel_profile = True
     config = (TrainConfig(game="switch", n_agents=args.agents) if args.game == "switch"
               else TrainConfig(game="multi-step"))
     label = f"{args.game}" + (f" n={args.agents}" if args.game == "switch" else "")

@@ -30,7 +30,7 @@ from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.learner import Learner
-from protocolscope.rollout import epsilon_greedy
+from protocolscope.algorithms.base import epsilon_greedy
 
 
 class PlainCNet(nn.Module):

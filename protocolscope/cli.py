@@ -433,7 +433,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         check_output(args.json, args.overwrite)  # before the minutes of benchmarking
     result = run_bench(quick=args.quick, threads=args.threads, warmup=args.warmup,
                        repeats=args.repeats,
-                       sections=tuple(args.sections) if args.sections else None)
+                       sections=tuple(args.sections) if args.sections else None,
+                       compile=args.compile)
     print(format_table(result))
     if args.json:
         write_json(result, args.json)
@@ -621,6 +622,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--section", action="append", dest="sections",
                    choices=("methods", "agents", "batch", "population"),
                    help="run only this section (repeatable; default: all)")
+    p.add_argument("--compile", action="store_true",
+                   help="time every row compiled too (TrainConfig.compile), beside eager; "
+                        "each row compiles first (minutes)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("analyze", help="protocol, figures and metrics of a checkpoint")

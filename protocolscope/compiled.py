@@ -19,10 +19,13 @@ its seed, and differs from it only by the rounding of fused kernels
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import torch
 from torch import Tensor
 
-from protocolscope.errors import require
+from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games.base import GameBatch
 from protocolscope.population import clip_per_member
 from protocolscope.rollout import reset_batch
@@ -56,6 +59,11 @@ class CompiledEpoch:
         require(not hasattr(game, "env") and game.name not in UNCOMPILABLE_GAMES,
                 f"--compile: game {game.name!r} steps a Python environment, which cannot be "
                 "compiled; train it without --compile")
+        if backend == "inductor":
+            require(any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++",
+                                                  "clang++", "c++")),
+                    "--compile: no C++ compiler found (g++, clang++ or $CXX), which "
+                    "torch.compile's CPU code needs; install one or train without --compile")
         self.learner, self.backend = learner, backend
         self.plan: list | None = None  # each run's draws: (kind, shape, dtype)
         self._forward = torch.compile(self._epoch, backend=backend, fullgraph=True,
@@ -97,7 +105,13 @@ class CompiledEpoch:
         batch = reset_batch(learner.game, learner.config.batch_size,
                             gens[0] if len(gens) == 1 else gens)
         tapes = [draw_plan(self.plan, g) for g in gens]
-        return self._forward(batch.done, batch.state, tapes)
+        try:
+            return self._forward(batch.done, batch.state, tapes)
+        except torch._dynamo.exc.TorchDynamoException as error:  # a game's Python
+            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+            raise ProtocolscopeError(
+                f"--compile: the epoch of game {learner.game.name!r} cannot be compiled as "
+                f"one graph ({first}); train it without --compile") from error
 
     # ------------------------------------------------------------------- update
     def _clip_and_step(self) -> None:

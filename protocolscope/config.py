@@ -140,6 +140,11 @@ FIELD_HELP = {
     "threads": "torch intra-op threads",
     "device": "cpu, cuda or cuda:N: where training, evaluation and sampling run "
               "(docs/performance.md); checkpoints always load on the CPU",
+    "compile": "train each epoch as one compiled program (torch.compile; a C++ compiler "
+               "needed): about 1.6x faster per epoch on Switch and Multi-Step, but the first "
+               "epoch compiles for about a minute (seconds once inductor's cache holds the "
+               "same shapes), so it pays only for runs of several thousand epochs "
+               "(docs/performance.md, 'The compiled epoch')",
     "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights, "
                "'copy' starts all agents from one draw (the original code)",
 }

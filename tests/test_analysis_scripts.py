@@ -169,6 +169,21 @@ def test_bench_alternatives_runs_one_variant():
         assert f"{variant}:" in done.stdout
 
 
+def test_bench_plain_and_bench_compiled_print_their_ratios():
+    done = subprocess.run([sys.executable, str(ANALYSIS / "bench_plain.py"), "--epochs", "1",
+                           "--rounds", "1", "--members", "2"],
+                          cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "against the plain nn.GRU baseline" in done.stdout
+    done = subprocess.run([sys.executable, str(ANALYSIS / "bench_compiled.py"), "--epochs", "1",
+                           "--rounds", "1", "--members", "0", "--backend", "aot_eager"],
+                          cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    for text in ("compile, compiled S=1", "compiled against the plain nn.GRU baseline",
+                 "the FLOP bound"):
+        assert text in done.stdout
+
+
 def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypatch, capsys):
     from protocolscope import TrainConfig, load_checkpoint, train
 

@@ -40,3 +40,21 @@ def test_population_section_measures_every_size_against_the_single_run():
         assert r["ms_per_epoch"] > 0 and r["speedup"] > 0 and r["peak_gflops"] > 0
         assert r["run_epochs_per_s"] == pytest.approx(r["members"] * 1000 / r["ms_per_epoch"])
     assert "== population" in format_table(result)
+
+
+def test_the_compiled_columns(monkeypatch):
+    """--compile times every row compiled too (aot_eager here: the capture without C++)."""
+    from protocolscope import compiled
+
+    monkeypatch.setattr(compiled, "BACKEND", "aot_eager")
+    result = run_bench(quick=True, warmup=1, repeats=2, sections=("methods", "population"),
+                       compile=True)
+    row = result["sections"]["methods"][0]
+    assert row["compiled_ms_per_epoch"] > 0 and row["compile_s"] is not None
+    assert row["compiled_ratio_to_bound"] == pytest.approx(
+        row["compiled_ms_per_epoch"] / row["flop_bound_ms"])
+    assert all(r["compiled_speedup"] > 0 for r in result["population"])
+    table = format_table(result)
+    assert "cms/ep" in table and "cspeedup" in table
+    plain = format_table(run_bench(quick=True, warmup=1, repeats=2, sections=("methods",)))
+    assert plain.splitlines()[-1].split()[-3:] == ["-", "-", "-"]  # not compiled: dashes

@@ -153,3 +153,22 @@ def test_a_sweep_spec_compiles_its_populations(tmp_path):
     for run in spec.runs:
         assert json.loads((tmp_path / run.name / "config.json").read_text())["compile"]
         assert read_metrics(tmp_path / run.name / "metrics.csv")[-1]["epoch"] == 4
+
+
+def test_a_game_that_cannot_be_one_graph_is_refused_in_one_line():
+    """A step that branches on a tensor's value (Python control flow) breaks the graph."""
+    from protocolscope.games import make_game
+
+    base = make_game("parity")
+
+    class Branchy(type(base)):
+        def step(self, batch, t, actions, messages):
+            reward, done = super().step(batch, t, actions, messages)
+            if float(reward.sum()) > 1e9:  # data-dependent: no single graph
+                reward = reward * 2
+            return reward, done
+
+    cfg = TrainConfig(game="parity", batch_size=8, compile=True)
+    learner = Learner(cfg, Branchy())
+    with pytest.raises(ProtocolscopeError, match="cannot be compiled as one graph"):
+        learner.train_epoch(torch.Generator().manual_seed(0), 0)
