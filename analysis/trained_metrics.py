@@ -17,7 +17,7 @@ from protocolscope.analysis import (
     most_informative_feature,
     signalling_information,
 )
-from protocolscope.episodes import load_episodes
+from protocolscope.play import load_episodes
 from protocolscope.rundir import CHECKPOINT_FILE
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"

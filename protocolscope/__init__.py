@@ -5,11 +5,12 @@ from __future__ import annotations
 from protocolscope.agents import decentralised_agents
 from protocolscope.checkpoint import Checkpoint, load_checkpoint
 from protocolscope.config import TrainConfig
-from protocolscope.episodes import Episodes, sample_episodes
+from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.evaluate import evaluate
 from protocolscope.games import GAMES, Game, make_game, register
 from protocolscope.mnist import load_mnist
+from protocolscope.play import sample_episodes
 from protocolscope.train import TrainResult, train, train_population
 from protocolscope.version import __version__
 

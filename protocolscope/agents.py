@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from protocolscope.algorithms import get_channel as get_method
+from protocolscope.algorithms import greedy_action
 from protocolscope.cnet import CNet
 from protocolscope.errors import require
 
@@ -83,7 +84,7 @@ class AgentPolicy:
             q, m_out, self._h = net(obs, incoming, self._prev_action, self._h,
                                     self._prev_message, self._task, step=step,
                                     agents=self._column)
-            action = q.masked_fill(~legal, float("-inf")).argmax(dim=-1)
+            action = greedy_action(q, legal)  # as the play loop chooses
             sent = self.method.greedy(m_out, self.threshold)
         self._prev_action, self._prev_message = action, sent.message_input
         self.q_values = q[0, 0].numpy().copy()

@@ -23,7 +23,7 @@ import protocolscope
 from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import GAMES, make_game
-from protocolscope.games.base import random_policy_reward
+from protocolscope.play import random_policy_reward
 from protocolscope.runoptions import RunOptions
 from protocolscope.signals import Interrupted, stopped_message
 from protocolscope.sweep.backends import BACKENDS, DEFAULT_BACKEND, SlurmOptions
@@ -376,7 +376,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_sample(args: argparse.Namespace) -> int:
     from protocolscope.checkpoint import load_checkpoint
-    from protocolscope.episodes import sample_episodes
+    from protocolscope.play import sample_episodes
 
     check_output(args.out, args.overwrite)  # before sampling: a bad --out would lose them
     ckpt = load_checkpoint(args.checkpoint)

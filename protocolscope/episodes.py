@@ -1,7 +1,9 @@
 """Recorded episodes: the one record every protocol analysis reads.
 
-:func:`sample_episodes` rolls a checkpoint's policy out greedily (epsilon = 0) and
-returns an :class:`Episodes` of numpy arrays over (episode E, step T, agent n).
+The record is data only: numpy arrays over (episode E, step T, agent n) and plain JSON
+values, and this module imports nothing of the trainer or the games.
+:func:`protocolscope.play.sample_episodes` plays a checkpoint's policy greedily and
+returns one.
 Steps after an episode ended hold zeros and ``alive`` is False there.
 :meth:`Episodes.from_arrays` (and :meth:`Episodes.speaker_listener`) build the same
 record from the arrays of any other trainer; :meth:`Episodes.save` writes the
@@ -19,8 +21,10 @@ knows or is at step ``t`` (its digit, its colour, whether it is in the room), th
 candidate meanings of its messages.  Both come from the game's own description
 (:class:`~protocolscope.games.base.Game`: ``heard``, recorded by the rollout, and
 ``features``; ``meta`` keeps its ``feature_specs`` and ``state_specs``), so no code here
-names a game; a record that does not hold them gets them from the game it names, when
-that game is registered (:func:`derived_views`).
+names a game.  A record that does not hold them (a schema-1 file, a hand-built record
+naming a registered game) gets them from the describers registered with
+:func:`register_describer` (:mod:`protocolscope.games.describe` registers the game
+registry's), each asked once when the record is made.
 """
 
 from __future__ import annotations
@@ -28,25 +32,16 @@ from __future__ import annotations
 import io
 import json
 import zipfile
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike
 
-from protocolscope.device import generator, network_on, on_device
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.evaluate import check_rollout_request
-from protocolscope.games import GAMES, Game, make_game
-from protocolscope.rollout import rollout
 from protocolscope.storage import atomic_write_bytes
-from protocolscope.version import __version__
-
-if TYPE_CHECKING:
-    from protocolscope.checkpoint import Checkpoint
 
 ARRAYS = ("actions", "messages", "messages_raw", "received", "q_values", "rewards", "alive")
 EPISODES_FORMAT = "protocolscope-episodes"
@@ -56,17 +51,32 @@ EPISODES_FORMAT_VERSION = 2
 OPTIONAL_ARRAYS = ("actions", "rewards", "alive", "messages_raw", "received", "q_values",
                    "received_from")
 
+#: what a describer gives for a record that lacks its own description: any of
+#: ``"features"``, ``"received_from"`` and ``"meta"`` (``feature_specs``,
+#: ``hidden_features``), or nothing when it does not know the record's game
+Describer = Callable[["Episodes"], Mapping[str, Any]]
+_DESCRIBERS: list[Describer] = []
+
+
+def register_describer(describer: Describer) -> None:
+    """Ask ``describer`` for what a record made without ``features``, ``received_from``
+    or the game's feature specs lacks (the game registry registers one: a record of a
+    registered game is described by that game)."""
+    if describer not in _DESCRIBERS:
+        _DESCRIBERS.append(describer)
+
 
 @dataclass
 class Episodes:
     """Recorded episodes (see the module docstring for each array).
 
-    Greedy episodes of a checkpoint (:func:`sample_episodes`), a scripted policy's, or any
-    other trainer's (:meth:`from_arrays`).  ``features`` and ``received_from`` left empty
-    are derived from the hidden state by the registered game the record names
-    (:func:`derived_views`); a record of another game that gives no ``received_from`` has
-    none, and the analyses that need to know who heard what (listening, used messages)
-    say so.
+    Greedy episodes of a checkpoint (:func:`protocolscope.play.sample_episodes`), a
+    scripted policy's, or any other trainer's (:meth:`from_arrays`).  ``features`` and
+    ``received_from`` left empty are derived from the hidden state by the registered game
+    the record names, once, when it is made (:mod:`protocolscope.games.describe`); a record
+    of another game that gives no ``received_from`` has none, and the analyses that need to
+    know who heard what
+    (listening, used messages) say so.
     """
 
     game: str
@@ -85,12 +95,24 @@ class Episodes:
     received_from: np.ndarray | None = None  # (E, T, n) int64, -1: nothing received
 
     def __post_init__(self) -> None:
-        if not self.features or self.received_from is None:
-            features, routing = derived_views(self)
-            if not self.features:
-                self.features = features
-            if self.received_from is None:
-                self.received_from = routing
+        if self.features and self.received_from is not None and "feature_specs" in self.meta:
+            return
+        for describer in _DESCRIBERS:
+            found = describer(self)
+            if not found:
+                continue
+            if not self.features and found.get("features"):
+                self.features = dict(found["features"])
+            if self.received_from is None and found.get("received_from") is not None:
+                self.received_from = found["received_from"]
+            self._described = dict(found.get("meta", {}))
+            return
+
+    def _description(self, key: str) -> Any:
+        """``meta[key]``, else what a describer said about the record's game (None)."""
+        if key in self.meta:
+            return self.meta[key]
+        return getattr(self, "_described", {}).get(key)
 
     @property
     def n_episodes(self) -> int:
@@ -123,11 +145,7 @@ class Episodes:
         """The features an agent itself observes: all but the hidden ones
         (``meta["hidden_features"]``, else those the registered game marks
         ``observed=False``: for the switch riddle ``n_visited``)."""
-        hidden = self.meta.get("hidden_features")
-        if hidden is None:
-            game = registered_game(self)
-            hidden = [] if game is None else [s.name for s in game.feature_specs()
-                                              if not s.observed]
+        hidden = self._description("hidden_features") or []
         return tuple(sorted(k for k in self.features if k not in set(hidden)))
 
     @property
@@ -135,12 +153,7 @@ class Episodes:
         """The feature a protocol of this game should carry: the first of the game's
         ``feature_specs`` that the record holds (``meta["feature_specs"]``, else the
         registered game's); else the first feature by name; None without features."""
-        specs = self.meta.get("feature_specs")
-        if specs is None:
-            game = registered_game(self)
-            names = [] if game is None else [s.name for s in game.feature_specs()]
-        else:
-            names = [s["name"] for s in specs]
+        names = [s["name"] for s in self._description("feature_specs") or ()]
         names = [n for n in names if n in self.features] or sorted(self.features)
         return names[0] if names else None
 
@@ -290,8 +303,8 @@ class Episodes:
         game, method : str
             Names of the game and the learner (``"external"``).  Naming a registered game
             (``protocolscope games``) derives ``features`` and ``received_from`` from
-            ``state`` where they are not given (:func:`derived_views`) and asks for its
-            game-specific analyses too.
+            ``state`` where they are not given (:mod:`protocolscope.games.describe`) and
+            asks for its game-specific analyses too.
         game_options, meta : mapping, optional
             Kept in the record (and in the ``.npz`` header).  ``meta["hidden_features"]``
             names the features no agent observes (:attr:`observed_features`).
@@ -490,129 +503,36 @@ def _from_plain_arrays(arrays: dict[str, np.ndarray], path: Path) -> Episodes:
         raise ProtocolscopeError(f"{path}: {err}") from None
 
 
-def registered_game(episodes: Episodes) -> Game | None:
-    """The game a record names, built with its options, if that game is registered
-    (:func:`protocolscope.games.register`); else None."""
-    if episodes.game not in GAMES:
-        return None
-    try:
-        return make_game(episodes.game, **episodes.game_options)
-    except (ProtocolscopeError, TypeError):
-        return None
+
+#: names this module held before the record became data only, and where they live now;
+#: ``from protocolscope.episodes import sample_episodes`` still works (a deprecated alias
+#: for one release, resolved on first use so that importing the record imports nothing
+#: of the trainer; tests/test_import_graph.py checks the table)
+MOVED = {
+    "sample_episodes": "protocolscope.play",
+    "load_episodes": "protocolscope.play",
+    "registered_game": "protocolscope.games",
+    "routing_from_heard": "protocolscope.games.describe",
+    "describe_game": "protocolscope.games.describe",
+}
 
 
 def derived_views(episodes: Episodes) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
-    """``features`` and ``received_from`` of a record, from its hidden state.
+    """Deprecated: :func:`protocolscope.games.describe.derived_views` with the registered
+    game the record names (``protocolscope.games.registered_game(episodes)``)."""
+    import importlib
 
-    The registered game the record names derives them (``Game.features`` and
-    ``Game.received_from``; for the paper's games docs/games.md lists them).  A record of
-    a game that is not registered, or without the state they need, gives ``({}, None)``
-    for what cannot be derived.
-    """
-    game = registered_game(episodes)
-    if game is None:
-        return {}, None
-    alive = np.asarray(episodes.alive, dtype=bool)
-    state = episodes.state
-    features = game.features(state, episodes.actions.shape)
-    routing = game.received_from(state, alive, episodes.n_agents)
-    return features, None if routing is None else np.where(alive[:, :, None], routing, -1)
+    games = importlib.import_module(MOVED["registered_game"])
+    describe = importlib.import_module(MOVED["describe_game"])
+    return describe.derived_views(games.registered_game(episodes), episodes)
 
 
-def routing_from_heard(heard: np.ndarray, alive: np.ndarray) -> np.ndarray:
-    """(E, T, n) ``received_from`` of an (E, T, n, n) ``heard`` record (``Game.heard``).
+def __getattr__(name: str) -> Any:
+    if name in MOVED:
+        import importlib
+        import warnings
 
-    The record keeps one sender per receiver and step; a game in which an agent hears
-    several senders at once is refused (docs/extending.md).
-    """
-    counts = heard.sum(axis=-1)
-    require(bool((counts <= 1).all()),
-            "an agent hears several senders at one step; an episode record keeps one sender "
-            "per receiver (Episodes.received_from)")
-    routing = np.where(counts > 0, heard.argmax(axis=-1), -1)
-    return np.where(alive[:, :, None], routing, -1).astype(np.int64)
-
-
-def describe_game(game: Game) -> dict[str, Any]:
-    """The game's description as a record's ``meta`` keeps it (plain JSON values):
-    ``feature_specs``, ``state_specs`` and ``hidden_features``."""
-    features = game.feature_specs()
-    return {"feature_specs": [_plain_spec(s) for s in features],
-            "state_specs": [_plain_spec(s) for s in game.state_specs()],
-            "hidden_features": [s.name for s in features if not s.observed]}
-
-
-def _plain_spec(spec: Any) -> dict[str, Any]:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(spec).items()}
-
-
-def load_episodes(path: str | Path, n_episodes: int = 1000, seed: int = 0) -> Episodes:
-    """Episodes from a path: a ``.npz`` record, a checkpoint, or a run directory.
-
-    A checkpoint (``*.pt``) or a run directory (its ``checkpoint.pt``) is sampled with
-    :func:`sample_episodes` (``n_episodes``, ``seed``; greedy, discrete channel, held-out
-    split); an ``.npz`` is read with :meth:`Episodes.load`.
-    """
-    from protocolscope.checkpoint import load_checkpoint
-    from protocolscope.rundir import CHECKPOINT_FILE
-
-    path = Path(path)
-    if path.is_dir():
-        require((path / CHECKPOINT_FILE).is_file(), f"{path}: no {CHECKPOINT_FILE} in it")
-        path = path / CHECKPOINT_FILE
-    if path.suffix == ".npz":
-        return Episodes.load(path)
-    return sample_episodes(load_checkpoint(path), n_episodes=n_episodes, seed=seed)
-
-
-def sample_episodes(
-    checkpoint: Checkpoint,
-    n_episodes: int = 1000,
-    seed: int = 0,
-    channel: str = "discrete",
-    split: str = "test",
-    device: str = "cpu",
-) -> Episodes:
-    """Roll ``checkpoint``'s policy out greedily and record everything.
-
-    ``channel="discrete"`` is execution (DIAL messages thresholded); ``"training"``
-    uses the noisy DRU.  ``split`` picks the MNIST digits (held-out by default).
-    ``device`` runs the rollout there (on a copy of the network); the episodes come
-    back as NumPy arrays either way.
-    """
-    check_rollout_request(n_episodes, channel)
-    cfg, game, net = checkpoint.config, checkpoint.game, checkpoint.net
-    net, target = network_on(net, device)
-    net.eval()
-    with torch.inference_mode(), on_device(target):
-        trace = rollout(net, game, n_episodes, generator(seed),
-                        method=cfg.method, dru=cfg.make_dru("discrete"), epsilon=0.0,
-                        noisy_channel=channel == "training", split=split, record=True)
-    rec = trace.records
-
-    def episode_major(x: torch.Tensor) -> np.ndarray:
-        return x.transpose(0, 1).contiguous().cpu().numpy()
-
-    alive = episode_major(trace.alive)
-    mask3 = alive[:, :, None]
-    state = {k: v.cpu().numpy() for k, v in game.record_state(trace.batch).items()}
-    observations = episode_major(rec["observations"]) if "observations" in rec else None
-    return Episodes(
-        game=cfg.game,
-        game_options=game.config(),
-        method=cfg.method,
-        actions=episode_major(rec["actions"]) * mask3,
-        messages=(episode_major(rec["messages"]) * mask3[..., None]).astype(np.uint8),
-        messages_raw=episode_major(rec["messages_raw"]).astype(np.float32) * mask3[..., None],
-        received=episode_major(rec["received"]).astype(np.float32) * mask3[..., None],
-        q_values=episode_major(rec["q_values"]).astype(np.float32) * mask3[..., None],
-        rewards=episode_major(trace.rewards).astype(np.float32),
-        alive=alive,
-        state=state,
-        features=game.features(state, alive.shape + (game.n_agents,), observations),
-        received_from=routing_from_heard(episode_major(rec["heard"]), alive),
-        meta={"seed": seed, "channel": channel, "split": split,
-              "checkpoint": str(checkpoint.path), "epoch": checkpoint.epoch,
-              "sigma": cfg.sigma, "version": __version__,
-              "oracle_reward": game.oracle_reward(), **describe_game(game)},
-    )
+        warnings.warn(f"protocolscope.episodes.{name} moved to {MOVED[name]}.{name}",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

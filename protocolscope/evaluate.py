@@ -6,15 +6,15 @@ import copy
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-import torch
-
 from protocolscope.algorithms import get_channel as get_method
 from protocolscope.cnet import CNet
-from protocolscope.device import generator, module_device, network_on, on_device
+from protocolscope.device import network_on
 from protocolscope.dru import DRU
 from protocolscope.errors import require
 from protocolscope.games import Game
-from protocolscope.rollout import Trace, rollout
+from protocolscope.play import check_rollout_request, play
+from protocolscope.policy import Policy
+from protocolscope.rollout import Trace
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint
@@ -23,15 +23,6 @@ if TYPE_CHECKING:
 #: the channels an evaluation plays DIAL's messages through: thresholded, the noisy
 #: training channel, or the noiseless training channel (the original's first release)
 EVAL_CHANNELS = ("discrete", "training", "continuous")
-
-
-def check_rollout_request(episodes: int, channel: str,
-                          allowed: tuple[str, ...] = ("discrete", "training")) -> None:
-    """Validate the episode count and channel of an evaluation or sampling request."""
-    require(isinstance(episodes, int) and episodes > 0,
-            f"episodes must be a positive integer, got {episodes!r}")
-    require(channel in allowed,
-            f"channel must be one of {', '.join(map(repr, allowed))}, got {channel!r}")
 
 
 def _execution_dru(dru: DRU, channel: str | None) -> tuple[DRU, str]:
@@ -46,13 +37,11 @@ def _execution_dru(dru: DRU, channel: str | None) -> tuple[DRU, str]:
 
 def _greedy_rollout(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
                     seed: int | Sequence[int], split: str, noisy_channel: bool) -> Trace:
-    """One batch of ``episodes`` greedy episodes (epsilon = 0), without autograd; a
-    sequence of seeds plays ``episodes`` per member of a population network."""
-    with torch.inference_mode(), on_device(module_device(net)):  # where the net lives
-        gen: torch.Generator | list[torch.Generator] = (
-            generator(seed) if isinstance(seed, int) else [generator(s) for s in seed])
-        return rollout(net, game, episodes, gen, method=method, dru=dru, epsilon=0.0,
-                       noisy_channel=noisy_channel, split=split)
+    """One batch of ``episodes`` greedy episodes (:func:`protocolscope.play.play`) in the
+    network's own mode; a sequence of seeds plays ``episodes`` per member of a
+    population network."""
+    return play(Policy(net, game, method, dru), episodes, seed, split=split,
+                noisy_channel=noisy_channel, eval_mode=False)
 
 
 def _reward_record(mean: float, game: Game, episodes: int, seed: int, split: str,

@@ -12,8 +12,6 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from protocolscope.errors import ProtocolscopeError, require
 
 #: characters of a target's name kept in its temporary file's name (names may be 255 bytes)
@@ -125,6 +123,8 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 def atomic_torch_save(path: str | Path, obj: Any) -> None:
+    import torch  # here, not above: the episode record imports this module, numpy only
+
     buffer = io.BytesIO()
     torch.save(obj, buffer)
     atomic_write_bytes(path, buffer.getvalue())

@@ -19,17 +19,14 @@ from protocolscope.analysis import (
     communication_report,
     message_ablation,
 )
-from protocolscope.analysis.causal import (
-    _ablation_hook,
-    _ReceiverProbe,
-    _shuffle_within_receivers,
-    ablation_generator,
-    receiving_agents,
-)
+from protocolscope.analysis.causal import ablation_generator, receiving_agents
 from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.methods import index_to_bits
 from protocolscope.network import build_network
+from protocolscope.play import _ReceiverProbe
+from protocolscope.policy import Intervention
+from protocolscope.policy import _permute_within as _shuffle_within_receivers
 from protocolscope.rollout import rollout
 
 # --- scripted networks and checkpoints ----------------------------------------------------------
@@ -336,7 +333,8 @@ def test_random_and_shuffle_leave_switch_agents_outside_the_room_alone() -> None
     ckpt = random_checkpoint(seed=4, game="switch", method="dial")
     for mode in ("random", "shuffle"):
         probe = _ReceiverProbe(ckpt.game)
-        hook = _ablation_hook(mode, probe, seed=0)
+        hook = Intervention({"shuffle": "permute"}.get(mode, mode), seed=0).hook(
+            lambda probe=probe: probe.receivers)
         seen: list[tuple[Tensor, Tensor]] = []
 
         def spy(t: int, incoming: Tensor, hook=hook, probe=probe, seen=seen) -> Tensor:

@@ -5,8 +5,9 @@ import pytest
 
 from protocolscope import TrainConfig, train
 from protocolscope.cli import main
-from protocolscope.episodes import ARRAYS, Episodes, sample_episodes
+from protocolscope.episodes import ARRAYS, Episodes
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.play import sample_episodes
 
 
 @pytest.fixture(scope="module")

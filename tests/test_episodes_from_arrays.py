@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from protocolscope.analysis.activations import used_message_mask
-from protocolscope.episodes import ARRAYS, EPISODES_FORMAT_VERSION, Episodes, derived_views
+from protocolscope.episodes import ARRAYS, EPISODES_FORMAT_VERSION, Episodes
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.games import make_game
+from protocolscope.games import make_game, registered_game
+from protocolscope.games.describe import derived_views
 
 
 def _probe_routing(game, batch) -> np.ndarray:
@@ -189,7 +190,7 @@ def test_version_1_files_still_load(tmp_path):
     ep = Episodes.load(tmp_path / "v1.npz")
     assert np.array_equal(ep.features["digit"][:, 0], state["digits"])
     assert ep.received_from[:, 1].tolist() == [[1, 0]] * 8
-    assert derived_views(ep)[1].shape == (8, 2, 2)
+    assert derived_views(registered_game(ep), ep)[1].shape == (8, 2, 2)
 
 
 @pytest.mark.parametrize("name", ["switch", "multi-step", "colour-digit", "parity"])
@@ -197,12 +198,12 @@ def test_recorded_views_match_the_derived_ones(name):
     """What the rollout records (Game.heard, Game.features of the recorded state) equals
     what the game derives from the hidden state alone (old files, hand-built records)."""
     from protocolscope import TrainConfig, train
-    from protocolscope.episodes import sample_episodes
+    from protocolscope.play import sample_episodes
 
     cfg = TrainConfig(game=name, hidden=8, batch_size=4, epochs=1, eval_every=1,
                       eval_episodes=4)
     ep = sample_episodes(train(cfg, quiet=True).checkpoint, n_episodes=64, seed=2)
-    features, routing = derived_views(ep)
+    features, routing = derived_views(registered_game(ep), ep)
     assert np.array_equal(ep.received_from, routing)
     assert sorted(ep.features) == sorted(features)
     for key, value in features.items():

@@ -24,7 +24,8 @@ from protocolscope.analysis import (
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import GAMES, Game, GameBatch, make_game, register
-from protocolscope.games.base import random_policy_reward, sample_legal
+from protocolscope.games.base import sample_legal
+from protocolscope.play import random_policy_reward
 
 
 class CopyBit(Game):

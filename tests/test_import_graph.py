@@ -14,7 +14,11 @@ closes a cycle: modules import the submodules they need.
 from __future__ import annotations
 
 import ast
+import importlib
+import sys
 from pathlib import Path
+
+import pytest
 
 import protocolscope
 
@@ -169,3 +173,87 @@ def test_a_submodule_import_inside_its_own_package_adds_no_init_edge(tmp_path: P
     assert graph["pkg.sub.x"] == {"pkg.sub.y"}
     assert graph["pkg.z"] == {"pkg.sub.y", "pkg.sub"}
     assert find_cycle(graph) == []
+
+
+# --- analysis is a layer on two contracts (issue 29) ----------------------------------------
+
+#: the record (``episodes``), the policy contract (``policy``) and the one play loop that
+#: plays a policy (``play``), and the leaf utilities they use
+CONTRACTS = {"protocolscope.episodes", "protocolscope.policy", "protocolscope.play"}
+UTILITIES = {"protocolscope.errors", "protocolscope.storage", "protocolscope.version"}
+#: the analysis modules that still reach past the contracts, and exactly what they reach;
+#: an entry that goes stale (a module no longer needs it) fails the test too, so the list
+#: only shrinks.  The run-directory readers go with one runs reader, the two report modules
+#: (``analyze``, the HTML report: entry points that load checkpoints) with the renames.
+ANALYSIS_EXCEPTIONS = {
+    # colour_digit_value: the game's reward table
+    "protocolscope.analysis.codes": {"protocolscope.games", "protocolscope.games.colour_digit"},
+    # play_switch_policy builds the switch game its scripted policy plays
+    "protocolscope.analysis.switch_tree": {"protocolscope.games"},
+    # compare_runs, snapshot_timeline: the run-directory layout and its snapshots
+    "protocolscope.analysis.compare": {"protocolscope.rundir"},
+    "protocolscope.analysis.timeline": {"protocolscope.checkpoint", "protocolscope.rundir"},
+    # ``protocolscope analyze``: loads, evaluates and samples a checkpoint
+    "protocolscope.analysis.report": {"protocolscope.algorithms", "protocolscope.checkpoint",
+                                      "protocolscope.device", "protocolscope.evaluate"},
+    # ``protocolscope report``: run directories, their curves and the sweep's plots
+    "protocolscope.analysis.html_report": {"protocolscope.algorithms", "protocolscope.plot",
+                                           "protocolscope.rundir"},
+}
+_STDLIB = set(sys.stdlib_module_names) | {"__future__"}
+
+
+def _third_party(path: Path, top_level_only: bool = False) -> set[str]:
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    names = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            names.add(node.module.split(".")[0])
+    return names - _STDLIB - {"protocolscope"}
+
+
+def test_analysis_imports_only_the_record_the_policy_contract_and_its_siblings() -> None:
+    graph = import_graph(PACKAGE)
+    reach = {}
+    for module, edges in graph.items():
+        if module.startswith("protocolscope.analysis"):
+            outside = {e for e in edges if not e.startswith("protocolscope.analysis")}
+            extra = outside - CONTRACTS - UTILITIES
+            if extra or module in ANALYSIS_EXCEPTIONS:
+                reach[module] = extra
+    assert reach == ANALYSIS_EXCEPTIONS
+
+
+def test_the_record_is_data_only() -> None:
+    """``episodes`` imports numpy and the leaf utilities, nothing of the trainer or the
+    games (its deprecated aliases resolve lazily through ``MOVED``, a table of names)."""
+    graph = import_graph(PACKAGE)
+    assert graph["protocolscope.episodes"] <= UTILITIES
+    assert _third_party(PACKAGE / "episodes.py") == {"numpy"}
+    for utility in UTILITIES:
+        assert graph[utility] <= {"protocolscope.errors"}
+        assert not _third_party(PACKAGE / f"{utility.split('.')[-1]}.py", top_level_only=True)
+
+
+def test_the_old_import_paths_still_work() -> None:
+    import protocolscope.episodes as episodes
+    import protocolscope.games.base as base
+    from protocolscope import games, play
+    from protocolscope.games import describe
+
+    for module in (episodes, base):
+        for name, where in module.MOVED.items():
+            with pytest.warns(DeprecationWarning, match=f"moved to {where}"):
+                found = getattr(module, name)
+            assert found is getattr(importlib.import_module(where), name)
+    assert episodes.MOVED == {"sample_episodes": "protocolscope.play",
+                              "load_episodes": "protocolscope.play",
+                              "registered_game": "protocolscope.games",
+                              "routing_from_heard": "protocolscope.games.describe",
+                              "describe_game": "protocolscope.games.describe"}
+    assert base.MOVED == {"random_policy_reward": "protocolscope.play"}
+    assert play.sample_episodes and games.registered_game and describe.derived_views
+    from protocolscope.evaluate import check_rollout_request  # noqa: F401

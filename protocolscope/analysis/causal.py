@@ -21,25 +21,27 @@ gradients.  See ``docs/causal.md`` for the definitions and for why they are what
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from protocolscope.algorithms import get_channel as get_method
-from protocolscope.algorithms import index_to_bits
-from protocolscope.device import generator, network_on, on_device
 from protocolscope.errors import require
-from protocolscope.rollout import rollout
+from protocolscope.play import play, receiving_agents
+from protocolscope.policy import Intervention, Policy, as_policy, intervention_generator
 
 if TYPE_CHECKING:
-    from protocolscope.checkpoint import Checkpoint
-    from protocolscope.games.base import Game, GameBatch
+    from protocolscope.policy import PolicySource
+
+#: the generator of the ablations' shuffles and coin flips (the intervention's)
+ablation_generator = intervention_generator
+#: what an ablation mode does to what the receivers hear
+_INTERVENTION_OF = {"zero": "zero", "shuffle": "permute", "random": "random"}
+
+__all__ = ["ABLATIONS", "MAX_BITS", "CausalInfluence", "MessageAblation", "ablation_generator",
+           "causal_influence", "communication_report", "message_ablation", "receiving_agents"]
 
 #: the most message bits :func:`causal_influence` enumerates (2**8 = 256 counterfactuals)
 MAX_BITS = 8
@@ -48,9 +50,6 @@ ABLATIONS = ("zero", "shuffle", "random")
 #: the split and channel of every rollout in this module
 SPLIT = "test"
 _LN2 = math.log(2.0)
-#: the ablation generator's stream is derived from ``seed`` with this tag, so that it never
-#: replays the stream that drew the episodes (both would otherwise be seeded with ``seed``)
-_ABLATION_STREAM = 0xAB1A7E
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,12 +159,6 @@ class MessageAblation:
 # ---------------------------------------------------------------------------------------------
 
 
-def receiving_agents(game: Game, batch: GameBatch, t: int) -> Tensor:
-    """(B, n) bool: which agents receive a message at step ``t``: those that hear some
-    sender (:meth:`Game.heard`, the game's own description of its routing)."""
-    return game.heard(batch, t).any(dim=-1)
-
-
 def _check_common(n_episodes: int, seed: int) -> None:
     require(isinstance(n_episodes, int) and not isinstance(n_episodes, bool) and n_episodes > 0,
             f"n_episodes must be a positive integer, got {n_episodes!r}")
@@ -182,21 +175,6 @@ def _check_policy(policy: str, temperature: float) -> float | None:
             and math.isfinite(temperature) and temperature > 0,
             f"temperature must be a finite number > 0, got {temperature!r}")
     return float(temperature)
-
-
-def _repeat_batch(x: Tensor, copies: int) -> Tensor:
-    """(B, ...) -> (copies * B, ...), copy-major."""
-    return x.repeat(copies, *([1] * (x.dim() - 1)))
-
-
-def _repeat_groups(x: Tensor, copies: int) -> Tensor:
-    """(G, R, ...) -> (G, copies * R, ...), copy-major within each group.
-
-    The C-Net's recurrent state and cached task embedding are (G, R, ...) with the episode
-    outermost within each group (:meth:`CNet.to_groups`: R = B * n shared, R = B per agent),
-    so this is the layout of a batch made by :func:`_repeat_batch`.
-    """
-    return x.repeat(1, copies, *([1] * (x.dim() - 2)))
 
 
 def _log_policy(q: Tensor, mask: Tensor, policy: str, temperature: float | None) -> Tensor:
@@ -229,107 +207,59 @@ def _uniform_mutual_information(log_p: Tensor) -> Tensor:
 
 
 def _influence(
-    checkpoint: Checkpoint,
+    policy: Policy,
     n_episodes: int,
     seed: int,
     policies: tuple[tuple[str, float | None], ...],
 ) -> tuple[CausalInfluence, ...]:
-    """One factual rollout, CIC for each ``(policy, temperature)``."""
-    cfg, game, net = checkpoint.config, checkpoint.game, checkpoint.net
-    bits = game.message_bits
+    """One factual play, CIC for each ``(policy, temperature)``."""
+    game = policy.game
+    bits, steps = game.message_bits, game.n_steps
     require(bits <= MAX_BITS,
             f"causal influence enumerates all 2**message_bits messages: message_bits must be "
             f"<= {MAX_BITS}, got {bits}")
-    method = get_method(cfg.method, bits)
-    k = 2**bits
-    values = index_to_bits(torch.arange(k), bits)  # (K, bits)
-    b, n, n_act, steps = n_episodes, game.n_agents, game.n_actions, game.n_steps
-    cached_task = game.static_observation and game.obs_kind == "image"
-
-    gen = generator(seed)
-    batch = game.reset(b, gen, split=SPLIT)
-    h = net.initial_state(b)
-    prev_action = torch.full((b, n), n_act, dtype=torch.long)
-    prev_message = method.initial_message_input(b, n)
-    sent: Tensor | None = None
-    task = task_cf = None
-    total_reward = torch.zeros(b)
     sums = torch.zeros(len(policies), steps, dtype=torch.float64)
     counts = torch.zeros(steps, dtype=torch.long)
-    for t in range(steps):
-        alive = ~batch.done
-        obs = game.observe(batch, t)
-        incoming = game.receive(batch, t, sent)
-        events = receiving_agents(game, batch, t) & alive.unsqueeze(1)  # (B, n)
-        mask = game.action_mask(batch, t)
-        if cached_task and t == 0:
-            task = net.task_gates(obs)
-            task_cf = _repeat_groups(task, k)
-        # the counterfactuals: every receiver hears value v, the others what they heard;
-        # rows are independent in eval mode, so all receivers are intervened on at once
-        if events.any():
-            heard = torch.where(events[None, :, :, None], values[:, None, None, :],
-                                incoming.unsqueeze(0))  # (K, B, n, bits)
-            q_cf, _, _ = net(
-                _repeat_batch(obs, k),
-                heard.reshape(k * b, n, bits),
-                _repeat_batch(prev_action, k),
-                tuple(_repeat_groups(x, k) for x in h),
-                None if prev_message is None else _repeat_batch(prev_message, k),
-                task_cf,
-                step=t,
-            )
-            q_cf = q_cf.reshape(k, b, n, n_act)
-            for i, (policy, temperature) in enumerate(policies):
-                mi = _uniform_mutual_information(_log_policy(q_cf, mask, policy, temperature))
-                sums[i, t] = mi[events].sum()
-            counts[t] = events.sum()
-        # the factual step, exactly as protocolscope.rollout plays it
-        q, m_out, h = net(obs, incoming, prev_action, h, prev_message, task, step=t)
-        actions = q.masked_fill(~mask, float("-inf")).argmax(dim=-1)
-        out = method.greedy(m_out, cfg.threshold)
-        sent, prev_message = out.channel, out.message_input
-        reward, _ = game.step(batch, t, actions, sent)
-        total_reward += reward
-        prev_action = actions
 
+    def at_step(t: int, scores: Tensor, mask: Tensor, events: Tensor) -> None:
+        # rows are independent in eval mode, so all receivers were intervened on at once
+        for i, (name, temperature) in enumerate(policies):
+            mi = _uniform_mutual_information(_log_policy(scores, mask, name, temperature))
+            sums[i, t] = mi[events].sum()
+        counts[t] = events.sum()
+
+    trace = play(policy, n_episodes, seed, split=SPLIT, branch=at_step)
     oracle = game.oracle_reward()
-    mean_reward = float(total_reward.mean())
+    # each episode's reward summed step by step (float32), as the CIC has always reported
+    # it; ``trace.episode_reward`` sums in another order, which moves the last digit where
+    # rewards are not integers (MPE)
+    total = torch.zeros_like(trace.rewards[0])
+    for reward in trace.rewards:
+        total += reward
+    mean_reward = float(total.mean())
     n_events = int(counts.sum())
     per_step_events = tuple(int(c) for c in counts)
     results = []
-    for i, (policy, temperature) in enumerate(policies):
+    for i, (name, temperature) in enumerate(policies):
         per_step = tuple(float(s) / c / _LN2 if c else math.nan
                          for s, c in zip(sums[i].tolist(), per_step_events, strict=True))
         cic = float(sums[i].sum()) / n_events / _LN2 if n_events else math.nan
         results.append(CausalInfluence(
             cic_bits=cic, per_step_bits=per_step, n_events=n_events,
-            per_step_events=per_step_events, policy=policy, temperature=temperature,
+            per_step_events=per_step_events, policy=name, temperature=temperature,
             message_bits=bits, n_episodes=n_episodes, seed=seed, mean_reward=mean_reward,
             normalised_reward=mean_reward / oracle,
         ))
     return tuple(results)
 
 
-def _in_eval_mode(checkpoint: Checkpoint, fn: Callable[[Checkpoint], Any],
-                  device: str = "cpu") -> Any:
-    """``fn(checkpoint)`` in eval mode without autograd, on ``device`` (there on a copy of
-    the checkpoint whose network is moved: :mod:`protocolscope.device`)."""
-    net, target = network_on(checkpoint.net, device)
-    if net is not checkpoint.net:
-        checkpoint = dataclasses.replace(checkpoint, net=net)
-    net = checkpoint.net
-    was_training = net.training
-    net.eval()
-    try:
-        with torch.inference_mode(), on_device(target):
-            return fn(checkpoint)
-    finally:
-        net.train(was_training)
+def _policy_on(source: PolicySource, device: str) -> Policy:
+    """The policy of ``source`` with its actor on ``device``."""
+    return as_policy(source).on(device)
 
 
 def causal_influence(
-    checkpoint: Checkpoint,
+    checkpoint: PolicySource,
     n_episodes: int = 1000,
     seed: int = 0,
     policy: Literal["softmax", "greedy"] = "softmax",
@@ -384,8 +314,7 @@ def causal_influence(
     """
     _check_common(n_episodes, seed)
     temp = _check_policy(policy, temperature)
-    (result,) = _in_eval_mode(checkpoint,
-                              lambda c: _influence(c, n_episodes, seed, ((policy, temp),)), device)
+    (result,) = _influence(_policy_on(checkpoint, device), n_episodes, seed, ((policy, temp),))
     return result
 
 
@@ -394,86 +323,16 @@ def causal_influence(
 # ---------------------------------------------------------------------------------------------
 
 
-class _ReceiverProbe:
-    """A game, unchanged, that remembers who received at the latest :meth:`receive` call.
-
-    :func:`protocolscope.rollout.rollout` calls ``receive`` and then ``channel_hook`` for the
-    same step, so the hook can read :attr:`receivers`.
-    """
-
-    def __init__(self, game: Game) -> None:
-        self._game = game
-        self.receivers: Tensor | None = None
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._game, name)
-
-    def receive(self, batch: GameBatch, t: int, sent: Tensor | None) -> Tensor:
-        self.receivers = receiving_agents(self._game, batch, t)
-        return self._game.receive(batch, t, sent)
-
-
-def ablation_generator(seed: int) -> torch.Generator:
-    """The generator of the shuffles and coin flips of :func:`message_ablation`.
-
-    Derived from ``seed`` (numpy ``SeedSequence``), not seeded with ``seed`` itself: the
-    episodes are drawn from ``manual_seed(seed)``, and replaying that stream would make the
-    "random" messages copies of the episodes' own random state (in parity, of the bits).
-    """
-    state = np.random.SeedSequence([seed, _ABLATION_STREAM]).generate_state(2, dtype=np.uint32)
-    return generator(int(state[0]) << 31 | int(state[1]) >> 1)
-
-
-def _shuffle_within_receivers(incoming: Tensor, receivers: Tensor, gen: torch.Generator) -> Tensor:
-    """Give each receiver the message another episode's same agent received this step.
-
-    For each agent, a uniformly random permutation of the episodes in which it receives
-    (all episodes in parity and the MNIST games; those where it is in the room in switch).
-    Non-receivers keep what they got.
-    """
-    b, n, bits = incoming.shape
-    keys = torch.where(receivers, torch.rand((b, n), generator=gen), 2.0)
-    sources = keys.argsort(dim=0)  # receivers first, in random order
-    slots = (~receivers).to(torch.uint8).argsort(dim=0, stable=True)  # receivers first, in order
-    source_of = torch.empty_like(slots).scatter_(0, slots, sources)
-    shuffled = incoming.gather(0, source_of.unsqueeze(-1).expand(b, n, bits))
-    return torch.where(receivers.unsqueeze(-1), shuffled, incoming)
-
-
-def _ablation_hook(mode: str, probe: _ReceiverProbe, seed: int) -> Callable[[int, Tensor], Tensor]:
-    gen = ablation_generator(seed)
-
-    def hook(t: int, incoming: Tensor) -> Tensor:
-        if mode == "zero":
-            return torch.zeros_like(incoming)
-        receivers = probe.receivers
-        assert receivers is not None  # rollout calls receive before the hook
-        if mode == "shuffle":
-            return _shuffle_within_receivers(incoming, receivers, gen)
-        coins = torch.randint(0, 2, incoming.shape, generator=gen).to(incoming.dtype)
-        return torch.where(receivers.unsqueeze(-1), coins, incoming)
-
-    return hook
-
-
-def _greedy_mean_reward(checkpoint: Checkpoint, n_episodes: int, seed: int,
-                        mode: str | None) -> float:
-    cfg = checkpoint.config
-    game: Any = checkpoint.game
-    hook = None
-    if mode is not None:
-        game = _ReceiverProbe(checkpoint.game)
-        hook = _ablation_hook(mode, game, seed)
-    trace = rollout(checkpoint.net, game, n_episodes, generator(seed),
-                    method=cfg.method, dru=cfg.make_dru("discrete"), epsilon=0.0,
-                    noisy_channel=False, split=SPLIT, channel_hook=hook)
+def _greedy_mean_reward(policy: Policy, n_episodes: int, seed: int, mode: str | None) -> float:
+    intervene = None if mode is None else Intervention(_INTERVENTION_OF[mode], seed=seed)
+    trace = play(policy, n_episodes, seed, split=SPLIT, intervene=intervene)
     return float(trace.episode_reward.mean())
 
 
-def _ablation(checkpoint: Checkpoint, mode: str, n_episodes: int, seed: int,
+def _ablation(policy: Policy, mode: str, n_episodes: int, seed: int,
               intact: float) -> MessageAblation:
-    ablated = _greedy_mean_reward(checkpoint, n_episodes, seed, mode)
-    oracle = checkpoint.game.oracle_reward()
+    ablated = _greedy_mean_reward(policy, n_episodes, seed, mode)
+    oracle = policy.game.oracle_reward()
     return MessageAblation(
         mode=mode, intact_mean_reward=intact, ablated_mean_reward=ablated,
         intact_normalised=intact / oracle, ablated_normalised=ablated / oracle,
@@ -488,7 +347,7 @@ def _check_mode(mode: str) -> None:
 
 
 def message_ablation(
-    checkpoint: Checkpoint,
+    checkpoint: PolicySource,
     mode: Literal["shuffle", "zero", "random"] = "shuffle",
     n_episodes: int = 1000,
     seed: int = 0,
@@ -531,12 +390,9 @@ def message_ablation(
     """
     _check_mode(mode)
     _check_common(n_episodes, seed)
-
-    def run(c: Checkpoint) -> MessageAblation:
-        intact = _greedy_mean_reward(c, n_episodes, seed, None)
-        return _ablation(c, mode, n_episodes, seed, intact)
-
-    return _in_eval_mode(checkpoint, run, device)
+    policy = _policy_on(checkpoint, device)
+    intact = _greedy_mean_reward(policy, n_episodes, seed, None)
+    return _ablation(policy, mode, n_episodes, seed, intact)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -545,7 +401,7 @@ def message_ablation(
 
 
 def communication_report(
-    checkpoint: Checkpoint, n_episodes: int = 1000, seed: int = 0, device: str = "cpu"
+    checkpoint: PolicySource, n_episodes: int = 1000, seed: int = 0, device: str = "cpu"
 ) -> dict[str, Any]:
     """CIC (softmax at temperature 1, and greedy) and the three ablations, as a plain dict.
 
@@ -572,26 +428,23 @@ def communication_report(
         The report.
     """
     _check_common(n_episodes, seed)
-    cfg = checkpoint.config
-
-    def run(c: Checkpoint) -> dict[str, Any]:
-        soft, greedy = _influence(c, n_episodes, seed, (("softmax", 1.0), ("greedy", None)))
-        intact = _greedy_mean_reward(c, n_episodes, seed, None)
-        ablations = {m: _ablation(c, m, n_episodes, seed, intact).to_dict() for m in ABLATIONS}
-        oracle = checkpoint.game.oracle_reward()
-        return {
-            "checkpoint": str(checkpoint.path),
-            "game": cfg.game,
-            "method": cfg.method,
-            "epoch": int(checkpoint.epoch),
-            "n_episodes": n_episodes,
-            "seed": seed,
-            "split": SPLIT,
-            "intact": {"mean_reward": intact, "normalised_reward": intact / oracle,
-                       "oracle_reward": oracle},
-            "cic": soft.to_dict(),
-            "cic_greedy": greedy.to_dict(),
-            "ablations": ablations,
-        }
-
-    return _plain(_in_eval_mode(checkpoint, run, device))
+    policy = _policy_on(checkpoint, device)
+    soft, greedy = _influence(policy, n_episodes, seed, (("softmax", 1.0), ("greedy", None)))
+    intact = _greedy_mean_reward(policy, n_episodes, seed, None)
+    ablations = {m: _ablation(policy, m, n_episodes, seed, intact).to_dict() for m in ABLATIONS}
+    oracle = policy.game.oracle_reward()
+    meta = policy.meta
+    return _plain({
+        "checkpoint": str(meta.get("checkpoint", policy.name)),
+        "game": meta.get("game", getattr(policy.game, "name", "")),
+        "method": policy.method,
+        "epoch": int(meta.get("epoch", 0)),
+        "n_episodes": n_episodes,
+        "seed": seed,
+        "split": SPLIT,
+        "intact": {"mean_reward": intact, "normalised_reward": intact / oracle,
+                   "oracle_reward": oracle},
+        "cic": soft.to_dict(),
+        "cic_greedy": greedy.to_dict(),
+        "ablations": ablations,
+    })

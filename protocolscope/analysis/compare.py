@@ -25,8 +25,9 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from protocolscope.analysis.metrics import _check_agent, _sent_mask, heard_mask
-from protocolscope.episodes import Episodes, load_episodes
+from protocolscope.episodes import Episodes
 from protocolscope.errors import require
+from protocolscope.play import load_episodes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -446,7 +447,7 @@ def compare_runs(
 ) -> ProtocolClusters:
     """:func:`cluster_protocols` of checkpoints, run directories or ``.npz`` records.
 
-    Each path is read with :func:`protocolscope.episodes.load_episodes` (checkpoints are
+    Each path is read with :func:`protocolscope.play.load_episodes` (checkpoints are
     sampled greedily, ``n_episodes`` with ``seed``, on the held-out split).
 
     Parameters

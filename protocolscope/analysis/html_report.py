@@ -38,8 +38,9 @@ import numpy as np
 
 from protocolscope.algorithms import ALGORITHMS
 from protocolscope.algorithms import get_channel as get_method
-from protocolscope.episodes import Episodes, load_episodes
+from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.play import load_episodes
 from protocolscope.rundir import CHECKPOINT_FILE, METRICS_FILE, is_run, read_config
 from protocolscope.storage import atomic_write_text, check_writable
 

@@ -27,9 +27,10 @@ import numpy as np
 from protocolscope.algorithms import get_channel as get_method
 from protocolscope.checkpoint import Checkpoint
 from protocolscope.device import resolve
-from protocolscope.episodes import Episodes, sample_episodes
+from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import evaluate
+from protocolscope.play import sample_episodes
 from protocolscope.storage import atomic_save_figure, atomic_write_text
 
 

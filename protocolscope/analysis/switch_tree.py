@@ -21,15 +21,18 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 from sklearn.tree import DecisionTreeClassifier, export_text, plot_tree
+from torch import Tensor
 
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
+from protocolscope.play import play, record_episodes
+from protocolscope.policy import Policy
 
 if TYPE_CHECKING:  # matplotlib is imported lazily: only the plot needs it
     from matplotlib.axes import Axes
@@ -272,7 +275,7 @@ def fit_switch_tree(
     Parameters
     ----------
     episodes : Episodes
-        Switch episodes, e.g. from :func:`protocolscope.episodes.sample_episodes`.
+        Switch episodes, e.g. from :func:`protocolscope.play.sample_episodes`.
     max_depth : int, optional
         Depth limit of the tree; unlimited by default (a deterministic policy of the
         features is then fitted exactly).
@@ -397,56 +400,49 @@ def play_switch_policy(
     options = {"n_agents": n_agents} if n_steps is None else {"n_agents": n_agents,
                                                               "n_steps": n_steps}
     game = make_game("switch", **options)
-    b, n, steps = n_episodes, game.n_agents, game.n_steps
-    batch = game.reset(b, torch.Generator().manual_seed(seed), split="test")
-    room = batch.state["room"].numpy()
-    seen = np.zeros((b, steps))
-    actions = np.zeros((steps, b, n), dtype=np.int64)
-    messages = np.zeros((steps, b, n, 1), dtype=np.float32)
-    received = np.zeros((steps, b, n, 1), dtype=np.float32)
-    rewards = np.zeros((steps, b), dtype=np.float32)
-    alive = np.zeros((steps, b), dtype=bool)
-    rows = np.arange(b)
-    sent = None
-    for t in range(steps):
-        alive[t] = ~batch.done.numpy()
-        game.observe(batch, t)
-        incoming = game.receive(batch, t, sent)
-        seen[:, t] = incoming[rows, room[:, t], 0].numpy()
-        feats = {k: v[:, t] for k, v in switch_features(room, seen, n).items()}
-        tell, bulb = policy(feats)
-        tell = np.asarray(tell, dtype=bool).reshape(b)
-        bulb = np.asarray(bulb, dtype=np.float32).reshape(b)
-        act = np.zeros((b, n), dtype=np.int64)
-        act[rows, room[:, t]] = tell
-        msg = np.zeros((b, n, 1), dtype=np.float32)
-        msg[rows, room[:, t], 0] = bulb > 0.5
-        reward, _ = game.step(batch, t, torch.from_numpy(act), torch.from_numpy(msg))
-        sent = torch.from_numpy(msg)
-        actions[t], messages[t], received[t] = act, msg, incoming.numpy()
-        rewards[t] = reward.numpy()
+    player = Policy(_ScriptedSwitch(policy, game.n_agents), game, method="dial",
+                    name=getattr(policy, "__name__", repr(policy)))
+    trace = play(player, n_episodes, seed, record=True)
+    played = record_episodes(player, trace, "switch", {"seed": seed, "policy": player.name})
+    # a scripted policy has no scores: its bits are its raw messages and its Q-values zero
+    played.messages_raw = played.messages.astype(np.float32)
+    played.q_values = np.zeros_like(played.q_values)
+    return played
 
-    def episode_major(x: NDArray) -> NDArray:
-        return np.ascontiguousarray(np.swapaxes(x, 0, 1))
 
-    live = episode_major(alive)
-    mask = live[:, :, None]
-    msgs = episode_major(messages) * mask[..., None]
-    return Episodes(
-        game="switch",
-        game_options=game.config(),
-        method="scripted",
-        actions=episode_major(actions) * mask,
-        messages=msgs.astype(np.uint8),
-        messages_raw=msgs.astype(np.float32),
-        received=episode_major(received) * mask[..., None],
-        q_values=np.zeros((b, steps, n, game.n_actions), dtype=np.float32),
-        rewards=episode_major(rewards),
-        alive=live,
-        state={"in_room": room, "visited": batch.state["visited"].numpy()},
-        meta={"seed": seed, "policy": getattr(policy, "__name__", repr(policy)),
-              "oracle_reward": game.oracle_reward()},
-    )
+class _ScriptedSwitch:
+    """A switch policy of the agent in the room as an actor of the policy contract
+    (:mod:`protocolscope.policy`): its memory is the days so far (who was in the room, the
+    bulb they saw), from which :func:`switch_features` gives today's features; it scores
+    Tell 1 when the policy tells (the legal action of highest score is played: Tell only
+    in the room) and sends the bulb as a DIAL word (+1 on, -1 off)."""
+
+    def __init__(self, policy: SwitchPolicy, n_agents: int) -> None:
+        self.policy, self.n_agents = policy, n_agents
+
+    def initial_state(self, batch_size: int) -> tuple:
+        return ()
+
+    def task_gates(self, obs: Tensor) -> None:
+        return None
+
+    def __call__(self, obs: Tensor, heard: Tensor, prev_action: Tensor, state: Any,
+                 prev_message: Tensor | None, task: Any, step: int = 0) -> tuple:
+        b, n = obs.shape
+        rows = torch.arange(b)
+        room_today = obs.argmax(dim=1)
+        history = list(state or ()) + [(room_today.numpy(), heard[rows, room_today, 0].numpy())]
+        room = np.stack([r for r, _ in history], axis=1)
+        seen = np.stack([s for _, s in history], axis=1)
+        feats = {k: v[:, -1] for k, v in switch_features(room, seen, n).items()}
+        tell, bulb = self.policy(feats)
+        tell = torch.as_tensor(np.asarray(tell, dtype=bool).reshape(b))
+        bulb = torch.as_tensor(np.asarray(bulb, dtype=np.float32).reshape(b)) > 0.5
+        scores = torch.zeros(b, n, 2)
+        scores[rows, room_today, 1] = tell.float()
+        words = torch.full((b, n, 1), -1.0)
+        words[rows, room_today, 0] = torch.where(bulb, 1.0, -1.0)
+        return scores, words, tuple(history)
 
 
 def switch_protocol_view(episodes: Episodes) -> tuple[list[str], dict, dict]:

@@ -337,7 +337,7 @@ def snapshot_timeline(
     Timeline
     """
     from protocolscope.checkpoint import load_checkpoint
-    from protocolscope.episodes import sample_episodes
+    from protocolscope.play import sample_episodes
 
     records = [(epoch, sample_episodes(load_checkpoint(path), n_episodes=n_episodes, seed=seed))
                for epoch, path in snapshot_paths(run_dir)]

@@ -21,9 +21,11 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
+from protocolscope.episodes import Episodes, register_describer
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games.base import FeatureSpec, Game, GameBatch, OptionSpec, StateSpec
 from protocolscope.games.colour_digit import ColourDigit
+from protocolscope.games.describe import describe_record
 from protocolscope.games.lewis import Lewis
 from protocolscope.games.mpe import MPEReference, MPESpeakerListener
 from protocolscope.games.multi_step import MultiStep
@@ -196,5 +198,20 @@ def make_game(name: str, **options: Any) -> Game:
     return cls(**options)
 
 
+def registered_game(episodes: Episodes) -> Game | None:
+    """The game a record names, built with its options, if that game is registered
+    (:func:`register`); else None."""
+    if episodes.game not in GAMES:
+        return None
+    try:
+        return make_game(episodes.game, **episodes.game_options)
+    except (ProtocolscopeError, TypeError):
+        return None
+
+
+# a record of a registered game that lacks its description gets it from the game
+register_describer(lambda episodes: describe_record(registered_game(episodes), episodes))
+
 __all__ = ["ENTRY_POINT_GROUP", "GAMES", "GAMES_VARIABLE", "FeatureSpec", "Game", "GameBatch",
-           "GameRegistry", "OptionSpec", "StateSpec", "game_class", "make_game", "register"]
+           "GameRegistry", "OptionSpec", "StateSpec", "game_class", "make_game", "register",
+           "registered_game"]

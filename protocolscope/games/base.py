@@ -283,21 +283,17 @@ def sample_legal(mask: Tensor, generator: torch.Generator) -> Tensor:
     return scores.argmax(dim=-1)
 
 
-def random_policy_reward(game: Game, n_episodes: int = 1000, seed: int = 0) -> float:
-    """Mean episode reward of agents that act and signal uniformly at random."""
-    require(
-        isinstance(n_episodes, int) and n_episodes > 0,
-        f"episodes must be a positive integer, got {n_episodes!r}",
-    )
-    gen = torch.Generator().manual_seed(seed)
-    batch = game.reset(n_episodes, gen, split="test")
-    total = torch.zeros(n_episodes)
-    sent = None
-    for t in range(game.n_steps):
-        game.observe(batch, t)
-        game.receive(batch, t, sent)
-        actions = sample_legal(game.action_mask(batch, t), gen)
-        sent = torch.randint(0, 2, (n_episodes, game.n_agents, game.message_bits), generator=gen)
-        reward, _ = game.step(batch, t, actions, sent.float())
-        total += reward
-    return float(total.mean())
+#: names this module held before the one play loop, and where they live now (deprecated
+#: aliases for one release, resolved on first use: the play loop imports this module)
+MOVED = {"random_policy_reward": "protocolscope.play"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in MOVED:
+        import importlib
+        import warnings
+
+        warnings.warn(f"protocolscope.games.base.{name} moved to {MOVED[name]}.{name}",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
