@@ -67,8 +67,9 @@ def breakdown(step, epochs: int) -> dict[str, float]:
     matmul: the self time of matrix products; elementwise: of every other kernel (aten
     operations and the compiled program's fused C++ kernels, which inductor names when
     ``cpp.enable_kernel_profile`` is set); dispatch: of the operations that only make
-    views or metadata and of the compiled program's Python wrappers; other: the wall time that no operation accounts for (Python,
-    the autograd engine's scheduling, the optimiser's loop, the profiler itself).
+    views or metadata and of the compiled program's Python wrappers; other: the wall
+    time that no operation accounts for (Python, the autograd engine's scheduling, the
+    optimiser's loop, the profiler itself).
     """
     from torch.profiler import ProfilerActivity, profile
 

@@ -26,11 +26,11 @@ import sys
 import torch
 from torch import nn
 
+from protocolscope.algorithms.base import epsilon_greedy
 from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
 from protocolscope.dru import DRU
 from protocolscope.learner import Learner
-from protocolscope.algorithms.base import epsilon_greedy
 
 
 class PlainCNet(nn.Module):

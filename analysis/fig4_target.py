@@ -103,7 +103,7 @@ def figure(path: Path) -> int:
     from common import METHOD_STYLE, load_results, new_figure, plot_band, read_curve
 
     fig, axes = new_figure(ncols=2)
-    for ax, (game, prefix) in zip(axes, FIG4_RUNS.items()):
+    for ax, (game, prefix) in zip(axes, FIG4_RUNS.items(), strict=True):
         fig4 = load_results(prefix + "_")
         for method in ("dial", "rial"):
             color = METHOD_STYLE[method]["color"]

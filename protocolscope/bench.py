@@ -237,7 +237,7 @@ def bench_population(config: TrainConfig, sizes=(1, 2, 4, 8, 16), warmup: int = 
             steps["compiled"] = lambda fast=fast, g=fast_gens: float(fast.train_epoch(g)[0][0])
         times = alternating_medians(steps, rounds, repeats, warmup)
 
-        def speedup(name: str) -> float:
+        def speedup(name: str, s: int = s, times: dict = times) -> float:
             return statistics.median(s * one / sec for one, sec in
                                      zip(times["single"], times[name], strict=True))
 
@@ -331,7 +331,8 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{r['gflop_per_epoch']:>6.2f} {r['flop_bound_ms']:>7.2f} "
                 f"{r['ratio_to_bound']:>5.2f} {r['matmul_gflops']:>5.1f} {r['peak_rss_mb']:>7.0f} "
                 f"{_cell(r.get('compiled_ms_per_epoch'), 8, 2)} "
-                f"{_cell(r.get('compiled_ratio_to_bound'), 6, 2)} {_cell(r.get('compile_s'), 6, 0)}")
+                f"{_cell(r.get('compiled_ratio_to_bound'), 6, 2)} "
+                f"{_cell(r.get('compile_s'), 6, 0)}")
     if result.get("population"):
         lines += [f"== population (threads={result['threads']}; speedup: over one single run "
                   "at a time; bound: the FLOPs at the best 512^3 matmul rate; c: compiled)",

@@ -272,7 +272,8 @@ def changed_fields(saved: TrainConfig, config: TrainConfig) -> list[str]:
 def _different(out: Path, saved: TrainConfig, config: TrainConfig) -> str:
     f = changed_fields(saved, config)[0]
     return (f"{out}: --resume with a different config than the saved run ({f}: saved "
-            f"{getattr(saved, f)!r}, now {getattr(config, f)!r}; only --epochs and --compile may change)")
+            f"{getattr(saved, f)!r}, now {getattr(config, f)!r}; only --epochs and --compile "
+            "may change)")
 
 
 def require_same_config(out: Path, config: TrainConfig) -> None:

@@ -18,7 +18,6 @@ from torch import Tensor
 from protocolscope.errors import require
 
 
-
 class Tape:
     """A run's random numbers of one epoch, drawn ahead: what its generator would give.
 

@@ -2,7 +2,8 @@
 
 Run from a checkout's root (``python tests/play_reference.py OUT.json [--full]``) on two
 revisions and compare the JSON files; tests/test_play.py recomputes the small set
-and compares it, within float rounding, with tests/data/play_reference.json (computed on main at 12dc2d8, before
+and compares it, within float rounding, with tests/data/play_reference.json (computed on
+main at 12dc2d8, before
 the one play loop); tests/data/play_reference_full.json is the full set from the same
 revision (14 shipped runs, 256 episodes each).  Floats are written with ``repr`` (exact).
 """

@@ -122,7 +122,7 @@ def _assert_same(got, expected, where: str) -> None:
             _assert_same(got[key], expected[key], f"{where}/{key}")
     elif isinstance(expected, list):
         assert isinstance(got, list) and len(got) == len(expected), where
-        for i, (a, b) in enumerate(zip(got, expected)):
+        for i, (a, b) in enumerate(zip(got, expected, strict=True)):
             _assert_same(a, b, f"{where}[{i}]")
     elif isinstance(expected, float):
         assert got == pytest.approx(expected, rel=1e-6, abs=1e-9), where

@@ -60,8 +60,9 @@ def test_resume_with_more_epochs_matches_a_longer_run(tmp_path):
     assert _without_wall(read_metrics(tmp_path / "part" / "metrics.csv")) == _without_wall(
         read_metrics(tmp_path / "full" / "metrics.csv"))
     other = TrainConfig(**{**cfg.to_dict(), "lr": 1e-3})
-    with pytest.raises(ProtocolscopeError, match=r"different config .*\(lr: saved 0.0005, now "
-                                                 r"0.001; only --epochs and --compile may change\)"):
+    with pytest.raises(ProtocolscopeError,
+                       match=r"different config .*\(lr: saved 0.0005, now "
+                             r"0.001; only --epochs and --compile may change\)"):
         train(other, tmp_path / "part", resume=True, quiet=True)
     # run.json keeps both sittings: what produced epochs 0-30 and what produced 30-60
     meta = json.loads((tmp_path / "part" / "run.json").read_text())

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from sklearn.mixture import GaussianMixture
 
+from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -108,7 +109,7 @@ def bimodality(
 
 
 @dataclass(frozen=True)
-class Histogram:
+class Histogram(Readable):
     """A histogram of received message activations (the result of
     :func:`activation_histogram`).
 

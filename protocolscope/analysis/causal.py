@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import torch
 from torch import Tensor
 
+from protocolscope.analysis.readable import Readable, plain
 from protocolscope.errors import require
 from protocolscope.play import play, receiving_agents
 from protocolscope.policy import Intervention, Policy, as_policy, intervention_generator
@@ -57,19 +58,8 @@ _LN2 = math.log(2.0)
 # ---------------------------------------------------------------------------------------------
 
 
-def _plain(value: Any) -> Any:
-    """NaN -> None and tuples -> lists, recursively: strict JSON has no NaN."""
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    if isinstance(value, (tuple, list)):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    return value
-
-
 @dataclass(frozen=True)
-class CausalInfluence:
+class CausalInfluence(Readable):
     """The causal influence of communication of a checkpoint (see :func:`causal_influence`).
 
     Attributes
@@ -115,11 +105,11 @@ class CausalInfluence:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable values (NaN becomes ``None``)."""
-        return _plain(asdict(self))
+        return plain(asdict(self))
 
 
 @dataclass(frozen=True)
-class MessageAblation:
+class MessageAblation(Readable):
     """Greedy reward with the channel intact and intervened (see :func:`message_ablation`).
 
     Attributes
@@ -151,7 +141,7 @@ class MessageAblation:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable values."""
-        return _plain(asdict(self))
+        return plain(asdict(self))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -434,7 +424,7 @@ def communication_report(
     ablations = {m: _ablation(policy, m, n_episodes, seed, intact).to_dict() for m in ABLATIONS}
     oracle = policy.game.oracle_reward()
     meta = policy.meta
-    return _plain({
+    return plain({
         "checkpoint": str(meta.get("checkpoint", policy.name)),
         "game": meta.get("game", getattr(policy.game, "name", "")),
         "method": policy.method,

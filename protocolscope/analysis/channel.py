@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq
 from scipy.special import expit, logit, ndtr
 
+from protocolscope.analysis.readable import Readable
 from protocolscope.errors import require
 
 if TYPE_CHECKING:  # matplotlib is imported lazily: only the plot needs it
@@ -235,7 +236,7 @@ def dru_support(m: float, sigma: float, eps: float = 0.1) -> tuple[float, float]
 
 
 @dataclass(frozen=True)
-class Levels:
+class Levels(Readable):
     """The distinguishable levels of the DRU channel (see :func:`distinguishable_levels`).
 
     Attributes
@@ -349,7 +350,7 @@ def distinguishable_levels(sigma: float, eps: float = 0.1, m_range: float = 10.0
 
 
 @dataclass(frozen=True)
-class Capacity:
+class Capacity(Readable):
     """The result of :func:`channel_capacity`.
 
     Attributes
@@ -538,7 +539,7 @@ def channel_capacity(
 
 
 @dataclass(frozen=True)
-class ConvergenceCheck:
+class ConvergenceCheck(Readable):
     """The result of :func:`capacity_convergence`.
 
     Attributes

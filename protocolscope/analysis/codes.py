@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -129,7 +130,7 @@ def _held_out_accuracy(code: NDArray, target: NDArray, seed: int) -> float:
 
 
 @dataclass(frozen=True)
-class DigitCode:
+class DigitCode(Readable):
     """A sender's code of its digit (the result of :func:`digit_code_table`).
 
     Attributes
@@ -261,7 +262,7 @@ def digit_code_table(episodes: Episodes, agent: int = 0, seed: int = 0) -> Digit
 
 
 @dataclass(frozen=True)
-class ColourDigitProtocol:
+class ColourDigitProtocol(Readable):
     """What a Colour-Digit sender's message encodes (the result of
     :func:`colour_digit_protocol`).
 

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from protocolscope.analysis.metrics import _check_agent, _sent_mask, heard_mask
+from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 from protocolscope.play import load_episodes
@@ -38,7 +39,7 @@ SAME_THRESHOLD = 0.5
 
 
 @dataclass(frozen=True)
-class SenderCode:
+class SenderCode(Readable):
     """One sender's messages by context (the result of :func:`sender_code`).
 
     Attributes
@@ -117,7 +118,7 @@ def sender_code(
 
 
 @dataclass(frozen=True)
-class CodeAgreement:
+class CodeAgreement(Readable):
     """How well two senders' codes agree after the best relabelling (:func:`code_agreement`).
 
     Attributes
@@ -195,7 +196,7 @@ def code_agreement(a: SenderCode, b: SenderCode) -> CodeAgreement:
 
 
 @dataclass(frozen=True)
-class ProtocolComparison:
+class ProtocolComparison(Readable):
     """Two records' protocols compared (the result of :func:`compare_protocols`).
 
     Attributes
@@ -226,16 +227,12 @@ class ProtocolComparison:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable values."""
-        def num(v: float) -> float | None:
-            return v if math.isfinite(v) else None
-
-        return {"same": self.same, "kappa": num(self.kappa), "agreement": num(self.agreement),
-                "chance": num(self.chance), "agent_map": {str(k): v for k, v in
-                                                          self.agent_map.items()},
-                "pairs": {str(k): {"kappa": num(p.kappa), "agreement": num(p.agreement),
-                                   "chance": num(p.chance), "relabelling": p.relabelling,
-                                   "coverage": p.coverage} for k, p in self.pairs.items()},
-                "threshold": self.threshold, "features": list(self.features)}
+        return plain({"same": self.same, "kappa": self.kappa, "agreement": self.agreement,
+                      "chance": self.chance, "agent_map": self.agent_map,
+                      "pairs": {k: {"kappa": p.kappa, "agreement": p.agreement,
+                                    "chance": p.chance, "relabelling": p.relabelling,
+                                    "coverage": p.coverage} for k, p in self.pairs.items()},
+                      "threshold": self.threshold, "features": self.features})
 
 
 def _senders(episodes: Episodes) -> list[int]:
@@ -318,7 +315,7 @@ def compare_protocols(
 
 
 @dataclass(frozen=True)
-class ProtocolClusters:
+class ProtocolClusters(Readable):
     """Records grouped by protocol (the result of :func:`cluster_protocols`).
 
     Attributes

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from protocolscope.analysis.metrics import heard_mask, message_samples
 from protocolscope.analysis.plugin import _entropy_bits, _labels, _mi_from_labels
+from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -48,7 +49,7 @@ def plugin_mutual_information(x: ArrayLike, y: ArrayLike) -> float:
 
 
 @dataclass(frozen=True)
-class InformationResult:
+class InformationResult(Readable):
     """The result of :func:`message_state_information`.
 
     Attributes

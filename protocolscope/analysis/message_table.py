@@ -22,6 +22,7 @@ from protocolscope.analysis.metrics import (
     message_samples,
     signalling_information,
 )
+from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -30,7 +31,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class MessageTable:
+class MessageTable(Readable):
     """``P(message | feature value)`` of one sender (the result of :func:`message_table`).
 
     Attributes

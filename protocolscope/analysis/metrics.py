@@ -34,6 +34,7 @@ from scipy.spatial.distance import pdist
 from scipy.stats import spearmanr
 
 from protocolscope.analysis.plugin import _entropy_bits, _labels, _mi_from_labels
+from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 
@@ -47,8 +48,17 @@ PAD = -1
 # ---------------------------------------------------------------------------------------------
 
 
+#: the columns of a metric's table row (:meth:`MetricResult.as_table`)
+TABLE_COLUMNS = ["metric", "value", "baseline", "baseline std", "excess", "unit", "n", "note"]
+
+
+def _row(name: str, r: MetricResult) -> list[Any]:
+    return [name, r.value, r.baseline_mean, r.baseline_std, r.excess, r.unit, r.n_samples,
+            f"upper bound {r.upper_bound:.4g}" if math.isfinite(r.upper_bound) else ""]
+
+
 @dataclass(frozen=True)
-class MetricResult:
+class MetricResult(Readable):
     """One metric and its permutation baseline.
 
     Attributes
@@ -101,12 +111,15 @@ class MetricResult:
         """Plain values (NaN becomes ``None``), without ``shuffled``."""
         out = {k: v for k, v in asdict(self).items() if k != "shuffled"}
         out["excess"] = self.excess
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in out.items()}
+        return plain(out)
+
+    def as_table(self) -> tuple[list[str], list[list[Any]]]:
+        """One row: the metric beside its shuffled baseline."""
+        return TABLE_COLUMNS, [_row(self.name, self)]
 
 
 @dataclass(frozen=True)
-class MessageSamples:
+class MessageSamples(Readable):
     """The messages a metric reads, one row per sample (:func:`message_samples`).
 
     Attributes
@@ -1005,7 +1018,7 @@ def context_independence(
 
 
 @dataclass(frozen=True)
-class ProtocolMetrics:
+class ProtocolMetrics(Readable):
     """Every metric that applies to a record (:func:`protocol_metrics`).
 
     Attributes
@@ -1024,6 +1037,13 @@ class ProtocolMetrics:
         """Plain JSON-serialisable values."""
         return {"results": {k: v.to_dict() for k, v in self.results.items()},
                 "skipped": dict(self.skipped)}
+
+    def as_table(self) -> tuple[list[str], list[list[Any]]]:
+        """One row per metric, then one per skipped metric with the reason."""
+        rows = [_row(name, r) for name, r in self.results.items()]
+        rows += [[name, None, None, None, None, "", None, f"skipped: {why}"]
+                 for name, why in self.skipped.items()]
+        return TABLE_COLUMNS, rows
 
 
 def _varying_features(samples: MessageSamples, names: Sequence[str]) -> list[str]:

@@ -17,14 +17,12 @@ that suits the game, and writes into ``out_dir``:
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from protocolscope.algorithms import get_channel as get_method
+from protocolscope.analysis.readable import plain
 from protocolscope.checkpoint import Checkpoint
 from protocolscope.device import resolve
 from protocolscope.episodes import Episodes
@@ -32,19 +30,6 @@ from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.evaluate import evaluate
 from protocolscope.play import sample_episodes
 from protocolscope.storage import atomic_save_figure, atomic_write_text
-
-
-def _clean(value: Any) -> Any:
-    """JSON-safe copy: numpy scalars to Python, NaN to None."""
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _save(fig: Any, path: Path) -> str:
@@ -114,6 +99,7 @@ def analyze_checkpoint(
         plot_activation_histograms,
     )
     from protocolscope.analysis.channel import plot_dru_density
+    from protocolscope.analysis.metrics import protocol_metrics
 
     resolve(device)  # a missing CUDA device: before the output directory is made
     require(isinstance(n_episodes, int) and not isinstance(n_episodes, bool) and n_episodes > 0,
@@ -128,6 +114,9 @@ def analyze_checkpoint(
     episodes = sample_episodes(checkpoint, n_episodes=n_episodes, seed=seed, device=device)
     episodes.save(out / "episodes.npz")
     text, metrics, figures = protocol_summary(episodes)
+    found = protocol_metrics(episodes, n_shuffles=20, seed=seed)
+    metrics["protocol_metrics"] = found.to_dict()
+    text += "\nThe literature's metrics, each beside its shuffled baseline:\n" + str(found) + "\n"
     metrics["evaluation"] = evaluate(checkpoint, episodes=n_episodes, seed=seed)
     metrics["checkpoint"] = {"path": str(checkpoint.path), "epoch": checkpoint.epoch,
                              "config": cfg.to_dict(), **checkpoint.meta}
@@ -149,5 +138,5 @@ def analyze_checkpoint(
               f"{metrics['evaluation']['normalised_reward']:.3f} over {n_episodes} episodes\n\n")
     atomic_write_text(out / "protocol.txt", header + text)
     metrics["files"] = ["episodes.npz", "protocol.txt", "metrics.json", *written]
-    atomic_write_text(out / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
-    return _clean(metrics)
+    atomic_write_text(out / "metrics.json", json.dumps(plain(metrics), indent=2) + "\n")
+    return plain(metrics)

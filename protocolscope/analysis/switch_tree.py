@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from sklearn.tree import DecisionTreeClassifier, export_text, plot_tree
 from torch import Tensor
 
+from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 from protocolscope.play import play, record_episodes
@@ -188,7 +189,7 @@ def switch_decisions(
 
 
 @dataclass(frozen=True)
-class SwitchTree:
+class SwitchTree(Readable):
     """A decision tree read off a switch policy (the result of :func:`fit_switch_tree`).
 
     Attributes

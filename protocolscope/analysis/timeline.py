@@ -39,6 +39,7 @@ from protocolscope.analysis.metrics import (
     message_entropy,
     signalling_information,
 )
+from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError, require
 
@@ -85,7 +86,7 @@ def formation_epoch(epochs: ArrayLike, values: ArrayLike, threshold: float) -> i
 
 
 @dataclass(frozen=True)
-class Timeline:
+class Timeline(Readable):
     """A protocol through training (the result of :func:`protocol_timeline`).
 
     Attributes
@@ -120,16 +121,10 @@ class Timeline:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable values (NaN becomes None)."""
-        def clean(v: Any) -> Any:
-            if isinstance(v, float):
-                return v if math.isfinite(v) else None
-            return v
-
-        return {"epochs": self.epochs.tolist(),
-                "metrics": {k: [clean(float(x)) for x in v] for k, v in self.metrics.items()},
-                "thresholds": {k: clean(v) for k, v in self.thresholds.items()},
-                "formed": self.formed, "first_reached": self.first_reached,
-                "formed_epoch": self.formed_epoch, "stability": clean(self.stability)}
+        return plain({"epochs": self.epochs, "metrics": self.metrics,
+                      "thresholds": self.thresholds, "formed": self.formed,
+                      "first_reached": self.first_reached, "formed_epoch": self.formed_epoch,
+                      "stability": self.stability})
 
     def to_text(self) -> str:
         """One line per metric: threshold, first reached, formed."""
