@@ -474,6 +474,27 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_timeline(args: argparse.Namespace) -> int:
+    """When a run's protocol formed and whether it stayed: its snapshots, measured."""
+    from protocolscope.analysis.timeline import snapshot_paths, snapshot_timeline
+    from protocolscope.storage import atomic_save_figure, atomic_write_text
+
+    require(args.episodes > 0, f"--episodes must be a positive integer, got {args.episodes}")
+    for path in (args.plot, args.json):  # before the minutes of sampling
+        if path:
+            check_output(path, args.overwrite)
+    snapshot_paths(args.run)  # no run or no snapshots: one line
+    timeline = snapshot_timeline(args.run, n_episodes=args.episodes, seed=args.seed)
+    print(timeline.to_text())
+    if args.plot:
+        atomic_save_figure(timeline.plot(), args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+    if args.json:
+        atomic_write_text(args.json, json.dumps(timeline.to_dict(), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     """Group runs, checkpoints or records by protocol (up to relabelling)."""
     from protocolscope.analysis.compare import compare_runs
@@ -666,6 +687,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="kappa from which two protocols count as the same")
     p.add_argument("--json", action="store_true", help="also print every comparison as JSON")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("timeline", help="when a run's protocol formed and whether it stayed "
+                                        "(its --snapshot-every snapshots)")
+    p.add_argument("run", metavar="RUN", type=PathArg("input", "run"),
+                   help="a run directory trained with --snapshot-every N")
+    p.add_argument("--episodes", type=int, default=500,
+                   help="greedy held-out episodes sampled from each snapshot")
+    p.add_argument("--seed", type=seed_value, default=0)
+    p.add_argument("--plot", metavar="FILE.png", type=PathArg("output", "file"),
+                   help="the three panels: learning curve, metrics, agreement with the final")
+    p.add_argument("--json", metavar="FILE", type=PathArg("output", "file"),
+                   help="every snapshot's metrics, the thresholds and the epochs")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.set_defaults(func=cmd_timeline)
 
     p = sub.add_parser("demo", help="train switch n=3 with DIAL, then open its protocol up")
     p.add_argument("--out", default="demo_run", metavar="DIR", type=PathArg("output", "run"))

@@ -65,7 +65,8 @@ ACCEPTED = {
     ("train", "--entropy-coef", "0"), ("train", "--value-coef", "0"),
     ("rollout", "--seed", "0"), ("evaluate", "--seed", "0"), ("sample", "--seed", "0"),
     ("analyze", "--seed", "0"), ("report", "--seed", "0"), ("report", "--shuffles", "0"),
-    ("compare", "--seed", "0"), ("demo", "--seed", "0"), ("bench", "--warmup", "0"),
+    ("compare", "--seed", "0"), ("timeline", "--seed", "0"), ("demo", "--seed", "0"),
+    ("bench", "--warmup", "0"),
     ("sweep", "--checkpoint-seconds", "1e308"), ("sweep", "--snapshot-every", "0"),
     ("sweep", "--out", "already exists"),
 }
@@ -193,7 +194,7 @@ def make_fixtures(root: Path) -> Fixtures:
 
     fx = Fixtures(root)
     train(TrainConfig(game=GAME, hidden=4, epochs=2, eval_every=1, eval_episodes=4,
-                      batch_size=4), fx.run, quiet=True)
+                      batch_size=4), fx.run, quiet=True, snapshot_every=1)  # for timeline
     sample_episodes(load_checkpoint(fx.checkpoint), n_episodes=8).save(fx.record)
     fx.spec.write_text(f'[base]\ngame = "{GAME}"\nepochs = 1\nhidden = 4\n')
     bad = root / "bad"

@@ -116,3 +116,48 @@ def test_shipped_colour_digit_runs_form_two_protocols():
     # rialns has its parity sender in agent 2's seat: matched across the swap
     swap = cl.comparisons[names.index("colourdigit_dialns"), names.index("colourdigit_rialns")]
     assert swap.agent_map == {0: 1, 1: 0} and swap.same
+
+
+def _parity_record(listens: bool, seed: int = 0, n: int = 300):
+    from protocolscope import make_game
+    from protocolscope.play import play, record_episodes
+    from protocolscope.policy import Policy
+    from tests.test_play import CopyingParity
+
+    policy = Policy(CopyingParity(listens), make_game("parity"), method="dial")
+    return record_episodes(policy, play(policy, n, seed=seed, record=True), "parity",
+                           {"seed": seed})
+
+
+def _naive_kappa(x, y):
+    """Cohen's kappa written out, over the labels seen."""
+    n = len(x)
+    agree = sum(int(p == q) for p, q in zip(x, y, strict=True)) / n
+    labels = set(x) | set(y)
+    chance = sum((list(x).count(v) / n) * (list(y).count(v) / n) for v in labels)
+    return (agree - chance) / (1 - chance), agree
+
+
+def test_behaviour_of_the_same_listener_agrees_and_of_a_deaf_one_is_the_oracles():
+    from protocolscope.analysis import compare_behaviour
+
+    listening, again, deaf = _parity_record(True), _parity_record(True), _parity_record(False)
+    same = compare_behaviour(listening, again, n_shuffles=10)
+    assert same.kappa == 1.0 and same.agreement == 1.0 and same.same
+    assert same.agent_map == {1: 1} and same.n_decisions == 300  # agent 1 hears, once
+    assert abs(same.baseline_mean) < 0.2  # shuffled episodes: its actions are unrelated
+    # a listener that ignores what it hears: the oracle counts the same decisions by hand
+    other = compare_behaviour(listening, deaf, n_shuffles=10)
+    ok = listening.received_from[:, :, 1] >= 0
+    x, y = listening.actions[:, :, 1][ok].tolist(), deaf.actions[:, :, 1][ok].tolist()
+    kappa, agree = _naive_kappa(x, y)
+    assert other.kappa == pytest.approx(kappa, abs=1e-12)
+    assert other.agreement == pytest.approx(agree, abs=1e-12)
+    assert not other.same and abs(other.kappa) < 0.2
+
+
+def test_behaviour_needs_the_same_episodes():
+    from protocolscope.analysis import compare_behaviour
+
+    with pytest.raises(ProtocolscopeError, match="not the same episodes"):
+        compare_behaviour(_parity_record(True, seed=0), _parity_record(True, seed=1))

@@ -1,5 +1,6 @@
 """Protocols over training: formation epochs by hand, and a parity run with snapshots."""
 
+import json
 import math
 
 import numpy as np
@@ -76,3 +77,24 @@ def test_snapshot_timeline_of_a_parity_run(tmp_path):
     assert len(fig.axes) == 3
     with pytest.raises(ProtocolscopeError, match="no snapshots"):
         snapshot_paths(tmp_path)
+
+
+def test_the_timeline_command_prints_plots_and_writes_json(tmp_path, capsys):
+    from protocolscope.cli import main
+
+    run = tmp_path / "parity"
+    cfg = TrainConfig(game="parity", method="dial", epochs=200, eval_every=50,
+                      eval_episodes=50)
+    train(cfg, run, snapshot_every=50, quiet=True)
+    png, js = tmp_path / "t.png", tmp_path / "t.json"
+    assert main(["timeline", str(run), "--episodes", "100", "--plot", str(png),
+                 "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    expected = snapshot_timeline(run, n_episodes=100)
+    assert out.startswith(expected.to_text())
+    assert png.stat().st_size > 0
+    assert json.loads(js.read_text())["epochs"] == [50, 100, 150, 200]
+    assert main(["timeline", str(run), "--json", str(js)]) == 2  # exists: refused
+    assert "already exists" in capsys.readouterr().err
+    assert main(["timeline", str(tmp_path)]) == 2
+    assert "no snapshots" in capsys.readouterr().err

@@ -37,12 +37,14 @@ from protocolscope.analysis.codes import (
     map_decoder_accuracy,
 )
 from protocolscope.analysis.compare import (
+    BehaviourAgreement,
     CodeAgreement,
     ProtocolClusters,
     ProtocolComparison,
     SenderCode,
     cluster_protocols,
     code_agreement,
+    compare_behaviour,
     compare_protocols,
     compare_runs,
     sender_code,
@@ -126,6 +128,8 @@ __all__ = [
     "causal_influence",
     "channel_capacity",
     "cluster_protocols",
+    "compare_behaviour",
+    "BehaviourAgreement",
     "code_agreement",
     "code_ceiling",
     "colour_digit_protocol",

@@ -14,6 +14,7 @@ records.  Nothing here names a game: every record is read through ``Episodes.fea
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ from scipy.optimize import linear_sum_assignment
 from protocolscope.analysis.metrics import _check_agent, _sent_mask, heard_mask
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
-from protocolscope.errors import require
+from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.play import load_episodes
 
 if TYPE_CHECKING:
@@ -331,6 +332,9 @@ class ProtocolClusters(Readable):
     comparisons : dict
         ``(i, j) -> ProtocolComparison`` for ``i < j``.
     threshold : float
+    behaviour : dict
+        ``(i, j) -> BehaviourAgreement`` for ``i < j`` (:func:`compare_behaviour`), where
+        the two records are the same episodes; empty unless asked for.
     """
 
     names: tuple[str, ...]
@@ -339,6 +343,8 @@ class ProtocolClusters(Readable):
     same: NDArray[np.bool_]
     comparisons: dict[tuple[int, int], ProtocolComparison] = field(repr=False)
     threshold: float = SAME_THRESHOLD
+    behaviour: dict[tuple[int, int], BehaviourAgreement] = field(default_factory=dict,
+                                                                repr=False)
 
     @property
     def n_protocols(self) -> int:
@@ -350,8 +356,16 @@ class ProtocolClusters(Readable):
                 for k in range(self.n_protocols)]
 
     def to_text(self) -> str:
-        """One line per protocol."""
-        return "\n".join(f"protocol {k + 1}: {', '.join(g)}" for k, g in enumerate(self.groups()))
+        """One line per protocol; then, when measured, one per pair: what is said against
+        what the listeners do."""
+        lines = [f"protocol {k + 1}: {', '.join(g)}" for k, g in enumerate(self.groups())]
+        if self.behaviour:
+            lines.append("pair: kappa of what is said | of what the listeners do (shuffled "
+                         "baseline)")
+            for (i, j), b in sorted(self.behaviour.items()):
+                lines.append(f"  {self.names[i]} ~ {self.names[j]}: {self.kappa[i, j]:.3f} | "
+                             f"{b.kappa:.3f} ({b.baseline_mean:.3f} +- {b.baseline_std:.3f})")
+        return "\n".join(lines)
 
     def plot(self) -> Figure:
         """Heatmap of the pairwise kappa, records ordered by protocol."""
@@ -430,6 +444,121 @@ def cluster_protocols(
                             comparisons=comparisons, threshold=threshold)
 
 
+@dataclass(frozen=True)
+class BehaviourAgreement(Readable):
+    """Do two records' listeners act the same on the same episodes? (:func:`compare_behaviour`)
+
+    Attributes
+    ----------
+    kappa : float
+        Cohen's kappa of the two records' actions over the listeners' decisions (the steps
+        at which an agent has heard a message), listeners paired by ``agent_map``: 1 when
+        they always act alike, about 0 when no more than their action frequencies predict.
+    agreement, chance : float
+        The fraction of decisions with the same action, and what two independent players
+        with these action frequencies would reach.
+    baseline_mean, baseline_std : float
+        Kappa (mean, sample std) with the second record's episodes shuffled, ``n_shuffles``
+        times: listeners that act alike whatever they heard score high here too.
+    n_decisions : int
+        Decisions compared (episode, step and listener, alive in both records).
+    agent_map : dict
+        ``{listener of a: listener of b}``.
+    same : bool
+        ``kappa >= threshold``.
+    threshold : float
+    """
+
+    kappa: float
+    agreement: float
+    chance: float
+    baseline_mean: float
+    baseline_std: float
+    n_decisions: int
+    agent_map: dict[int, int]
+    same: bool
+    threshold: float = SAME_THRESHOLD
+
+
+def _kappa(x: NDArray[np.int64], y: NDArray[np.int64]) -> tuple[float, float, float]:
+    """(kappa, agreement, chance) of two label arrays."""
+    if len(x) == 0:
+        return math.nan, math.nan, math.nan
+    agreement = float(np.mean(x == y))
+    labels = np.union1d(x, y)
+    px = np.array([np.mean(x == v) for v in labels])
+    py = np.array([np.mean(y == v) for v in labels])
+    chance = float(px @ py)
+    if chance < 1 - 1e-12:
+        return (agreement - chance) / (1 - chance), agreement, chance
+    return (1.0 if agreement > 1 - 1e-12 else 0.0), agreement, chance
+
+
+def _listeners(ep: Episodes) -> list[int]:
+    require(ep.received_from is not None and "actions" not in ep.missing,
+            "comparing behaviour needs actions and received_from in both records")
+    heard = (ep.received_from >= 0) & ep.alive[:, :, None]
+    return [i for i in range(ep.n_agents) if heard[:, :, i].any()]
+
+
+def compare_behaviour(a: Episodes, b: Episodes, agents: str = "match", n_shuffles: int = 20,
+                      seed: int = 0, threshold: float = SAME_THRESHOLD) -> BehaviourAgreement:
+    """Whether two records' listeners act the same on the same episodes.
+
+    ``a`` and ``b`` must be the same episodes (the same game, seed and count: their
+    features agree at the first step), played by two policies.  A decision is an
+    (episode, step, listener) at which the listener has heard a message and the step
+    happened in both records.  ``agents="match"`` pairs the listeners of ``b`` with those
+    of ``a`` to agree best (one to one, Hungarian on kappa), ``"same"`` by index.
+
+    Returns
+    -------
+    BehaviourAgreement
+    """
+    require(agents in ("match", "same"), f"agents must be 'match' or 'same', got {agents!r}")
+    require(isinstance(n_shuffles, int) and n_shuffles >= 2,
+            f"n_shuffles must be an integer >= 2, got {n_shuffles!r}")
+    _check_threshold(threshold)
+    require(a.game == b.game and a.n_episodes == b.n_episodes and a.n_agents == b.n_agents,
+            f"these are not the same episodes: {a.game} x {a.n_episodes} against "
+            f"{b.game} x {b.n_episodes}")
+    for key in set(a.features) & set(b.features):
+        require(np.array_equal(a.features[key][:, 0], b.features[key][:, 0]),
+                f"these are not the same episodes (feature {key!r} differs at the first "
+                "step): sample both with the same seed and episode count")
+    la, lb = _listeners(a), _listeners(b)
+    require(la and lb, "no listener has heard a message in these records")
+
+    def decisions(i: int, j: int, order: NDArray[np.int64] | None = None):
+        bb = b.actions[:, :, j] if order is None else b.actions[order, :, j]
+        ok = ((a.received_from[:, :, i] >= 0) & a.alive
+              & (b.alive if order is None else b.alive[order]))
+        return a.actions[:, :, i][ok], bb[ok]
+
+    if agents == "same":
+        require(la == lb, f"the listeners differ: {la} against {lb}")
+        pairs = list(zip(la, lb, strict=True))
+    else:
+        score = np.array([[np.nan_to_num(_kappa(*decisions(i, j))[0], nan=-1.0) for j in lb]
+                          for i in la])
+        rows, cols = linear_sum_assignment(-score)
+        pairs = [(la[r], lb[c]) for r, c in zip(rows, cols, strict=True)]
+
+    def pooled(order: NDArray[np.int64] | None = None) -> tuple[float, float, float, int]:
+        xs, ys = zip(*(decisions(i, j, order) for i, j in pairs), strict=True)
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        return (*_kappa(x, y), len(x))
+
+    kappa, agreement, chance, n = pooled()
+    rng = np.random.default_rng(seed)
+    shuffled = np.array([pooled(rng.permutation(a.n_episodes))[0] for _ in range(n_shuffles)])
+    return BehaviourAgreement(
+        kappa=float(kappa), agreement=agreement, chance=chance,
+        baseline_mean=float(np.nanmean(shuffled)), baseline_std=float(np.nanstd(shuffled, ddof=1)),
+        n_decisions=int(n), agent_map={int(i): int(j) for i, j in pairs},
+        same=bool(kappa >= threshold), threshold=float(threshold))
+
+
 def _check_threshold(threshold: float) -> None:
     require(isinstance(threshold, (int, float, np.floating, np.integer))
             and 0 < threshold <= 1, f"threshold must be in (0, 1], got {threshold!r}")
@@ -469,7 +598,17 @@ def compare_runs(
                for n, p in zip(names, paths, strict=True)}
     games = {ep.game for ep in records.values()}
     require(len(games) == 1, f"these records are of different games: {', '.join(sorted(games))}")
-    return cluster_protocols(records, **kwargs)
+    clusters = cluster_protocols(records, **kwargs)
+    eps = list(records.values())
+    behaviour = {}
+    for i in range(len(eps)):
+        for j in range(i + 1, len(eps)):
+            try:  # records read from .npz files need not be the same episodes
+                behaviour[i, j] = compare_behaviour(eps[i], eps[j], seed=seed,
+                                                    threshold=clusters.threshold)
+            except ProtocolscopeError:
+                continue
+    return dataclasses.replace(clusters, behaviour=behaviour)
 
 
 def _record_name(path: Path) -> str:
