@@ -379,3 +379,17 @@ class TrainConfig:
                 if not applies:
                     preset.pop(key, None)
         return cls(**{**preset, **fields})
+
+
+def format_value(value: Any) -> str:
+    """A config value as a sweep spec and a run name write it: ``true``, ``0.5``, ``2``
+    (for 2.0), ``dial``; a table as ``key=value`` pairs joined by ``+``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return str(int(value)) if value.is_integer() else repr(value)
+    if value is None:
+        return "none"
+    if isinstance(value, dict):  # game_params: n_objects=8, or a=1+b=2 for two options
+        return "+".join(f"{k}={format_value(v)}" for k, v in value.items())
+    return str(value)

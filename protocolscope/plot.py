@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from protocolscope.config import format_value
 from protocolscope.errors import require
 from protocolscope.rundir import (
     METRICS_FIELDS,
@@ -26,7 +27,6 @@ from protocolscope.rundir import (
     read_metrics,
 )
 from protocolscope.storage import atomic_save_figure
-from protocolscope.sweep import format_value
 
 METRICS = METRICS_FIELDS[1:]
 #: config fields that do not make two runs different configurations

@@ -39,6 +39,12 @@ class RunOptions:
         Also write TensorBoard event files to ``RUN/tensorboard``.
     force : bool
         Train even when the estimated peak memory exceeds the available memory.
+    track_metrics : str
+        Comma-separated names of registered protocol metrics to measure at every
+        evaluation into ``RUN/tracked_metrics.csv`` ("": none;
+        :mod:`protocolscope.analysis.tracking`).
+    track_episodes : int
+        Greedy held-out episodes each tracked measurement plays.
     """
 
     checkpoint_every: int = field(default=1000, metadata={
@@ -58,15 +64,23 @@ class RunOptions:
         "flag": "--force",
         "help": "train even if the estimated peak memory (of the runs held at once) exceeds "
                 "the available memory"})
+    track_metrics: str = field(default="", metadata={
+        "flag": "--track-metrics", "metavar": "NAMES",
+        "help": "at every evaluation, measure these protocol metrics (comma-separated: "
+                "message_entropy, signalling_information, ...) on greedy episodes into "
+                "DIR/tracked_metrics.csv"})
+    track_episodes: int = field(default=200, metadata={
+        "flag": "--track-episodes", "metavar": "N",
+        "help": "episodes each --track-metrics measurement plays (default: {default})"})
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
         """One line (:class:`~protocolscope.errors.ProtocolscopeError`) per bad value."""
-        for name in ("checkpoint_every", "snapshot_every"):
+        for name in ("checkpoint_every", "snapshot_every", "track_episodes"):
             value = getattr(self, name)
-            low = 1 if name == "checkpoint_every" else 0
+            low = 0 if name == "snapshot_every" else 1
             require(isinstance(value, int) and not isinstance(value, bool) and value >= low,
                     f"{name} must be a {'positive' if low else 'non-negative'} integer, "
                     f"got {value!r}")
@@ -76,6 +90,8 @@ class RunOptions:
                 f"checkpoint_seconds must be a finite number > 0, got {value!r}")
         for name in ("tensorboard", "force"):
             require(isinstance(getattr(self, name), bool), f"{name} must be true or false")
+        require(isinstance(self.track_metrics, str),
+                f"track_metrics must be a comma-separated string, got {self.track_metrics!r}")
 
     def train_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`protocolscope.train.train` they stand for."""
@@ -99,7 +115,7 @@ class RunOptions:
             if f.type == "bool":
                 parser.add_argument(meta["flag"], dest=f.name, action="store_true", help=text)
             else:
-                kind = int if f.type == "int" else float
+                kind = {"int": int, "str": str}.get(f.type, float)
                 parser.add_argument(meta["flag"], dest=f.name, type=kind, default=f.default,
                                     metavar=meta["metavar"], help=text)
 

@@ -170,6 +170,8 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
     require(not options.snapshot_every or has_out, "snapshots need an output directory")
     require(has_out or not resume, "resume needs an output directory")
     require(has_out or not options.tensorboard, "tensorboard needs an output directory")
+    require(has_out or not options.track_metrics, "--track-metrics needs an output directory")
+    tracker = _tracker(options)  # unknown metric names: before anything is written
     summary_writer = rundir.summary_writer_class() if options.tensorboard else None
     check_memory(configs[0], force=options.force, members=len(configs))  # before any write
     locks: list[RunLock] = []
@@ -189,7 +191,7 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
         try:
             with on_device(device):  # every tensor of the runs is created there
                 return _train(configs, outs, resumes[0], options, summary_writer,
-                              quiet=quiet, progress=progress)
+                              quiet=quiet, progress=progress, tracker=tracker)
         finally:
             _active[0] -= 1
     finally:
@@ -212,9 +214,19 @@ def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
 
 
 
+def _tracker(options: RunOptions) -> Any:
+    """The :class:`~protocolscope.analysis.tracking.MetricTracker` of ``--track-metrics``
+    (None without it): the one place training calls analysis, as a callback."""
+    if not options.track_metrics:
+        return None
+    from protocolscope.analysis.tracking import MetricTracker, parse_names
+
+    return MetricTracker(parse_names(options.track_metrics), options.track_episodes)
+
+
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
            options: RunOptions, summary_writer: Any, *, quiet: bool,
-           progress: bool | None) -> list[TrainResult]:
+           progress: bool | None, tracker: Any = None) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
     locked: an epoch of the algorithm, every ``eval_every`` epochs an evaluation that is
     logged, and a checkpoint when one is due.  The run directories' files are
@@ -222,6 +234,11 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
     config = configs[0]
     torch.set_num_threads(config.threads)
     runs = _start(configs, outs, resume)
+    if tracker is not None:
+        from protocolscope.analysis.tracking import TRACKED_FILE, truncate
+
+        for out in outs:  # a resume drops the rows past its checkpoint; a new run starts anew
+            truncate(out, runs.epoch) if resume else (out / TRACKED_FILE).unlink(missing_ok=True)
     every = max(1, math.ceil(options.checkpoint_every / config.eval_every)) * config.eval_every
     bar = _progress_bar(config, len(configs), runs.epoch, quiet, progress)
     writers = [rundir.open_summary_writer(summary_writer, out, runs.epoch + 1)
@@ -237,6 +254,8 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
         if done % config.eval_every == 0 or done == config.epochs:
             rows = _evaluation(runs, done, wall)
             _log(runs, rows, writers, options.snapshot_every, bar)
+            if tracker is not None:
+                _track(runs, rows, tracker)
         overdue = _stop.is_set() or _clock() - last_save >= options.checkpoint_seconds
         if outs[0] is not None and (done % every == 0 or done == config.epochs or overdue):
             _checkpoint(runs, done, wall())
@@ -437,6 +456,17 @@ def _log(runs: _Runs, rows: list[dict | None], writers: list[Any], snapshot_ever
         first = next(row for row in rows if row is not None)
         bar.update(first["epoch"] - bar.n)
         bar.set_postfix(test=f"{first['test_normalised']:.3f}", loss=f"{first['loss']:.3g}")
+
+
+def _track(runs: _Runs, rows: list[dict | None], tracker: Any) -> None:
+    """Each live run's tracked metrics after this evaluation (its own episodes' seed)."""
+    for k, row in enumerate(rows):
+        if row is None or runs.outs[k] is None:
+            continue
+        config = runs.configs[k]
+        values = tracker.measure(config, runs.member(k)[0], runs.game,
+                                 config.seed + EVAL_SEED_OFFSET)
+        tracker.append(runs.outs[k], row["epoch"], values)
 
 
 def _checkpoint(runs: _Runs, done: int, wall: float) -> None:

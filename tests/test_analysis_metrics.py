@@ -231,3 +231,46 @@ def test_bad_arguments():
         M.message_samples(ep, unit="word")
     with pytest.raises(ProtocolscopeError, match="no message that is heard from agent 1"):
         M.message_entropy(ep, agent=1)
+
+
+def test_the_registry_runs_what_protocol_metrics_runs_and_takes_a_new_metric():
+    """protocol_metrics reads METRICS: a chosen subset gives exactly those entries, and a
+    metric registered from outside runs beside the built-in ones."""
+    from protocolscope import make_game
+    from protocolscope.analysis import (
+        METRICS,
+        Metric,
+        MetricResult,
+        metric_names,
+        protocol_metrics,
+        register_metric,
+    )
+    from protocolscope.play import play, record_episodes
+    from protocolscope.policy import Policy
+    from tests.test_play import CopyingParity
+
+    policy = Policy(CopyingParity(), make_game("parity"), method="dial")
+    ep = record_episodes(policy, play(policy, 100, seed=0, record=True), "parity", {})
+    every = protocol_metrics(ep, n_shuffles=4)
+    assert metric_names()[:6] == ["message_entropy", "distinct_messages",
+                                  "speaker_consistency", "instantaneous_coordination",
+                                  "signalling_information", "compositionality"]
+    only = protocol_metrics(ep, n_shuffles=4, metrics=["signalling_information"])
+    assert list(only.results) == ["signalling_information[bit]"]
+    assert only.results["signalling_information[bit]"].value == \
+        every.results["signalling_information[bit]"].value
+
+    def words(ctx):
+        n = int(ctx.episodes.messages.shape[0])
+        return {"episodes_seen": MetricResult("episodes_seen", float(n), np.nan, np.nan, n,
+                                              np.nan, "count", np.zeros(0))}
+
+    register_metric(Metric("episodes_seen", (), "how many episodes", words))
+    try:
+        assert protocol_metrics(ep, n_shuffles=4).results["episodes_seen"].value == 100
+        with pytest.raises(ProtocolscopeError, match="is registered"):
+            register_metric(METRICS["episodes_seen"])
+    finally:
+        METRICS.pop("episodes_seen")
+    with pytest.raises(ProtocolscopeError, match="metrics must be names of"):
+        protocol_metrics(ep, metrics=["no_such_metric"])

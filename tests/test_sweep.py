@@ -314,7 +314,8 @@ def test_backend_choices_and_run_option_defaults_come_from_the_code(monkeypatch,
     assert (args.backend, args.workers, args.address) == ("local", None, None)
     assert RunOptions.from_args(args) == RunOptions()  # the flags' defaults are the record's
     assert set(RunOptions().to_dict()) == {"checkpoint_every", "checkpoint_seconds",
-                                           "snapshot_every", "tensorboard", "force"}
+                                           "snapshot_every", "tensorboard", "force",
+                                           "track_metrics", "track_episodes"}
     train_args = build_parser().parse_args(["train", "parity", "--out", "o",
                                             "--checkpoint-seconds", "5", "--force"])
     assert RunOptions.from_args(train_args) == RunOptions(checkpoint_seconds=5.0, force=True)

@@ -61,7 +61,10 @@ from protocolscope.analysis.message_table import (
     most_informative_feature,
 )
 from protocolscope.analysis.metrics import (
+    METRICS,
     MessageSamples,
+    Metric,
+    MetricContext,
     MetricResult,
     ProtocolMetrics,
     bag_of_symbols_disentanglement,
@@ -73,10 +76,12 @@ from protocolscope.analysis.metrics import (
     instantaneous_coordination,
     message_entropy,
     message_samples,
+    metric_names,
     mutual_information,
     posdis_score,
     positional_disentanglement,
     protocol_metrics,
+    register_metric,
     signalling_information,
     speaker_consistency,
     topographic_similarity,
@@ -99,6 +104,11 @@ from protocolscope.analysis.timeline import (
 )
 
 __all__ = [
+    "METRICS",
+    "Metric",
+    "MetricContext",
+    "metric_names",
+    "register_metric",
     "Capacity",
     "CausalInfluence",
     "CodeAgreement",

@@ -1051,6 +1051,167 @@ def _varying_features(samples: MessageSamples, names: Sequence[str]) -> list[str
             if np.unique(samples.features[n].reshape(samples.n, -1), axis=0).shape[0] > 1]
 
 
+# ---------------------------------------------------------------------------------------------
+# the registry
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MetricContext:
+    """What a registered metric reads: the record, the sender, the features and the
+    shuffle settings of one :func:`protocol_metrics` call, and its results so far."""
+
+    episodes: Episodes
+    agent: int | None
+    features: list[str]
+    n_shuffles: int
+    seed: int
+    results: dict[str, MetricResult] = field(default_factory=dict)
+
+    @property
+    def kw(self) -> dict[str, int]:
+        return {"n_shuffles": self.n_shuffles, "seed": self.seed}
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One entry of :data:`METRICS`.
+
+    Attributes
+    ----------
+    name : str
+        What ``protocol_metrics(metrics=[...])`` and ``--track-metrics`` call it.
+    needs : tuple of str
+        Record fields it reads besides the messages: ``"actions"``,
+        ``"received_from"``, ``"features"``; a record without one skips it with the reason.
+    summary : str
+        One line: what it measures.
+    measure : callable
+        ``measure(context) -> {key: MetricResult or str}``: its results by key (a metric
+        may give several, ``signalling_information[digit]``), a string where one does
+        not apply (the reason).
+    """
+
+    name: str
+    needs: tuple[str, ...]
+    summary: str
+    measure: Callable[[MetricContext], dict[str, MetricResult | str]]
+
+
+#: the metrics :func:`protocol_metrics` runs, in order, by name (:func:`register_metric`)
+METRICS: dict[str, Metric] = {}
+
+
+def register_metric(metric: Metric) -> Metric:
+    """Add ``metric`` to :data:`METRICS` (after the built-in ones); a name is taken once."""
+    require(isinstance(metric, Metric), f"register_metric takes a Metric, got {metric!r}")
+    require(metric.name not in METRICS, f"a metric named {metric.name!r} is registered")
+    METRICS[metric.name] = metric
+    return metric
+
+
+def metric_names() -> list[str]:
+    """The registered metrics' names, in the order :func:`protocol_metrics` runs them."""
+    return list(METRICS)
+
+
+def _missing(ctx: MetricContext, needs: Sequence[str]) -> str | None:
+    ep = ctx.episodes
+    for need in needs:
+        if need == "actions" and "actions" in ep.missing:
+            return "the record has no actions"
+        if need == "received_from" and ep.received_from is None:
+            return "the record does not say who heard what"
+        if need == "features" and not ctx.features:
+            return "the record has no features"
+    return None
+
+
+def _m_entropy(ctx: MetricContext) -> dict[str, MetricResult | str]:
+    return {"message_entropy": message_entropy(ctx.episodes, ctx.agent)}
+
+
+def _m_distinct(ctx: MetricContext) -> dict[str, MetricResult | str]:
+    return {"distinct_messages": distinct_messages(ctx.episodes, ctx.agent)}
+
+
+def _m_consistency(ctx: MetricContext) -> dict[str, MetricResult | str]:
+    if np.unique(message_samples(ctx.episodes, ctx.agent, "step").actions).size > 1:
+        return {"speaker_consistency": speaker_consistency(ctx.episodes, ctx.agent, **ctx.kw)}
+    return {"speaker_consistency": "the speakers take one action whenever they speak: "
+                                   "nothing to be consistent with"}
+
+
+def _m_coordination(ctx: MetricContext) -> dict[str, MetricResult | str]:
+    out: dict[str, MetricResult | str] = {
+        "instantaneous_coordination": instantaneous_coordination(ctx.episodes, ctx.agent,
+                                                                 **ctx.kw)}
+    observed = [n for n in ctx.features if n in ctx.episodes.observed_features]
+    if observed:
+        key = "instantaneous_coordination[given listener features]"
+        _, _, seen = listening_samples(ctx.episodes, ctx.agent, given=observed)
+        if np.unique(seen, axis=0).shape[0] > 1:
+            out[key] = instantaneous_coordination(ctx.episodes, ctx.agent, given=observed,
+                                                  **ctx.kw)
+        else:
+            out[key] = "the listeners' observed features do not vary"
+    return out
+
+
+def _m_signalling(ctx: MetricContext) -> dict[str, MetricResult | str]:
+    _feature_names(ctx.episodes, ctx.features)
+    step = message_samples(ctx.episodes, ctx.agent, "step")
+    out: dict[str, MetricResult | str] = {}
+    for name in ctx.features:
+        key = f"signalling_information[{name}]"
+        if name in _varying_features(step, [name]):
+            out[key] = signalling_information(ctx.episodes, name, ctx.agent, **ctx.kw)
+        else:
+            out[key] = f"feature {name!r} is constant"
+    return out
+
+
+def _m_compositionality(ctx: MetricContext) -> dict[str, MetricResult | str]:
+    ep, agent, kw = ctx.episodes, ctx.agent, ctx.kw
+    _feature_names(ep, ctx.features)
+    unit = resolve_unit(ep, "auto", agent)
+    samples = message_samples(ep, agent, unit)
+    varying = _varying_features(samples, ctx.features)
+    n_attributes = sum(samples.features[n].reshape(samples.n, -1).shape[1] for n in varying)
+    if samples.messages.shape[1] < 2:
+        return {"compositionality": "one symbol per message: nothing to compose"}
+    if not varying:
+        return {"compositionality": "no feature varies over the messages"}
+    out: dict[str, MetricResult | str] = {
+        "topographic_similarity": topographic_similarity(ep, varying, agent, unit, **kw)}
+    if n_attributes < 2:
+        out["disentanglement"] = "one attribute: disentanglement needs two"
+        return out
+    out["positional_disentanglement"] = positional_disentanglement(ep, varying, agent, unit,
+                                                                   **kw)
+    out["bag_of_symbols_disentanglement"] = bag_of_symbols_disentanglement(
+        ep, varying, agent, unit, **kw)
+    out["context_independence"] = context_independence(ep, varying, agent, unit, **kw)
+    return out
+
+
+for _metric in (
+    Metric("message_entropy", (), "bits of the heard messages", _m_entropy),
+    Metric("distinct_messages", (), "how many different messages are heard", _m_distinct),
+    Metric("speaker_consistency", ("actions",),
+           "bits a speaker's message shares with its own action", _m_consistency),
+    Metric("instantaneous_coordination", ("actions", "received_from"),
+           "bits a listener's action shares with what it heard (also given its own "
+           "observed features)", _m_coordination),
+    Metric("signalling_information", ("features",),
+           "bits the messages carry about each feature of their senders", _m_signalling),
+    Metric("compositionality", ("features",),
+           "topographic similarity, positional and bag-of-symbols disentanglement, "
+           "context independence", _m_compositionality),
+):
+    register_metric(_metric)
+
+
 #: what :func:`protocol_metrics` skips when no message is heard
 SILENT_SKIPS = ("message_entropy", "distinct_messages", "speaker_consistency",
                 "instantaneous_coordination", "signalling_information", "compositionality")
@@ -1062,8 +1223,10 @@ def protocol_metrics(
     agent: int | None = None,
     n_shuffles: int = 20,
     seed: int = 0,
+    metrics: Sequence[str] | None = None,
 ) -> ProtocolMetrics:
-    """Every metric of this module that applies to ``episodes``.
+    """Every registered metric (:data:`METRICS`) that applies to ``episodes``, in order;
+    ``metrics`` names the ones to run (default: all).  The built-in ones:
 
     * always: :func:`message_entropy` and :func:`distinct_messages` (per heard message);
     * with actions: :func:`speaker_consistency` (when the speakers' actions vary); with
@@ -1087,75 +1250,36 @@ def protocol_metrics(
         One sender (default: all, pooled).
     n_shuffles : int, default 20
     seed : int, default 0
+    metrics : sequence of str, optional
+        Names in :data:`METRICS` (``protocolscope.analysis.metric_names()``).
 
     Returns
     -------
     ProtocolMetrics
     """
-    results: dict[str, MetricResult] = {}
-    skipped: dict[str, str] = {}
+    require(metrics is None or (not isinstance(metrics, str)
+                                and all(m in METRICS for m in metrics)),
+            f"metrics must be names of {', '.join(METRICS)}, got {metrics!r}")
+    wanted = list(METRICS) if metrics is None else list(metrics)
     _check_agent(episodes, agent)
     if not _sent_mask(episodes)[:, :, slice(None) if agent is None else agent].any():
         silent = "no message is heard in these episodes" + (
             "" if agent is None else f" from agent {agent}")  # an untrained or mute sender
-        return ProtocolMetrics({}, dict.fromkeys(SILENT_SKIPS, silent))
-    kw = {"n_shuffles": n_shuffles, "seed": seed}
-    results["message_entropy"] = message_entropy(episodes, agent)
-    results["distinct_messages"] = distinct_messages(episodes, agent)
-    if "actions" in episodes.missing:
-        skipped["speaker_consistency"] = "the record has no actions"
-        skipped["instantaneous_coordination"] = "the record has no actions"
-    else:
-        if np.unique(message_samples(episodes, agent, "step").actions).size > 1:
-            results["speaker_consistency"] = speaker_consistency(episodes, agent, **kw)
-        else:
-            skipped["speaker_consistency"] = ("the speakers take one action whenever they "
-                                              "speak: nothing to be consistent with")
-        if episodes.received_from is None:
-            skipped["instantaneous_coordination"] = "the record does not say who heard what"
-        else:
-            results["instantaneous_coordination"] = instantaneous_coordination(
-                episodes, agent, **kw)
-    names = list(features) if features is not None else sorted(episodes.features)
-    observed = [n for n in names if n in episodes.observed_features]
-    if "instantaneous_coordination" in results and observed:
-        key = "instantaneous_coordination[given listener features]"
-        _, _, seen = listening_samples(episodes, agent, given=observed)
-        if np.unique(seen, axis=0).shape[0] > 1:
-            results[key] = instantaneous_coordination(episodes, agent, given=observed, **kw)
-        else:
-            skipped[key] = "the listeners' observed features do not vary"
-    if not names:
-        skipped["signalling_information"] = "the record has no features"
-        skipped["compositionality"] = "the record has no features"
-        return ProtocolMetrics(results, skipped)
-    _feature_names(episodes, names)
-    step = message_samples(episodes, agent, "step")
-    for name in names:
-        if name in _varying_features(step, [name]):
-            results[f"signalling_information[{name}]"] = signalling_information(
-                episodes, name, agent, **kw)
-        else:
-            skipped[f"signalling_information[{name}]"] = f"feature {name!r} is constant"
-    unit = resolve_unit(episodes, "auto", agent)
-    samples = message_samples(episodes, agent, unit)
-    varying = _varying_features(samples, names)
-    n_attributes = sum(samples.features[n].reshape(samples.n, -1).shape[1] for n in varying)
-    positions = samples.messages.shape[1]
-    if positions < 2:
-        skipped["compositionality"] = "one symbol per message: nothing to compose"
-    elif not varying:
-        skipped["compositionality"] = "no feature varies over the messages"
-    else:
-        results["topographic_similarity"] = topographic_similarity(
-            episodes, varying, agent, unit, **kw)
-        if n_attributes < 2:
-            skipped["disentanglement"] = "one attribute: disentanglement needs two"
-        else:
-            results["positional_disentanglement"] = positional_disentanglement(
-                episodes, varying, agent, unit, **kw)
-            results["bag_of_symbols_disentanglement"] = bag_of_symbols_disentanglement(
-                episodes, varying, agent, unit, **kw)
-            results["context_independence"] = context_independence(
-                episodes, varying, agent, unit, **kw)
-    return ProtocolMetrics(results, skipped)
+        return ProtocolMetrics({}, {k: silent for k in SILENT_SKIPS
+                                    if k in wanted or k not in METRICS})
+    ctx = MetricContext(episodes, agent, list(features) if features is not None
+                        else sorted(episodes.features), n_shuffles, seed)
+    skipped: dict[str, str] = {}
+    for name in wanted:
+        metric = METRICS[name]
+        why = _missing(ctx, metric.needs)
+        if why is not None:
+            key = "signalling_information" if name == "signalling_information" else name
+            skipped[key] = why
+            continue
+        for key, found in metric.measure(ctx).items():
+            if isinstance(found, str):
+                skipped[key] = found
+            else:
+                ctx.results[key] = found
+    return ProtocolMetrics(ctx.results, skipped)

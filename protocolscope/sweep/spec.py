@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from protocolscope.config import TrainConfig
+from protocolscope.config import TrainConfig, format_value
 from protocolscope.errors import ProtocolscopeError, require
 
 if sys.version_info >= (3, 11):
@@ -60,20 +60,6 @@ class SweepSpec:
     runs: tuple[SweepRun, ...]
     text: str = ""
     slurm: dict[str, Any] = field(default_factory=dict)
-
-
-def format_value(value: Any) -> str:
-    """A config value as a spec writes it: ``true``, ``0.5``, ``2`` (for 2.0), ``dial``;
-    a table as ``key=value`` pairs joined by ``+``."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return str(int(value)) if value.is_integer() else repr(value)
-    if value is None:
-        return "none"
-    if isinstance(value, dict):  # game_params: n_objects=8, or a=1+b=2 for two options
-        return "+".join(f"{k}={format_value(v)}" for k, v in value.items())
-    return str(value)
 
 
 # --------------------------------------------------------------------- the spec
