@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.errors import ProtocolscopeError, moved_names, require
 from protocolscope.storage import atomic_write_bytes
 
 ARRAYS = ("actions", "messages", "messages_raw", "received", "q_values", "rewards", "alive")
@@ -527,12 +527,4 @@ def derived_views(episodes: Episodes) -> tuple[dict[str, np.ndarray], np.ndarray
     return describe.derived_views(games.registered_game(episodes), episodes)
 
 
-def __getattr__(name: str) -> Any:
-    if name in MOVED:
-        import importlib
-        import warnings
-
-        warnings.warn(f"protocolscope.episodes.{name} moved to {MOVED[name]}.{name}",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = moved_names(__name__, MOVED)

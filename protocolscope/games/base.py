@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from protocolscope.errors import require
+from protocolscope.errors import moved_names, require
 from protocolscope.streams import rand
 
 
@@ -290,12 +290,4 @@ def sample_legal(mask: Tensor, generator: torch.Generator) -> Tensor:
 MOVED = {"random_policy_reward": "protocolscope.play"}
 
 
-def __getattr__(name: str) -> Any:
-    if name in MOVED:
-        import importlib
-        import warnings
-
-        warnings.warn(f"protocolscope.games.base.{name} moved to {MOVED[name]}.{name}",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = moved_names(__name__, MOVED)
