@@ -239,12 +239,13 @@ def test_the_record_is_data_only() -> None:
 
 
 def test_the_old_import_paths_still_work() -> None:
+    import protocolscope.analysis.plugin as plugin
     import protocolscope.episodes as episodes
     import protocolscope.games.base as base
     from protocolscope import games, play
     from protocolscope.games import describe
 
-    for module in (episodes, base):
+    for module in (episodes, base, plugin):
         for name, where in module.MOVED.items():
             with pytest.warns(DeprecationWarning, match=f"moved to {where}"):
                 found = getattr(module, name)

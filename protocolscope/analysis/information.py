@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from protocolscope.analysis.estimators import as_labels, entropy_bits, mi_from_labels
 from protocolscope.analysis.metrics import heard_mask, message_samples
-from protocolscope.analysis.plugin import _entropy_bits, _labels, _mi_from_labels
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
@@ -44,8 +44,8 @@ def plugin_mutual_information(x: ArrayLike, y: ArrayLike) -> float:
     """
     x, y = np.asarray(x).reshape(-1), np.asarray(y).reshape(-1)
     require(x.size == y.size and x.size > 0, "x and y must be non-empty and of the same length")
-    yl = _labels(y)
-    return _mi_from_labels(_labels(x), yl, int(yl.max()) + 1)
+    yl = as_labels(y)
+    return mi_from_labels(as_labels(x), yl, int(yl.max()) + 1)
 
 
 @dataclass(frozen=True)
@@ -171,11 +171,11 @@ def message_state_information(
     require(isinstance(n_shuffles, (int, np.integer)) and n_shuffles >= 0,
             f"n_shuffles must be a non-negative integer, got {n_shuffles!r}")
     messages, states, state = message_state_samples(episodes, state, agent)
-    x, y = _labels(messages), _labels(states)
+    x, y = as_labels(messages), as_labels(states)
     ny = int(y.max()) + 1
-    mi = _mi_from_labels(x, y, ny)
+    mi = mi_from_labels(x, y, ny)
     rng = np.random.default_rng(seed)
-    shuffled = np.array([_mi_from_labels(rng.permutation(x), y, ny) for _ in range(n_shuffles)])
+    shuffled = np.array([mi_from_labels(rng.permutation(x), y, ny) for _ in range(n_shuffles)])
     mean = float(shuffled.mean()) if n_shuffles else math.nan
     std = float(shuffled.std(ddof=1)) if n_shuffles > 1 else (0.0 if n_shuffles else math.nan)
     return InformationResult(
@@ -183,8 +183,8 @@ def message_state_information(
         baseline_mean_bits=mean,
         baseline_std_bits=std,
         excess_bits=mi - mean,
-        state_entropy_bits=_entropy_bits(np.bincount(y)),
-        message_entropy_bits=_entropy_bits(np.bincount(x)),
+        state_entropy_bits=entropy_bits(np.bincount(y)),
+        message_entropy_bits=entropy_bits(np.bincount(x)),
         n_samples=int(x.size),
         n_messages=int(x.max()) + 1,
         n_states=ny,

@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.distance import pdist
 from scipy.stats import spearmanr
 
-from protocolscope.analysis.plugin import _entropy_bits, _labels, _mi_from_labels
+from protocolscope.analysis.estimators import as_labels, entropy_bits, mi_from_labels
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
@@ -261,7 +261,7 @@ def _row_labels(x: ArrayLike) -> NDArray[np.int64]:
     arr = np.asarray(x)
     require(arr.ndim >= 1 and arr.shape[0] > 0, "need at least one sample")
     if arr.ndim == 1:
-        return _labels(arr)
+        return as_labels(arr)
     _, inverse = np.unique(arr.reshape(arr.shape[0], -1), axis=0, return_inverse=True)
     return inverse.reshape(-1).astype(np.int64)
 
@@ -309,11 +309,11 @@ def mutual_information(
                                 f"got {xl.size} and {yl.size}")
     ny = int(yl.max()) + 1
     rng = np.random.default_rng(seed)
-    shuffled = np.array([_mi_from_labels(rng.permutation(xl), yl, ny) for _ in range(n_shuffles)],
+    shuffled = np.array([mi_from_labels(rng.permutation(xl), yl, ny) for _ in range(n_shuffles)],
                         dtype=np.float64)
     mean, std = _baseline(shuffled)
-    hx, hy = _entropy_bits(np.bincount(xl)), _entropy_bits(np.bincount(yl))
-    return MetricResult(name=name, value=_mi_from_labels(xl, yl, ny), baseline_mean=mean,
+    hx, hy = entropy_bits(np.bincount(xl)), entropy_bits(np.bincount(yl))
+    return MetricResult(name=name, value=mi_from_labels(xl, yl, ny), baseline_mean=mean,
                         baseline_std=std, n_samples=int(xl.size), upper_bound=min(hx, hy),
                         unit="bits", shuffled=shuffled,
                         detail={"entropy_x_bits": hx, "entropy_y_bits": hy})
@@ -348,7 +348,7 @@ def message_entropy(
     """
     samples = message_samples(episodes, agent, unit)
     labels = _row_labels(samples.messages)
-    return MetricResult(name="message_entropy", value=_entropy_bits(np.bincount(labels)) + 0.0,
+    return MetricResult(name="message_entropy", value=entropy_bits(np.bincount(labels)) + 0.0,
                         baseline_mean=math.nan, baseline_std=math.nan, n_samples=samples.n,
                         upper_bound=_max_message_entropy(samples, episodes.vocab_size),
                         unit="bits", shuffled=np.zeros(0),
@@ -479,7 +479,7 @@ def _joint(samples: MessageSamples, names: Sequence[str]) -> NDArray[np.int64]:
 
 
 def _columns_as_labels(x: NDArray) -> NDArray[np.int64]:
-    return np.stack([_labels(x[:, j]) for j in range(x.shape[1])], axis=1)
+    return np.stack([as_labels(x[:, j]) for j in range(x.shape[1])], axis=1)
 
 
 def conditional_mutual_information(
@@ -514,7 +514,7 @@ def conditional_mutual_information(
     require(xl.size == yl.size == zl.size, "x, y and z must have the same number of samples")
 
     def h(*labels: NDArray[np.int64]) -> float:
-        return _entropy_bits(np.bincount(_row_labels(np.stack(labels, axis=1))))
+        return entropy_bits(np.bincount(_row_labels(np.stack(labels, axis=1))))
 
     def cmi(xs: NDArray[np.int64]) -> float:
         return max(h(xs, zl) + h(yl, zl) - h(xs, yl, zl) - h(zl), 0.0)
@@ -714,7 +714,7 @@ def topsim_score(
 
 
 def _mi_columns(x: NDArray[np.int64], y: NDArray[np.int64]) -> float:
-    return _mi_from_labels(x, y, int(y.max()) + 1)
+    return mi_from_labels(x, y, int(y.max()) + 1)
 
 
 def _information_gap(meanings: NDArray, representation: NDArray) -> float:
@@ -725,8 +725,8 @@ def _information_gap(meanings: NDArray, representation: NDArray) -> float:
                                  f"(meaning columns), got {attrs.shape[1]}")
     gaps = []
     for j in range(representation.shape[1]):
-        r = _labels(representation[:, j])
-        h = _entropy_bits(np.bincount(r))
+        r = as_labels(representation[:, j])
+        h = entropy_bits(np.bincount(r))
         if h <= 0:
             continue
         mis = sorted((_mi_columns(attrs[:, k], r) for k in range(attrs.shape[1])), reverse=True)

@@ -1,25 +1,10 @@
-"""Plug-in (maximum likelihood) entropies of discrete samples, the estimators behind every
-information metric (:mod:`~protocolscope.analysis.information`,
-:mod:`~protocolscope.analysis.metrics`)."""
+"""Deprecated name of :mod:`protocolscope.analysis.estimators` (the plug-in estimators), kept
+for one release: importing a name from here warns and gives the estimator."""
 
 from __future__ import annotations
 
-import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from protocolscope.errors import moved_names
 
-
-def _labels(x: ArrayLike) -> NDArray[np.int64]:
-    _, inverse = np.unique(np.asarray(x).reshape(-1), return_inverse=True)
-    return inverse.reshape(-1).astype(np.int64)
-
-
-def _entropy_bits(counts: NDArray) -> float:
-    p = counts[counts > 0] / counts.sum()
-    return float(-(p * np.log2(p)).sum())
-
-
-def _mi_from_labels(x: NDArray[np.int64], y: NDArray[np.int64], ny: int) -> float:
-    joint = np.bincount(x * ny + y, minlength=(int(x.max()) + 1) * ny)
-    hx = _entropy_bits(np.bincount(x))
-    hy = _entropy_bits(np.bincount(y, minlength=ny))
-    return max(hx + hy - _entropy_bits(joint), 0.0)
+MOVED = dict.fromkeys(("as_labels", "entropy_bits", "mi_from_labels"),
+                      "protocolscope.analysis.estimators")
+__getattr__ = moved_names(__name__, MOVED)
