@@ -391,15 +391,15 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
 def cmd_capacity(args: argparse.Namespace) -> int:
     from protocolscope.analysis.channel import (
-        _check_sigma,
         channel_capacity,
+        check_sigma,
         distinguishable_levels,
         plot_dru_density,
     )
     from protocolscope.storage import atomic_save_figure
 
     for sigma in args.sigma:  # every sigma, before any result is printed
-        _check_sigma(sigma)
+        check_sigma(sigma)
     if args.plot:
         check_output(args.plot, args.overwrite)
     rows = []
@@ -443,7 +443,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from protocolscope.analysis.report import analyze_checkpoint
+    from protocolscope.analysis.analyze import analyze_checkpoint
     from protocolscope.checkpoint import load_checkpoint
 
     check_output_dir(args.out, args.overwrite)
@@ -512,7 +512,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train Switch n=3 with DIAL, then print and draw its protocol."""
-    from protocolscope.analysis.report import analyze_checkpoint
+    from protocolscope.analysis.analyze import analyze_checkpoint
     from protocolscope.checkpoint import load_checkpoint
     from protocolscope.rundir import CHECKPOINT_FILE
     from protocolscope.train import train

@@ -434,7 +434,7 @@ def _run(cell: Cell, fx: Fixtures, scratch: Path, become: Any) -> Outcome:
 NOBODY_IMPORTS = ("html.entities", "matplotlib.figure", "matplotlib.backends.backend_agg",
                   "protocolscope.plot", "protocolscope.sweep", "protocolscope.train",
                   "protocolscope.evaluate", "protocolscope.bench", "protocolscope.episodes",
-                  "protocolscope.analysis.report", "protocolscope.analysis.html_report",
+                  "protocolscope.analysis.analyze", "protocolscope.analysis.html_report",
                   "protocolscope.analysis.compare", "protocolscope.analysis.channel")
 
 

@@ -194,8 +194,8 @@ ANALYSIS_EXCEPTIONS = {
     "protocolscope.analysis.compare": {"protocolscope.rundir"},
     "protocolscope.analysis.timeline": {"protocolscope.checkpoint", "protocolscope.rundir"},
     # ``protocolscope analyze``: loads, evaluates and samples a checkpoint
-    "protocolscope.analysis.report": {"protocolscope.algorithms", "protocolscope.checkpoint",
-                                      "protocolscope.device", "protocolscope.evaluate"},
+    "protocolscope.analysis.analyze": {"protocolscope.algorithms", "protocolscope.checkpoint",
+                                       "protocolscope.device", "protocolscope.evaluate"},
     # ``protocolscope report``: run directories, their curves and the sweep's plots
     "protocolscope.analysis.html_report": {"protocolscope.algorithms", "protocolscope.plot",
                                            "protocolscope.rundir"},

@@ -199,7 +199,7 @@ def test_one_agent_silent_the_other_heard():
 def test_a_silent_record_is_described_not_refused(tmp_path):
     """``analyze``'s summary and ``report`` of a record where no message is heard (an
     early checkpoint whose agents end every episode at once) say so instead of failing."""
-    from protocolscope.analysis.report import protocol_summary
+    from protocolscope.analysis.analyze import protocol_summary
     from protocolscope.cli import main
 
     e, t, n = 4, 3, 2

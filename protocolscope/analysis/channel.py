@@ -54,7 +54,7 @@ _MAX_AUTO_OUTPUTS = 4001
 _MAX_MATRIX_ENTRIES = 50_000_000
 
 
-def _check_sigma(sigma: float) -> float:
+def check_sigma(sigma: float) -> float:
     require(
         isinstance(sigma, (int, float, np.floating, np.integer)) and math.isfinite(sigma),
         f"sigma must be a finite number, got {sigma!r}",
@@ -87,7 +87,7 @@ def dru_log_density(m_hat: ArrayLike, m: ArrayLike, sigma: float) -> NDArray[np.
     numpy.ndarray
         ``log p(m_hat | m)`` with the broadcast shape (a 0-d array for scalar inputs).
     """
-    sigma = _check_sigma(sigma)
+    sigma = check_sigma(sigma)
     s = np.asarray(m_hat, dtype=np.float64)
     mu = np.asarray(m, dtype=np.float64)
     s, mu = np.broadcast_arrays(s, mu)
@@ -229,7 +229,7 @@ def dru_support(m: float, sigma: float, eps: float = 0.1) -> tuple[float, float]
         ``sigma**2 <= 2`` the set is an interval; for larger ``sigma`` it is its hull, which
         is what the paper's ``min``/``max`` criterion uses.
     """
-    sigma = _check_sigma(sigma)
+    sigma = check_sigma(sigma)
     eps = _check_eps(eps, sigma)
     lo, hi = _support_logit(float(m), sigma, eps)
     return float(expit(lo)), float(expit(hi))
@@ -305,7 +305,7 @@ def distinguishable_levels(sigma: float, eps: float = 0.1, m_range: float = 10.0
     >>> distinguishable_levels(2.0).count
     2
     """
-    sigma = _check_sigma(sigma)
+    sigma = check_sigma(sigma)
     eps = _check_eps(eps, sigma)
     _check_m_range(m_range)
     a = float(m_range)
@@ -472,7 +472,7 @@ def channel_capacity(
         ``capacity_bits``, the upper bound, the input grid, the optimal input distribution,
         the output bin edges, the iteration count and whether it converged.
     """
-    sigma = _check_sigma(sigma)
+    sigma = check_sigma(sigma)
     _check_m_range(m_range)
     require(isinstance(tol, (int, float, np.floating)) and tol > 0, f"tol must be > 0, got {tol!r}")
     require(

@@ -32,7 +32,7 @@ MNIST_GAMES = ("multi-step", "colour-digit")
 PROTOCOL_THRESHOLD = 0.9
 
 
-def _check_agent(episodes: Episodes, agent: int) -> int:
+def check_agent(episodes: Episodes, agent: int) -> int:
     require(isinstance(agent, (int, np.integer)) and 0 <= agent < episodes.n_agents,
             f"agent must be an integer in 0..{episodes.n_agents - 1}, got {agent!r}")
     return int(agent)
@@ -54,7 +54,7 @@ def received_messages(episodes: Episodes, agent: int = 0) -> NDArray[np.uint8]:
     messages of steps ``0 .. T-2`` are received and the last step's is not.
     """
     episodes.require_game(*MNIST_GAMES)
-    agent = _check_agent(episodes, agent)
+    agent = check_agent(episodes, agent)
     require(episodes.n_steps >= 2, "MNIST episodes need at least 2 steps to send a message")
     require(bool(np.all(episodes.alive[:, : episodes.n_steps - 1])),
             "some MNIST episodes ended early; every step should be alive")

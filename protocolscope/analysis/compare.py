@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from protocolscope.analysis.metrics import _check_agent, _sent_mask, heard_mask
+from protocolscope.analysis.metrics import check_agent, heard_mask, sent_mask
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError, require
@@ -96,7 +96,7 @@ def sender_code(
     -------
     SenderCode
     """
-    _check_agent(episodes, agent)
+    check_agent(episodes, agent)
     names = tuple(episodes.observed_features if features is None else features)
     unknown = [n for n in names if n not in episodes.features]
     require(not unknown, f"unknown feature {unknown[0] if unknown else ''!r}; these episodes "
@@ -237,7 +237,7 @@ class ProtocolComparison(Readable):
 
 
 def _senders(episodes: Episodes) -> list[int]:
-    used = _sent_mask(episodes).any(axis=(0, 1))
+    used = sent_mask(episodes).any(axis=(0, 1))
     return [int(a) for a in np.flatnonzero(used)]
 
 

@@ -11,7 +11,7 @@
   ``protocol.txt`` and its figures), which ``analyze`` itself turns into ``report.html``;
 
 and writes one HTML file: the learning curve(s), the protocol (the game's own view from
-:func:`protocolscope.analysis.report.protocol_summary` where there is one, and the generic
+:func:`protocolscope.analysis.analyze.protocol_summary` where there is one, and the generic
 message-by-feature table of :func:`~protocolscope.analysis.message_table.message_table`),
 the metrics of :func:`~protocolscope.analysis.metrics.protocol_metrics` with their
 baselines, the channel (the DRU density at the run's sigma and the message activations),
@@ -216,18 +216,18 @@ def curve_section(curves: dict[str, dict[str, np.ndarray]]) -> Section:
 def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
     """The game's own protocol view (where there is one) and the generic message table."""
     from protocolscope.analysis.message_table import message_table, most_informative_feature
-    from protocolscope.analysis.metrics import _sent_mask
+    from protocolscope.analysis.metrics import sent_mask
 
     parts = []
     try:
-        from protocolscope.analysis.report import protocol_summary
+        from protocolscope.analysis.analyze import protocol_summary
 
         text, _, figures = protocol_summary(episodes)
         parts.append("<h3>The game's own view</h3>" + pre(text))
         parts += [figure(fig, name) for name, fig in figures.items()]
     except ProtocolscopeError as err:
         parts.append(note(f"No game-specific view ({err})."))
-    senders = [int(a) for a in np.flatnonzero(_sent_mask(episodes).any(axis=(0, 1)))]
+    senders = [int(a) for a in np.flatnonzero(sent_mask(episodes).any(axis=(0, 1)))]
     who: list[int | None] = senders if 1 < len(senders) <= max_senders else [None]
     parts.append("<h3>Messages by feature</h3>" + note(
         "P(message | feature value) of the heard messages, for the feature each sender's "
@@ -253,7 +253,7 @@ def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
 def metrics_section(episodes: Episodes, n_shuffles: int = 20, seed: int = 0,
                     extra: dict[str, Any] | None = None) -> tuple[Section, dict[str, Any]]:
     """The metrics with their baselines, pooled and per sender."""
-    from protocolscope.analysis.metrics import _sent_mask, protocol_metrics, signalling_information
+    from protocolscope.analysis.metrics import protocol_metrics, sent_mask, signalling_information
 
     pm = protocol_metrics(episodes, n_shuffles=n_shuffles, seed=seed)
     rows = [(name, r.unit, r.value, r.baseline_mean, r.baseline_std, r.excess, r.upper_bound,
@@ -265,7 +265,7 @@ def metrics_section(episodes: Episodes, n_shuffles: int = 20, seed: int = 0,
                    rows, left=2)]
     if pm.skipped:
         parts.append(table(("not computed", "why"), pm.skipped.items(), left=2))
-    senders = [int(a) for a in np.flatnonzero(_sent_mask(episodes).any(axis=(0, 1)))]
+    senders = [int(a) for a in np.flatnonzero(sent_mask(episodes).any(axis=(0, 1)))]
     names = sorted(episodes.features)
     if 1 < len(senders) <= 8 and names:
         per = []
@@ -288,7 +288,7 @@ def metrics_section(episodes: Episodes, n_shuffles: int = 20, seed: int = 0,
 def channel_section(episodes: Episodes, sigma: float | None, method: str | None) -> Section:
     """The DRU density at the run's sigma and the heard messages' pre-channel values."""
     from protocolscope.analysis.activations import bimodality
-    from protocolscope.analysis.metrics import _sent_mask
+    from protocolscope.analysis.metrics import sent_mask
 
     parts = []
     # a record of another trainer may name a method of its own, with no DRU known of it
@@ -304,7 +304,7 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
         parts.append(note("DIAL without channel noise (sigma = 0): no DRU density to draw."))
     else:
         parts.append(note(f"No DRU: the messages of method {method or 'unknown'} are discrete."))
-    raw = np.asarray(episodes.messages_raw, dtype=np.float64)[_sent_mask(episodes)].reshape(-1)
+    raw = np.asarray(episodes.messages_raw, dtype=np.float64)[sent_mask(episodes)].reshape(-1)
     if raw.size >= 2 and np.unique(raw).size > 2:
         from matplotlib.figure import Figure
 

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from protocolscope.analysis.metrics import (
     PAD,
-    _feature_names,
+    feature_names,
     message_samples,
     signalling_information,
 )
@@ -122,7 +122,7 @@ def message_table(
     -------
     MessageTable
     """
-    (name,) = _feature_names(episodes, feature)
+    (name,) = feature_names(episodes, feature)
     require(max_words >= 1 and max_values >= 1, "max_words and max_values must be >= 1")
     samples = message_samples(episodes, agent, unit)
     values = samples.features[name].reshape(samples.n, -1)

@@ -151,14 +151,14 @@ class MessageSamples(Readable):
         return int(self.messages.shape[0])
 
 
-def _check_agent(episodes: Episodes, agent: int | None) -> None:
+def check_agent(episodes: Episodes, agent: int | None) -> None:
     require(agent is None or (isinstance(agent, (int, np.integer)) and not isinstance(agent, bool)
                               and 0 <= agent < episodes.n_agents),
             f"agent must be None (every sender) or an integer in 0..{episodes.n_agents - 1}, "
             f"got {agent!r}")
 
 
-def _sent_mask(episodes: Episodes) -> NDArray[np.bool_]:
+def sent_mask(episodes: Episodes) -> NDArray[np.bool_]:
     """(E, T, n): the messages the metrics read: heard ones, or every alive one."""
     if episodes.received_from is not None:
         return episodes.used_messages()
@@ -168,7 +168,7 @@ def _sent_mask(episodes: Episodes) -> NDArray[np.bool_]:
 def heard_mask(episodes: Episodes, agent: int | None = None) -> NDArray[np.bool_]:
     """(E, T, n) bool: the messages that are heard, from ``agent`` only when given;
     refused when there is none."""
-    mask = _sent_mask(episodes).copy()
+    mask = sent_mask(episodes).copy()
     if agent is not None:
         keep = np.zeros(episodes.n_agents, dtype=bool)
         keep[agent] = True
@@ -188,7 +188,7 @@ def resolve_unit(episodes: Episodes, unit: str = "auto", agent: int | None = Non
     require(unit in UNITS, f"unit must be one of {', '.join(UNITS)}, got {unit!r}")
     if unit != "auto":
         return unit
-    mask = _sent_mask(episodes)
+    mask = sent_mask(episodes)
     if agent is not None:
         mask = mask[:, :, [agent]]
     per_sender = mask.sum(axis=1)
@@ -226,7 +226,7 @@ def message_samples(
     -------
     MessageSamples
     """
-    _check_agent(episodes, agent)
+    check_agent(episodes, agent)
     unit = resolve_unit(episodes, unit, agent)
     mask = heard_mask(episodes, agent)
     msgs = np.asarray(episodes.messages).astype(np.int64)
@@ -450,7 +450,7 @@ def signalling_information(
     MetricResult
         ``upper_bound`` is ``min(H(message), H(feature))``.
     """
-    names = _feature_names(episodes, feature)
+    names = feature_names(episodes, feature)
     samples = message_samples(episodes, agent, unit)
     target = _joint(samples, names)
     result = mutual_information(samples.messages, target, n_shuffles, seed,
@@ -458,7 +458,7 @@ def signalling_information(
     return _with_detail(result, features=list(names), unit=samples.unit, agent=agent)
 
 
-def _feature_names(episodes: Episodes, feature: str | Sequence[str] | None) -> tuple[str, ...]:
+def feature_names(episodes: Episodes, feature: str | Sequence[str] | None) -> tuple[str, ...]:
     if feature is None:
         names = tuple(sorted(episodes.features))
     elif isinstance(feature, str):
@@ -547,9 +547,9 @@ def listening_samples(
     ``given``, the listener's features then: (messages (N, L), actions (N,), features
     (N, k) or None); one sample per listener."""
     episodes.require_arrays("received_from", "actions")
-    _check_agent(episodes, agent)
-    _check_agent(episodes, listener)
-    names = None if given is None else _feature_names(episodes, given)
+    check_agent(episodes, agent)
+    check_agent(episodes, listener)
+    names = None if given is None else feature_names(episodes, given)
     routing = np.asarray(episodes.received_from)
     hear = (routing >= 0) & np.asarray(episodes.alive, bool)[:, :, None]
     if agent is not None:
@@ -613,7 +613,7 @@ def instantaneous_coordination(
     else:
         result = conditional_mutual_information(sent, acted, feats, n_shuffles, seed,
                                                 name="instantaneous_coordination")
-    names = None if given is None else list(_feature_names(episodes, given))
+    names = None if given is None else list(feature_names(episodes, given))
     return _with_detail(result, agent=agent, listener=listener, given=names)
 
 
@@ -897,7 +897,7 @@ def _score_with_baseline(
 def _composition_inputs(
     episodes: Episodes, features: str | Sequence[str] | None, agent: int | None, unit: str
 ) -> tuple[MessageSamples, NDArray[np.int64], dict[str, Any]]:
-    names = _feature_names(episodes, features)
+    names = feature_names(episodes, features)
     samples = message_samples(episodes, agent, unit)
     detail = {"features": list(names), "unit": samples.unit, "agent": agent}
     return samples, _meanings(samples, names), detail
@@ -1159,7 +1159,7 @@ def _m_coordination(ctx: MetricContext) -> dict[str, MetricResult | str]:
 
 
 def _m_signalling(ctx: MetricContext) -> dict[str, MetricResult | str]:
-    _feature_names(ctx.episodes, ctx.features)
+    feature_names(ctx.episodes, ctx.features)
     step = message_samples(ctx.episodes, ctx.agent, "step")
     out: dict[str, MetricResult | str] = {}
     for name in ctx.features:
@@ -1173,7 +1173,7 @@ def _m_signalling(ctx: MetricContext) -> dict[str, MetricResult | str]:
 
 def _m_compositionality(ctx: MetricContext) -> dict[str, MetricResult | str]:
     ep, agent, kw = ctx.episodes, ctx.agent, ctx.kw
-    _feature_names(ep, ctx.features)
+    feature_names(ep, ctx.features)
     unit = resolve_unit(ep, "auto", agent)
     samples = message_samples(ep, agent, unit)
     varying = _varying_features(samples, ctx.features)
@@ -1261,8 +1261,8 @@ def protocol_metrics(
                                 and all(m in METRICS for m in metrics)),
             f"metrics must be names of {', '.join(METRICS)}, got {metrics!r}")
     wanted = list(METRICS) if metrics is None else list(metrics)
-    _check_agent(episodes, agent)
-    if not _sent_mask(episodes)[:, :, slice(None) if agent is None else agent].any():
+    check_agent(episodes, agent)
+    if not sent_mask(episodes)[:, :, slice(None) if agent is None else agent].any():
         silent = "no message is heard in these episodes" + (
             "" if agent is None else f" from agent {agent}")  # an untrained or mute sender
         return ProtocolMetrics({}, {k: silent for k in SILENT_SKIPS
