@@ -24,21 +24,18 @@ def config_and_seed(name: str) -> tuple[str, int] | None:
 
 
 def read_curve(path: Path) -> dict[str, np.ndarray]:
-    """A CSV's columns as arrays.  A run's ``metrics.csv`` (or a copy under results/) is
-    read by :func:`protocolscope.rundir.read_metrics`, keeping the columns every row
-    has: the validation columns are absent from older files and empty in a run without
-    validation."""
-    from protocolscope.rundir import METRICS_FIELDS, REQUIRED_METRICS, read_metrics
+    """A CSV's columns as arrays: a run's ``metrics.csv`` (or a copy under results/)
+    through :func:`protocolscope.rundir.read_curve`, any other table as it is."""
+    from protocolscope.rundir import REQUIRED_METRICS
+    from protocolscope.rundir import read_curve as read_metrics_curve
 
     with open(path, encoding="utf-8") as fh:
         header = next(csv.reader(fh), [])
     if set(REQUIRED_METRICS) <= set(header):
-        rows = read_metrics(path)
-        keys = [k for k in METRICS_FIELDS if rows and all(k in r for r in rows)]
-    else:
-        with open(path, encoding="utf-8") as fh:
-            rows, keys = list(csv.DictReader(fh)), header
-    return {k: np.array([float(r[k]) for r in rows]) for k in keys} if rows else {}
+        return read_metrics_curve(path)
+    with open(path, encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in header} if rows else {}
 
 
 def load_results(prefix: str = "") -> dict[str, dict[int, dict[str, np.ndarray]]]:

@@ -34,6 +34,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.storage import append_line, atomic_write_text, reason
@@ -217,6 +219,21 @@ def write_metrics(directory: Path, rows: list[dict[str, float]]) -> None:
 def append_metrics(directory: Path, row: dict[str, float]) -> None:
     """One row more: one write, fsync'ed; a failed write leaves no torn line."""
     append_line(directory / METRICS_FILE, metrics_line(row))
+
+
+def read_curve(path: str | Path) -> dict[str, np.ndarray]:
+    """A ``metrics.csv`` (or a run directory's) as arrays by column: the columns every row
+    has (an older file has no validation columns; a run without validation leaves them
+    empty); {} for a missing or empty file.  The one learning-curve reader of
+    ``protocolscope plot``, the timeline, the report and the analysis scripts."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / METRICS_FILE
+    if not path.is_file():
+        return {}
+    rows = read_metrics(path)
+    keys = [k for k in METRICS_FIELDS if rows and all(k in r for r in rows)]
+    return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in keys}
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:

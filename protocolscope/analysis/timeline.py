@@ -296,16 +296,11 @@ def snapshot_paths(run_dir: str | Path) -> list[tuple[int, Path]]:
 
 
 def run_curve(run_dir: str | Path) -> dict[str, NDArray[np.float64]]:
-    """The run's ``metrics.csv`` as arrays by column (empty when it has none)."""
-    from protocolscope.rundir import METRICS_FILE, read_metrics
+    """The run's ``metrics.csv`` as arrays by column (:func:`protocolscope.rundir.read_curve`;
+    empty when it has none)."""
+    from protocolscope.rundir import read_curve
 
-    path = Path(run_dir) / METRICS_FILE
-    if not path.is_file():
-        return {}
-    rows = read_metrics(path)
-    if not rows:
-        return {}
-    return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in rows[0]}
+    return read_curve(run_dir)
 
 
 def snapshot_timeline(
