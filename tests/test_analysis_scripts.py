@@ -335,3 +335,9 @@ def test_graves_steps_are_smaller_on_real_gradients():
     assert done.returncode == 0, done.stderr
     ratio = float(done.stdout.strip().splitlines()[-1].split("|")[3])
     assert ratio < 0.1
+
+
+def test_the_readme_lists_every_script():
+    readme = (ANALYSIS / "README.md").read_text()
+    for path in sorted(ANALYSIS.glob("*.py")):
+        assert f"`{path.name}`" in readme, f"{path.name} is missing from analysis/README.md"
