@@ -402,3 +402,15 @@ def test_colour_digit_value_table() -> None:
     assert colour_digit_value("none", "none") == 0.0
     with pytest.raises(ProtocolscopeError, match="sent1 must be one of"):
         colour_digit_value("parity", "digit")
+
+
+def test_an_information_result_is_a_metric_result_too() -> None:
+    from protocolscope.analysis import MetricResult, message_state_information
+    from tests.test_readable import _copying_parity_record
+
+    info = message_state_information(_copying_parity_record(), "bit", n_shuffles=4)
+    metric = info.as_metric()
+    assert isinstance(metric, MetricResult) and metric.unit == "bits"
+    assert (metric.value, metric.baseline_mean, metric.upper_bound) == (
+        info.mi_bits, info.baseline_mean_bits, info.state_entropy_bits)
+    assert metric.excess == pytest.approx(info.excess_bits)

@@ -18,11 +18,15 @@ from protocolscope.policy import Policy
 from tests.test_play import CopyingParity
 
 
-@pytest.fixture(scope="module")
-def episodes():
+def _copying_parity_record():
     policy = Policy(CopyingParity(), make_game("parity"), method="dial", name="copying")
     return record_episodes(policy, play(policy, 200, seed=0, record=True), "parity",
                            {"seed": 0})
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return _copying_parity_record()
 
 
 def test_plain_is_json_safe_and_exact():

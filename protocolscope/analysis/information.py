@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from protocolscope.analysis.estimators import as_labels, entropy_bits, mi_from_labels
-from protocolscope.analysis.metrics import heard_mask, message_samples
+from protocolscope.analysis.metrics import MetricResult, heard_mask, message_samples
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
@@ -89,6 +89,19 @@ class InformationResult(Readable):
     state: str
     game: str
     shuffled_bits: NDArray[np.float64]
+
+    def as_metric(self) -> MetricResult:
+        """The same estimate as a :class:`~protocolscope.analysis.metrics.MetricResult`
+        (the one result type of the metrics): value, shuffled baseline, ``H(state)`` as its
+        upper bound, the entropies and counts in ``detail``."""
+        return MetricResult(
+            name=f"message_state_information[{self.state}]", value=self.mi_bits,
+            baseline_mean=self.baseline_mean_bits, baseline_std=self.baseline_std_bits,
+            n_samples=self.n_samples, upper_bound=self.state_entropy_bits, unit="bits",
+            shuffled=self.shuffled_bits,
+            detail={"message_entropy_bits": self.message_entropy_bits,
+                    "n_messages": self.n_messages, "n_states": self.n_states,
+                    "state": self.state, "game": self.game})
 
 
 def message_state_samples(
