@@ -84,6 +84,12 @@ def install(idle: str = "raise", grace_s: float | None = None,
         _received.append(signum)
         status = 128 + _received[0]
         if not first:
+            if grace_s is not None:
+                # a sweep worker already stopping: the repeat is its driver dying (the
+                # watch thread, PR_SET_PDEATHSIG), not a person asking twice; the grace
+                # timer bounds the wait.  Exiting here lost the epoch's checkpoint whenever
+                # the driver exited before the worker had written it (seen under load)
+                return
             os._exit(status)  # asked twice: stop now (the kernel drops the locks)
         if not is_training():
             if idle == "exit":

@@ -563,3 +563,26 @@ def test_a_sigtermed_sweep_driver_stops_its_workers_after_a_checkpoint_and_the_r
     for run in RUNS:
         assert _without_wall(read_metrics(crashed / run / "metrics.csv")) == _without_wall(
             read_metrics(tmp_path / run / "metrics.csv"))
+
+
+@linux_only
+def test_a_stopping_sweep_worker_outlives_its_driver_dying_until_it_has_checkpointed():
+    """A worker that got its stop signal and then the second one its driver's death sends
+    (the watch thread, PR_SET_PDEATHSIG) keeps going to its checkpoint: only the grace
+    timer ends it early.  (Exiting on the repeat lost the epoch whenever the driver exited
+    first, which happened under load.)"""
+    code = (
+        "import os, signal, sys, time\n"
+        "import protocolscope.train\n"
+        "from protocolscope import signals\n"
+        "train = sys.modules['protocolscope.train']  # the module, not the function\n"
+        "train._active[0] = 1  # as inside train()\n"
+        "signals.install(idle='exit', grace_s=1e6)\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(0.2)\n"
+        "assert train._stop.is_set()\n"
+        "print('still here')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0 and "still here" in done.stdout, done.stderr
