@@ -56,7 +56,8 @@ CASES = [  # (game, method, members, options): every rule, every game, populatio
     ("switch", "dial", 2, {"n_agents": 3, "share_parameters": False}),
     ("switch", "rial", 1, {"n_agents": 3}),
     ("multi-step", "dial", 2, {}),
-    ("colour-digit", "rial", 1, {}),
+    ("colour-digit", "rial", 2, {"target_bn": "initial", "pixel_scale": 255.0,
+                                 "target_update": 1}),  # the original's target, synced
     ("lewis", "pg", 2, {}),
 ]
 
