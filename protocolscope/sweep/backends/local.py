@@ -101,8 +101,14 @@ def _local_task(task: Task) -> list[RunResult]:
     if status is not None:
         for result in results:
             if result.status == "stopped":
-                print(f"protocolscope: {result.name}: {result.error}", file=sys.stderr,
-                      flush=True)
+                # one write of the whole line: workers stopping together share stderr,
+                # and print()'s separate write of the newline let two lines run into one
+                line = f"protocolscope: {result.name}: {result.error}\n"
+                try:
+                    sys.stderr.flush()
+                    os.write(sys.stderr.fileno(), line.encode())
+                except (AttributeError, OSError, ValueError):  # a stderr without a file
+                    print(line, end="", file=sys.stderr, flush=True)
         os._exit(status)
     return results
 
