@@ -46,8 +46,8 @@ from common import (
 
 import protocolscope
 from protocolscope.analysis import colour_digit_protocol
-from protocolscope.analysis.timeline import snapshot_files
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.reports.runs import snapshot_files
 from protocolscope.rundir import METRICS_FILE
 
 OUT_CSV = RESULTS / "colourdigit_dips.csv"

@@ -11,7 +11,8 @@ both agents' tables of the DIAL-NS checkpoint (fig4e).
 from common import TRAINED, figure_args, need, new_figure, plot_methods, trained
 
 from protocolscope import sample_episodes
-from protocolscope.analysis import colour_digit_protocol, colour_digit_value, digit_code_table
+from protocolscope.analysis import colour_digit_protocol, digit_code_table
+from protocolscope.games.colour_digit import colour_digit_value
 
 OUTPUTS = ("fig4a_multistep.png", "fig4b_colourdigit.png", "fig4c_multistep_code.png",
            "fig4c_multistep_code_s1.png", "fig4d_colourdigit_protocol.png",

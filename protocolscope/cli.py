@@ -443,8 +443,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from protocolscope.analysis.analyze import analyze_checkpoint
     from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.reports.analyze import analyze_checkpoint
 
     check_output_dir(args.out, args.overwrite)
     ckpt = load_checkpoint(args.checkpoint)
@@ -453,7 +453,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     print((Path(args.out) / "protocol.txt").read_text(), end="")
     print(f"wrote {', '.join(metrics['files'])} to {args.out}")
     if not args.no_report:
-        from protocolscope.analysis.html_report import write_report
+        from protocolscope.reports.html_report import write_report
 
         page = Path(args.out) / "report.html"
         write_report(args.out, page, seed=args.seed)
@@ -463,7 +463,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """One self-contained HTML page of a run, sweep, analysis directory or .npz record."""
-    from protocolscope.analysis.html_report import report_kind, write_report
+    from protocolscope.reports.html_report import report_kind, write_report
 
     report_kind(args.path)  # a bad PATH first: it is the likelier mistake
     check_output(args.out, args.overwrite)
@@ -476,7 +476,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_timeline(args: argparse.Namespace) -> int:
     """When a run's protocol formed and whether it stayed: its snapshots, measured."""
-    from protocolscope.analysis.timeline import snapshot_paths, snapshot_timeline
+    from protocolscope.reports.runs import snapshot_paths, snapshot_timeline
     from protocolscope.storage import atomic_save_figure, atomic_write_text
 
     require(args.episodes > 0, f"--episodes must be a positive integer, got {args.episodes}")
@@ -497,7 +497,7 @@ def cmd_timeline(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """Group runs, checkpoints or records by protocol (up to relabelling)."""
-    from protocolscope.analysis.compare import compare_runs
+    from protocolscope.reports.runs import compare_runs
 
     clusters = compare_runs(args.paths, n_episodes=args.episodes, seed=args.seed,
                             agents=args.agents, threshold=args.threshold)
@@ -512,8 +512,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train Switch n=3 with DIAL, then print and draw its protocol."""
-    from protocolscope.analysis.analyze import analyze_checkpoint
     from protocolscope.checkpoint import load_checkpoint
+    from protocolscope.reports.analyze import analyze_checkpoint
     from protocolscope.rundir import CHECKPOINT_FILE
     from protocolscope.train import train
 

@@ -9,7 +9,8 @@ checkpoint's, or any actor's) and optionally an
 callback that is shown, at every step, what the policy would score with every message
 of ``branch_values`` heard instead (causal influence).  :func:`sample_episodes` records
 what :func:`play` played as an :class:`~protocolscope.episodes.Episodes`, with the game's
-description in it, so that reading the record never needs the game.
+description in it, so that reading the record never needs the game.  :func:`make_game`
+(the games' registry, re-exported) builds the registered game a scripted policy plays in.
 """
 
 from __future__ import annotations
@@ -26,11 +27,15 @@ from protocolscope.algorithms.base import StepCompanion, word_codebook
 from protocolscope.device import generator, module_device, on_device
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
+from protocolscope.games import make_game
 from protocolscope.games.base import Game, GameBatch
 from protocolscope.games.describe import describe_game, routing_from_heard
 from protocolscope.policy import Intervention, Policy, as_policy
 from protocolscope.rollout import Trace, rollout
 from protocolscope.version import __version__
+
+__all__ = ["make_game", "play", "record_episodes", "sample_episodes", "load_episodes",
+           "random_policy_reward", "check_rollout_request", "receiving_agents"]
 
 if TYPE_CHECKING:
     from protocolscope.checkpoint import Checkpoint

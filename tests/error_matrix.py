@@ -434,8 +434,9 @@ def _run(cell: Cell, fx: Fixtures, scratch: Path, become: Any) -> Outcome:
 NOBODY_IMPORTS = ("html.entities", "matplotlib.figure", "matplotlib.backends.backend_agg",
                   "protocolscope.plot", "protocolscope.sweep", "protocolscope.train",
                   "protocolscope.evaluate", "protocolscope.bench", "protocolscope.episodes",
-                  "protocolscope.analysis.analyze", "protocolscope.analysis.html_report",
-                  "protocolscope.analysis.compare", "protocolscope.analysis.channel")
+                  "protocolscope.reports.analyze", "protocolscope.reports.html_report",
+                  "protocolscope.analysis.compare", "protocolscope.analysis.channel",
+                  "protocolscope.reports.runs")
 
 
 @contextlib.contextmanager

@@ -10,10 +10,10 @@ from protocolscope.analysis.compare import (
     cluster_protocols,
     code_agreement,
     compare_protocols,
-    compare_runs,
 )
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.reports.runs import compare_runs
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAINED = ROOT / "trained"

@@ -14,7 +14,6 @@ from protocolscope.analysis import (
     bimodality,
     code_ceiling,
     colour_digit_protocol,
-    colour_digit_value,
     digit_code_table,
     fit_switch_tree,
     map_decoder_accuracy,
@@ -29,6 +28,7 @@ from protocolscope.analysis import (
 )
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.games.colour_digit import colour_digit_value
 
 # --- building episodes by hand --------------------------------------------------------------
 
@@ -402,6 +402,26 @@ def test_colour_digit_value_table() -> None:
     assert colour_digit_value("none", "none") == 0.0
     with pytest.raises(ProtocolscopeError, match="sent1 must be one of"):
         colour_digit_value("parity", "digit")
+
+
+def test_the_game_describes_the_value_table_into_the_record() -> None:
+    """A played Colour-Digit record carries the 16 values (``Game.record_facts``), so
+    ``reveal_value`` reads them without the game; a record without them gives None."""
+    from protocolscope.analysis import reveal_value
+    from protocolscope.games import make_game
+    from protocolscope.games.colour_digit import REVEALS
+    from protocolscope.games.describe import describe_game
+
+    meta = describe_game(make_game("colour-digit"))
+    record = _two_agent_episodes("colour-digit", np.zeros((4, 2, 1), np.uint8),
+                                 {"digits": np.zeros((4, 2), np.int64),
+                                  "colours": np.zeros((4, 2), np.int64)})
+    assert reveal_value(record, "parity", "parity") is None
+    record.meta["facts"] = meta["facts"]
+    for a in REVEALS:
+        for b in REVEALS:
+            assert reveal_value(record, a, b) == colour_digit_value(a, b)
+    assert "facts" not in describe_game(make_game("switch"))
 
 
 def test_an_information_result_is_a_metric_result_too() -> None:

@@ -11,11 +11,10 @@ from protocolscope.analysis.timeline import (
     first_crossing,
     formation_epoch,
     protocol_timeline,
-    snapshot_paths,
-    snapshot_timeline,
 )
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.reports.runs import snapshot_paths, snapshot_timeline
 
 
 def test_formation_epoch_stays_above():

@@ -181,25 +181,8 @@ def test_a_submodule_import_inside_its_own_package_adds_no_init_edge(tmp_path: P
 #: plays a policy (``play``), and the leaf utilities they use
 CONTRACTS = {"protocolscope.episodes", "protocolscope.policy", "protocolscope.play"}
 UTILITIES = {"protocolscope.errors", "protocolscope.storage", "protocolscope.version"}
-#: the analysis modules that still reach past the contracts, and exactly what they reach;
-#: an entry that goes stale (a module no longer needs it) fails the test too, so the list
-#: only shrinks.  The run-directory readers go with one runs reader, the two report modules
-#: (``analyze``, the HTML report: entry points that load checkpoints) with the renames.
-ANALYSIS_EXCEPTIONS = {
-    # colour_digit_value: the game's reward table
-    "protocolscope.analysis.codes": {"protocolscope.games", "protocolscope.games.colour_digit"},
-    # play_switch_policy builds the switch game its scripted policy plays
-    "protocolscope.analysis.switch_tree": {"protocolscope.games"},
-    # compare_runs, snapshot_timeline: the run-directory layout and its snapshots
-    "protocolscope.analysis.compare": {"protocolscope.rundir"},
-    "protocolscope.analysis.timeline": {"protocolscope.checkpoint", "protocolscope.rundir"},
-    # ``protocolscope analyze``: loads, evaluates and samples a checkpoint
-    "protocolscope.analysis.analyze": {"protocolscope.algorithms", "protocolscope.checkpoint",
-                                       "protocolscope.device", "protocolscope.evaluate"},
-    # ``protocolscope report``: run directories, their curves and the sweep's plots
-    "protocolscope.analysis.html_report": {"protocolscope.algorithms", "protocolscope.plot",
-                                           "protocolscope.rundir"},
-}
+#: the layer above analysis: what reads run directories and checkpoints (``reports``)
+REPORTS = "protocolscope.reports"
 _STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 
 
@@ -221,10 +204,19 @@ def test_analysis_imports_only_the_record_the_policy_contract_and_its_siblings()
     for module, edges in graph.items():
         if module.startswith("protocolscope.analysis"):
             outside = {e for e in edges if not e.startswith("protocolscope.analysis")}
-            extra = outside - CONTRACTS - UTILITIES
-            if extra or module in ANALYSIS_EXCEPTIONS:
-                reach[module] = extra
-    assert reach == ANALYSIS_EXCEPTIONS
+            if outside - CONTRACTS - UTILITIES:
+                reach[module] = outside - CONTRACTS - UTILITIES
+    assert reach == {}
+
+
+def test_reports_sit_above_analysis_and_nothing_below_imports_them() -> None:
+    graph = import_graph(PACKAGE)
+    reports = {m for m in graph if m.startswith(REPORTS)}
+    assert {"protocolscope.reports.analyze", "protocolscope.reports.html_report",
+            "protocolscope.reports.runs"} <= reports
+    for module, edges in graph.items():
+        if module not in reports and module != "protocolscope.cli":
+            assert not edges & reports, f"{module} imports {sorted(edges & reports)}"
 
 
 def test_the_record_is_data_only() -> None:
@@ -239,13 +231,21 @@ def test_the_record_is_data_only() -> None:
 
 
 def test_the_old_import_paths_still_work() -> None:
+    import protocolscope.analysis as analysis
+    import protocolscope.analysis.analyze as analyze
+    import protocolscope.analysis.codes as codes
+    import protocolscope.analysis.compare as compare
+    import protocolscope.analysis.html_report as html_report
     import protocolscope.analysis.plugin as plugin
+    import protocolscope.analysis.report as report
+    import protocolscope.analysis.timeline as timeline
     import protocolscope.episodes as episodes
     import protocolscope.games.base as base
     from protocolscope import games, play
     from protocolscope.games import describe
 
-    for module in (episodes, base, plugin):
+    for module in (episodes, base, plugin, analysis, analyze, codes, compare, html_report,
+                   report, timeline):
         for name, where in module.MOVED.items():
             with pytest.warns(DeprecationWarning, match=f"moved to {where}"):
                 found = getattr(module, name)

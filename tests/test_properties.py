@@ -199,8 +199,8 @@ def test_one_agent_silent_the_other_heard():
 def test_a_silent_record_is_described_not_refused(tmp_path):
     """``analyze``'s summary and ``report`` of a record where no message is heard (an
     early checkpoint whose agents end every episode at once) say so instead of failing."""
-    from protocolscope.analysis.analyze import protocol_summary
     from protocolscope.cli import main
+    from protocolscope.reports.analyze import protocol_summary
 
     e, t, n = 4, 3, 2
     ep = Episodes.from_arrays(np.ones((e, t, n), dtype=int), actions=np.zeros((e, t, n), int),

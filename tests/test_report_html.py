@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from protocolscope import TrainConfig, train
-from protocolscope.analysis.html_report import build_report, report_kind
 from protocolscope.cli import main
 from protocolscope.episodes import Episodes
+from protocolscope.reports.html_report import build_report, report_kind
 
 IMG = re.compile(r"<img\b[^>]*\bsrc=\"([^\"]*)\"")
 BROWSERS = ("chromium", "chromium-browser", "google-chrome")

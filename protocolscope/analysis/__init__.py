@@ -1,4 +1,6 @@
-"""Analyses of trained and untrained protocols."""
+"""Analyses of trained and untrained protocols: functions of episode records
+(:mod:`protocolscope.episodes`) and of policies played through :mod:`protocolscope.play`.
+What reads run directories and checkpoints is one layer up, in :mod:`protocolscope.reports`."""
 
 from protocolscope.analysis.activations import (
     Histogram,
@@ -32,9 +34,9 @@ from protocolscope.analysis.codes import (
     DigitCode,
     code_ceiling,
     colour_digit_protocol,
-    colour_digit_value,
     digit_code_table,
     map_decoder_accuracy,
+    reveal_value,
 )
 from protocolscope.analysis.compare import (
     BehaviourAgreement,
@@ -46,10 +48,8 @@ from protocolscope.analysis.compare import (
     code_agreement,
     compare_behaviour,
     compare_protocols,
-    compare_runs,
     sender_code,
 )
-from protocolscope.analysis.html_report import Report, build_report, write_report
 from protocolscope.analysis.information import (
     InformationResult,
     message_state_information,
@@ -100,8 +100,8 @@ from protocolscope.analysis.timeline import (
     first_crossing,
     formation_epoch,
     protocol_timeline,
-    snapshot_timeline,
 )
+from protocolscope.errors import moved_names
 
 __all__ = [
     "METRICS",
@@ -125,7 +125,6 @@ __all__ = [
     "ProtocolClusters",
     "ProtocolComparison",
     "ProtocolMetrics",
-    "Report",
     "SenderCode",
     "SwitchTree",
     "Timeline",
@@ -133,7 +132,6 @@ __all__ = [
     "bag_of_symbols_disentanglement",
     "bimodality",
     "bosdis_score",
-    "build_report",
     "capacity_convergence",
     "causal_influence",
     "channel_capacity",
@@ -143,10 +141,8 @@ __all__ = [
     "code_agreement",
     "code_ceiling",
     "colour_digit_protocol",
-    "colour_digit_value",
     "communication_report",
     "compare_protocols",
-    "compare_runs",
     "conditional_mutual_information",
     "context_independence",
     "context_independence_score",
@@ -176,9 +172,9 @@ __all__ = [
     "positional_disentanglement",
     "protocol_metrics",
     "protocol_timeline",
+    "reveal_value",
     "sender_code",
     "signalling_information",
-    "snapshot_timeline",
     "speaker_consistency",
     "switch_decisions",
     "switch_features",
@@ -187,5 +183,14 @@ __all__ = [
     "topsim_score",
     "used_activations",
     "used_message_mask",
-    "write_report",
 ]
+
+#: names that moved up to :mod:`protocolscope.reports` (they read run directories), and a
+#: fact of a game's rules that moved to the game
+MOVED = {"Report": "protocolscope.reports.html_report",
+         "build_report": "protocolscope.reports.html_report",
+         "write_report": "protocolscope.reports.html_report",
+         "compare_runs": "protocolscope.reports.runs",
+         "snapshot_timeline": "protocolscope.reports.runs",
+         "colour_digit_value": "protocolscope.games.colour_digit"}
+__getattr__ = moved_names(__name__, MOVED)

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
-from protocolscope.errors import require
+from protocolscope.errors import moved_names, require
 
 if TYPE_CHECKING:  # matplotlib is imported lazily: only the plots need it
     from matplotlib.axes import Axes
@@ -410,52 +410,14 @@ def colour_digit_protocol(
     )
 
 
-#: what a Colour-Digit sender's message can reveal about it (:func:`colour_digit_value`)
-REVEALS = ("none", "colour", "parity", "both")
-
-
-def colour_digit_value(sent0: str, sent1: str) -> float:
-    """Best normalised Colour-Digit reward when agent 0's message reveals ``sent0`` about
-    it and agent 1's reveals ``sent1`` (each one of ``"none"``, ``"colour"``, ``"parity"``,
-    ``"both"``, the verdicts of :func:`colour_digit_protocol`).
-
-    Each agent's reward term depends only on its own action, so the best joint policy
-    lets each agent pick, for every combination of what it sees (its colour and parity)
-    and what it is told, the action with the higher reward summed over the worlds it
-    cannot tell apart.  The 16 worlds (two colours, two parities per agent) are equally
-    likely; the reward is the game's own ``colour_digit_reward`` and the result is
-    divided by the oracle's (``ORACLE_REWARD``, 4).  Both agents sending their parity
-    give 1.0 (the optimal protocol), both sending their colour 0.5, one of each 0.75,
-    silence 0.
-    """
-    import torch
-
-    from protocolscope.games.colour_digit import ORACLE_REWARD, colour_digit_reward
-
-    for name, sent in (("sent0", sent0), ("sent1", sent1)):
-        require(sent in REVEALS, f"{name} must be one of {', '.join(REVEALS)}, got {sent!r}")
-    # worlds: columns (colour, parity) of agent 0, then of agent 1
-    worlds = torch.cartesian_prod(*[torch.tensor([0, 1])] * 4)
-    colours, digits = worlds[:, [0, 2]], worlds[:, [1, 3]]
-
-    def told(partner: int, sent: str) -> torch.Tensor:
-        keep = {"none": [], "colour": [0], "parity": [1], "both": [0, 1]}[sent]
-        return worlds[:, [2 * partner + k for k in keep]]
-
-    def reward_if(agent: int, u: int) -> torch.Tensor:
-        # the other agent's action is held at 0: its reward term does not depend on ours
-        acts = torch.zeros(len(worlds), 2, dtype=torch.long)
-        acts[:, agent] = u
-        return colour_digit_reward(acts, colours, digits)
-
-    actions = torch.zeros(len(worlds), 2, dtype=torch.long)
-    for agent, partner, sent in ((0, 1, sent1), (1, 0, sent0)):
-        info = torch.cat([worlds[:, 2 * agent:2 * agent + 2], told(partner, sent)], dim=1)
-        value = torch.stack([reward_if(agent, 0), reward_if(agent, 1)], dim=1)
-        for key in info.unique(dim=0):
-            rows = (info == key).all(dim=1)
-            actions[rows, agent] = int(value[rows].sum(0).argmax())
-    return float(colour_digit_reward(actions, colours, digits).mean()) / ORACLE_REWARD
+def reveal_value(episodes: Episodes, sent0: str, sent1: str) -> float | None:
+    """The best normalised reward when agent 0's message reveals ``sent0`` and agent 1's
+    ``sent1`` (verdicts of :func:`colour_digit_protocol`), as the game described it into
+    the record (``meta["facts"]["reveal_values"]``, from
+    :func:`protocolscope.games.colour_digit.colour_digit_value`); None for a record without
+    that table (one written before it was recorded, another game)."""
+    table = episodes.meta.get("facts", {}).get("reveal_values")
+    return None if table is None else float(table[f"{sent0},{sent1}"])
 
 
 def mnist_protocol_view(episodes: Episodes) -> tuple[list[str], dict, dict]:
@@ -488,12 +450,19 @@ def mnist_protocol_view(episodes: Episodes) -> tuple[list[str], dict, dict]:
                 "verdict": proto.verdict, "parity_accuracy": proto.parity_accuracy,
                 "colour_accuracy": proto.colour_accuracy}
             figures[f"colour_digit_protocol_agent{proto.agent + 1}.png"] = proto.plot()
-        value = colour_digit_value(protos[0].verdict, protos[1].verdict)
-        lines.append(f"These two protocols are worth at most {value:.2f} of the oracle's "
-                     "reward (1.00: both send their parity)")
-        metrics["colour_digit_value"] = value
+        value = reveal_value(episodes, protos[0].verdict, protos[1].verdict)
+        if value is not None:
+            lines.append(f"These two protocols are worth at most {value:.2f} of the oracle's "
+                         "reward (1.00: both send their parity)")
+            metrics["colour_digit_value"] = value
     return lines, metrics, figures
 
 
 #: the paper-specific protocol views of this module, by game (``protocolscope analyze``)
 PROTOCOL_VIEWS = {name: mnist_protocol_view for name in MNIST_GAMES}
+
+
+#: the value of a pair of verdicts is a fact of the game's rules (it describes it into the
+#: record, :func:`reveal_value`)
+MOVED = dict.fromkeys(("colour_digit_value", "REVEALS"), "protocolscope.games.colour_digit")
+__getattr__ = moved_names(__name__, MOVED)

@@ -7,18 +7,16 @@ messages, the two say the same thing in the same contexts.  :func:`compare_proto
 that relabelling (and, for several senders, which sender of one record plays which of the
 other) and measures the agreement under it against the agreement the same relabelling
 would reach by chance; :func:`cluster_protocols` groups many records (seeds, methods) by
-protocol, and :func:`compare_runs` does both for checkpoints, run directories or ``.npz``
-records.  Nothing here names a game: every record is read through ``Episodes.features``,
-``Episodes.received_from`` and ``Episodes.messages``.
+protocol (:func:`protocolscope.reports.runs.compare_runs` does both for checkpoints, run
+directories or ``.npz`` records).  Nothing here names a game: every record is read
+through ``Episodes.features``, ``Episodes.received_from`` and ``Episodes.messages``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -28,8 +26,7 @@ from scipy.optimize import linear_sum_assignment
 from protocolscope.analysis.metrics import check_agent, heard_mask, sent_mask
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
-from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.play import load_episodes
+from protocolscope.errors import moved_names, require
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -564,56 +561,6 @@ def _check_threshold(threshold: float) -> None:
             and 0 < threshold <= 1, f"threshold must be in (0, 1], got {threshold!r}")
 
 
-def compare_runs(
-    paths: Sequence[str | Path],
-    n_episodes: int = 1000,
-    seed: int = 0,
-    names: Sequence[str] | None = None,
-    **kwargs: Any,
-) -> ProtocolClusters:
-    """:func:`cluster_protocols` of checkpoints, run directories or ``.npz`` records.
-
-    Each path is read with :func:`protocolscope.play.load_episodes` (checkpoints are
-    sampled greedily, ``n_episodes`` with ``seed``, on the held-out split).
-
-    Parameters
-    ----------
-    paths : sequence of path
-    n_episodes, seed : int
-    names : sequence of str, optional
-        Names of the records (default: each path's directory name, or file stem).
-    **kwargs
-        Passed on to :func:`cluster_protocols`.
-
-    Returns
-    -------
-    ProtocolClusters
-    """
-    require(len(paths) >= 1, "compare_runs needs at least one path")
-    if names is None:
-        names = [_record_name(Path(p)) for p in paths]
-    require(len(names) == len(paths), "one name per path")
-    require(len(set(names)) == len(names), f"record names must differ, got {list(names)}")
-    records = {n: load_episodes(p, n_episodes=n_episodes, seed=seed)
-               for n, p in zip(names, paths, strict=True)}
-    games = {ep.game for ep in records.values()}
-    require(len(games) == 1, f"these records are of different games: {', '.join(sorted(games))}")
-    clusters = cluster_protocols(records, **kwargs)
-    eps = list(records.values())
-    behaviour = {}
-    for i in range(len(eps)):
-        for j in range(i + 1, len(eps)):
-            try:  # records read from .npz files need not be the same episodes
-                behaviour[i, j] = compare_behaviour(eps[i], eps[j], seed=seed,
-                                                    threshold=clusters.threshold)
-            except ProtocolscopeError:
-                continue
-    return dataclasses.replace(clusters, behaviour=behaviour)
-
-
-def _record_name(path: Path) -> str:
-    from protocolscope.rundir import CHECKPOINT_FILE
-
-    if path.is_dir() or path.name == CHECKPOINT_FILE:
-        return (path if path.is_dir() else path.parent).name
-    return path.stem
+#: run-directory readers moved to the layer above (:mod:`protocolscope.reports.runs`)
+MOVED = {"compare_runs": "protocolscope.reports.runs"}
+__getattr__ = moved_names(__name__, MOVED)

@@ -32,7 +32,7 @@ from torch import Tensor
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
-from protocolscope.play import play, record_episodes
+from protocolscope.play import make_game, play, record_episodes
 from protocolscope.policy import Policy
 
 if TYPE_CHECKING:  # matplotlib is imported lazily: only the plot needs it
@@ -394,8 +394,6 @@ def play_switch_policy(
         With ``method="scripted"``, ``messages_raw`` equal to the bits and zero ``q_values``;
         the mean reward is ``episodes.episode_reward.mean()``.
     """
-    from protocolscope.games import make_game
-
     require(isinstance(n_episodes, int) and n_episodes > 0,
             f"episodes must be a positive integer, got {n_episodes!r}")
     options = {"n_agents": n_agents} if n_steps is None else {"n_agents": n_agents,

@@ -1,8 +1,9 @@
 """Protocols over training: when did the protocol form, and did it stay?
 
 A run trained with ``--snapshot-every N`` keeps an inference-only checkpoint every ``N``
-epochs in ``RUN/snapshots/``.  :func:`snapshot_timeline` samples greedy episodes of each
-(and of the final checkpoint), and :func:`protocol_timeline` measures on each record
+epochs in ``RUN/snapshots/``.  :func:`protocolscope.reports.runs.snapshot_timeline` samples
+greedy episodes of each (and of the final checkpoint), and :func:`protocol_timeline`
+measures on each record
 
 * ``message_entropy``: bits of the heard messages
   (:func:`~protocolscope.analysis.metrics.message_entropy`);
@@ -24,10 +25,8 @@ lowest agreement with the final protocol from then on.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -41,7 +40,7 @@ from protocolscope.analysis.metrics import (
 )
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
-from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.errors import ProtocolscopeError, moved_names, require
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -49,7 +48,6 @@ if TYPE_CHECKING:
 METRICS = ("message_entropy", "signalling", "listening", "agreement_with_final")
 #: a metric other than the agreement has formed once it reaches this fraction of its final value
 FRACTION = 0.9
-_SNAPSHOT = re.compile(r"epoch(\d+)\.pt$")
 
 
 def first_crossing(epochs: ArrayLike, values: ArrayLike, threshold: float) -> int | None:
@@ -265,70 +263,7 @@ def protocol_timeline(
                     curve=curve_arrays)
 
 
-def snapshot_files(run_dir: str | Path) -> list[tuple[int, Path]]:
-    """``(epoch, path)`` of each snapshot of a run in epoch order (empty without any)."""
-    from protocolscope.rundir import SNAPSHOT_DIR
-
-    found = []
-    for path in sorted((Path(run_dir) / SNAPSHOT_DIR).glob("epoch*.pt")):
-        match = _SNAPSHOT.search(path.name)
-        if match:
-            found.append((int(match.group(1)), path))
-    return found
-
-
-def snapshot_paths(run_dir: str | Path) -> list[tuple[int, Path]]:
-    """``(epoch, path)`` of each snapshot of a run, and of its final checkpoint when that
-    is later than the last snapshot, in epoch order."""
-    from protocolscope.checkpoint import read_checkpoint_file
-    from protocolscope.rundir import CHECKPOINT_FILE
-
-    run = Path(run_dir)
-    require(run.is_dir(), f"{run}: no such run directory")
-    found = snapshot_files(run)
-    require(found, f"{run}: no snapshots (train with --snapshot-every N to keep them)")
-    final = run / CHECKPOINT_FILE
-    if final.is_file():
-        epoch = int(read_checkpoint_file(final)["epoch"])
-        if epoch > found[-1][0]:
-            found.append((epoch, final))
-    return found
-
-
-def run_curve(run_dir: str | Path) -> dict[str, NDArray[np.float64]]:
-    """The run's ``metrics.csv`` as arrays by column (:func:`protocolscope.rundir.read_curve`;
-    empty when it has none)."""
-    from protocolscope.rundir import read_curve
-
-    return read_curve(run_dir)
-
-
-def snapshot_timeline(
-    run_dir: str | Path,
-    n_episodes: int = 500,
-    seed: int = 0,
-    **kwargs: Any,
-) -> Timeline:
-    """:func:`protocol_timeline` of a run's snapshots (``--snapshot-every``).
-
-    Each snapshot (and the final checkpoint, when later) is sampled greedily,
-    ``n_episodes`` episodes with ``seed`` on the held-out split; the learning curve
-    comes from ``metrics.csv``.
-
-    Parameters
-    ----------
-    run_dir : path
-    n_episodes, seed : int
-    **kwargs
-        Passed on to :func:`protocol_timeline` (``thresholds``, ``fraction`` ...).
-
-    Returns
-    -------
-    Timeline
-    """
-    from protocolscope.checkpoint import load_checkpoint
-    from protocolscope.play import sample_episodes
-
-    records = [(epoch, sample_episodes(load_checkpoint(path), n_episodes=n_episodes, seed=seed))
-               for epoch, path in snapshot_paths(run_dir)]
-    return protocol_timeline(records, curve=run_curve(run_dir), **kwargs)
+#: run-directory readers moved to the layer above (:mod:`protocolscope.reports.runs`)
+MOVED = dict.fromkeys(("snapshot_files", "snapshot_paths", "snapshot_timeline", "run_curve"),
+                      "protocolscope.reports.runs")
+__getattr__ = moved_names(__name__, MOVED)

@@ -175,6 +175,12 @@ class Game(ABC):
         return {k: v for k, v in batch.state.items()
                 if k != "messages" and v.dim() >= 1 and v.shape[0] == batch.size}
 
+    def record_facts(self) -> dict[str, Any]:
+        """Facts about the game's rules that analyses of its records may need, as plain
+        JSON values; a record keeps them in ``meta["facts"]`` so reading it never needs the
+        game.  The default: none."""
+        return {}
+
     def state_specs(self) -> tuple[StateSpec, ...]:
         """What :meth:`record_state` holds.  The default reads it off a one-episode batch."""
         state = self.record_state(self.reset(1, torch.Generator().manual_seed(0), "test"))

@@ -18,6 +18,8 @@ the colour reaches 2 (half); no communication gets 0.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -36,6 +38,52 @@ def colour_digit_reward(actions: Tensor, colours: Tensor, digits: Tensor) -> Ten
     big = 1 - 2 * ((actions + colours + other_parity) % 2)
     small = 1 - 2 * ((actions + parity + other_colour) % 2)
     return (2 * big + small).sum(dim=1).float()
+
+
+#: what a Colour-Digit sender's message can reveal about it (:func:`colour_digit_value`)
+REVEALS = ("none", "colour", "parity", "both")
+
+
+def colour_digit_value(sent0: str, sent1: str) -> float:
+    """Best normalised Colour-Digit reward when agent 0's message reveals ``sent0`` about
+    it and agent 1's reveals ``sent1`` (each one of ``"none"``, ``"colour"``, ``"parity"``,
+    ``"both"``, the verdicts of
+    :func:`protocolscope.analysis.codes.colour_digit_protocol`).
+
+    Each agent's reward term depends only on its own action, so the best joint policy
+    lets each agent pick, for every combination of what it sees (its colour and parity)
+    and what it is told, the action with the higher reward summed over the worlds it
+    cannot tell apart.  The 16 worlds (two colours, two parities per agent) are equally
+    likely; the reward is the game's own ``colour_digit_reward`` and the result is
+    divided by the oracle's (``ORACLE_REWARD``, 4).  Both agents sending their parity
+    give 1.0 (the optimal protocol), both sending their colour 0.5, one of each 0.75,
+    silence 0.
+    """
+    for name, sent in (("sent0", sent0), ("sent1", sent1)):
+        require(sent in REVEALS, f"{name} must be one of {', '.join(REVEALS)}, got {sent!r}")
+    # worlds: columns (colour, parity) of agent 0, then of agent 1
+    worlds = torch.cartesian_prod(*[torch.tensor([0, 1])] * 4)
+    colours, digits = worlds[:, [0, 2]], worlds[:, [1, 3]]
+
+    def told(partner: int, sent: str) -> torch.Tensor:
+        keep = {"none": [], "colour": [0], "parity": [1], "both": [0, 1]}[sent]
+        return worlds[:, [2 * partner + k for k in keep]]
+
+    def reward_if(agent: int, u: int) -> torch.Tensor:
+        # the other agent's action is held at 0: its reward term does not depend on ours
+        acts = torch.zeros(len(worlds), 2, dtype=torch.long)
+        acts[:, agent] = u
+        return colour_digit_reward(acts, colours, digits)
+
+    actions = torch.zeros(len(worlds), 2, dtype=torch.long)
+    for agent, partner, sent in ((0, 1, sent1), (1, 0, sent0)):
+        info = torch.cat([worlds[:, 2 * agent:2 * agent + 2], told(partner, sent)], dim=1)
+        value = torch.stack([reward_if(agent, 0), reward_if(agent, 1)], dim=1)
+        for key in info.unique(dim=0):
+            rows = (info == key).all(dim=1)
+            actions[rows, agent] = int(value[rows].sum(0).argmax())
+    return float(colour_digit_reward(actions, colours, digits).mean()) / ORACLE_REWARD
+
 
 
 class ColourDigit(TwoAgentMnistGame):
@@ -90,6 +138,11 @@ class ColourDigit(TwoAgentMnistGame):
 
     def oracle_reward(self) -> float:
         return ORACLE_REWARD
+
+    def record_facts(self) -> dict[str, Any]:
+        # what each pair of verdicts is worth, for the analyses of a record (16 entries)
+        return {"reveal_values": {f"{a},{b}": colour_digit_value(a, b)
+                                  for a in REVEALS for b in REVEALS}}
 
     def state_specs(self) -> tuple[StateSpec, ...]:
         return (*super().state_specs(),

@@ -64,11 +64,14 @@ def routing_from_heard(heard: np.ndarray, alive: np.ndarray) -> np.ndarray:
 
 def describe_game(game: Game) -> dict[str, Any]:
     """The game's description as a record's ``meta`` keeps it (plain JSON values):
-    ``feature_specs``, ``state_specs`` and ``hidden_features``."""
+    ``feature_specs``, ``state_specs``, ``hidden_features`` and, where the game has any,
+    ``facts`` (``Game.record_facts``)."""
     features = game.feature_specs()
-    return {"feature_specs": [_plain_spec(s) for s in features],
-            "state_specs": [_plain_spec(s) for s in game.state_specs()],
-            "hidden_features": [s.name for s in features if not s.observed]}
+    described = {"feature_specs": [_plain_spec(s) for s in features],
+                 "state_specs": [_plain_spec(s) for s in game.state_specs()],
+                 "hidden_features": [s.name for s in features if not s.observed]}
+    facts = game.record_facts() if hasattr(game, "record_facts") else {}
+    return {**described, "facts": facts} if facts else described
 
 
 def _plain_spec(spec: Any) -> dict[str, Any]:
