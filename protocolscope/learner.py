@@ -147,6 +147,10 @@ class Learner:
         self.algorithm.sync_target(self.net)
 
     # -------------------------------------------------------------- checkpoints
+    def member_network(self, k: int) -> Any:
+        """Run k's online network alone, a copy (no optimiser state: what plays)."""
+        return member_network(self.net, k)
+
     def member(self, k: int) -> tuple[Any, Any, _StateDict]:
         """Run k alone: (online network, its extra networks, optimiser state) copies."""
         online = member_network(self.net, k)

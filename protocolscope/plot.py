@@ -10,6 +10,7 @@ is a matplotlib ``Figure`` built without pyplot.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,11 +101,18 @@ def plot_runs(paths: Iterable[str | Path], metric: str = "test_normalised") -> P
     """Mean +- std bands over seeds of ``metric`` for the runs (or sweeps) at ``paths``."""
     from matplotlib.figure import Figure
 
-    require(metric in METRICS, f"unknown metric {metric!r}; choose one of {', '.join(METRICS)}")
     runs = [load_run(p) for p in expand_run_dirs(paths)]
+    tracked = {k for run in runs for r in run.rows for k in r} - set(METRICS_FIELDS)
+    require(metric in METRICS or metric in tracked,
+            f"unknown metric {metric!r}; choose one of {', '.join(METRICS)}"
+            + (f" or a tracked one: {', '.join(sorted(tracked))}" if tracked else ""))
+
+    def has(row: dict[str, float]) -> bool:  # a tracked metric that did not apply is NaN
+        return metric in row and math.isfinite(row[metric])
+
     # a run from before validation (or with valid_episodes = 0) has no valid_* values
-    skipped = tuple(run.path for run in runs if not any(metric in r for r in run.rows))
-    runs = [RunCurve(run.path, run.config, [r for r in run.rows if metric in r])
+    skipped = tuple(run.path for run in runs if not any(has(r) for r in run.rows))
+    runs = [RunCurve(run.path, run.config, [r for r in run.rows if has(r)])
             for run in runs if run.path not in skipped]
     require(runs, f"none of the runs has a {metric} value yet (no evaluation in any "
                   "metrics.csv, or none with that column)")

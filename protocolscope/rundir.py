@@ -26,6 +26,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import os
 import socket
 import sys
@@ -202,30 +203,53 @@ def segments(record: dict[str, Any]) -> list[dict[str, Any]]:
 # ----------------------------------------------------------------- metrics.csv
 
 
-def metrics_line(row: dict[str, float]) -> str:
-    """One ``metrics.csv`` line; an absent optional value is left empty."""
+def extra_columns(rows: Iterable[dict[str, float]]) -> list[str]:
+    """The columns of ``rows`` beyond :data:`METRICS_FIELDS` (the metrics tracked with
+    ``--track-metrics``), in the order they first appear."""
+    found: dict[str, None] = {}
+    for row in rows:
+        found.update((k, None) for k in row if k not in METRICS_FIELDS)
+    return list(found)
+
+
+def metrics_line(row: dict[str, float], extra: Iterable[str] = ()) -> str:
+    """One ``metrics.csv`` line; an absent optional value or a NaN tracked one is left
+    empty."""
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow(
-        [row["epoch"]] + [f"{row[k]:.9g}" if k in row else "" for k in METRICS_FIELDS[1:]])
+        [row["epoch"]] + [f"{row[k]:.9g}" if k in row else "" for k in METRICS_FIELDS[1:]]
+        + ["" if not np.isfinite(row.get(k, np.nan)) else f"{row[k]:.9g}" for k in extra])
     return buf.getvalue()
 
 
 def write_metrics(directory: Path, rows: list[dict[str, float]]) -> None:
-    """``DIR/metrics.csv`` with its header and ``rows``, atomically."""
-    atomic_write_text(directory / METRICS_FILE, ",".join(METRICS_FIELDS) + "\n"
-                      + "".join(metrics_line(r) for r in rows))
+    """``DIR/metrics.csv`` with its header and ``rows`` (their tracked columns after the
+    fixed ones), atomically."""
+    extra = extra_columns(rows)
+    atomic_write_text(directory / METRICS_FILE, ",".join([*METRICS_FIELDS, *extra]) + "\n"
+                      + "".join(metrics_line(r, extra) for r in rows))
 
 
 def append_metrics(directory: Path, row: dict[str, float]) -> None:
-    """One row more: one write, fsync'ed; a failed write leaves no torn line."""
-    append_line(directory / METRICS_FILE, metrics_line(row))
+    """One row more: one write, fsync'ed; a failed write leaves no torn line.  A row with
+    a tracked column the file lacks (the first tracked row) rewrites the file, atomically,
+    with that column added."""
+    path = directory / METRICS_FILE
+    with open(path, encoding="utf-8") as fh:
+        header = next(csv.reader(fh), [])
+    extra = header[len(METRICS_FIELDS):]
+    if any(k not in METRICS_FIELDS and k not in extra for k in row):
+        write_metrics(directory, [*read_metrics(path), row])
+    else:
+        append_line(path, metrics_line(row, extra))
 
 
 def read_curve(path: str | Path) -> dict[str, np.ndarray]:
     """A ``metrics.csv`` (or a run directory's) as arrays by column: the columns every row
     has (an older file has no validation columns; a run without validation leaves them
-    empty); {} for a missing or empty file.  The one learning-curve reader of
-    ``protocolscope plot``, the timeline, the report and the analysis scripts."""
+    empty) and the tracked ones (NaN where a row has no value); {} for a missing or empty
+    file.  The one learning-curve reader of ``protocolscope plot``, the timeline, the
+    report and the analysis scripts."""
     path = Path(path)
     if path.is_dir():
         path = path / METRICS_FILE
@@ -233,25 +257,32 @@ def read_curve(path: str | Path) -> dict[str, np.ndarray]:
         return {}
     rows = read_metrics(path)
     keys = [k for k in METRICS_FIELDS if rows and all(k in r for r in rows)]
-    return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in keys}
+    curve = {k: np.array([r[k] for r in rows], dtype=np.float64) for k in keys}
+    curve.update({k: np.array([r.get(k, np.nan) for r in rows], dtype=np.float64)
+                  for k in extra_columns(rows)})
+    return curve
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:
     """Rows of a ``metrics.csv``; a torn last line (a crash mid-write) is dropped.
 
-    A row has every :data:`REQUIRED_METRICS` key, and the :data:`OPTIONAL_METRICS` keys
-    that its file has and its line fills.
+    A row has every :data:`REQUIRED_METRICS` key, the :data:`OPTIONAL_METRICS` keys that
+    its file has and its line fills, and every tracked column of its file (NaN where
+    empty).
     """
     rows = []
     with open(path, encoding="utf-8") as fh:
-        for rec in csv.DictReader(fh):
+        reader = csv.DictReader(fh)
+        extra = [k for k in reader.fieldnames or () if k not in METRICS_FIELDS]
+        for rec in reader:
             try:
                 row = {k: float(rec[k]) for k in REQUIRED_METRICS}
                 row.update({k: float(rec[k]) for k in OPTIONAL_METRICS if rec.get(k)})
+                row.update({k: float(rec[k]) if rec[k] else math.nan for k in extra})
             except (TypeError, ValueError, KeyError):
                 continue
-            if any(k in rec and rec[k] is None for k in OPTIONAL_METRICS):
-                continue  # torn within the optional columns
+            if any(k in rec and rec[k] is None for k in (*OPTIONAL_METRICS, *extra)):
+                continue  # torn within the optional or tracked columns
             row["epoch"] = int(row["epoch"])
             rows.append(row)
     return rows
@@ -445,7 +476,7 @@ def open_summary_writer(summary_writer: Any, out: Path, purge_step: int) -> Any:
 
 def log_scalars(writer: Any, row: dict[str, float]) -> None:
     """A ``metrics.csv`` row's values as TensorBoard scalars at its epoch."""
-    for key in METRICS_FIELDS[1:]:
+    for key in [*METRICS_FIELDS[1:], *extra_columns([row])]:
         if key in row:
             writer.add_scalar(key, row[key], row["epoch"])
     writer.flush()

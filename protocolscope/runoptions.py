@@ -41,7 +41,7 @@ class RunOptions:
         Train even when the estimated peak memory exceeds the available memory.
     track_metrics : str
         Comma-separated names of registered protocol metrics to measure at every
-        evaluation into ``RUN/tracked_metrics.csv`` ("": none;
+        evaluation into columns of ``RUN/metrics.csv`` ("": none;
         :mod:`protocolscope.analysis.tracking`).
     track_episodes : int
         Greedy held-out episodes each tracked measurement plays.
@@ -68,7 +68,7 @@ class RunOptions:
         "flag": "--track-metrics", "metavar": "NAMES",
         "help": "at every evaluation, measure these protocol metrics (comma-separated: "
                 "message_entropy, signalling_information, ...) on greedy episodes into "
-                "DIR/tracked_metrics.csv"})
+                "columns of DIR/metrics.csv"})
     track_episodes: int = field(default=200, metadata={
         "flag": "--track-episodes", "metavar": "N",
         "help": "episodes each --track-metrics measurement plays (default: {default})"})

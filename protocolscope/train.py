@@ -221,7 +221,11 @@ def _tracker(options: RunOptions) -> Any:
         return None
     from protocolscope.analysis.tracking import MetricTracker, parse_names
 
-    return MetricTracker(parse_names(options.track_metrics), options.track_episodes)
+    names = parse_names(options.track_metrics)
+    require(not set(names) & set(METRICS_FIELDS),
+            f"--track-metrics: {', '.join(sorted(set(names) & set(METRICS_FIELDS)))} is a "
+            "column of metrics.csv already; register the metric under another name")
+    return MetricTracker(names, options.track_episodes)
 
 
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
@@ -234,11 +238,6 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
     config = configs[0]
     torch.set_num_threads(config.threads)
     runs = _start(configs, outs, resume)
-    if tracker is not None:
-        from protocolscope.analysis.tracking import TRACKED_FILE, truncate
-
-        for out in outs:  # a resume drops the rows past its checkpoint; a new run starts anew
-            truncate(out, runs.epoch) if resume else (out / TRACKED_FILE).unlink(missing_ok=True)
     every = max(1, math.ceil(options.checkpoint_every / config.eval_every)) * config.eval_every
     bar = _progress_bar(config, len(configs), runs.epoch, quiet, progress)
     writers = [rundir.open_summary_writer(summary_writer, out, runs.epoch + 1)
@@ -253,9 +252,9 @@ def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
         done = epoch + 1
         if done % config.eval_every == 0 or done == config.epochs:
             rows = _evaluation(runs, done, wall)
-            _log(runs, rows, writers, options.snapshot_every, bar)
             if tracker is not None:
                 _track(runs, rows, tracker)
+            _log(runs, rows, writers, options.snapshot_every, bar)
         overdue = _stop.is_set() or _clock() - last_save >= options.checkpoint_seconds
         if outs[0] is not None and (done % every == 0 or done == config.epochs or overdue):
             _checkpoint(runs, done, wall())
@@ -459,14 +458,14 @@ def _log(runs: _Runs, rows: list[dict | None], writers: list[Any], snapshot_ever
 
 
 def _track(runs: _Runs, rows: list[dict | None], tracker: Any) -> None:
-    """Each live run's tracked metrics after this evaluation (its own episodes' seed)."""
+    """Each live run's tracked metrics after this evaluation (its own episodes' seed), into
+    its row: ``metrics.csv`` keeps them in columns after the fixed ones."""
     for k, row in enumerate(rows):
         if row is None or runs.outs[k] is None:
             continue
         config = runs.configs[k]
-        values = tracker.measure(config, runs.member(k)[0], runs.game,
-                                 config.seed + EVAL_SEED_OFFSET)
-        tracker.append(runs.outs[k], row["epoch"], values)
+        row.update(tracker.measure(config, runs.learner.member_network(k), runs.game,
+                                   config.seed + EVAL_SEED_OFFSET))
 
 
 def _checkpoint(runs: _Runs, done: int, wall: float) -> None:

@@ -106,6 +106,9 @@ class Timeline(Readable):
         The lowest ``agreement_with_final`` from ``formed_epoch`` on (NaN if never formed).
     curve : dict of str to numpy.ndarray
         The run's learning curve (``epoch``, ``test_normalised``, ...), empty without one.
+    tracked : dict of str to numpy.ndarray
+        The metrics tracked during training (``--track-metrics``): ``epoch`` and one
+        column per result key (NaN where it did not apply); empty without any.
     """
 
     epochs: NDArray[np.int64]
@@ -116,13 +119,18 @@ class Timeline(Readable):
     formed_epoch: int | None
     stability: float
     curve: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    tracked: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+
+    def tracked_keys(self) -> list[str]:
+        """The tracked result keys, without their ``:baseline`` columns."""
+        return [k for k in self.tracked if k != "epoch" and not k.endswith(":baseline")]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable values (NaN becomes None)."""
         return plain({"epochs": self.epochs, "metrics": self.metrics,
                       "thresholds": self.thresholds, "formed": self.formed,
                       "first_reached": self.first_reached, "formed_epoch": self.formed_epoch,
-                      "stability": self.stability})
+                      "stability": self.stability, "tracked": self.tracked})
 
     def to_text(self) -> str:
         """One line per metric: threshold, first reached, formed."""
@@ -133,6 +141,17 @@ class Timeline(Readable):
         for name in self.thresholds:
             lines.append(f"  {name}: threshold {self.thresholds[name]:.3f}, first reached "
                          f"{self.first_reached[name]}, formed {self.formed[name]}")
+        if self.tracked_keys():
+            lines.append(f"tracked during training ({len(self.tracked['epoch'])} evaluations):")
+        for key in self.tracked_keys():
+            values, epochs = self.tracked[key], self.tracked["epoch"]
+            ok = np.isfinite(values)
+            if not ok.any():
+                lines.append(f"  {key}: never applied")
+                continue
+            best = int(np.nanargmax(values))
+            lines.append(f"  {key}: last {values[ok][-1]:.3f} (epoch {int(epochs[ok][-1])}), "
+                         f"highest {values[best]:.3f} (epoch {int(epochs[best])})")
         return "\n".join(lines)
 
     def plot(self) -> Figure:
@@ -157,6 +176,9 @@ class Timeline(Readable):
             values = self.metrics[name]
             if np.isfinite(values).any():
                 axes[1].plot(self.epochs, values, marker="o", ms=3, color=colour, label=name)
+        for key in self.tracked_keys():  # every evaluation, not only the snapshots
+            axes[1].plot(self.tracked["epoch"], self.tracked[key], lw=1, ls="--", alpha=0.8,
+                         label=f"{key} (tracked)")
         axes[1].set_ylabel("bits")
         axes[1].legend(fontsize=7)
         axes[2].plot(self.epochs, self.metrics["agreement_with_final"], marker="o", ms=3,
@@ -211,6 +233,7 @@ def protocol_timeline(
     fraction: float = FRACTION,
     n_shuffles: int = 5,
     seed: int = 0,
+    tracked: Mapping[str, ArrayLike] | None = None,
 ) -> Timeline:
     """Metrics of a protocol at successive epochs, and when each reached its threshold.
 
@@ -227,6 +250,8 @@ def protocol_timeline(
     n_shuffles : int, default 5
         Permutations behind each baseline.
     seed : int, default 0
+    tracked : mapping of str to array_like, optional
+        Metrics tracked during training (``epoch`` and one column per key), shown beside.
 
     Returns
     -------
@@ -258,9 +283,11 @@ def protocol_timeline(
     else:
         stability = float(metrics["agreement_with_final"][epochs >= formed_epoch].min())
     curve_arrays = {k: np.asarray(v, dtype=np.float64) for k, v in (curve or {}).items()}
+    tracked_arrays = {k: np.asarray(v, dtype=np.float64) for k, v in (tracked or {}).items()}
+    require(not tracked_arrays or "epoch" in tracked_arrays, "tracked metrics need an epoch column")
     return Timeline(epochs=epochs, metrics=metrics, thresholds=limits, formed=formed,
                     first_reached=first, formed_epoch=formed_epoch, stability=stability,
-                    curve=curve_arrays)
+                    curve=curve_arrays, tracked=tracked_arrays)
 
 
 #: run-directory readers moved to the layer above (:mod:`protocolscope.reports.runs`)

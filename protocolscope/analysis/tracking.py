@@ -3,29 +3,20 @@
 At every evaluation :func:`protocolscope.train.train` hands each run's network to a
 :class:`MetricTracker`, which plays ``episodes`` greedy held-out episodes with it (the
 evaluation's seed), measures the named metrics of the registry
-(:data:`protocolscope.analysis.metrics.METRICS`) on that record, and appends one row to
-``RUN/tracked_metrics.csv``: the epoch, then each result's value and its shuffled
-baseline's mean.  Its columns are fixed by the first row (a metric that did not apply
-then keeps an empty column; a key that appears later is left out).  A resumed run drops
-the rows past its checkpoint, as ``metrics.csv`` does.  ``metrics.csv`` itself keeps its
-fixed columns, which every reader and the resume rely on.
+(:data:`protocolscope.analysis.metrics.METRICS`) on that record and gives each result's
+value and its shuffled baseline's mean (``KEY``, ``KEY:baseline``); training writes them
+into that evaluation's row of ``RUN/metrics.csv``, in columns after the fixed ones
+(docs/rundir.md), so they resume, plot and read like the learning curve.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import math
-from pathlib import Path
 from typing import Any
 
 from protocolscope.analysis.metrics import METRICS, protocol_metrics
-from protocolscope.errors import require
+from protocolscope.errors import moved_names, require
 from protocolscope.policy import Policy
-from protocolscope.storage import append_line, atomic_write_text
-
-#: the file of a run directory that holds the tracked metrics
-TRACKED_FILE = "tracked_metrics.csv"
 
 
 def parse_names(text: str) -> tuple[str, ...]:
@@ -66,42 +57,7 @@ class MetricTracker:
             row[f"{key}:baseline"] = result.baseline_mean
         return row
 
-    @staticmethod
-    def append(out: Path, epoch: int, values: dict[str, float]) -> None:
-        """One row of ``out/tracked_metrics.csv`` (the header with the first)."""
-        path = Path(out) / TRACKED_FILE
-        if path.is_file() and path.stat().st_size:
-            with open(path, encoding="utf-8") as fh:
-                columns = next(csv.reader(fh))[1:]
-        else:
-            columns = list(values)
-            atomic_write_text(path, ",".join(["epoch", *columns]) + "\n")
-        buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerow(
-            [epoch] + ["" if not math.isfinite(values.get(c, math.nan))
-                       else f"{values[c]:.9g}" for c in columns])
-        append_line(path, buf.getvalue())
 
-
-def truncate(out: Path, epoch: int) -> None:
-    """Drop the rows of ``out/tracked_metrics.csv`` past ``epoch`` (a resume)."""
-    path = Path(out) / TRACKED_FILE
-    if not path.is_file():
-        return
-    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
-    kept = lines[:1] + [line for line in lines[1:]
-                        if line.strip() and int(line.split(",", 1)[0]) <= epoch]
-    atomic_write_text(path, "".join(kept))
-
-
-def read_tracked(run_dir: str | Path) -> dict[str, list[float]]:
-    """``RUN/tracked_metrics.csv`` as columns (empty values as NaN); {} without it."""
-    path = Path(run_dir) / TRACKED_FILE
-    if not path.is_file():
-        return {}
-    with open(path, encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        return {}
-    return {k: [float(r[k]) if r[k] not in ("", None) else math.nan for r in rows]
-            for k in rows[0]}
+#: reading a run directory is the reports' (:mod:`protocolscope.reports.runs`)
+MOVED = {"read_tracked": "protocolscope.reports.runs"}
+__getattr__ = moved_names(__name__, MOVED)

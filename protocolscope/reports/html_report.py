@@ -213,6 +213,35 @@ def curve_section(curves: dict[str, dict[str, np.ndarray]]) -> Section:
         ("run", "epochs", "final test (normalised)", "best", "at epoch"), rows))
 
 
+def tracked_section(tracked: dict[str, list[float]]) -> Section | None:
+    """The protocol metrics tracked during training (``--track-metrics``, in
+    ``metrics.csv``): each against the epoch, beside its shuffled baseline; None without."""
+    from matplotlib.figure import Figure
+
+    keys = [k for k in tracked if k != "epoch" and not k.endswith(":baseline")]
+    if not keys:
+        return None
+    epochs = np.asarray(tracked["epoch"])
+    fig = Figure(figsize=(7, 3.6), layout="constrained")
+    ax = fig.add_subplot()
+    rows = []
+    for key in keys:
+        values = np.asarray(tracked[key], dtype=np.float64)
+        (line,) = ax.plot(epochs, values, marker=".", label=key)
+        base = tracked.get(f"{key}:baseline")
+        if base is not None:
+            ax.plot(epochs, base, color=line.get_color(), ls=":", alpha=0.7)
+        ok = np.isfinite(values)
+        rows.append((key, values[ok][-1] if ok.any() else math.nan,
+                     np.asarray(base)[ok][-1] if base is not None and ok.any() else math.nan,
+                     int(epochs[ok][-1]) if ok.any() else "-"))
+    ax.set(xlabel="epoch", ylabel="value (dotted: shuffled baseline)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return Section("Tracked during training", figure(fig, "tracked metrics") + table(
+        ("metric", "last value", "its baseline", "at epoch"), rows))
+
+
 def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
     """The game's own protocol view (where there is one) and the generic message table."""
     from protocolscope.analysis.message_table import message_table, most_informative_feature
@@ -390,7 +419,7 @@ def record_report(path: Path, n_shuffles: int = 20, seed: int = 0) -> tuple[str,
 
 def run_report(run: Path, n_episodes: int = 1000, seed: int = 0, n_shuffles: int = 20,
                timeline_episodes: int = 300) -> tuple[str, list[Section]]:
-    from protocolscope.reports.runs import run_curve
+    from protocolscope.reports.runs import read_tracked, run_curve
 
     cfg = read_config(run)
     episodes = load_episodes(run, n_episodes=n_episodes, seed=seed)
@@ -405,6 +434,9 @@ def run_report(run: Path, n_episodes: int = 1000, seed: int = 0, n_shuffles: int
                 f"{episodes.meta.get('epoch')}, seed {seed}, held-out split): mean reward "
                 f"{reward:.3f}" + (f", normalised {reward / oracle:.3f}" if oracle else "") + ".")
     sections = [Section("Run", head + summary), curve_section({run.name: run_curve(run)})]
+    tracked = tracked_section(read_tracked(run))
+    if tracked is not None:
+        sections.append(tracked)
     sections += _record_sections(episodes, n_shuffles, seed)
     tl = timeline_section(run, timeline_episodes, seed)
     if tl is not None:

@@ -1,5 +1,6 @@
-"""Protocols of whole runs: across runs (:func:`compare_runs`, ``protocolscope compare``)
-and over one run's snapshots (:func:`snapshot_timeline`, ``protocolscope timeline``).
+"""Protocols of whole runs: across runs (:func:`compare_runs`, ``protocolscope compare``),
+over one run's snapshots (:func:`snapshot_timeline`, ``protocolscope timeline``) and as
+tracked during training (:func:`read_tracked`, ``--track-metrics``).
 
 These read run directories, checkpoints and ``.npz`` records (``protocolscope.rundir``,
 ``protocolscope.play.load_episodes``) and hand the episode records to
@@ -19,7 +20,7 @@ from protocolscope.analysis.timeline import Timeline, protocol_timeline
 from protocolscope.checkpoint import load_checkpoint, read_checkpoint_file
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.play import load_episodes, sample_episodes
-from protocolscope.rundir import CHECKPOINT_FILE, SNAPSHOT_DIR, read_curve
+from protocolscope.rundir import CHECKPOINT_FILE, METRICS_FIELDS, SNAPSHOT_DIR, read_curve
 
 _SNAPSHOT = re.compile(r"epoch(\d+)\.pt$")
 #: a run's ``metrics.csv`` by column (the one runs reader, :func:`protocolscope.rundir.read_curve`)
@@ -113,8 +114,8 @@ def snapshot_timeline(
     """:func:`protocol_timeline` of a run's snapshots (``--snapshot-every``).
 
     Each snapshot (and the final checkpoint, when later) is sampled greedily,
-    ``n_episodes`` episodes with ``seed`` on the held-out split; the learning curve
-    comes from ``metrics.csv``.
+    ``n_episodes`` episodes with ``seed`` on the held-out split; the learning curve and
+    the metrics tracked during training come from ``metrics.csv``.
 
     Parameters
     ----------
@@ -129,4 +130,13 @@ def snapshot_timeline(
     """
     records = [(epoch, sample_episodes(load_checkpoint(path), n_episodes=n_episodes, seed=seed))
                for epoch, path in snapshot_paths(run_dir)]
-    return protocol_timeline(records, curve=read_curve(run_dir), **kwargs)
+    return protocol_timeline(records, curve=read_curve(run_dir), tracked=read_tracked(run_dir),
+                             **kwargs)
+
+
+def read_tracked(run_dir: str | Path) -> dict[str, list[float]]:
+    """The epochs and tracked columns of ``RUN/metrics.csv`` (NaN where a metric did not
+    apply); {} for a run that tracked none."""
+    curve = read_curve(run_dir)
+    tracked = {k: v.tolist() for k, v in curve.items() if k not in METRICS_FIELDS}
+    return {"epoch": curve["epoch"].tolist(), **tracked} if tracked else {}
