@@ -12,7 +12,7 @@ Colour-Digit DIAL dips").
 With ``--evaluate`` the script measures the final checkpoint of every DIAL run directory
 in ``RUNS_DIR`` (``RUNS_DIR/*/checkpoint.pt``; other methods and unfinished runs are
 skipped) on the same greedy held-out episodes through both channels, and the fraction of
-the received messages (``protocolscope.analysis.used_message_mask``) whose pre-channel
+the received messages (``Episodes.heard_messages``) whose pre-channel
 activation ``m`` is within 1 of the threshold.  It writes ``results/channel_gap.csv``.
 Without ``--evaluate`` it prints the table from that file and draws
 ``figures/channel_gap.png``.  ``trained/`` is a valid ``RUNS_DIR`` too.
@@ -28,7 +28,6 @@ import numpy as np
 from common import RESULTS, evaluate_args, evaluate_into, need, new_figure
 
 import protocolscope
-from protocolscope.analysis import used_message_mask
 from protocolscope.errors import ProtocolscopeError
 
 OUT_CSV = RESULTS / "channel_gap.csv"
@@ -49,7 +48,7 @@ def evaluate_runs(runs_dir: Path, episodes: int) -> list[dict]:
         discrete = float(played.episode_reward.mean()) / ckpt.game.oracle_reward()
         noisy = protocolscope.evaluate(ckpt, episodes=episodes,
                                        channel="training")["normalised_reward"]
-        m = played.messages_raw[used_message_mask(played)]  # nan below: none received
+        m = played.messages_raw[played.heard_messages()]  # nan below: none received
         near = float(np.mean(np.abs(m - cfg.threshold) < NEAR)) if m.size else float("nan")
         rows.append({"run": path.parent.name, "game": cfg.game, "seed": cfg.seed,
                      "epoch": ckpt.epoch, "episodes": episodes, "discrete": discrete,

@@ -179,9 +179,9 @@ class Episodes:
         require(not absent, f"this record has no {', '.join(absent)} (it was not given to "
                             "Episodes.from_arrays); this analysis needs it")
 
-    def used_messages(self) -> np.ndarray:
-        """(E, T, n) bool: agent ``a``'s message of step ``t`` is received at step ``t + 1``
-        by some agent (needs ``received_from``)."""
+    def heard_messages(self) -> np.ndarray:
+        """(E, T, n) bool: agent ``a``'s message of step ``t`` is heard, that is received at
+        step ``t + 1`` by some agent (needs ``received_from``)."""
         self.require_arrays("received_from")
         routing = np.asarray(self.received_from)
         e, t, n = self.actions.shape
@@ -189,6 +189,14 @@ class Episodes:
         rows, steps, agents = np.nonzero((routing[:, 1:] >= 0) & self.alive[:, 1:, None])
         used[rows, steps, routing[rows, steps + 1, agents]] = True
         return used
+
+    def used_messages(self) -> np.ndarray:
+        """Deprecated name of :meth:`heard_messages` (one release)."""
+        import warnings
+
+        warnings.warn("Episodes.used_messages() is now Episodes.heard_messages()",
+                      DeprecationWarning, stacklevel=2)
+        return self.heard_messages()
 
     def save(self, path: str | Path) -> None:
         """Write a compressed ``.npz`` (atomically), schema version 2 (docs/analysis.md)."""

@@ -24,7 +24,6 @@ from protocolscope.analysis import (
     switch_decisions,
     switch_features,
     three_prisoner_protocol,
-    used_message_mask,
 )
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError
@@ -296,7 +295,7 @@ def test_activation_histogram_counts_the_received_messages(switch3: Episodes) ->
     hist = activation_histogram(episodes, bins=10, range=(-10.0, 10.0))
     assert hist.counts.sum() == 50 * 4 * 2  # both agents, steps 0..3
     np.testing.assert_allclose(np.sort(hist.values), np.sort(raw[:, :4].reshape(-1)), rtol=1e-6)
-    mask = used_message_mask(switch3)
+    mask = switch3.heard_messages()
     assert mask.sum(axis=2).max() == 1  # one sender a day: the agent in the room
 
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from protocolscope.analysis.activations import used_message_mask
 from protocolscope.episodes import ARRAYS, EPISODES_FORMAT_VERSION, Episodes
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import make_game, registered_game
@@ -47,7 +46,8 @@ def test_builtin_routing_matches_the_game_engine(name):
         state=_record_state(game, batch))
     assert np.array_equal(episodes.received_from, _probe_routing(game, batch))
     # the generic used-message mask agrees with the game-specific one
-    assert np.array_equal(episodes.used_messages(), used_message_mask(episodes))
+    with pytest.warns(DeprecationWarning, match="heard_messages"):
+        assert np.array_equal(episodes.used_messages(), episodes.heard_messages())
 
 
 def test_switch_features_from_the_hidden_state():
@@ -96,7 +96,7 @@ def test_from_arrays_fills_in_and_routes():
     # a per-episode reward lands on the last alive step
     assert ep.rewards[:, 1].tolist() == [1.0] * 40 and not ep.rewards[:, 0].any()
     assert ep.missing == () and ep.q_values.shape == (40, 2, 2, 0)
-    used = ep.used_messages()
+    used = ep.heard_messages()
     assert used[:, 0, 0].all() and used.sum() == 40
 
 
@@ -117,7 +117,7 @@ def test_missing_arrays_are_listed_and_refused_by_analyses():
     ep = Episodes.from_arrays(np.zeros((5, 3, 2, 2), dtype=int))
     assert set(ep.missing) == {"actions", "rewards"} and ep.received_from is None
     with pytest.raises(ProtocolscopeError, match="no received_from"):
-        ep.used_messages()
+        ep.heard_messages()
     with pytest.raises(ProtocolscopeError, match="no actions"):
         ep.require_arrays("actions")
 

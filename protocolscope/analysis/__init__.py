@@ -6,9 +6,8 @@ from protocolscope.analysis.activations import (
     Histogram,
     activation_histogram,
     bimodality,
+    heard_activations,
     plot_activation_histograms,
-    used_activations,
-    used_message_mask,
 )
 from protocolscope.analysis.causal import (
     CausalInfluence,
@@ -181,8 +180,7 @@ __all__ = [
     "three_prisoner_protocol",
     "topographic_similarity",
     "topsim_score",
-    "used_activations",
-    "used_message_mask",
+    "heard_activations",
 ]
 
 #: names that moved up to :mod:`protocolscope.reports` (they read run directories), and a

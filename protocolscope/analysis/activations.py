@@ -3,13 +3,14 @@
 Section 6.4 of the paper shows that DIAL trained without channel noise learns centred
 message activations ``m``, while noise (``sigma = 2``) pushes them into two modes, away from
 the execution threshold.  This module histograms ``episodes.messages_raw`` over the messages
-that are actually received (:func:`used_message_mask`) and scores the bimodality of the
+that are actually heard (:meth:`Episodes.heard_messages`) and scores the bimodality of the
 values (:func:`bimodality`).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -30,23 +31,26 @@ _MAX_FIT_VALUES = 50_000
 
 
 def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
-    """(E, T, n) bool: agent ``a``'s message of step ``t`` is received by some agent.
-
-    The record's routing says it (:meth:`Episodes.used_messages`): in the switch riddle only
-    the bulb left by the agent in the room, when the next day happens; in the MNIST games
-    both agents' messages of steps ``0 .. T-2``.
-
-    Raises
-    ------
-    ProtocolscopeError
-        For a record that does not say who heard what (no ``received_from``).
-    """
-    return episodes.used_messages()
+    """Deprecated name of :meth:`Episodes.heard_messages` (one release)."""
+    warnings.warn("used_message_mask(episodes) is now episodes.heard_messages()",
+                  DeprecationWarning, stacklevel=2)
+    return episodes.heard_messages()
 
 
 def used_activations(episodes: Episodes) -> NDArray[np.float64]:
-    """The ``messages_raw`` values of the received messages, all bits, as one flat array."""
-    mask = used_message_mask(episodes)
+    """Deprecated name of :func:`heard_activations` (one release)."""
+    warnings.warn("used_activations is now heard_activations", DeprecationWarning,
+                  stacklevel=2)
+    return heard_activations(episodes)
+
+
+def heard_activations(episodes: Episodes) -> NDArray[np.float64]:
+    """The ``messages_raw`` values of the heard messages (:meth:`Episodes.heard_messages`:
+    in the switch riddle only the bulb left by the agent in the room, when the next day
+    happens; in the MNIST games both agents' messages of steps ``0 .. T-2``), all bits, as
+    one flat array.  A record that does not say who heard what (no ``received_from``) is
+    refused."""
+    mask = episodes.heard_messages()
     return np.asarray(episodes.messages_raw, dtype=np.float64)[mask].reshape(-1)
 
 
@@ -149,7 +153,7 @@ def activation_histogram(
 ) -> Histogram:
     """Histogram of ``messages_raw`` over the messages that are received.
 
-    Only messages that some agent receives are used (:func:`used_message_mask`): in the
+    Only messages that some agent receives are used (:meth:`Episodes.heard_messages`): in the
     switch riddle the bulb left by the agent in the room, on every day but an episode's
     last; in the MNIST games both agents' messages of steps ``0 .. T-2``.  Messages nobody
     receives get no gradient in DIAL and would blur the picture.  All bits are pooled.
@@ -175,7 +179,7 @@ def activation_histogram(
     if range is not None:
         require(len(range) == 2 and float(range[0]) < float(range[1]),
                 f"range must be (low, high) with low < high, got {range!r}")
-    values = used_activations(episodes)
+    values = heard_activations(episodes)
     require(values.size > 0, "these episodes contain no received message")
     counts, edges = np.histogram(values, bins=int(bins), range=range)
     return Histogram(
@@ -216,7 +220,7 @@ def plot_activation_histograms(
     from matplotlib.figure import Figure
 
     require(len(named_episodes) > 0, "named_episodes must not be empty")
-    values = {name: used_activations(ep) for name, ep in named_episodes.items()}
+    values = {name: heard_activations(ep) for name, ep in named_episodes.items()}
     for name, v in values.items():
         require(v.size > 0, f"{name!r}: these episodes contain no received message")
     shared = None

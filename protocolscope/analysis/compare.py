@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from protocolscope.analysis.metrics import check_agent, heard_mask, sent_mask
+from protocolscope.analysis.metrics import check_agent, heard_mask
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
 from protocolscope.errors import moved_names, require
@@ -234,7 +234,7 @@ class ProtocolComparison(Readable):
 
 
 def _senders(episodes: Episodes) -> list[int]:
-    used = sent_mask(episodes).any(axis=(0, 1))
+    used = heard_mask(episodes, refuse_none=False).any(axis=(0, 1))
     return [int(a) for a in np.flatnonzero(used)]
 
 

@@ -1,6 +1,6 @@
 """The emergent-communication literature's protocol metrics, on any :class:`Episodes`.
 
-Every metric reads the messages that are actually heard (``Episodes.used_messages``; every
+Every metric reads the messages that are actually heard (``Episodes.heard_messages``; every
 alive message when the record does not say who heard what), the features of their senders
 (``Episodes.features``) and the actions; none needs a network, so they run on the records
 of any trainer (:meth:`Episodes.from_arrays`).  Each returns a :class:`MetricResult` with,
@@ -158,22 +158,21 @@ def check_agent(episodes: Episodes, agent: int | None) -> None:
             f"got {agent!r}")
 
 
-def sent_mask(episodes: Episodes) -> NDArray[np.bool_]:
-    """(E, T, n): the messages the metrics read: heard ones, or every alive one."""
+def heard_mask(episodes: Episodes, agent: int | None = None,
+               refuse_none: bool = True) -> NDArray[np.bool_]:
+    """(E, T, n) bool: the messages the metrics read, from ``agent`` only when given: the
+    heard ones (:meth:`Episodes.heard_messages`), or every alive one for a record without
+    routing.  With ``refuse_none``, a record in which none is heard is refused."""
     if episodes.received_from is not None:
-        return episodes.used_messages()
-    return np.broadcast_to(np.asarray(episodes.alive, bool)[:, :, None], episodes.actions.shape)
-
-
-def heard_mask(episodes: Episodes, agent: int | None = None) -> NDArray[np.bool_]:
-    """(E, T, n) bool: the messages that are heard, from ``agent`` only when given;
-    refused when there is none."""
-    mask = sent_mask(episodes).copy()
+        mask = episodes.heard_messages()
+    else:
+        mask = np.broadcast_to(np.asarray(episodes.alive, bool)[:, :, None],
+                               episodes.actions.shape).copy()
     if agent is not None:
         keep = np.zeros(episodes.n_agents, dtype=bool)
         keep[agent] = True
         mask &= keep[None, None, :]
-    require(bool(mask.any()), "these episodes hold no message that is heard"
+    require(not refuse_none or bool(mask.any()), "these episodes hold no message that is heard"
             + ("" if agent is None else f" from agent {agent}"))
     return mask
 
@@ -188,7 +187,7 @@ def resolve_unit(episodes: Episodes, unit: str = "auto", agent: int | None = Non
     require(unit in UNITS, f"unit must be one of {', '.join(UNITS)}, got {unit!r}")
     if unit != "auto":
         return unit
-    mask = sent_mask(episodes)
+    mask = heard_mask(episodes, refuse_none=False)
     if agent is not None:
         mask = mask[:, :, [agent]]
     per_sender = mask.sum(axis=1)
@@ -213,7 +212,7 @@ def message_samples(
     Parameters
     ----------
     episodes : Episodes
-        Any record.  Only the messages somebody hears count (``Episodes.used_messages``);
+        Any record.  Only the messages somebody hears count (``Episodes.heard_messages``);
         a record without ``received_from`` counts every message of an alive step.
     agent : int, optional
         Only this sender's messages (default: every sender's, pooled).
@@ -1262,7 +1261,7 @@ def protocol_metrics(
             f"metrics must be names of {', '.join(METRICS)}, got {metrics!r}")
     wanted = list(METRICS) if metrics is None else list(metrics)
     check_agent(episodes, agent)
-    if not sent_mask(episodes)[:, :, slice(None) if agent is None else agent].any():
+    if not heard_mask(episodes, agent, refuse_none=False).any():
         silent = "no message is heard in these episodes" + (
             "" if agent is None else f" from agent {agent}")  # an untrained or mute sender
         return ProtocolMetrics({}, {k: silent for k in SILENT_SKIPS

@@ -67,9 +67,9 @@ def protocol_summary(episodes: Episodes) -> tuple[str, dict[str, Any], dict[str,
     (:func:`protocol_views`) or the message table of its meaning, and the message-state
     information."""
     from protocolscope.analysis.information import message_state_information
-    from protocolscope.analysis.metrics import sent_mask
+    from protocolscope.analysis.metrics import heard_mask
 
-    if not sent_mask(episodes).any():  # e.g. an early checkpoint: nothing to describe
+    if not heard_mask(episodes, refuse_none=False).any():  # an early checkpoint: nothing heard
         return ("No message is heard in these episodes: the agents do not communicate (yet), "
                 "so there is no protocol to describe.\n", {"mutual_information": None}, {})
     info = message_state_information(episodes)

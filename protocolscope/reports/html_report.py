@@ -245,7 +245,7 @@ def tracked_section(tracked: dict[str, list[float]]) -> Section | None:
 def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
     """The game's own protocol view (where there is one) and the generic message table."""
     from protocolscope.analysis.message_table import message_table, most_informative_feature
-    from protocolscope.analysis.metrics import sent_mask
+    from protocolscope.analysis.metrics import heard_mask
 
     parts = []
     try:
@@ -256,7 +256,8 @@ def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
         parts += [figure(fig, name) for name, fig in figures.items()]
     except ProtocolscopeError as err:
         parts.append(note(f"No game-specific view ({err})."))
-    senders = [int(a) for a in np.flatnonzero(sent_mask(episodes).any(axis=(0, 1)))]
+    heard = heard_mask(episodes, refuse_none=False)
+    senders = [int(a) for a in np.flatnonzero(heard.any(axis=(0, 1)))]
     who: list[int | None] = senders if 1 < len(senders) <= max_senders else [None]
     parts.append("<h3>Messages by feature</h3>" + note(
         "P(message | feature value) of the heard messages, for the feature each sender's "
@@ -282,7 +283,7 @@ def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
 def metrics_section(episodes: Episodes, n_shuffles: int = 20, seed: int = 0,
                     extra: dict[str, Any] | None = None) -> tuple[Section, dict[str, Any]]:
     """The metrics with their baselines, pooled and per sender."""
-    from protocolscope.analysis.metrics import protocol_metrics, sent_mask, signalling_information
+    from protocolscope.analysis.metrics import heard_mask, protocol_metrics, signalling_information
 
     pm = protocol_metrics(episodes, n_shuffles=n_shuffles, seed=seed)
     rows = [(name, r.unit, r.value, r.baseline_mean, r.baseline_std, r.excess, r.upper_bound,
@@ -294,7 +295,8 @@ def metrics_section(episodes: Episodes, n_shuffles: int = 20, seed: int = 0,
                    rows, left=2)]
     if pm.skipped:
         parts.append(table(("not computed", "why"), pm.skipped.items(), left=2))
-    senders = [int(a) for a in np.flatnonzero(sent_mask(episodes).any(axis=(0, 1)))]
+    heard = heard_mask(episodes, refuse_none=False)
+    senders = [int(a) for a in np.flatnonzero(heard.any(axis=(0, 1)))]
     names = sorted(episodes.features)
     if 1 < len(senders) <= 8 and names:
         per = []
@@ -317,7 +319,7 @@ def metrics_section(episodes: Episodes, n_shuffles: int = 20, seed: int = 0,
 def channel_section(episodes: Episodes, sigma: float | None, method: str | None) -> Section:
     """The DRU density at the run's sigma and the heard messages' pre-channel values."""
     from protocolscope.analysis.activations import bimodality
-    from protocolscope.analysis.metrics import sent_mask
+    from protocolscope.analysis.metrics import heard_mask
 
     parts = []
     # a record of another trainer may name a method of its own, with no DRU known of it
@@ -333,7 +335,8 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
         parts.append(note("DIAL without channel noise (sigma = 0): no DRU density to draw."))
     else:
         parts.append(note(f"No DRU: the messages of method {method or 'unknown'} are discrete."))
-    raw = np.asarray(episodes.messages_raw, dtype=np.float64)[sent_mask(episodes)].reshape(-1)
+    heard = heard_mask(episodes, refuse_none=False)
+    raw = np.asarray(episodes.messages_raw, dtype=np.float64)[heard].reshape(-1)
     if raw.size >= 2 and np.unique(raw).size > 2:
         from matplotlib.figure import Figure
 
