@@ -285,7 +285,7 @@ def gru_gates(gi: Tensor, gh: Tensor, h: Tensor | None) -> Tensor:
     One sigmoid over r and z together and ``addcmul`` for ``i_n + r * h_n`` issue 5
     element-wise kernels instead of 8, yet train at 0.97x the speed of this form here
     (their backward splits and concatenates): ``fused_gates`` in
-    analysis/bench_alternatives.py, docs/performance.md.
+    analysis/bench/bench_alternatives.py, docs/performance.md.
     """
     i_r, i_z, i_n = gi.chunk(3, dim=-1)
     h_r, h_z, h_n = gh.chunk(3, dim=-1)

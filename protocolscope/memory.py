@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from protocolscope.config import TrainConfig
 
 FLOAT = 4  # bytes of a float32
-# Why these constants: `python analysis/measure_memory.py` measures the peak RSS above
+# Why these constants: `python analysis/bench/measure_memory.py` measures the peak RSS above
 # the RSS before training (VmHWM after clearing it through /proc/self/clear_refs) of two
 # training epochs and one evaluation, torch 2.x on an "Intel(R) Xeon(R) Processor"
 # (2 cores), per saved float (T*B*n*H*4 bytes):

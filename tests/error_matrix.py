@@ -3,7 +3,7 @@ field, against every kind of bad value, generated from the command line's own pa
 
 ``tests/test_error_matrix.py`` runs each :class:`Cell` through
 :func:`protocolscope.cli.main` in-process and checks its :class:`Outcome`;
-``analysis/error_matrix_table.py`` writes the outcomes into docs/reliability.md.
+``analysis/tools/error_matrix_table.py`` writes the outcomes into docs/reliability.md.
 Nothing here names a command or an argument: a path argument is found by its
 :class:`~protocolscope.cli.PathArg` type, a numeric one by its type (``int``, ``float``,
 ``seed_value``, ``seed_list``), a spec field by :data:`protocolscope.sweep.FIELD_TYPES`.
@@ -523,7 +523,7 @@ def table(rows: list[tuple[Cell, str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-BEGIN = "<!-- error matrix: begin (analysis/error_matrix_table.py writes this part) -->"
+BEGIN = "<!-- error matrix: begin (analysis/tools/error_matrix_table.py writes this part) -->"
 END = "<!-- error matrix: end -->"
 
 

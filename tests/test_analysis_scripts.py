@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 ANALYSIS = Path(__file__).resolve().parent.parent / "analysis"
+#: analysis/'s folders of scripts: the paper's figures and tables, benchmarks, tools
+FOLDERS = ("paper", "bench", "tools")
 #: the scripts that write a figure or a table, each declaring its OUTPUTS
 SCRIPTS = ["fig3_switch.py", "fig4_mnist.py", "fig5_histograms.py", "appb_parity.py",
            "appc_channel.py", "appc_sigma_sweep.py", "bench_scaling.py", "colourdigit_dips.py",
@@ -23,24 +25,37 @@ FAST_ARGS = {"target_diagnostic.py": ["--episodes", "50"],
              "mnist_eval_channels.py": ["--episodes", "50"]}
 
 
+def script_path(name: str) -> Path:
+    """analysis/FOLDER/NAME: each script lives in exactly one of :data:`FOLDERS`."""
+    found = [ANALYSIS / folder / name for folder in FOLDERS if (ANALYSIS / folder / name).is_file()]
+    assert len(found) == 1, (name, found)
+    return found[0]
+
+
+def _on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(ANALYSIS))  # common.py
+    for folder in FOLDERS:
+        monkeypatch.syspath_prepend(str(ANALYSIS / folder))
+
+
 def _module(name, monkeypatch):
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     return importlib.import_module(name.removesuffix(".py"))
 
 
 def test_every_figure_script_is_listed_and_declares_its_outputs():
-    writers = {p.name for p in ANALYSIS.glob("*.py")
+    writers = {p.name for p in ANALYSIS.glob("*/*.py")
                if p.name not in ("common.py", "export_run.py")
                and any(w in p.read_text() for w in ("savefig", "write_rows"))}
     assert writers <= set(SCRIPTS)
     for script in SCRIPTS:
-        assert "\nOUTPUTS = " in (ANALYSIS / script).read_text(), script
+        assert "\nOUTPUTS = " in script_path(script).read_text(), script
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
     outputs = _module(script, monkeypatch).OUTPUTS
-    args = [sys.executable, str(ANALYSIS / script)]
+    args = [sys.executable, str(script_path(script))]
     if script not in STDOUT_ONLY:
         args += ["--out", str(tmp_path)]
     args += FAST_ARGS.get(script, [])
@@ -106,7 +121,7 @@ def test_a_figure_with_one_of_its_inputs_missing_is_skipped_whole(tmp_path, monk
 
 
 def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import summary
     from common import first_epoch_reaching, load_results
 
@@ -125,7 +140,7 @@ def test_summary_reach_prints_each_seeds_first_epoch(monkeypatch, capsys):
 
 def test_summary_best_reports_the_evaluation_best_pt_holds(monkeypatch, capsys):
     """best.pt's row is the first best validation; its test figure is reported."""
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import numpy as np
     import summary
     from common import load_results
@@ -145,7 +160,7 @@ def test_summary_best_reports_the_evaluation_best_pt_holds(monkeypatch, capsys):
 
 
 def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import summary
     from common import load_results
 
@@ -160,7 +175,7 @@ def test_summary_at_cuts_every_curve_first(monkeypatch, capsys):
 
 
 def test_bench_alternatives_runs_one_variant():
-    done = subprocess.run([sys.executable, str(ANALYSIS / "bench_alternatives.py"),
+    done = subprocess.run([sys.executable, str(script_path("bench_alternatives.py")),
                            "--variants", "unprepared", "fused_gates", "--epochs", "1",
                            "--rounds", "1"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
@@ -170,12 +185,12 @@ def test_bench_alternatives_runs_one_variant():
 
 
 def test_bench_plain_and_bench_compiled_print_their_ratios():
-    done = subprocess.run([sys.executable, str(ANALYSIS / "bench_plain.py"), "--epochs", "1",
+    done = subprocess.run([sys.executable, str(script_path("bench_plain.py")), "--epochs", "1",
                            "--rounds", "1", "--members", "2"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "against the plain nn.GRU baseline" in done.stdout
-    done = subprocess.run([sys.executable, str(ANALYSIS / "bench_compiled.py"), "--epochs", "1",
+    done = subprocess.run([sys.executable, str(script_path("bench_compiled.py")), "--epochs", "1",
                            "--rounds", "1", "--members", "0", "--backend", "aot_eager"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
@@ -187,7 +202,7 @@ def test_bench_plain_and_bench_compiled_print_their_ratios():
 def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypatch, capsys):
     from protocolscope import TrainConfig, load_checkpoint, train
 
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import export_run
 
     monkeypatch.setattr(export_run, "RESULTS", tmp_path / "results")
@@ -210,7 +225,7 @@ def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypa
 def test_sigma_sweep_evaluates_cell_runs(tmp_path, monkeypatch):
     from protocolscope import TrainConfig, train
 
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import appc_sigma_sweep as sweep
     import common
 
@@ -233,7 +248,7 @@ def test_channel_gap_measures_finished_dial_runs(tmp_path, monkeypatch):
     from protocolscope import TrainConfig, train
     from protocolscope.errors import ProtocolscopeError
 
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import channel_gap
     import common
 
@@ -249,7 +264,7 @@ def test_channel_gap_measures_finished_dial_runs(tmp_path, monkeypatch):
     assert channel_gap.read_rows(tmp_path / "gap.csv")[0]["run"] == "dial_s0"
     with pytest.raises(ProtocolscopeError, match="no finished DIAL run"):
         channel_gap.evaluate_runs(runs / "rial_s0", episodes=16)
-    done = subprocess.run([sys.executable, str(ANALYSIS / "channel_gap.py"), "--evaluate",
+    done = subprocess.run([sys.executable, str(script_path("channel_gap.py")), "--evaluate",
                            str(runs / "rial_s0")], cwd=ANALYSIS, capture_output=True,
                           text=True, timeout=300)
     assert done.returncode == 2, done.stderr
@@ -261,7 +276,7 @@ def test_colourdigit_dips_measures_every_snapshot(tmp_path, monkeypatch):
     from protocolscope import TrainConfig, train
     from protocolscope.errors import ProtocolscopeError
 
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     import colourdigit_dips
     import common
 
@@ -289,7 +304,7 @@ def _curve(epochs, values):
 
 
 def test_summarise_compares_seeds_at_their_common_budget(monkeypatch):
-    monkeypatch.syspath_prepend(str(ANALYSIS))
+    _on_path(monkeypatch)
     from common import common_budget, new_figure, plot_band, summarise
 
     short = _curve([100, 200, 300], [0.2, 0.5, 0.9])
@@ -314,7 +329,7 @@ def test_summarise_compares_seeds_at_their_common_budget(monkeypatch):
 
 
 def test_mnist_original_table_has_every_cell(tmp_path):
-    done = subprocess.run([sys.executable, str(ANALYSIS / "mnist_original.py"), "--out",
+    done = subprocess.run([sys.executable, str(script_path("mnist_original.py")), "--out",
                            str(tmp_path)], cwd=ANALYSIS, capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr
@@ -322,14 +337,14 @@ def test_mnist_original_table_has_every_cell(tmp_path):
                  "--bn-eval batch", "--message-relu"):
         assert done.stdout.count(cell) >= 2, cell  # DIAL and RIAL rows
     assert (tmp_path / "mnist_original.png").exists()
-    bad = subprocess.run([sys.executable, str(ANALYSIS / "mnist_original.py"), "--collect",
+    bad = subprocess.run([sys.executable, str(script_path("mnist_original.py")), "--collect",
                           str(tmp_path / "nowhere")], cwd=ANALYSIS, capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 2 and "is not a directory" in bad.stderr
 
 
 def test_graves_steps_are_smaller_on_real_gradients():
-    done = subprocess.run([sys.executable, str(ANALYSIS / "graves_steps.py"), "--epochs", "3",
+    done = subprocess.run([sys.executable, str(script_path("graves_steps.py")), "--epochs", "3",
                            "--game", "parity"], cwd=ANALYSIS, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
@@ -339,5 +354,8 @@ def test_graves_steps_are_smaller_on_real_gradients():
 
 def test_the_readme_lists_every_script():
     readme = (ANALYSIS / "README.md").read_text()
-    for path in sorted(ANALYSIS.glob("*.py")):
-        assert f"`{path.name}`" in readme, f"{path.name} is missing from analysis/README.md"
+    assert sorted(p.name for p in ANALYSIS.glob("*.py")) == ["common.py"]  # scripts: folders
+    for path in sorted(ANALYSIS.glob("*/*.py")):
+        name = f"{path.parent.name}/{path.name}"
+        assert path.parent.name in FOLDERS, name
+        assert f"`{name}`" in readme, f"{name} is missing from analysis/README.md"

@@ -58,7 +58,7 @@ def test_evaluate_and_sample_accept_the_cpu_device(tmp_path):
     assert (a.messages == b.messages).all()
 
 
-@pytest.mark.skipif(no_cuda, reason="needs a CUDA device (analysis/cuda_check.py)")
+@pytest.mark.skipif(no_cuda, reason="needs a CUDA device (analysis/bench/cuda_check.py)")
 def test_cuda_training_checkpoints_load_on_the_cpu(tmp_path):
     train(TrainConfig(**TINY, device="cuda"), tmp_path / "run", quiet=True)
     data = torch.load(tmp_path / "run" / "checkpoint.pt", map_location=None,

@@ -81,14 +81,14 @@ def test_every_path_argument_is_typed():
 
 def test_the_docs_table_is_the_matrix(fx, tmp_path):
     """docs/reliability.md's table equals what the cells do (run here, those that did not
-    run above); ``python analysis/error_matrix_table.py`` rewrites it."""
+    run above); ``python analysis/tools/error_matrix_table.py`` rewrites it."""
     rows = []
     for i, cell in enumerate(CELLS):
         if cell.id not in RESPONSES:
             RESPONSES[cell.id] = em.response(em.run_cell(cell, fx, tmp_path / f"s{i}"))
         rows.append((cell, RESPONSES[cell.id]))
     assert em.committed_table(DOC) == em.table(rows), (
-        "docs/reliability.md is out of date: run python analysis/error_matrix_table.py")
+        "docs/reliability.md is out of date: run python analysis/tools/error_matrix_table.py")
 
 
 ISSUE_CASES = [  # the five cases that issue 30 found by hand, and what each says now

@@ -35,7 +35,7 @@ N_LANDMARKS = 3
 #: the scripted controller: push along the axis of the larger error ``target - LEAD * vel``
 #: (LEAD anticipates the glide: MPE velocities decay by 0.25 a step), idle within DEADBAND.
 #: LEAD is the best of 0, 0.2, 0.35, 0.5, 0.7 on 200 test episodes of each game (seed 1,
-#: analysis/mpe_references.py --tune 200: high -9.16 / -8.33 against -9.24 / -8.75 at 0.35).
+#: analysis/paper/mpe_references.py --tune 200: high -9.16 / -8.33 against -9.24 / -8.75 at 0.35).
 LEAD, DEADBAND = 0.2, 0.04
 
 
@@ -232,7 +232,7 @@ def reference_returns(game: MPEGame, episodes: int = REFERENCE_EPISODES,
 
 
 #: (name, n_steps) -> the (low, high) means of reference_returns(game, 1000, seed=0), measured
-#: by analysis/mpe_references.py (their std over episodes: docs/games.md); another horizon
+#: by analysis/paper/mpe_references.py (their std over episodes: docs/games.md); another horizon
 #: is measured when its game is built
 REFERENCE_DEFAULTS: dict[tuple[str, int], tuple[float, float]] = {
     ("mpe-speaker-listener", 25): (-14.916627, -8.237120),

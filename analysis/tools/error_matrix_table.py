@@ -3,7 +3,7 @@
 Runs every cell through the CLI in this process, as tests/test_error_matrix.py does, and
 replaces the table between the markers; that test fails when the committed table differs.
 
-    python analysis/error_matrix_table.py
+    python analysis/tools/error_matrix_table.py
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # analysis/
 DOC = HERE.parent / "docs" / "reliability.md"
 
 

@@ -1,8 +1,8 @@
 """Measure the MPE games' normalisation references (docs/games.md, "mpe-speaker-listener").
 
-    python analysis/mpe_references.py                 # the references: 1,000 test episodes
-    python analysis/mpe_references.py --steps 10 --games mpe-speaker-listener
-    python analysis/mpe_references.py --tune 200      # the controller's LEAD on 200 episodes
+    python analysis/paper/mpe_references.py                 # the references: 1,000 test episodes
+    python analysis/paper/mpe_references.py --steps 10 --games mpe-speaker-listener
+    python analysis/paper/mpe_references.py --tune 200      # the controller's LEAD on 200 episodes
 
 Prints, per game, the mean and sample std of the environment's own team return of the
 scripted low reference (movers go to the landmarks' centroid, speakers say word 0) and

@@ -1,6 +1,6 @@
 """Figure 4: MNIST games learning curves, the multi-step digit code and the colour-digit protocol.
 
-    python analysis/fig4_mnist.py [--out DIR]
+    python analysis/paper/fig4_mnist.py [--out DIR]
 
 It also prints, for every Colour-Digit checkpoint in trained/, what each agent's message
 encodes (1,000 greedy episodes on held-out digits), what that pair of protocols is worth
@@ -8,6 +8,10 @@ at best (``colour_digit_value``) and the normalised reward of those episodes, an
 both agents' tables of the DIAL-NS checkpoint (fig4e).
 """
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import TRAINED, figure_args, need, new_figure, plot_methods, trained
 
 from protocolscope import sample_episodes

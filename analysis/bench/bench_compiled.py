@@ -1,13 +1,13 @@
 """The compiled epoch (``--compile``) against the eager one, the plain baseline and the
 FLOP bound, all timed in one process (issue 27's targets, docs/performance.md).
 
-    python analysis/bench_compiled.py [--game switch|multi-step] [--members 8]
+    python analysis/bench/bench_compiled.py [--game switch|multi-step] [--members 8]
                                       [--epochs 10] [--rounds 5] [--profile]
                                       [--backend inductor]
 
 Times, one thread, in alternating rounds (:func:`protocolscope.bench.alternating_medians`):
 the eager single run, the compiled single run, the plain ``nn.GRU`` baseline of
-``analysis/bench_plain.py`` (Switch only), and populations of ``--members`` runs, eager and
+``analysis/bench/bench_plain.py`` (Switch only), and populations of ``--members`` runs, eager and
 compiled.  It prints each compile's seconds (the first epoch, less one eager epoch) and
 the break-even epoch count, then every ratio as the median over rounds of the rounds'
 ratios, and each step's time against the FLOP bound (the epoch's matmul FLOPs at the

@@ -1,8 +1,12 @@
 """Appendix B: the parity game, DIAL against RIAL, per seed.
 
-    python analysis/appb_parity.py [--out DIR]
+    python analysis/paper/appb_parity.py [--out DIR]
 """
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import figure_args, load_results, need, new_figure
 
 OUTPUTS = ("appb_parity.png",)

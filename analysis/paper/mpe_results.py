@@ -1,6 +1,6 @@
 """The MPE results of docs/results.md ("Someone else's environment: MPE").
 
-    python analysis/mpe_results.py [--episodes 100]
+    python analysis/paper/mpe_results.py [--episodes 100]
 
 Per method, over its three seeds (mean +- sample std, ddof = 1): the last evaluation's test
 normalised reward (analysis/results/mpe_sl_<method>_s<seed>.csv) and the best
@@ -14,7 +14,10 @@ from __future__ import annotations
 import argparse
 import csv
 import statistics
+import sys
+from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import RESULTS, TRAINED
 
 from protocolscope import evaluate, load_checkpoint

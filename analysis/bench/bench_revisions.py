@@ -1,6 +1,6 @@
 """Training speed of this checkout against another revision, taking turns.
 
-    python analysis/bench_revisions.py --base fdc7f62 --rounds 5
+    python analysis/bench/bench_revisions.py --base fdc7f62 --rounds 5
 
 Checks ``--base`` out into a temporary git worktree, then alternates short subprocesses
 (one thread each) that train Switch n = 3 DIAL with this checkout's package and with
@@ -30,7 +30,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 OUTPUTS = ()  # the figures go to stdout
 
 #: one timing, run in a subprocess with the package of one revision first on the path

@@ -1,6 +1,6 @@
 """Exercise the CUDA path on a machine that has one (nothing else needs it).
 
-    python analysis/cuda_check.py [--epochs 200] [--members 8] [--out DIR]
+    python analysis/bench/cuda_check.py [--epochs 200] [--members 8] [--out DIR]
 
 Trains Switch n=3 DIAL as a single run and as a population of ``--members`` seeds with
 ``device="cuda"``, resumes the single run for 20 more epochs, loads its checkpoint on

@@ -1,7 +1,7 @@
 """What each piece of the training step buys, and the speed-ups tried and not adopted
 (docs/performance.md), measured against the code as it is.
 
-    python analysis/bench_alternatives.py [--variants unprepared ...] [--epochs N]
+    python analysis/bench/bench_alternatives.py [--variants unprepared ...] [--epochs N]
                                           [--rounds R] [--members S] [--profile] [--cell-ops]
 
 Each variant is the package with one piece swapped (in this process only, while its

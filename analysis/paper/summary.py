@@ -1,6 +1,6 @@
 """The tables of docs/results.md, from the committed learning curves.
 
-    python analysis/summary.py
+    python analysis/paper/summary.py
 
 For each configuration: seeds, epochs, final normalised reward (mean of the last 5
 evaluations; mean +- sample std over seeds, ddof = 1), the fraction of seeds whose
@@ -14,7 +14,7 @@ All seeds of a configuration are compared at their common budget (the last epoch
 seed reached).  Where some seeds were resumed for longer, a second row ("name, longer")
 summarises just those seeds at their own budget.
 
-    python analysis/summary.py --reach 0.6 --prefix colourdigit_
+    python analysis/paper/summary.py --reach 0.6 --prefix colourdigit_
 
 prints instead, for each configuration whose name starts with the prefix, the first
 epoch at which each seed's test reward reached the level (the whole curve, not just the
@@ -22,7 +22,7 @@ common budget) and their median ("-": never).  ``--at EPOCH`` first cuts every c
 at that epoch, so ``--prefix switch4_ --at 10000`` compares all methods at 10,000
 epochs although some seeds ran to 20,000.
 
-    python analysis/summary.py --best --prefix switch4_
+    python analysis/paper/summary.py --best --prefix switch4_
 
 prints, for each configuration whose curves have validation columns, the evaluation
 that ``best.pt`` holds (the first with the best ``valid_normalised``): per seed its
@@ -32,8 +32,12 @@ seeds beside the last evaluation's (selected on validation, reported on test).
 
 import argparse
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import (
     first_epoch_reaching,
     load_results,

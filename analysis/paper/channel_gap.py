@@ -1,7 +1,7 @@
 """How much of a DIAL protocol survives the threshold: discretised against noisy channel.
 
-    python analysis/channel_gap.py --evaluate RUNS_DIR [--episodes 2000]
-    python analysis/channel_gap.py [--out DIR]
+    python analysis/paper/channel_gap.py --evaluate RUNS_DIR [--episodes 2000]
+    python analysis/paper/channel_gap.py [--out DIR]
 
 DIAL trains through the noisy DRU (``sigma(m + noise)``) and is executed through the
 threshold (``1{m > threshold}``).  When the sender keeps a message level near the
@@ -25,6 +25,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import RESULTS, evaluate_args, evaluate_into, need, new_figure
 
 import protocolscope

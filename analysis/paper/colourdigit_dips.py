@@ -1,7 +1,7 @@
 """Why Colour-Digit DIAL's test curve dips: the protocol, or the evaluation?
 
-    python analysis/colourdigit_dips.py [--out DIR]
-    python analysis/colourdigit_dips.py --evaluate RUN_DIR [--episodes 1000]
+    python analysis/paper/colourdigit_dips.py [--out DIR]
+    python analysis/paper/colourdigit_dips.py --evaluate RUN_DIR [--episodes 1000]
 
 Colour-Digit DIAL's greedy test reward falls from ~0.9 to ~0.45 at isolated
 evaluations and is back at the next one, while its training reward (noisy channel,
@@ -35,6 +35,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import (
     RESULTS,
     evaluate_args,

@@ -1,8 +1,8 @@
 """Learning rules compared (docs/results.md): DIAL, RIAL, policy gradient and the
 Gumbel-softmax channel on the same games (analysis/sweeps/learning_rules.toml).
 
-    python analysis/learning_rules.py --collect runs/learning_rules
-    python analysis/learning_rules.py
+    python analysis/paper/learning_rules.py --collect runs/learning_rules
+    python analysis/paper/learning_rules.py
 
 ``--collect DIR`` copies each finished run's curve (one that reached its epochs) to
 ``analysis/results/rules_*.csv`` and measures its protocol on 1,000 greedy test
@@ -27,7 +27,7 @@ import statistics
 import sys
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 METRICS = RESULTS / "rules_metrics.csv"
 GAMES = ("lewis", "switch", "parity", "colour-digit")
 METHODS = ("dial", "rial", "pg", "gumbel")

@@ -1,6 +1,6 @@
 """Appendix C, second figure: multi-step DIAL, discretised test reward / noisy training reward.
 
-    python analysis/appc_sigma_sweep.py [--out DIR]
+    python analysis/paper/appc_sigma_sweep.py [--out DIR]
 
 Each cell is a DIAL run on multi-step MNIST with ``steps`` steps (``steps - 1`` bits
 reach the guesser) and channel noise ``sigma``.  Its ratio is the paper's: the final
@@ -24,7 +24,7 @@ Runs: ``results/appc_steps<k>_sigma<s>_s<seed>.csv``; the Figure 4a runs
 (``multistep_dial``: 5 steps, sigma 0.5) and ``multistep_dialsigma1`` (5 steps,
 sigma 1) fill their cells too.  Cells without a run are left out.
 
-    python analysis/appc_sigma_sweep.py --evaluate RUNS_DIR [--episodes 2000]
+    python analysis/paper/appc_sigma_sweep.py --evaluate RUNS_DIR [--episodes 2000]
 
 first evaluates the final checkpoint of every cell run found in ``RUNS_DIR`` (the run
 directories ``appc_steps<k>_sigma<s>_s<seed>``, ``multistep_dial_s<seed>`` and
@@ -42,6 +42,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import (
     RESULTS,
     config_and_seed,

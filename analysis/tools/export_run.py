@@ -1,6 +1,6 @@
 """Copy a finished run into the repository: its curve, and for seed 0 its checkpoint.
 
-    python analysis/export_run.py RUN_DIR NAME [--checkpoint auto|always|never]
+    python analysis/tools/export_run.py RUN_DIR NAME [--checkpoint auto|always|never]
 
 writes ``analysis/results/NAME_s<seed>.csv`` (the learning curve) and the checkpoint
 directory ``trained/NAME/``: an inference-only ``checkpoint.pt`` (weights and config,
@@ -22,6 +22,7 @@ import shutil
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import RESULTS, TRAINED
 
 from protocolscope import load_checkpoint

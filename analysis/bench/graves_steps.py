@@ -1,6 +1,6 @@
 """How large are Graves' RMSProp steps next to torch's RMSprop's, on real gradients?
 
-    python analysis/graves_steps.py [--game colour-digit] [--epochs 300]
+    python analysis/bench/graves_steps.py [--game colour-digit] [--epochs 300]
 
 Trains ``--epochs`` epochs with today's defaults (torch's RMSprop), and feeds every
 epoch's gradient to both update rules' running statistics: torch's RMSprop

@@ -1,6 +1,6 @@
 """Calibrate protocolscope/memory.py: peak RSS of real configurations against the estimate.
 
-    python analysis/measure_memory.py          # about 3 minutes on 2 cores, ~5 GB at peak
+    python analysis/bench/measure_memory.py          # about 3 minutes on 2 cores, ~5 GB at peak
 
 Each configuration runs in a fresh process: build the learner, clear the peak RSS
 (/proc/self/clear_refs, Linux), train two epochs and evaluate once, then print the

@@ -2,9 +2,9 @@
 docs/results.md ("Why the MNIST results differ", the target network), from the curves
 of analysis/sweeps/fig4_target.toml.
 
-    python analysis/fig4_target.py --collect runs/fig4_target
-    python analysis/fig4_target.py [--at 20000]
-    python analysis/fig4_target.py --figure analysis/figures/fig4_target.png
+    python analysis/paper/fig4_target.py --collect runs/fig4_target
+    python analysis/paper/fig4_target.py [--at 20000]
+    python analysis/paper/fig4_target.py --figure analysis/figures/fig4_target.png
 
 ``--collect DIR`` copies each run's ``metrics.csv`` (finished or not) to
 ``analysis/results/fig4t_<run>.csv``; without flags the table is reprinted from those
@@ -27,7 +27,7 @@ import statistics
 import sys
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 PREFIX = "fig4t_"
 CELLS = {"tbninitial_px255": "(b) defaults + --target-bn initial --pixel-scale 255",
          "tbnbatch_px1": "(a) today's defaults",

@@ -1,6 +1,6 @@
 """The emergent-communication metrics of the shipped checkpoints (docs/analysis.md, section 8).
 
-    python analysis/trained_metrics.py
+    python analysis/paper/trained_metrics.py
 
 For each checkpoint: 1000 greedy episodes (seed 0, held-out split), then per sender the
 message entropy, the information the messages carry about the feature they say most about
@@ -20,7 +20,7 @@ from protocolscope.analysis import (
 from protocolscope.play import load_episodes
 from protocolscope.rundir import CHECKPOINT_FILE
 
-TRAINED = Path(__file__).resolve().parent.parent / "trained"
+TRAINED = Path(__file__).resolve().parents[2] / "trained"
 OUTPUTS = ()  # the table goes to stdout; a missing checkpoint is a one-line error
 RUNS = [("parity_dial", [0]), ("switch3_dial", [None]), ("switch3_dialsigma0", [None]),
         ("colourdigit_dial", [0, 1]), ("colourdigit_dialns", [0, 1]),

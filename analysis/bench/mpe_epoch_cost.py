@@ -1,6 +1,6 @@
 """Where an epoch of an MPE game goes: the environment's steps against the network.
 
-    python analysis/mpe_epoch_cost.py [GAME] [--epochs 10] [--method dial] [--batch 32]
+    python analysis/bench/mpe_epoch_cost.py [GAME] [--epochs 10] [--method dial] [--batch 32]
 
 Trains ``--epochs`` epochs (no evaluation) after one warm-up epoch, with wall-clock
 timers around the environment copies' ``step`` and ``reset`` (PettingZoo's ParallelEnv

@@ -1,9 +1,14 @@
 """Appendix C: the DRU channel P(m_hat | m), distinguishable levels and Shannon capacity.
 
-    python analysis/appc_channel.py [--out DIR]
+    python analysis/paper/appc_channel.py [--out DIR]
 """
 
+import sys
+from pathlib import Path
+
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import figure_args, new_figure
 
 from protocolscope.analysis import channel_capacity, distinguishable_levels, plot_dru_density

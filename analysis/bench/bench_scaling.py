@@ -1,6 +1,6 @@
 """Scaling of training cost (docs/performance.md): ms per epoch against agents x steps and batch.
 
-    python analysis/bench_scaling.py [--out DIR]
+    python analysis/bench/bench_scaling.py [--out DIR]
 
 Reads the committed ``results/bench_threads1.json`` and ``bench_threads2.json``
 (``protocolscope bench --json``) and draws, for Switch DIAL with sharing, the time
@@ -11,7 +11,10 @@ beside its FLOP-bound time.
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import RESULTS, figure_args, need, new_figure
 
 OUTPUTS = ("bench_scaling.png",)

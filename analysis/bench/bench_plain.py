@@ -1,6 +1,6 @@
 """The plain batched baseline of a training epoch, timed beside the project's own.
 
-    python analysis/bench_plain.py [--agents 3] [--epochs 20] [--rounds 5] [--members 8]
+    python analysis/bench/bench_plain.py [--agents 3] [--epochs 20] [--rounds 5] [--members 8]
                                    [--profile]
 
 The baseline is what one would write by hand: a 2-layer ``nn.GRU`` stepped one step

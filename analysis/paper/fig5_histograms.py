@@ -1,8 +1,12 @@
 """Figure 5: DIAL's message activations on Switch n = 3, trained with sigma = 2 and sigma = 0.
 
-    python analysis/fig5_histograms.py [--out DIR]
+    python analysis/paper/fig5_histograms.py [--out DIR]
 """
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import figure_args, need, trained
 
 from protocolscope import sample_episodes

@@ -1,6 +1,6 @@
 """Does the target network's bootstrap still carry the message?  (issue 24, item 2)
 
-    python analysis/target_diagnostic.py [--episodes 1000]
+    python analysis/paper/target_diagnostic.py [--episodes 1000]
 
 No training.  For trained/multistep_rial and trained/multistep_dial: the checkpoint's
 network plays ``--episodes`` greedy episodes (training digits, discrete channel, seed
@@ -40,7 +40,7 @@ from protocolscope import load_checkpoint
 from protocolscope.device import generator
 from protocolscope.rollout import rollout
 
-TRAINED = Path(__file__).resolve().parent.parent / "trained"
+TRAINED = Path(__file__).resolve().parents[2] / "trained"
 OUTPUTS = ()  # the table goes to stdout; a missing checkpoint is a one-line error
 NAMES = ("multistep_rial", "multistep_dial")
 TARGETS = ("batch", "initial", "initial+raw")

@@ -1,7 +1,7 @@
 """Why DIAL loses to RIAL on the MNIST games: the table and figure of docs/results.md.
 
-    python analysis/mnist_original.py --collect runs/mnist_original   # copy finished runs
-    python analysis/mnist_original.py                                  # table + figure
+    python analysis/paper/mnist_original.py --collect runs/mnist_original   # copy finished runs
+    python analysis/paper/mnist_original.py                                  # table + figure
 
 The runs come from ``analysis/sweeps/mnist_original_{multistep,colourdigit}.toml``.
 ``--collect DIR`` copies the ``metrics.csv`` of every finished run in the sweep
@@ -29,6 +29,7 @@ import shutil
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import (
     FIGURES,
     RESULTS,

@@ -1,7 +1,7 @@
 """Every shipped MNIST DIAL checkpoint through the threshold and the continuous test
 channel, beside RIAL on the same episodes (issue 24, item 4).  Evaluation only.
 
-    python analysis/mnist_eval_channels.py [--episodes 2000]
+    python analysis/paper/mnist_eval_channels.py [--episodes 2000]
 
 For every checkpoint in trained/ of Multi-Step or Colour-Digit, DIAL or RIAL: greedy
 play on ``--episodes`` episodes (seed 0; every checkpoint of a game plays the same
@@ -23,7 +23,7 @@ import torch
 
 from protocolscope import evaluate, load_checkpoint
 
-TRAINED = Path(__file__).resolve().parent.parent / "trained"
+TRAINED = Path(__file__).resolve().parents[2] / "trained"
 OUTPUTS = ()  # the table goes to stdout; no checkpoint at all is a one-line error
 GAMES = ("multi-step", "colour-digit")
 METHODS = ("dial", "rial")

@@ -1,8 +1,12 @@
 """Figure 3: Switch riddle learning curves (n = 3, n = 4) and the extracted protocol trees.
 
-    python analysis/fig3_switch.py [--out DIR]
+    python analysis/paper/fig3_switch.py [--out DIR]
 """
 
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: common.py
 from common import figure_args, need, new_figure, plot_methods, trained
 
 from protocolscope import sample_episodes
