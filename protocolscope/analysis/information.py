@@ -13,14 +13,18 @@ heard (``received_from``) and the senders' ``features``; no game is named here.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from protocolscope.analysis.estimators import as_labels, entropy_bits, mi_from_labels
-from protocolscope.analysis.metrics import MetricResult, heard_mask, message_samples
+from protocolscope.analysis.metrics import (
+    MetricResult,
+    heard_mask,
+    message_samples,
+    mutual_information,
+)
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
@@ -181,16 +185,12 @@ def message_state_information(
     InformationResult
         The estimate, its shuffled baseline and the entropies.
     """
-    require(isinstance(n_shuffles, (int, np.integer)) and n_shuffles >= 0,
-            f"n_shuffles must be a non-negative integer, got {n_shuffles!r}")
     messages, states, state = message_state_samples(episodes, state, agent)
     x, y = as_labels(messages), as_labels(states)
+    # the one estimate with its shuffled baseline (x permuted n_shuffles times)
+    found = mutual_information(x, y, n_shuffles=n_shuffles, seed=seed)
+    mi, mean, std, shuffled = found.value, found.baseline_mean, found.baseline_std, found.shuffled
     ny = int(y.max()) + 1
-    mi = mi_from_labels(x, y, ny)
-    rng = np.random.default_rng(seed)
-    shuffled = np.array([mi_from_labels(rng.permutation(x), y, ny) for _ in range(n_shuffles)])
-    mean = float(shuffled.mean()) if n_shuffles else math.nan
-    std = float(shuffled.std(ddof=1)) if n_shuffles > 1 else (0.0 if n_shuffles else math.nan)
     return InformationResult(
         mi_bits=mi,
         baseline_mean_bits=mean,
