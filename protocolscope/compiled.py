@@ -19,6 +19,7 @@ its seed, and differs from it only by the rounding of fused kernels
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 
@@ -69,6 +70,10 @@ class CompiledEpoch:
         self._forward = torch.compile(self._epoch, backend=backend, fullgraph=True,
                                       dynamic=False)
         self._step = torch.compile(self._clip_and_step, backend=backend, dynamic=False)
+        # torch.optim wraps its step in a profiler record_function, which dynamo drops with
+        # a warning on every run's first compiled step ("Profiler record function ... will
+        # be ignored"); the profile label is all that is lost, so the warning says nothing
+        logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
 
     # ------------------------------------------------------------------ forward
     def _epoch(self, done: Tensor, state: dict[str, Tensor], tapes: list[list[Tensor]]

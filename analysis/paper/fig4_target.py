@@ -37,6 +37,8 @@ CELLS = {"tbninitial_px255": "(b) defaults + --target-bn initial --pixel-scale 2
 NAME = re.compile(r"fig4t_(?P<game>[a-z-]+?)_(?P<method>dial|rial)_"
                   r"(?P<cell>tbn[a-z]+_px[0-9.]+|preset[a-z-]+)_s(?P<seed>\d+)")
 OUTPUTS = ()  # the table goes to stdout; --collect writes analysis/results/fig4t_*.csv
+#: the final checkpoints of a sweep through both test channels (mnist_eval_channels.py --runs)
+CHANNELS = RESULTS / "fig4t_channels.csv"
 
 
 def _curve(path: Path) -> list[dict[str, float]]:
@@ -93,7 +95,37 @@ def table(at: int | None = None) -> int:
               f"| {statistics.mean(finals):.3f}{spread} "
               f"| {' / '.join(f'{f:.2f}' for f in finals)} | {len(reached)} of {len(seeds)} "
               f"| {median} |")
+    channels_table()
     return 0
+
+
+def channels_table() -> None:
+    """Per game, method and cell: the final checkpoints' held-out normalised reward through
+    the threshold and through the continuous channel (:data:`CHANNELS`, when collected)."""
+    if not CHANNELS.is_file():
+        return
+    groups: dict[tuple[str, str, str], list[dict[str, str]]] = {}
+    with open(CHANNELS, encoding="utf-8") as fh:
+        for row in csv.DictReader(fh):
+            m = NAME.fullmatch(PREFIX + row["run"])
+            if m:
+                groups.setdefault((m["game"], m["method"], m["cell"]), []).append(row)
+    if not groups:
+        return
+    print()
+    print("Final checkpoints, held-out digits, through both test channels "
+          f"({CHANNELS.name}):")
+    print("| game | method | cell | seeds | episodes | threshold (mean +- std) "
+          "| continuous (mean +- std) |")
+    print("|---|---|---|---|---|---|---|")
+    for (game, method, cellname), rows in sorted(groups.items()):
+        cells = []
+        for key in ("test_discrete", "test_continuous"):
+            values = [float(r[key]) for r in rows]
+            spread = f" +- {statistics.stdev(values):.3f}" if len(values) > 1 else ""
+            cells.append(f"{statistics.mean(values):.3f}{spread}")
+        print(f"| {game} | {method} | {CELLS.get(cellname, cellname)} | {len(rows)} "
+              f"| {rows[0]['episodes']} | {cells[0]} | {cells[1]} |")
 
 
 FIG4_RUNS = {"multi-step": "multistep", "colour-digit": "colourdigit"}

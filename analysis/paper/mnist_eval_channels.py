@@ -2,6 +2,12 @@
 channel, beside RIAL on the same episodes (issue 24, item 4).  Evaluation only.
 
     python analysis/paper/mnist_eval_channels.py [--episodes 2000]
+    python analysis/paper/mnist_eval_channels.py --runs runs/fig4_presets \
+        --csv analysis/results/fig4t_channels.csv
+
+``--runs DIR`` evaluates the final checkpoint of every run directory in DIR (a sweep's)
+instead of trained/'s, and ``--csv PATH`` also writes the rows (atomically), so that
+``analysis/paper/fig4_target.py`` can put cell (d)'s thresholded figures beside its curves.
 
 For every checkpoint in trained/ of Multi-Step or Colour-Digit, DIAL or RIAL: greedy
 play on ``--episodes`` episodes (seed 0; every checkpoint of a game plays the same
@@ -29,10 +35,11 @@ GAMES = ("multi-step", "colour-digit")
 METHODS = ("dial", "rial")
 
 
-def checkpoints() -> list[tuple[str, object]]:
-    """(name, checkpoint) of every shipped MNIST DIAL and RIAL run, game then method."""
+def checkpoints(root: Path = TRAINED) -> list[tuple[str, object]]:
+    """(name, checkpoint) of every MNIST DIAL and RIAL run in ``root`` (trained/ by
+    default), game then method."""
     found = []
-    for path in sorted(TRAINED.glob("*/checkpoint.pt")):
+    for path in sorted(root.glob("*/checkpoint.pt")):
         ckpt = load_checkpoint(path)
         if ckpt.config.game in GAMES and ckpt.config.method in METHODS:
             found.append((path.parent.name, ckpt))
@@ -57,26 +64,39 @@ def measure(ckpt, episodes: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=2000)
+    parser.add_argument("--runs", type=Path, metavar="DIR",
+                        help="evaluate the run directories in DIR instead of trained/")
+    parser.add_argument("--csv", type=Path, metavar="PATH", help="also write the rows here")
     args = parser.parse_args(argv)
-    found = checkpoints()
+    root = args.runs if args.runs is not None else TRAINED
+    found = checkpoints(root) if root.is_dir() else []
     if not found:
-        print("mnist_eval_channels: error: no multi-step or colour-digit checkpoint in "
-              "trained/", file=sys.stderr)
+        print(f"mnist_eval_channels: error: no multi-step or colour-digit checkpoint in "
+              f"{root}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
     print(f"{args.episodes} greedy episodes per split, seed 0; normalised reward")
     print("| checkpoint | game | method | epoch | sigma | train: threshold | train: "
           "continuous | test: threshold | test: continuous |")
     print("|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for name, ckpt in found:
         cfg = ckpt.config
         r = measure(ckpt, args.episodes)
+        rows.append({"run": name, "epoch": ckpt.epoch, "episodes": args.episodes, **r})
         cells = " | ".join(
             f"{r[key]:.3f}" if cfg.method == "dial" or key.endswith("discrete") else "(same)"
             for key in ("train_discrete", "train_continuous", "test_discrete",
                         "test_continuous"))
         print(f"| {name} | {cfg.game} | {cfg.method}{'' if cfg.share_parameters else '-NS'} "
               f"| {ckpt.epoch} | {cfg.sigma:g} | {cells} |")
+    if args.csv is not None:
+        from protocolscope.storage import atomic_write_text
+
+        columns = list(rows[0])
+        atomic_write_text(args.csv, ",".join(columns) + "\n" + "".join(
+            ",".join(str(row[c]) for c in columns) + "\n" for row in rows))
+        print(f"wrote {args.csv}")
     return 0
 
 
