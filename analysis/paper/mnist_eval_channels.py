@@ -5,7 +5,7 @@ channel, beside RIAL on the same episodes (issue 24, item 4).  Evaluation only.
     python analysis/paper/mnist_eval_channels.py --runs runs/fig4_presets \
         --csv analysis/results/fig4t_channels.csv
 
-``--runs DIR`` evaluates the final checkpoint of every run directory in DIR (a sweep's)
+``--runs DIR ...`` evaluates the final checkpoint of every run directory in each DIR (a sweep's)
 instead of trained/'s, and ``--csv PATH`` also writes the rows (atomically), so that
 ``analysis/paper/fig4_target.py`` can put cell (d)'s thresholded figures beside its curves.
 
@@ -64,12 +64,15 @@ def measure(ckpt, episodes: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=2000)
-    parser.add_argument("--runs", type=Path, metavar="DIR",
-                        help="evaluate the run directories in DIR instead of trained/")
+    parser.add_argument("--runs", type=Path, nargs="+", metavar="DIR",
+                        help="evaluate the run directories in each DIR instead of trained/")
     parser.add_argument("--csv", type=Path, metavar="PATH", help="also write the rows here")
+    parser.add_argument("--game", choices=GAMES, help="only this game's runs")
     args = parser.parse_args(argv)
-    root = args.runs if args.runs is not None else TRAINED
-    found = checkpoints(root) if root.is_dir() else []
+    roots = args.runs if args.runs is not None else [TRAINED]
+    found = [item for root in roots if root.is_dir() for item in checkpoints(root)]
+    root = " ".join(map(str, roots))
+    found = [(n, c) for n, c in found if args.game in (None, c.config.game)]
     if not found:
         print(f"mnist_eval_channels: error: no multi-step or colour-digit checkpoint in "
               f"{root}", file=sys.stderr)
