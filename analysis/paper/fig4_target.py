@@ -118,9 +118,15 @@ def channels_table() -> None:
     print("| game | method | cell | seeds | episodes | threshold (mean +- std) "
           "| continuous (mean +- std) |")
     print("|---|---|---|---|---|---|---|")
-    for (game, method, cellname), rows in sorted(groups.items()):
+    order = list(CELLS)[1:2] + list(CELLS)[:1] + list(CELLS)[2:]  # (a), (b), (c), (d)
+    for (game, method, cellname), rows in sorted(groups.items(), key=lambda kv: (
+            kv[0][0] != "multi-step", order.index(kv[0][2]) if kv[0][2] in order else 9,
+            kv[0][1])):
         cells = []
         for key in ("test_discrete", "test_continuous"):
+            if key == "test_continuous" and method != "dial":
+                cells.append("(discrete only)")
+                continue
             values = [float(r[key]) for r in rows]
             spread = f" +- {statistics.stdev(values):.3f}" if len(values) > 1 else ""
             cells.append(f"{statistics.mean(values):.3f}{spread}")
