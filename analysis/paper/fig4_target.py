@@ -35,7 +35,23 @@ CELLS = {"tbninitial_px255": "(b) defaults + --target-bn initial --pixel-scale 2
          "presetfirst-release": "(d) --preset first-release"}
 #: a run of fig4_target.toml (cells a, b) or of fig4_presets.toml (cells c, d)
 NAME = re.compile(r"fig4t_(?P<game>[a-z-]+?)_(?P<method>dial|rial)_"
-                  r"(?P<cell>tbn[a-z]+_px[0-9.]+|preset[a-z-]+)_s(?P<seed>\d+)")
+                  r"(?P<cell>tbn[a-z]+_px[0-9.]+|preset[a-z-]+"
+                  r"|presetoriginal_rl[a-z]+_st[a-z-]+_g[a-z]+_[a-z0-9]+)_s(?P<seed>\d+)")
+#: a run of fig4_differences.toml: cell (c) with one setting at today's value
+DIFFERENCE = re.compile(r"presetoriginal_rl(?P<receiver_layout>[a-z]+)_st(?P<bn_stats>[a-z-]+)"
+                        r"_g(?P<bn_gamma_init>[a-z]+)_(?P<gru>[a-z0-9]+)")
+ORIGINAL = {"receiver_layout": "full", "bn_stats": "per-agent", "bn_gamma_init": "uniform",
+            "gru": "torch7"}
+
+
+def cell_label(cellname: str) -> str:
+    """The table's name of a cell: (a) to (d), or (c) with the settings that differ."""
+    m = DIFFERENCE.fullmatch(cellname)
+    if m is None:
+        return CELLS.get(cellname, cellname)
+    changed = [f"--{k.replace('_', '-')} {v}" for k, v in m.groupdict().items()
+               if v != ORIGINAL[k]]
+    return "(c) --preset original " + " ".join(changed)
 OUTPUTS = ()  # the table goes to stdout; --collect writes analysis/results/fig4t_*.csv
 #: the final checkpoints of a sweep through both test channels (mnist_eval_channels.py --runs)
 CHANNELS = RESULTS / "fig4t_channels.csv"
@@ -89,7 +105,7 @@ def table(at: int | None = None) -> int:
             if first is not None:
                 reached.append(first)
         spread = f" +- {statistics.stdev(finals):.3f}" if len(finals) > 1 else ""
-        cell = CELLS.get(cellname, cellname)
+        cell = cell_label(cellname)
         median = f"{statistics.median(reached):.0f}" if reached else "-"
         print(f"| {game} | {method} | {cell} | {len(seeds)} | {budget} "
               f"| {statistics.mean(finals):.3f}{spread} "
@@ -130,7 +146,7 @@ def channels_table() -> None:
             values = [float(r[key]) for r in rows]
             spread = f" +- {statistics.stdev(values):.3f}" if len(values) > 1 else ""
             cells.append(f"{statistics.mean(values):.3f}{spread}")
-        print(f"| {game} | {method} | {CELLS.get(cellname, cellname)} | {len(rows)} "
+        print(f"| {game} | {method} | {cell_label(cellname)} | {len(rows)} "
               f"| {rows[0]['episodes']} | {cells[0]} | {cells[1]} |")
 
 
