@@ -39,12 +39,15 @@ def read_curve(path: Path) -> dict[str, np.ndarray]:
 
 
 def load_results(prefix: str = "") -> dict[str, dict[int, dict[str, np.ndarray]]]:
-    """{config name: {seed: curve}} for every ``results/<config>_s<seed>.csv``."""
+    """{config name: {seed: curve}} for every ``results/<config>_s<seed>.csv`` that holds
+    at least one evaluation (a run collected before its first one has only a header)."""
     out: dict[str, dict[int, dict[str, np.ndarray]]] = defaultdict(dict)
     for path in sorted(RESULTS.glob(f"{prefix}*.csv")):
         named = config_and_seed(path.stem)
         if named:
-            out[named[0]][named[1]] = read_curve(path)
+            curve = read_curve(path)
+            if len(curve.get("epoch", ())):
+                out[named[0]][named[1]] = curve
     return dict(out)
 
 

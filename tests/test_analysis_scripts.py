@@ -359,3 +359,19 @@ def test_the_readme_lists_every_script():
         name = f"{path.parent.name}/{path.name}"
         assert path.parent.name in FOLDERS, name
         assert f"`{name}`" in readme, f"{name} is missing from analysis/README.md"
+
+
+def test_a_curve_with_only_a_header_is_left_out(tmp_path, monkeypatch):
+    """A run collected before its first evaluation (a sweep still running) has a
+    metrics.csv of one header line; the scripts read past it instead of failing."""
+    _on_path(monkeypatch)
+    import common
+
+    from protocolscope.rundir import METRICS_FIELDS
+
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    (tmp_path / "game_dial_s0.csv").write_text(",".join(METRICS_FIELDS) + "\n")
+    (tmp_path / "game_dial_s1.csv").write_text(
+        ",".join(METRICS_FIELDS) + "\n" + "10,1,0.5,0.5,0.25,1,,\n")
+    found = common.load_results("game_")
+    assert list(found) == ["game_dial"] and list(found["game_dial"]) == [1]

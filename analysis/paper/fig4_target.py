@@ -64,7 +64,8 @@ def _curve(path: Path) -> list[dict[str, float]]:
 
 def collect(sweep: Path) -> int:
     runs = sorted(p for p in sweep.iterdir()
-                  if NAME.fullmatch(PREFIX + p.name) and (p / "metrics.csv").is_file())
+                  if NAME.fullmatch(PREFIX + p.name) and (p / "metrics.csv").is_file()
+                  and len((p / "metrics.csv").read_text().splitlines()) > 1)  # an evaluation
     if not runs:
         print(f"fig4_target: error: no run with a metrics.csv in {sweep}", file=sys.stderr)
         return 2
