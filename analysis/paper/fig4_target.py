@@ -53,8 +53,9 @@ def cell_label(cellname: str) -> str:
                if v != ORIGINAL[k]]
     return "(c) --preset original " + " ".join(changed)
 OUTPUTS = ()  # the table goes to stdout; --collect writes analysis/results/fig4t_*.csv
-#: the final checkpoints of a sweep through both test channels (mnist_eval_channels.py --runs)
-CHANNELS = RESULTS / "fig4t_channels.csv"
+#: the final checkpoints of the sweeps through both test channels (mnist_eval_channels.py
+#: --runs ... --csv), one file per call: fig4t_channels*.csv
+CHANNELS = "fig4t_channels*.csv"
 
 
 def _curve(path: Path) -> list[dict[str, float]]:
@@ -118,20 +119,19 @@ def table(at: int | None = None) -> int:
 
 def channels_table() -> None:
     """Per game, method and cell: the final checkpoints' held-out normalised reward through
-    the threshold and through the continuous channel (:data:`CHANNELS`, when collected)."""
-    if not CHANNELS.is_file():
-        return
+    the threshold and through the continuous channel (the :data:`CHANNELS` files, when
+    there are any)."""
     groups: dict[tuple[str, str, str], list[dict[str, str]]] = {}
-    with open(CHANNELS, encoding="utf-8") as fh:
-        for row in csv.DictReader(fh):
-            m = NAME.fullmatch(PREFIX + row["run"])
-            if m:
-                groups.setdefault((m["game"], m["method"], m["cell"]), []).append(row)
+    for path in sorted(RESULTS.glob(CHANNELS)):
+        with open(path, encoding="utf-8") as fh:
+            for row in csv.DictReader(fh):
+                m = NAME.fullmatch(PREFIX + row["run"])
+                if m:
+                    groups.setdefault((m["game"], m["method"], m["cell"]), []).append(row)
     if not groups:
         return
     print()
-    print("Final checkpoints, held-out digits, through both test channels "
-          f"({CHANNELS.name}):")
+    print(f"Final checkpoints, held-out digits, through both test channels ({CHANNELS}):")
     print("| game | method | cell | seeds | episodes | threshold (mean +- std) "
           "| continuous (mean +- std) |")
     print("|---|---|---|---|---|---|---|")

@@ -3,7 +3,7 @@ channel, beside RIAL on the same episodes (issue 24, item 4).  Evaluation only.
 
     python analysis/paper/mnist_eval_channels.py [--episodes 2000]
     python analysis/paper/mnist_eval_channels.py --runs runs/fig4_presets \
-        --csv analysis/results/fig4t_channels.csv
+        --game colour-digit --csv analysis/results/fig4t_channels_cd.csv
 
 ``--runs DIR ...`` evaluates the final checkpoint of every run directory in each DIR (a sweep's)
 instead of trained/'s, and ``--csv PATH`` also writes the rows (atomically), so that
@@ -68,11 +68,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="evaluate the run directories in each DIR instead of trained/")
     parser.add_argument("--csv", type=Path, metavar="PATH", help="also write the rows here")
     parser.add_argument("--game", choices=GAMES, help="only this game's runs")
+    parser.add_argument("--method", choices=METHODS, help="only this method's runs")
     args = parser.parse_args(argv)
     roots = args.runs if args.runs is not None else [TRAINED]
     found = [item for root in roots if root.is_dir() for item in checkpoints(root)]
     root = " ".join(map(str, roots))
-    found = [(n, c) for n, c in found if args.game in (None, c.config.game)]
+    found = [(n, c) for n, c in found if args.game in (None, c.config.game)
+             and args.method in (None, c.config.method)]
     if not found:
         print(f"mnist_eval_channels: error: no multi-step or colour-digit checkpoint in "
               f"{root}", file=sys.stderr)
