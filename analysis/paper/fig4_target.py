@@ -26,6 +26,7 @@ import shutil
 import statistics
 import sys
 from pathlib import Path
+from typing import Any
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 PREFIX = "fig4t_"
@@ -76,6 +77,16 @@ def collect(sweep: Path) -> int:
     return 0
 
 
+#: the cells in table order: (a), (b), (c), (d), then cell (c)'s one-difference variants
+ORDER = [list(CELLS)[1], list(CELLS)[0], *list(CELLS)[2:]]
+
+
+def _row_order(item: tuple[tuple[str, str, str], Any]) -> tuple[bool, int, str]:
+    """Multi-Step first, then the cell, then the method."""
+    (game, method, cellname), _ = item
+    return game != "multi-step", ORDER.index(cellname) if cellname in ORDER else 9, method
+
+
 def table(at: int | None = None) -> int:
     groups: dict[tuple[str, str, str, str], dict[int, list[dict[str, float]]]] = {}
     for path in sorted(RESULTS.glob(f"{PREFIX}*.csv")):
@@ -93,10 +104,7 @@ def table(at: int | None = None) -> int:
     print("| game | method | cell | seeds | epochs | final (mean +- std) | per seed "
           "| reach 0.9 | median epoch to 0.9 |")
     print("|---|---|---|---|---|---|---|---|---|")
-    order = list(CELLS)[1:2] + list(CELLS)[:1] + list(CELLS)[2:]  # (a), (b), (c), (d)
-    for (game, method, cellname), seeds in sorted(groups.items(), key=lambda kv: (
-            kv[0][0] != "multi-step", order.index(kv[0][2]) if kv[0][2] in order else 9,
-            kv[0][1])):
+    for (game, method, cellname), seeds in sorted(groups.items(), key=_row_order):
         budget = min(int(rows[-1]["epoch"]) for rows in seeds.values())
         budget = budget if at is None else min(budget, at)
         finals, reached = [], []
@@ -135,10 +143,7 @@ def channels_table() -> None:
     print("| game | method | cell | seeds | episodes | threshold (mean +- std) "
           "| continuous (mean +- std) |")
     print("|---|---|---|---|---|---|---|")
-    order = list(CELLS)[1:2] + list(CELLS)[:1] + list(CELLS)[2:]  # (a), (b), (c), (d)
-    for (game, method, cellname), rows in sorted(groups.items(), key=lambda kv: (
-            kv[0][0] != "multi-step", order.index(kv[0][2]) if kv[0][2] in order else 9,
-            kv[0][1])):
+    for (game, method, cellname), rows in sorted(groups.items(), key=_row_order):
         cells = []
         for key in ("test_discrete", "test_continuous"):
             if key == "test_continuous" and method != "dial":
