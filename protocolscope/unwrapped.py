@@ -66,6 +66,8 @@ def play_unwrapped(checkpoint: Checkpoint, n_episodes: int = 100, seed: int = 0,
                                   "action_mask": mask[a], "step": np.int64(t)})
                 actions[0, a] = out["action"]
                 messages[0, a] = torch.from_numpy(out["message"].astype(np.float32))
+            if game.scripted_speakers:  # as the game's step plays them
+                messages = game.script(raw_t)
             env_actions = game.env_actions(actions, messages)[0].tolist()
             observations, rewards, _, _, _ = env.step(
                 {name: env_actions[a] for a, name in enumerate(names) if name in env.agents})

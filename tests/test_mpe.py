@@ -107,3 +107,52 @@ def test_trained_agents_play_the_unwrapped_environment_as_evaluated(tmp_path, me
     assert played["normalised_reward"] == pytest.approx(evaluated["normalised_reward"],
                                                         abs=1e-4)
     assert result is not None
+
+
+def test_a_scripted_speaker_names_the_goal_whatever_the_network_sends():
+    game = ps.make_game("mpe-reference", speaker="scripted")
+    learned = ps.make_game("mpe-reference")
+    assert game.scripted_speakers and not learned.scripted_speakers
+    assert (game.reference_low, game.reference_high) == (learned.reference_low,
+                                                         learned.reference_high)
+    batch = game.reset(5, torch.Generator().manual_seed(2), split="test")
+    goals = batch.state["goal"]  # each agent sees its partner's goal: it names that one
+    gen = torch.Generator().manual_seed(0)
+    for t in range(4):
+        sent = torch.rand(5, 2, game.message_bits, generator=gen)
+        heard = game.receive(batch, t, sent)
+        if t == 0:
+            assert torch.equal(heard, torch.zeros_like(heard))
+        else:  # agent r hears its partner's word: the landmark the partner sees
+            want = ((goals.flip(1).unsqueeze(-1) >> torch.arange(game.message_bits)) & 1)
+            assert torch.equal(heard, want.float())
+        game.step(batch, t, torch.zeros(5, 2, dtype=torch.long), sent.round())
+        assert torch.equal(batch.state["words"][:, t], goals)
+
+
+def test_a_scripted_speaker_is_the_high_reference_speaker():
+    # the high reference's listeners on the scripted game get its return whatever word
+    # reference_returns writes: the low reference's word 0 is overruled by the script
+    game = ps.make_game("mpe-speaker-listener", speaker="scripted")
+    _, high = reference_returns(ps.make_game("mpe-speaker-listener"), episodes=20, seed=4)
+    low_on_scripted, high_on_scripted = reference_returns(game, episodes=20, seed=4)
+    assert torch.allclose(high_on_scripted.returns, high.returns)
+    assert not torch.allclose(low_on_scripted.returns, high.returns)  # its movers go to the centroid
+
+
+def test_a_scripted_speaker_plays_the_unwrapped_environment_as_evaluated(tmp_path):
+    config = ps.TrainConfig(game="mpe-speaker-listener", method="dial", epochs=2,
+                            batch_size=4, hidden=16, eval_every=2, eval_episodes=4,
+                            game_params={"speaker": "scripted"})
+    ps.train(config, str(tmp_path / "run"), quiet=True)
+    ckpt = ps.load_checkpoint(str(tmp_path / "run" / "checkpoint.pt"))
+    assert ckpt.game.scripted_speakers
+    evaluated = ps.evaluate(ckpt, episodes=12, seed=3)
+    played = play_unwrapped(ckpt, n_episodes=12, seed=3)
+    assert played["mean_reward"] == pytest.approx(evaluated["mean_reward"], abs=1e-4)
+
+
+def test_an_unknown_speaker_is_a_one_line_error():
+    with pytest.raises(ps.ProtocolscopeError, match="speaker must be one of learned, "
+                                                    "scripted, got 'oracle'"):
+        ps.make_game("mpe-speaker-listener", speaker="oracle")

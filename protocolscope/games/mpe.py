@@ -28,7 +28,8 @@ from torch import Tensor
 
 from protocolscope.errors import require
 from protocolscope.games.base import FeatureSpec, OptionSpec, StateSpec
-from protocolscope.games.parallel_env import EnvDeclaration, MessageRoute, ParallelEnvGame
+from protocolscope.games.parallel_env import (EnvDeclaration, MessageRoute, ParallelEnvGame,
+                                              word_bits)
 
 INSTALL_HINT = "pip install 'protocolscope[mpe]' (or pip install mpe2)"
 N_LANDMARKS = 3
@@ -37,6 +38,8 @@ N_LANDMARKS = 3
 #: LEAD is the best of 0, 0.2, 0.35, 0.5, 0.7 on 200 test episodes of each game (seed 1,
 #: analysis/paper/mpe_references.py --tune 200: high -9.16 / -8.33 against -9.24 / -8.75 at 0.35).
 LEAD, DEADBAND = 0.2, 0.04
+#: who speaks: the learned agents, or reference_high's script (a diagnosis of the listeners)
+SPEAKERS = ("learned", "scripted")
 
 
 def _speaker_listener(**kwargs: Any) -> Any:
@@ -59,7 +62,11 @@ class MPEGame(ParallelEnvGame):
     #: slice) and, for a mover, its velocity and the landmarks' relative positions
     #: ("moves": agent -> (velocity start, landmarks start))
     layout: ClassVar[dict[str, Any]]
-    def __init__(self, n_steps: int = 25) -> None:
+    def __init__(self, n_steps: int = 25, speaker: str = "learned") -> None:
+        require(speaker in SPEAKERS,
+                f"{self.name}: speaker must be one of {', '.join(SPEAKERS)}, got {speaker!r}")
+        self.speaker = "learned"  # the references are measured with the learned channel
+        self.scripted_speakers = False
         self._setup(n_steps)
         measured = REFERENCE_DEFAULTS.get((self.name, n_steps))
         if measured is not None:
@@ -68,6 +75,13 @@ class MPEGame(ParallelEnvGame):
             self.reference_low = self.reference_high = 0.0
             low, high = reference_returns(self, episodes=REFERENCE_EPISODES, seed=0)
             self.reference_low, self.reference_high = low.mean, high.mean
+        self.speaker = speaker
+        self.scripted_speakers = speaker == "scripted"
+
+    def script(self, raw: Tensor) -> Tensor:
+        """With ``speaker="scripted"`` every speaker says the landmark whose colour it sees
+        (``reference_high``'s speaker): the listeners learn to use a perfect code."""
+        return word_bits(self.goals(raw).clamp(min=0), self.message_bits)
 
     @classmethod
     def available(cls) -> bool:
@@ -137,7 +151,9 @@ class MPESpeakerListener(MPEGame):
     name = "mpe-speaker-listener"
     description = ("mpe2 simple_speaker_listener_v4: a speaker names the goal colour in 1 of "
                    "3 words, a listener moves to it (needs mpe2)")
-    options = (OptionSpec("n_steps", 25, "steps per episode (the environment's max_cycles)"),)
+    options = (OptionSpec("n_steps", 25, "steps per episode (the environment's max_cycles)"),
+               OptionSpec("speaker", "learned", "'learned', or 'scripted': every speaker says "
+                          "the landmark it sees (the listeners' ceiling, docs/games.md)"))
     declaration = EnvDeclaration(
         make=_speaker_listener,
         routes=(MessageRoute("speaker_0", "listener_0", vocab=3, obs_slice=(8, 11)),),
@@ -223,7 +239,7 @@ def reference_returns(game: MPEGame, episodes: int = REFERENCE_EPISODES,
                     target = rel.mean(1)
                 actions[:, a] = _controller(target, raw[:, a, vel:vel + 2])
             said = goals.clamp(min=0) if informed else torch.zeros_like(goals)
-            bits = ((said.unsqueeze(-1) >> torch.arange(game.message_bits)) & 1).float()
+            bits = word_bits(said, game.message_bits)
             reward, _ = game.step(batch, t, actions, bits)
             total += reward
         total += game.reference_low  # the environment's own return: undo the shift

@@ -82,13 +82,13 @@ class EnvDeclaration:
     install_hint: str = ""
 
 
-def _bits(index: Tensor, bits: int) -> Tensor:
+def word_bits(index: Tensor, bits: int) -> Tensor:
     """Message indices (...) -> their bits (..., bits), bit 0 first (RIAL's convention)."""
     return ((index.unsqueeze(-1) >> torch.arange(bits)) & 1).float()
 
 
 def _index(bits: Tensor) -> Tensor:
-    """0/1 bits (..., k) -> their index (...), bit 0 first; the inverse of :func:`_bits`."""
+    """0/1 bits (..., k) -> their index (...), bit 0 first; the inverse of :func:`word_bits`."""
     return (bits.round().long() << torch.arange(bits.shape[-1])).sum(-1)
 
 
@@ -106,6 +106,8 @@ class ParallelEnvGame(Game):
     #: the mean team return of the low and high reference policies (oracle convention)
     reference_low: float = 0.0
     reference_high: float = 1.0
+    #: whether :meth:`script`, not the learned agents, says the words
+    scripted_speakers: bool = False
 
     def env_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``declaration.make`` for this game's options."""
@@ -278,7 +280,7 @@ class ParallelEnvGame(Game):
             li = self.agent_names.index(r.listener)
             onehot = raw[:, li, r.obs_slice[0]:r.obs_slice[1]]
             word = onehot.argmax(-1)
-            out[:, li] = _bits(word, self.message_bits) * onehot.amax(-1, keepdim=True)
+            out[:, li] = word_bits(word, self.message_bits) * onehot.amax(-1, keepdim=True)
         return out
 
     def words(self, messages: Tensor) -> Tensor:
@@ -295,6 +297,16 @@ class ParallelEnvGame(Game):
             return move
         return move + moves * self.words(messages)
 
+    def script(self, raw: Tensor) -> Tensor:
+        """(B, n, d_raw) raw observations -> (B, n, bits) the messages the speakers say
+        when ``scripted_speakers`` is set (a subclass's option).
+
+        Such a game plays them in :meth:`step` instead of the learned ones (and
+        :func:`~protocolscope.unwrapped.play_unwrapped` in the unwrapped environment), and
+        its listeners hear what the environment delivered of them, not the channel.
+        """
+        raise NotImplementedError
+
     # --------------------------------------------------------------- interface
     def observe(self, batch: GameBatch, t: int) -> Tensor:
         return self.view(batch.state["raw"])
@@ -303,6 +315,8 @@ class ParallelEnvGame(Game):
         """Each listener gets its speaker's message (linear in ``sent``); a row of exact
         0/1 bits past the vocabulary is heard as the last word's bits, as the environment
         delivers it."""
+        if self.scripted_speakers:  # the word the environment delivered
+            return self.heard_bits(batch.state["raw"])
         if t == 0 or sent is None:
             return torch.zeros(batch.size, self.n_agents, self.message_bits)
         heard = torch.einsum("rs,bsk->brk", self._hears, sent)
@@ -311,7 +325,7 @@ class ParallelEnvGame(Game):
         past = discrete & (_index(heard.detach()) > last)
         if not past.any():
             return heard
-        return torch.where(past.unsqueeze(-1), _bits(last, self.message_bits), heard)
+        return torch.where(past.unsqueeze(-1), word_bits(last, self.message_bits), heard)
 
     def heard(self, batch: GameBatch, t: int) -> Tensor:
         heard = self._hears.bool().expand(batch.size, -1, -1)
@@ -327,6 +341,8 @@ class ParallelEnvGame(Game):
         self, batch: GameBatch, t: int, actions: Tensor, messages: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
         b = batch.size
+        if self.scripted_speakers:
+            messages = self.script(batch.state["raw"])
         if messages is not None:
             batch.state["messages"][:, t] = messages.detach().float()
             said = self.words(messages.detach())
