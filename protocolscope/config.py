@@ -8,8 +8,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocolscope.algorithms import METHODS, get_channel
-from protocolscope.algorithms.qlearning import TD_LOSSES
+from protocolscope.algorithms import METHODS, algorithm_class, get_channel
+from protocolscope.algorithms.qlearning import TD_LOSSES, QLearning
 from protocolscope.device import check_device_name
 from protocolscope.dru import DRU, EXECUTIONS
 from protocolscope.errors import ProtocolscopeError, require
@@ -311,6 +311,9 @@ class TrainConfig:
             value = getattr(self, name)
             require(value in allowed,
                     f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
+        require(self.td_loss == "squared" or issubclass(algorithm_class(self.method), QLearning),
+                f"td_loss {self.td_loss!r} is a loss of TD errors; method {self.method!r} has "
+                "none (drop --td-loss)")
         require(self.optimizer == "rmsprop" or self.momentum == 0,
                 "momentum is the heavy-ball term of torch's RMSprop: it needs "
                 "--optimizer rmsprop")

@@ -101,6 +101,8 @@ def test_the_learner_explores_with_the_epochs_epsilon(monkeypatch):
      "compile and epsilon_decay do not combine"),
     ({"reward_scale": 0.0}, "reward_scale must be > 0"),
     ({"td_loss": "abs"}, "unknown td_loss 'abs'"),
+    ({"td_loss": "huber", "method": "pg"}, "td_loss 'huber' is a loss of TD errors; method "
+                                           "'pg' has none"),
 ])
 def test_bad_settings_are_one_line_errors(fields, message):
     with pytest.raises(ProtocolscopeError, match=message.replace("[", r"\[").replace(
