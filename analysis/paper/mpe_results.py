@@ -1,18 +1,22 @@
 """The MPE results of docs/results.md ("Someone else's environment: MPE").
 
     python analysis/paper/mpe_results.py [--games mpe-speaker-listener mpe-reference]
-                                         [--episodes 100] [--collect RUNS_DIR --game G]
+                                         [--episodes 100] [--at EPOCH]
+                                         [--collect RUNS_DIR --game G [--as VARIANT]]
 
 Per game and method, over its three seeds (mean +- sample std, ddof = 1): the final test
 normalised reward (the mean of the last five evaluations, the convention of
 docs/results.md), the last and the best evaluation, each seed's final, and the final in
 the environment's own units; the curves are ``analysis/results/<prefix>_<method>_s<seed>.csv``
-(and the ``dialsigma05`` row: DIAL trained with sigma = 0.5)
-(prefix ``mpe_speaker_listener`` / ``mpe_reference``).  Then each shipped checkpoint
+(prefix ``mpe_speaker_listener`` / ``mpe_reference``), and the variant rows: ``dialsigma05``
+(DIAL trained with sigma = 0.5) and ``scripted`` (the game option ``speaker=scripted``: the
+listener learns against the scripted speaker, its ceiling).  ``--at EPOCH`` reads the
+curves up to that epoch (a run that went on past it, read where the others stopped).  Then each shipped checkpoint
 (``trained/<prefix>_<method>``, seed 0) is played in the original, unwrapped mpe2
 environment (:func:`protocolscope.unwrapped.play_unwrapped`) beside ``evaluate`` on the
 same seeds.  ``--collect DIR --game G`` first copies a finished sweep's curves
-(``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``.
+(``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``; with ``--as VARIANT``, a
+one-method sweep's (``DIR/seed=S/metrics.csv``) as that variant's.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from common import RESULTS, TRAINED
 
 METHODS = ("dial", "rial", "nocomm")
 #: rows of curves only (no shipped checkpoint): DIAL with the training noise sigma = 0.5
-VARIANTS = ("dialsigma05",)
+VARIANTS = ("dialsigma05", "scripted")
 SEEDS = (0, 1, 2)
 GAMES = ("mpe-speaker-listener", "mpe-reference")
 #: the final is the mean of this many last evaluations
@@ -40,12 +44,14 @@ def prefix(game: str) -> str:
     return game.replace("-", "_")
 
 
-def curve(game: str, method: str, seed: int) -> list[dict[str, str]] | None:
+def curve(game: str, method: str, seed: int,
+          at: int | None = None) -> list[dict[str, str]] | None:
     path = RESULTS / f"{prefix(game)}_{method}_s{seed}.csv"
     if not path.exists():
         return None
     with open(path, encoding="utf-8") as fh:
-        rows = [r for r in csv.DictReader(fh) if r.get("test_normalised")]
+        rows = [r for r in csv.DictReader(fh) if r.get("test_normalised")
+                and (at is None or int(r["epoch"]) <= at)]
     return rows or None
 
 
@@ -55,22 +61,24 @@ def mean_std(xs: list[float]) -> str:
     return f"{statistics.mean(xs):+.3f} +- {statistics.stdev(xs):.3f}"
 
 
-def collect(runs: Path, game: str) -> None:
-    for method in METHODS:
+def collect(runs: Path, game: str, variant: str | None = None) -> None:
+    for method in METHODS if variant is None else (variant,):
         for seed in SEEDS:
-            src = runs / f"method={method},seed={seed}" / "metrics.csv"
+            run = f"seed={seed}" if variant else f"method={method},seed={seed}"
+            src = runs / run / "metrics.csv"
             if src.exists():
                 shutil.copyfile(src, RESULTS / f"{prefix(game)}_{method}_s{seed}.csv")
                 print(f"copied {src}")
 
 
-def table(game: str, low: float) -> None:
-    print(f"\n{game} (3 seeds each; final = mean of the last {LAST} evaluations)")
+def table(game: str, low: float, at: int | None = None) -> None:
+    upto = "" if at is None else f" up to epoch {at}"
+    print(f"\n{game} (3 seeds each; final = mean of the last {LAST} evaluations{upto})")
     print("| method | seeds | epochs | final (normalised) | last | best | per seed (final) "
           "| final, environment return |")
     print("|---|---|---|---|---|---|---|---|")
     for method in METHODS + VARIANTS:
-        rows = [r for r in (curve(game, method, s) for s in SEEDS) if r is not None]
+        rows = [r for r in (curve(game, method, s, at) for s in SEEDS) if r is not None]
         if not rows:
             if method in METHODS:
                 print(f"| {method} | 0 | - | - | - | - | - | - |")
@@ -109,17 +117,21 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--collect", type=Path, metavar="RUNS_DIR")
     parser.add_argument("--game", choices=GAMES, help="the game of --collect's runs")
+    parser.add_argument("--as", dest="variant", choices=VARIANTS,
+                        help="--collect a one-method sweep (DIR/seed=S) as this variant")
+    parser.add_argument("--at", type=int, metavar="EPOCH",
+                        help="read the curves up to this epoch")
     parser.add_argument("--no-unwrapped", action="store_true",
                         help="only the tables (no mpe2 needed)")
     args = parser.parse_args()
     if args.collect is not None:
         if args.game is None:
             parser.error("--collect needs --game")
-        collect(args.collect, args.game)
+        collect(args.collect, args.game, args.variant)
     from protocolscope.games.mpe import REFERENCE_DEFAULTS
 
     for game in args.games:
-        table(game, REFERENCE_DEFAULTS[(game, 25)][0])
+        table(game, REFERENCE_DEFAULTS[(game, 25)][0], args.at)
     if not args.no_unwrapped:
         for game in args.games:
             unwrapped(game, args.episodes)
