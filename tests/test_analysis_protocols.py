@@ -11,6 +11,7 @@ from matplotlib.figure import Figure
 
 from protocolscope.analysis import (
     activation_histogram,
+    activation_separation,
     bimodality,
     code_ceiling,
     colour_digit_protocol,
@@ -433,3 +434,51 @@ def test_an_information_result_is_a_metric_result_too() -> None:
     assert (metric.value, metric.baseline_mean, metric.upper_bound) == (
         info.mi_bits, info.baseline_mean_bits, info.state_entropy_bits)
     assert metric.excess == pytest.approx(info.excess_bits)
+
+
+def test_activation_separation_matches_a_naive_oracle() -> None:
+    rng = np.random.default_rng(3)
+    e, t, n = 40, 5, 2
+    goal = np.broadcast_to(rng.integers(0, 3, size=(e, 1, 1)), (e, t, n)).copy()
+    raw = rng.normal(0.0, 0.5, size=(e, t, n, 2)) + np.stack([goal, -goal], -1) * 0.3
+    routing = np.full((e, t, n), -1)
+    routing[:, 1:, 1] = 0  # agent 1 hears agent 0 from step 1: agent 0's steps 0..3 count
+    episodes = Episodes.from_arrays(raw, received_from=routing, features={"goal": goal})
+    sep = activation_separation(episodes, "goal")
+    raw = np.asarray(episodes.messages_raw, dtype=np.float64)  # the record keeps float32
+    by_value: dict[int, list[np.ndarray]] = {}
+    for i in range(e):
+        for s in range(t - 1):
+            by_value.setdefault(int(goal[i, s, 0]), []).append(raw[i, s, 0])
+    values = sorted(by_value)
+    assert sep.values.tolist() == values
+    assert sep.counts.tolist() == [len(by_value[v]) for v in values]
+    everything = np.array([x for v in values for x in by_value[v]])
+    grand = everything.mean(0)
+    for i, v in enumerate(values):
+        np.testing.assert_allclose(sep.means[i], np.mean(by_value[v], axis=0), rtol=1e-12)
+    between = sum(len(by_value[v]) * (np.mean(by_value[v], 0) - grand) ** 2 for v in values)
+    np.testing.assert_allclose(sep.eta_squared, between / ((everything - grand) ** 2).sum(0))
+    within = sum(((np.array(by_value[v]) - np.mean(by_value[v], 0)) ** 2).sum(0)
+                 for v in values)
+    np.testing.assert_allclose(sep.within_sd, np.sqrt(within / (len(everything) - 3)))
+    means = np.array([np.mean(by_value[v], 0) for v in values])
+    assert sep.gap == pytest.approx(float((means.max(0) - means.min(0)).max()))
+    assert "goal = 0" in str(sep) and "eta^2" in str(sep)
+
+
+def test_activation_separation_of_ignored_and_of_perfect_meanings() -> None:
+    e, t, n = 30, 3, 2
+    goal = np.broadcast_to(np.arange(e)[:, None, None] % 3, (e, t, n)).copy()
+    routing = np.full((e, t, n), -1)
+    routing[:, 1:, 1] = 0
+    flat = Episodes.from_arrays(np.full((e, t, n, 1), 0.7), received_from=routing,
+                                features={"goal": goal})
+    sep = activation_separation(flat, "goal")
+    assert sep.eta_squared.tolist() == [0.0] and sep.gap == 0.0
+    perfect = Episodes.from_arrays(goal[..., None] * 1.0 - 0.5, received_from=routing,
+                                   features={"goal": goal})
+    sep = activation_separation(perfect, "goal")
+    assert sep.eta_squared[0] == pytest.approx(1.0) and sep.gap == pytest.approx(2.0)
+    with pytest.raises(ProtocolscopeError, match="no feature 'colour'"):
+        activation_separation(flat, "colour")

@@ -4,7 +4,9 @@ What reads run directories and checkpoints is one layer up, in :mod:`protocolsco
 
 from protocolscope.analysis.activations import (
     Histogram,
+    Separation,
     activation_histogram,
+    activation_separation,
     bimodality,
     heard_activations,
     plot_activation_histograms,
@@ -181,6 +183,8 @@ __all__ = [
     "topographic_similarity",
     "topsim_score",
     "heard_activations",
+    "activation_separation",
+    "Separation",
 ]
 
 #: names that moved up to :mod:`protocolscope.reports` (they read run directories), and a

@@ -4,7 +4,9 @@ Section 6.4 of the paper shows that DIAL trained without channel noise learns ce
 message activations ``m``, while noise (``sigma = 2``) pushes them into two modes, away from
 the execution threshold.  This module histograms ``episodes.messages_raw`` over the messages
 that are actually heard (:meth:`Episodes.heard_messages`) and scores the bimodality of the
-values (:func:`bimodality`).
+values (:func:`bimodality`), and how far apart the activations of different meanings are
+(:func:`activation_separation`), which shows a code starting before its thresholded words
+differ.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -238,3 +240,98 @@ def plot_activation_histograms(
         ax.set_xlabel("message activation m")
         ax.set_ylabel("count")
     return fig
+
+
+@dataclass(frozen=True)
+class Separation(Readable):
+    """How far apart the pre-channel activations of different meanings are (the result of
+    :func:`activation_separation`).
+
+    Attributes
+    ----------
+    feature : str
+        The sender's feature whose values are the meanings.
+    values : numpy.ndarray
+        (V,) the feature's values among the heard messages, sorted.
+    counts : numpy.ndarray
+        (V,) heard messages of each value.
+    means : numpy.ndarray
+        (V, L) mean activation of each bit for each value.
+    within_sd : numpy.ndarray
+        (L,) pooled standard deviation of each bit within a value (ddof = V).
+    eta_squared : numpy.ndarray
+        (L,) the share of each bit's variance that the value explains (between-value sum
+        of squares over the total): 0 when the activations ignore the meaning, 1 when
+        they are a function of it.
+    gap : float
+        The largest difference of two values' means on any bit, in activation units: a
+        channel with noise ``N(0, sigma^2)`` tells the values apart only once the gap is
+        comparable to ``sigma``.
+    """
+
+    feature: str
+    values: NDArray[np.int64]
+    counts: NDArray[np.int64]
+    means: NDArray[np.float64]
+    within_sd: NDArray[np.float64]
+    eta_squared: NDArray[np.float64]
+    gap: float
+
+    def as_table(self) -> tuple[list[str], list[list[Any]]]:
+        bits = range(self.means.shape[1])
+        rows: list[list[Any]] = [[f"{self.feature} = {v}", int(c), *self.means[i].tolist()]
+                                 for i, (v, c) in enumerate(zip(self.values, self.counts,
+                                                                strict=True))]
+        rows.append(["within sd", int(self.counts.sum()), *self.within_sd.tolist()])
+        rows.append(["eta^2", None, *self.eta_squared.tolist()])
+        rows.append(["largest gap", None, self.gap, *[None] * (len(bits) - 1)])
+        return ["meaning", "messages", *(f"bit {b}" for b in bits)], rows
+
+
+def activation_separation(episodes: Episodes, feature: str) -> Separation:
+    """The mean pre-channel activation of each bit per value of the sender's ``feature``.
+
+    Over the heard messages (:meth:`Episodes.heard_messages`), message ``(e, t, a)``
+    counts under ``features[feature][e, t, a]``, the value its sender had when it sent
+    it.  Where the discrete code is flat (every meaning sent as the same word, mutual
+    information 0), this still shows whether DIAL's activations have started to move
+    apart, and how far that is from the channel's noise.
+
+    Parameters
+    ----------
+    episodes : Episodes
+        Episodes with ``received_from`` and an (E, T, n) integer feature ``feature``.
+    feature : str
+        A feature of the senders (``episodes.features``).
+
+    Returns
+    -------
+    Separation
+        Per-value means, the within-value spread, the share of variance explained and
+        the largest gap.
+    """
+    require(feature in episodes.features,
+            f"no feature {feature!r} in these episodes; they have "
+            f"{', '.join(sorted(episodes.features)) or 'none'}")
+    meaning = np.asarray(episodes.features[feature])
+    require(meaning.ndim == 3 and np.issubdtype(meaning.dtype, np.integer),
+            f"feature {feature!r} must be an (E, T, n) integer array, got shape "
+            f"{meaning.shape} of {meaning.dtype}")
+    mask = episodes.heard_messages()
+    x = np.asarray(episodes.messages_raw, dtype=np.float64)[mask]  # (K, L)
+    y = meaning[mask]
+    require(x.shape[0] > 0, "these episodes contain no received message")
+    values, inverse, counts = np.unique(y, return_inverse=True, return_counts=True)
+    sums = np.zeros((values.size, x.shape[1]))
+    np.add.at(sums, inverse, x)
+    means = sums / counts[:, None]
+    resid = x - means[inverse]
+    total = ((x - x.mean(0)) ** 2).sum(0)
+    between = (counts[:, None] * (means - x.mean(0)) ** 2).sum(0)
+    dof = max(x.shape[0] - values.size, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        eta = np.where(total > 0, between / total, 0.0)
+    return Separation(feature=feature, values=values.astype(np.int64),
+                      counts=counts.astype(np.int64), means=means,
+                      within_sd=np.sqrt((resid ** 2).sum(0) / dof), eta_squared=eta,
+                      gap=float((means.max(0) - means.min(0)).max()))
