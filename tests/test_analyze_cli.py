@@ -26,6 +26,11 @@ def test_analyze_writes_protocol_figures_and_metrics(tmp_path, capsys, game, met
         assert "tree.png" in metrics["files"] and "fidelity" in text
     if game == "multi-step":
         assert "code_agent1.png" in metrics["files"]
+        # DIAL: the activations before the channel by the meaning (the digit)
+        sep = metrics["activations"]["separation"]
+        assert sep["feature"] == metrics["mutual_information"]["state"]
+        assert len(sep["eta_squared"]) == 1 and 0.0 <= sep["eta_squared"][0] <= 1.0
+        assert f"The activations before the channel by {sep['feature']}" in text
     if game == "colour-digit":
         for agent in (1, 2):
             assert f"colour_digit_protocol_agent{agent}.png" in metrics["files"]

@@ -137,7 +137,8 @@ def test_a_scripted_speaker_is_the_high_reference_speaker():
     _, high = reference_returns(ps.make_game("mpe-speaker-listener"), episodes=20, seed=4)
     low_on_scripted, high_on_scripted = reference_returns(game, episodes=20, seed=4)
     assert torch.allclose(high_on_scripted.returns, high.returns)
-    assert not torch.allclose(low_on_scripted.returns, high.returns)  # its movers go to the centroid
+    # the low reference's movers still go to the centroid: another return
+    assert not torch.allclose(low_on_scripted.returns, high.returns)
 
 
 def test_a_scripted_speaker_plays_the_unwrapped_environment_as_evaluated(tmp_path):

@@ -11,12 +11,12 @@ the environment's own units; the curves are ``analysis/results/<prefix>_<method>
 (prefix ``mpe_speaker_listener`` / ``mpe_reference``), and the variant rows: ``dialsigma05``
 (DIAL trained with sigma = 0.5) and ``scripted`` (the game option ``speaker=scripted``: the
 listener learns against the scripted speaker, its ceiling).  ``--at EPOCH`` reads the
-curves up to that epoch (a run that went on past it, read where the others stopped).  Then each shipped checkpoint
-(``trained/<prefix>_<method>``, seed 0) is played in the original, unwrapped mpe2
-environment (:func:`protocolscope.unwrapped.play_unwrapped`) beside ``evaluate`` on the
-same seeds.  ``--collect DIR --game G`` first copies a finished sweep's curves
-(``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``; with ``--as VARIANT``, a
-one-method sweep's (``DIR/seed=S/metrics.csv``) as that variant's.
+curves up to that epoch (a run that went on past it, read where the others stopped).
+Then each shipped checkpoint (``trained/<prefix>_<method>``, seed 0) is played in the
+original, unwrapped mpe2 environment (:func:`protocolscope.unwrapped.play_unwrapped`)
+beside ``evaluate`` on the same seeds.  ``--collect DIR --game G`` first copies a finished
+sweep's curves (``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``; with
+``--as VARIANT``, a one-method sweep's (``DIR/seed=S/metrics.csv``) as that variant's.
 """
 
 from __future__ import annotations

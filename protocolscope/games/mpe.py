@@ -28,8 +28,12 @@ from torch import Tensor
 
 from protocolscope.errors import require
 from protocolscope.games.base import FeatureSpec, OptionSpec, StateSpec
-from protocolscope.games.parallel_env import (EnvDeclaration, MessageRoute, ParallelEnvGame,
-                                              word_bits)
+from protocolscope.games.parallel_env import (
+    EnvDeclaration,
+    MessageRoute,
+    ParallelEnvGame,
+    word_bits,
+)
 
 INSTALL_HINT = "pip install 'protocolscope[mpe]' (or pip install mpe2)"
 N_LANDMARKS = 3

@@ -21,6 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from protocolscope.algorithms import get_channel as get_method
 from protocolscope.analysis.readable import plain
 from protocolscope.checkpoint import Checkpoint
@@ -95,6 +97,7 @@ def analyze_checkpoint(
     rollouts (sampling, interventions) run on ``device``."""
     from protocolscope.analysis.activations import (
         activation_histogram,
+        activation_separation,
         bimodality,
         plot_activation_histograms,
     )
@@ -126,6 +129,14 @@ def analyze_checkpoint(
                                   "n": int(len(hist.values))}
         figures["activations.png"] = plot_activation_histograms(
             {f"{cfg.game} DIAL sigma={cfg.sigma:g}": episodes})
+        state = metrics["mutual_information"]["state"]
+        meaning = episodes.features.get(state)
+        if meaning is not None and meaning.ndim == 3 and np.issubdtype(meaning.dtype,
+                                                                       np.integer):
+            sep = activation_separation(episodes, state)
+            metrics["activations"]["separation"] = sep.to_dict()
+            text += (f"\nThe activations before the channel by {state} (training noise sigma "
+                     f"{cfg.sigma:g}):\n{sep}\n")
         if cfg.sigma > 0:
             figures["channel.png"] = plot_dru_density(sigmas=(cfg.sigma,))
     if causal and method.listens:
