@@ -171,8 +171,10 @@ def rollout(
         cols["q"].append(q)
         cols["actions"].append(actions)
         if record:
-            cols["messages"].append(discrete)
-            cols["messages_raw"].append(raw)
+            said = game.said(batch, t, discrete)
+            cols["messages"].append(said)
+            # a game that spoke for the agents: its words are the messages, before and after
+            cols["messages_raw"].append(raw if said is discrete else said)
             cols["q_values"].append(q.detach())
             cols["received"].append(incoming.detach())
         prev_action = actions

@@ -157,3 +157,21 @@ def test_an_unknown_speaker_is_a_one_line_error():
     with pytest.raises(ps.ProtocolscopeError, match="speaker must be one of learned, "
                                                     "scripted, got 'oracle'"):
         ps.make_game("mpe-speaker-listener", speaker="oracle")
+
+
+def test_a_scripted_speakers_record_holds_the_words_it_said(tmp_path):
+    from protocolscope.analysis import message_state_information
+    from protocolscope.play import sample_episodes
+
+    config = ps.TrainConfig(game="mpe-speaker-listener", method="dial", epochs=1,
+                            batch_size=4, hidden=16, eval_every=1, eval_episodes=4,
+                            game_params={"speaker": "scripted"})
+    ps.train(config, str(tmp_path / "run"), quiet=True)
+    episodes = sample_episodes(ps.load_checkpoint(str(tmp_path / "run" / "checkpoint.pt")),
+                               n_episodes=30, seed=1)
+    goal = episodes.state["goal"][:, 0]
+    said = (episodes.messages[:, :, 0] * np.array([1, 2])).sum(-1)  # (E, T) the words
+    assert np.array_equal(said, np.broadcast_to(goal[:, None], said.shape))
+    assert np.array_equal(episodes.messages_raw[:, :, 0], episodes.messages[:, :, 0])
+    info = message_state_information(episodes)
+    assert info.mi_bits == pytest.approx(info.state_entropy_bits, abs=1e-9)

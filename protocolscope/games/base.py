@@ -147,6 +147,13 @@ class Game(ABC):
         """Expected total episode reward of the best policy that sees the true state."""
 
     # ------------------------------------------------------- descriptions for analysis
+    def said(self, batch: GameBatch, t: int, messages: Tensor) -> Tensor:
+        """(B, n, bits) what the agents said at step ``t``, as a record keeps it, given the
+        ``messages`` their networks sent (called after :meth:`step`): those, unless the
+        game speaks for them (:class:`~protocolscope.games.parallel_env.ParallelEnvGame`'s
+        scripted speakers)."""
+        return messages
+
     def heard(self, batch: GameBatch, t: int) -> Tensor:
         """(B, n, n) bool: ``heard[b, r, s]``, receiver ``r`` gets sender ``s``'s message
         of step ``t - 1`` at step ``t``.

@@ -327,6 +327,11 @@ class ParallelEnvGame(Game):
             return heard
         return torch.where(past.unsqueeze(-1), word_bits(last, self.message_bits), heard)
 
+    def said(self, batch: GameBatch, t: int, messages: Tensor) -> Tensor:
+        if self.scripted_speakers:  # the script's words, which step wrote into the env
+            return batch.state["messages"][:, t].clone()
+        return messages
+
     def heard(self, batch: GameBatch, t: int) -> Tensor:
         heard = self._hears.bool().expand(batch.size, -1, -1)
         return heard & (t > 0)
