@@ -35,7 +35,8 @@ SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.
            "mnist_original_multistep.toml": 24, "mnist_original_colourdigit.toml": 24,
            "fig3b_switch4_50k.toml": 6, "fig4_target.toml": 24, "fig4_presets.toml": 24,
            "learning_rules.toml": 48, "mpe_speaker_listener.toml": 9, "mpe_reference.toml": 9,
-           "mpe_speaker_listener_scripted.toml": 3,
+           "mpe_speaker_listener_scripted.toml": 3, "mpe_speaker_listener_b16.toml": 6,
+           "mpe_speaker_listener_scripted_b16.toml": 3,
            "fig4_target_compiled.toml": 18, "fig4_differences.toml": 24}
 
 

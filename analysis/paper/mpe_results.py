@@ -34,7 +34,7 @@ from common import RESULTS, TRAINED
 
 METHODS = ("dial", "rial", "nocomm")
 #: rows of curves only (no shipped checkpoint): DIAL with the training noise sigma = 0.5
-VARIANTS = ("dialsigma05", "dialsigma0pa", "scripted")
+VARIANTS = ("dialsigma05", "dialsigma0pa", "scripted", "dialb16", "nocommb16", "scriptedb16")
 SEEDS = (0, 1, 2)
 GAMES = ("mpe-speaker-listener", "mpe-reference")
 #: the final is the mean of this many last evaluations
