@@ -152,6 +152,21 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def initial_weights(path: str | Path, config: TrainConfig, game: Game) -> dict[str, Any]:
+    """The network ``state_dict`` of the checkpoint at ``path``, checked to fit the network
+    that ``config`` builds for ``game`` (``init_from``), or a one-line error."""
+    data = read_checkpoint_file(path)
+    try:
+        build_network(config, game).load_state_dict(data["model"])
+    except (RuntimeError, KeyError, TypeError) as err:
+        lines = str(err).strip().splitlines()
+        detail = lines[1].strip() if len(lines) > 1 else (lines[0] if lines else "")
+        raise ProtocolscopeError(
+            f"{path}: its weights do not fit this run's network ({detail[:160]}); "
+            "init_from needs the same game, method, hidden size and sharing") from None
+    return data["model"]
+
+
 def checkpoint_config(data: dict[str, Any], path: str | Path) -> TrainConfig:
     """The validated :class:`TrainConfig` of a checkpoint read by :func:`read_checkpoint_file`;
     anything wrong with it (not JSON, NaN, a string for a number) is one line naming ``path``."""

@@ -181,7 +181,8 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
                            default=argparse.SUPPRESS, help=text)
             continue
-        kind = PathArg("input", "mnist") if f.name == "mnist_dir" else types[str(f.type)]
+        kind = {"mnist_dir": PathArg("input", "mnist"),
+                "init_from": PathArg("input", "checkpoint")}.get(f.name, types[str(f.type)])
         p.add_argument(flag, dest=f.name, type=kind, default=argparse.SUPPRESS,
                        choices=CHOICES.get(f.name), metavar=f.name.split("_")[-1].upper(),
                        help=text)
@@ -261,6 +262,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         from protocolscope.mnist import load_mnist
 
         load_mnist(config.mnist_dir)
+    if config.init_from is not None and not args.resume:  # a bad file: before DIR is made
+        from protocolscope.checkpoint import initial_weights
+
+        initial_weights(config.init_from, config, config.make_game())
     options = dict(resume=args.resume, overwrite=args.overwrite, quiet=args.quiet,
                    **RunOptions.from_args(args).train_kwargs())
     if args.seeds is not None and hasattr(args, "seed"):

@@ -138,6 +138,9 @@ FIELD_HELP = {
                   "(the original's model_avg_q)",
     "loss_scale": "factor on the TD loss (the original's 0.5 * delta^2: 0.5)",
     "target_update": "epochs between target network resets",
+    "init_from": "start the network of every run (every member of a population) from this "
+                 "checkpoint's weights, a network of the same shape (game, method, hidden, "
+                 "sharing); the optimiser starts fresh, the target network as a copy",
     "gumbel_temperature": "gumbel: temperature tau of the relaxed sample "
                           "softmax((logits + g) / tau) whose gradient the word gets",
     "entropy_coef": "pg: weight of the policies' entropy bonus",
@@ -214,6 +217,7 @@ class TrainConfig:
     test_channel: str = "discrete"
     rial_avg_q: bool = False
     target_update: int = 100  # epochs between target network resets
+    init_from: str | None = None  # a checkpoint whose network weights every run starts from
     # the other algorithms' options (docs/learners.md, "Algorithms")
     gumbel_temperature: float = 1.0
     entropy_coef: float = 0.01
@@ -269,6 +273,8 @@ class TrainConfig:
             and self.valid_episodes >= 0),
             f"valid_episodes must be a non-negative integer, got {self.valid_episodes!r}")
         require(self.sigma >= 0, f"sigma must be >= 0, got {self.sigma!r}")
+        require(self.init_from is None or (isinstance(self.init_from, str) and self.init_from),
+                f"init_from must be a checkpoint path, got {self.init_from!r}")
         check_device_name(self.device)
         require(0 <= self.epsilon <= 1, f"epsilon must be in [0, 1], got {self.epsilon!r}")
         require(self.epsilon_start is None or 0 <= self.epsilon_start <= 1,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -149,6 +150,15 @@ class Learner:
     def sync_target(self) -> None:
         """theta^- <- theta for every run now (Q-learning algorithms)."""
         self.algorithm.sync_target(self.net)
+
+    def start_from(self, path: str | Path) -> None:
+        """Every run's network <- the weights of the checkpoint at ``path`` (``init_from``),
+        its target network a copy; the optimiser's state stays empty."""
+        from protocolscope.checkpoint import initial_weights
+
+        weights = initial_weights(path, self.config, self.game)
+        load_member_states(self.net, [{"model": weights}] * self.size, "model")
+        self.sync_target()
 
     # -------------------------------------------------------------- checkpoints
     def member_network(self, k: int) -> Any:

@@ -352,6 +352,8 @@ def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) ->
     learner = Learner(configs, game)  # seeds each member's initialisation
     runs = _Runs(configs, outs, game, learner,
                  [generator(c.seed) for c in configs])
+    if config.init_from is not None and not resume:  # a resumed run has its own weights
+        learner.start_from(config.init_from)
     partials = _restore(runs) if resume else [None] * size
     runs.tally, runs.wall = _Tally.resumed(size, partials), runs.wall_before
     extra: dict[str, Any] = {"data": game.data.source if hasattr(game, "data") else None}
