@@ -10,7 +10,8 @@ docs/results.md), the last and the best evaluation, each seed's final, and the f
 the environment's own units; the curves are ``analysis/results/<prefix>_<method>_s<seed>.csv``
 (prefix ``mpe_speaker_listener`` / ``mpe_reference``), and the variant rows: ``dialsigma05``
 (DIAL trained with sigma = 0.5), ``dialsigma0pa`` (sigma = 0 and per-agent batch norm
-statistics, 600 epochs) and ``scripted`` (the game option ``speaker=scripted``: the
+statistics, 600 epochs), ``dialwarm`` (DIAL started from the scripted-speaker listener,
+``--init-from``, 400 epochs) and ``scripted`` (the game option ``speaker=scripted``: the
 listener learns against the scripted speaker, its ceiling).  ``--at EPOCH`` reads the
 curves up to that epoch (a run that went on past it, read where the others stopped).
 Then each shipped checkpoint (``trained/<prefix>_<method>``, seed 0) is played in the
@@ -34,7 +35,8 @@ from common import RESULTS, TRAINED
 
 METHODS = ("dial", "rial", "nocomm")
 #: rows of curves only (no shipped checkpoint): DIAL with the training noise sigma = 0.5
-VARIANTS = ("dialsigma05", "dialsigma0pa", "scripted", "dialb16", "nocommb16", "scriptedb16")
+VARIANTS = ("dialsigma05", "dialsigma0pa", "scripted", "dialb16", "nocommb16", "scriptedb16",
+            "dialwarm")
 SEEDS = (0, 1, 2)
 GAMES = ("mpe-speaker-listener", "mpe-reference")
 #: the final is the mean of this many last evaluations
