@@ -156,15 +156,20 @@ def initial_weights(path: str | Path, config: TrainConfig, game: Game) -> dict[s
     """The network ``state_dict`` of the checkpoint at ``path``, checked to fit the network
     that ``config`` builds for ``game`` (``init_from``), or a one-line error."""
     data = read_checkpoint_file(path)
+    _load_weights(build_network(config, game), data,
+                  f"{path}: its weights do not fit this run's network",
+                  "; init_from needs the same game, method, hidden size and sharing")
+    return data["model"]
+
+
+def _load_weights(net: CNet, data: dict[str, Any], problem: str, hint: str = "") -> None:
+    """``net`` <- ``data["model"]``; a mismatch is one line: ``problem (detail)hint``."""
     try:
-        build_network(config, game).load_state_dict(data["model"])
+        net.load_state_dict(data["model"])
     except (RuntimeError, KeyError, TypeError) as err:
         lines = str(err).strip().splitlines()
         detail = lines[1].strip() if len(lines) > 1 else (lines[0] if lines else "")
-        raise ProtocolscopeError(
-            f"{path}: its weights do not fit this run's network ({detail[:160]}); "
-            "init_from needs the same game, method, hidden size and sharing") from None
-    return data["model"]
+        raise ProtocolscopeError(f"{problem} ({detail[:160]}){hint}") from None
 
 
 def checkpoint_config(data: dict[str, Any], path: str | Path) -> TrainConfig:
@@ -187,14 +192,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     config = checkpoint_config(data, path)
     game = config.make_game()
     net = build_network(config, game)
-    try:
-        net.load_state_dict(data["model"])
-    except (RuntimeError, KeyError, TypeError) as err:
-        first = str(err).strip().splitlines()
-        detail = first[1].strip() if len(first) > 1 else (first[0] if first else "")
-        raise ProtocolscopeError(
-            f"{path}: weights do not match the checkpoint's config ({detail[:160]})"
-        ) from None
+    _load_weights(net, data, f"{path}: weights do not match the checkpoint's config")
     net.eval()
     meta = {k: data.get(k) for k in ("version", "git_revision", "saved_at", "wall_s", "best")}
     return Checkpoint(path=path, config=config, game=game, net=net,
