@@ -265,7 +265,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     if config.init_from is not None and not args.resume:  # a bad file: before DIR is made
         from protocolscope.checkpoint import initial_weights
 
-        initial_weights(config.init_from, config, config.make_game())
+        game = config.make_game()
+        for seed in args.seeds or [config.seed]:
+            initial_weights(config.init_from, dataclasses.replace(config, seed=seed), game)
     options = dict(resume=args.resume, overwrite=args.overwrite, quiet=args.quiet,
                    **RunOptions.from_args(args).train_kwargs())
     if args.seeds is not None and hasattr(args, "seed"):

@@ -144,7 +144,9 @@ FIELD_HELP = {
     "target_update": "epochs between target network resets",
     "init_from": "start the network of every run (every member of a population) from this "
                  "checkpoint's weights, a network of the same shape (game, method, hidden, "
-                 "sharing); the optimiser starts fresh, the target network as a copy",
+                 "sharing); the optimiser starts fresh, the target network as a copy; a "
+                 "population's directory: each run from its member of the same seed "
+                 "(DIR/seed-S/checkpoint.pt)",
     "gumbel_temperature": "gumbel: temperature tau of the relaxed sample "
                           "softmax((logits + g) / tau) whose gradient the word gets",
     "entropy_coef": "pg: weight of the policies' entropy bonus",

@@ -153,12 +153,13 @@ class Learner:
         self.algorithm.sync_target(self.net)
 
     def start_from(self, path: str | Path) -> None:
-        """Every run's network <- the weights of the checkpoint at ``path`` (``init_from``),
-        its target network a copy; the optimiser's state stays empty."""
+        """Every run's network <- the weights of the checkpoint at ``path`` (``init_from``;
+        a population's directory: each run its member of the same seed), its target
+        network a copy; the optimiser's state stays empty."""
         from protocolscope.checkpoint import initial_weights
 
-        weights = initial_weights(path, self.config, self.game)
-        load_member_states(self.net, [{"model": weights}] * self.size, "model")
+        weights = [initial_weights(path, c, self.game) for c in self.configs]
+        load_member_states(self.net, [{"model": w} for w in weights], "model")
         self.sync_target()
 
     # -------------------------------------------------------------- checkpoints

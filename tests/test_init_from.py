@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from protocolscope import TrainConfig, load_checkpoint, train
+from protocolscope import TrainConfig, load_checkpoint, train, train_population
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.learner import Learner
@@ -67,3 +67,24 @@ def test_a_checkpoint_of_another_shape_is_a_one_line_error_before_the_run_exists
                  "--out", str(out), "--quiet"])
     assert code != 0 and "no such checkpoint file" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_population_directory_starts_each_run_from_its_own_seeds_member(
+        tmp_path, capsys):
+    source = tmp_path / "first"
+    train_population(TrainConfig(**BASE, epochs=2), [3, 4], source, quiet=True)
+    members = {s: load_checkpoint(source / f"seed-{s}" / "checkpoint.pt").net.state_dict()
+               for s in (3, 4)}
+    assert not _same(members[3], members[4])
+    configs = [TrainConfig(**BASE, epochs=1, seed=s, init_from=str(source)) for s in (4, 3)]
+    learner = Learner(configs, configs[0].make_game())
+    learner.start_from(source)
+    for k, seed in enumerate((4, 3)):
+        assert _same(learner.member_network(k).state_dict(), members[seed])
+    # a seed the directory lacks: one line, before the run directory is made
+    out = tmp_path / "second"
+    code = main(["train", "parity", "--method", "dial", "--hidden", "8", "--epochs", "1",
+                 "--seeds", "3-5", "--init-from", str(source), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1
+    assert "seed-5/checkpoint.pt" in err and not out.exists()
