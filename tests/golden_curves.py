@@ -7,7 +7,9 @@ revision fdc7f62, before the algorithm-per-file change, and
 ``tests/test_golden_curves.py`` holds every later revision to them.  Bit identity holds
 on one kind of CPU only (another vector width rounds differently, and a flipped greedy
 action changes a curve), so the file keeps one entry per :func:`cpu_key`: the 2-core
-AMD EPYC (AVX2) and Intel Xeon (AVX-512) machines this project runs on.
+AMD EPYC (AVX2 and AVX-512) and Intel Xeon (AVX-512) machines this project runs on.  A new
+kind's entry is written by this script run on fdc7f62's package (a ``git worktree`` of it,
+on ``PYTHONPATH``), then checked by the test on the current code.
 """
 
 from __future__ import annotations
