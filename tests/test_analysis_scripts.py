@@ -394,3 +394,23 @@ def test_mpe_results_evaluates_checkpoints_and_what_their_words_are_worth(monkey
     assert results.checkpoints_at(trained / "mpe_speaker_listener_scr*") == [scripted]
     with pytest.raises(SystemExit, match="no checkpoint at"):
         results.evaluate_checkpoints([trained / "no_such_run"], episodes=20)
+
+
+def test_mpe_results_collects_a_sweep_a_one_method_sweep_and_a_population(tmp_path,
+                                                                          monkeypatch):
+    results = _module("mpe_results.py", monkeypatch)
+    monkeypatch.setattr(results, "RESULTS", tmp_path / "results")
+    (tmp_path / "results").mkdir()
+    for run, text in [("sweep/method=dial,seed=0", "a"), ("pop/seed-1", "b"),
+                      ("one/method=nocomm,seed=2", "c"), ("two/seed=0", "d"),
+                      ("two/seed-0", "e")]:
+        (tmp_path / run).mkdir(parents=True)
+        (tmp_path / run / "metrics.csv").write_text(text)
+    results.collect(tmp_path / "sweep", "mpe-reference")
+    results.collect(tmp_path / "pop", "mpe-reference", "dialtwostage")
+    results.collect(tmp_path / "one", "mpe-reference", "nocommlong")
+    got = {p.name: p.read_text() for p in (tmp_path / "results").iterdir()}
+    assert got == {"mpe_reference_dial_s0.csv": "a", "mpe_reference_dialtwostage_s1.csv": "b",
+                   "mpe_reference_nocommlong_s2.csv": "c"}
+    with pytest.raises(SystemExit, match="several runs of seed 0"):
+        results.collect(tmp_path / "two", "mpe-reference", "dialwarm")

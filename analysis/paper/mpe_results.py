@@ -13,13 +13,17 @@ the environment's own units; the curves are ``analysis/results/<prefix>_<method>
 (DIAL trained with sigma = 0.5), ``dialsigma0pa`` (sigma = 0 and per-agent batch norm
 statistics, 600 epochs), ``dialwarm`` (DIAL started from the scripted-speaker listener,
 ``--init-from``) and ``scripted`` (the game option ``speaker=scripted``: the
-listener learns against the scripted speaker, its ceiling).  ``--at EPOCH`` reads the
+listener learns against the scripted speaker, its ceiling); for reference also
+``scriptedlong`` (the scripted-speaker stage, three seeds, 3,000 epochs), ``dialtwostage``
+(DIAL started from each seed's own ``scriptedlong`` agents) and ``nocommlong`` (NoComm to
+the same total budget).  ``--at EPOCH`` reads the
 curves up to that epoch (a run that went on past it, read where the others stopped).
 Then each shipped checkpoint (``trained/<prefix>_<method>``, seed 0) is played in the
 original, unwrapped mpe2 environment (:func:`protocolscope.unwrapped.play_unwrapped`)
 beside ``evaluate`` on the same seeds.  ``--collect DIR --game G`` first copies a finished
 sweep's curves (``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``; with
-``--as VARIANT``, a one-method sweep's (``DIR/seed=S/metrics.csv``) as that variant's.
+``--as VARIANT``, a one-method sweep's or a population's (``DIR/seed=S``, ``DIR/seed-S`` or
+``DIR/*,seed=S``) as that variant's.
 ``--evaluate PATH ...`` instead scores checkpoints (a file, a run directory, every
 ``*/checkpoint.pt`` of a sweep's, or a glob pattern's matches) on ``--episodes`` test
 episodes, seed 11.
@@ -41,7 +45,7 @@ from common import RESULTS, TRAINED
 METHODS = ("dial", "rial", "nocomm")
 #: rows of curves only (no shipped checkpoint): DIAL with the training noise sigma = 0.5
 VARIANTS = ("dialsigma05", "dialsigma0pa", "scripted", "dialb16", "nocommb16", "scriptedb16",
-            "dialwarm")
+            "dialwarm", "scriptedlong", "dialtwostage", "nocommlong")
 SEEDS = (0, 1, 2)
 GAMES = ("mpe-speaker-listener", "mpe-reference")
 #: the final is the mean of this many last evaluations
@@ -72,11 +76,16 @@ def mean_std(xs: list[float]) -> str:
 def collect(runs: Path, game: str, variant: str | None = None) -> None:
     for method in METHODS if variant is None else (variant,):
         for seed in SEEDS:
-            run = f"seed={seed}" if variant else f"method={method},seed={seed}"
-            src = runs / run / "metrics.csv"
-            if src.exists():
-                shutil.copyfile(src, RESULTS / f"{prefix(game)}_{method}_s{seed}.csv")
-                print(f"copied {src}")
+            # a sweep's run, or with a variant a one-method sweep's or a population's member
+            names = ([f"seed={seed}", f"seed-{seed}", f"*,seed={seed}"] if variant
+                     else [f"method={method},seed={seed}"])
+            found = [m for n in names for m in sorted(runs.glob(f"{n}/metrics.csv"))]
+            if len(found) > 1:
+                sys.exit(f"mpe_results: {runs} holds several runs of seed {seed}: "
+                         f"{', '.join(str(f.parent.name) for f in found)}")
+            if found:
+                shutil.copyfile(found[0], RESULTS / f"{prefix(game)}_{method}_s{seed}.csv")
+                print(f"copied {found[0]}")
 
 
 def table(game: str, low: float, at: int | None = None) -> None:
@@ -164,7 +173,8 @@ def main() -> None:
     parser.add_argument("--collect", type=Path, metavar="RUNS_DIR")
     parser.add_argument("--game", choices=GAMES, help="the game of --collect's runs")
     parser.add_argument("--as", dest="variant", choices=VARIANTS,
-                        help="--collect a one-method sweep (DIR/seed=S) as this variant")
+                        help="--collect a one-method sweep or a population (DIR/seed=S, "
+                             "DIR/seed-S) as this variant")
     parser.add_argument("--at", type=int, metavar="EPOCH",
                         help="read the curves up to this epoch")
     parser.add_argument("--no-unwrapped", action="store_true",
