@@ -386,10 +386,13 @@ def test_mpe_results_evaluates_checkpoints_and_what_their_words_are_worth(monkey
     trained = ANALYSIS.parent / "trained"
     scripted = trained / "mpe_speaker_listener_scripted" / "checkpoint.pt"
     silent = trained / "mpe_speaker_listener_nocomm" / "checkpoint.pt"
-    results.evaluate_checkpoints([scripted, silent], episodes=20)
+    results.evaluate_checkpoints([scripted, silent], episodes=20, code_episodes=30)
     out = capsys.readouterr().out.splitlines()
     expected = evaluate(load_checkpoint(scripted), episodes=20, seed=11)["normalised_reward"]
     assert out[0].startswith(f"{scripted} (epoch 1000): {expected:+.3f}, words shuffled: drop")
+    bits = float(out[0].split("; ")[1].split(" bits about goal")[0])
+    assert bits > 1.0  # the scripted speaker names the goal: about log2(3) = 1.58 bits
+    assert "activation gap" in out[0]
     assert "drop" not in out[2]  # NoComm hears nothing: no ablation
     assert results.checkpoints_at(trained / "mpe_speaker_listener_scr*") == [scripted]
     with pytest.raises(SystemExit, match="no checkpoint at"):

@@ -4,6 +4,7 @@
                                          [--episodes 100] [--at EPOCH]
                                          [--collect RUNS_DIR --game G [--as VARIANT]]
     python analysis/paper/mpe_results.py --evaluate CKPT_OR_RUN_DIR ... [--episodes 1000]
+                                         [--code-episodes 300]
 
 Per game and method, over its three seeds (mean +- sample std, ddof = 1): the final test
 normalised reward (the mean of the last five evaluations, the convention of
@@ -26,7 +27,8 @@ sweep's curves (``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``;
 ``DIR/*,seed=S``) as that variant's.
 ``--evaluate PATH ...`` instead scores checkpoints (a file, a run directory, every
 ``*/checkpoint.pt`` of a sweep's, or a glob pattern's matches) on ``--episodes`` test
-episodes, seed 11.
+episodes, seed 11, with what the words are worth and the bits they carry
+(:func:`evaluate_checkpoints`).
 """
 
 from __future__ import annotations
@@ -140,20 +142,28 @@ def checkpoints_at(path: Path) -> list[Path]:
     return [c for match in sorted(glob.glob(str(path))) for c in checkpoints_at(Path(match))]
 
 
-def evaluate_checkpoints(paths: list[Path], episodes: int) -> None:
+def evaluate_checkpoints(paths: list[Path], episodes: int, code_episodes: int = 300) -> None:
     """Each checkpoint (a file, or every ``*/checkpoint.pt`` of a run directory) on the
     same ``episodes`` test episodes (seed 11), and the mean +- sample std over them; for a
     method that speaks, also with the heard words shuffled across episodes
     (:func:`~protocolscope.analysis.message_ablation`), whose drop is what the words are
-    worth to the listeners."""
-    from protocolscope import evaluate, load_checkpoint
-    from protocolscope.analysis import message_ablation
+    worth to the listeners, and, over ``code_episodes`` sampled episodes (seed 0), the
+    bits the words carry about their meaning
+    (:func:`~protocolscope.analysis.message_state_information`, with its shuffled
+    baseline) and, for DIAL, the largest gap between two meanings' mean activations
+    before the channel (:func:`~protocolscope.analysis.activation_separation`)."""
+    from protocolscope import evaluate, load_checkpoint, sample_episodes
+    from protocolscope.analysis import (
+        activation_separation,
+        message_ablation,
+        message_state_information,
+    )
 
     for path in paths:
         found = checkpoints_at(path)
         if not found:
             sys.exit(f"mpe_results: no checkpoint at {path}")
-        scores, drops = [], []
+        scores, drops, bits = [], [], []
         for ckpt_path in found:
             ckpt = load_checkpoint(ckpt_path)
             scores.append(evaluate(ckpt, episodes=episodes, seed=11)["normalised_reward"])
@@ -161,9 +171,17 @@ def evaluate_checkpoints(paths: list[Path], episodes: int) -> None:
             if ckpt.config.method != "nocomm":
                 drops.append(message_ablation(ckpt, "shuffle", episodes, seed=11).drop)
                 line += f", words shuffled: drop {drops[-1]:+.3f}"
+                record = sample_episodes(ckpt, code_episodes, seed=0)
+                info = message_state_information(record)
+                bits.append(info.mi_bits)
+                line += (f"; {info.mi_bits:.3f} bits about {info.state} (shuffled "
+                         f"{info.baseline_mean_bits:.3f}, {code_episodes} episodes)")
+                if ckpt.config.method == "dial":
+                    gap = activation_separation(record, info.state).gap
+                    line += f", activation gap {gap:.2f} (sigma {ckpt.config.sigma:g})"
             print(f"{line} ({episodes} test episodes)")
         print(f"{path}: {mean_std(scores)}" + (f", drop {mean_std(drops)}" if drops else "")
-              + f" ({len(scores)} checkpoints)")
+              + (f", bits {mean_std(bits)}" if bits else "") + f" ({len(scores)} checkpoints)")
 
 
 def main() -> None:
@@ -183,9 +201,12 @@ def main() -> None:
                         help="only evaluate these checkpoints (a file, a run directory, a "
                              "sweep's */checkpoint.pt, or a glob pattern's) on --episodes test "
                              "episodes, seed 11")
+    parser.add_argument("--code-episodes", type=int, default=300, metavar="N",
+                        help="--evaluate: sampled episodes (seed 0) for the bits the words "
+                             "carry")
     args = parser.parse_args()
     if args.evaluate:
-        evaluate_checkpoints(args.evaluate, args.episodes)
+        evaluate_checkpoints(args.evaluate, args.episodes, args.code_episodes)
         return
     if args.collect is not None:
         if args.game is None:
