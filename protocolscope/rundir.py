@@ -130,7 +130,7 @@ REQUIRED_METRICS = ("epoch", "wall_s", "train_reward", "test_reward", "test_norm
 OPTIONAL_METRICS = ("valid_reward", "valid_normalised")
 METRICS_FIELDS = REQUIRED_METRICS + OPTIONAL_METRICS
 #: what ``run.json`` keeps of every sitting of a run (its ``segments``, oldest first)
-SEGMENT_FIELDS = ("version", "git_revision", "command", "torch", "started_at",
+SEGMENT_FIELDS = ("version", "git_revision", "command", "torch", "cpu", "started_at",
                   "resumed_from_epoch")
 
 
@@ -429,7 +429,7 @@ def start_files(out: Path, config: TrainConfig, *, resumed_from: int | None,
     ``metrics.csv`` (its header and ``history``) at the start of a sitting."""
     import torch
 
-    from protocolscope.storage import git_revision
+    from protocolscope.storage import cpu_kind, git_revision
     from protocolscope.version import __version__
 
     atomic_write_text(out / CONFIG_FILE, config.to_json() + "\n")
@@ -439,6 +439,7 @@ def start_files(out: Path, config: TrainConfig, *, resumed_from: int | None,
         "command": sys.argv,
         "seed": config.seed,
         "torch": torch.__version__,
+        "cpu": cpu_kind(),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "resumed_from_epoch": resumed_from,
         **extra,

@@ -131,6 +131,23 @@ def atomic_torch_save(path: str | Path, obj: Any) -> None:
 
 
 @lru_cache(maxsize=1)
+def cpu_kind() -> str:
+    """The CPU vendor and the vector width torch's kernels use here ("GenuineIntel
+    AVX512"): runs agree bit for bit only on the same kind (docs/learners.md)."""
+    import torch
+
+    vendor = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{vendor} {torch.backends.cpu.get_cpu_capability()}"
+
+
+@lru_cache(maxsize=1)
 def git_revision() -> str:
     """The git revision of the protocolscope source tree, or "unknown"."""
     here = Path(__file__).resolve().parent

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from protocolscope import TrainConfig, train, train_population
+from protocolscope.storage import cpu_kind
 
 DATA = Path(__file__).parent / "data" / "golden_curves.json"
 
@@ -44,15 +45,7 @@ CASES = [
 
 def cpu_key() -> str:
     """The CPU vendor and the vector width torch's kernels use here."""
-    vendor = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("vendor_id"):
-                vendor = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{vendor} {torch.backends.cpu.get_cpu_capability()}"
+    return cpu_kind()
 
 
 def _config(fields: dict) -> TrainConfig:

@@ -13,6 +13,7 @@ import pytest
 
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.storage import cpu_kind
 from protocolscope.train import read_metrics
 
 ARGS = ["parity", "--method", "dial", "--hidden", "16", "--epochs", "600", "--eval-every", "50",
@@ -69,6 +70,7 @@ def test_resume_with_more_epochs_matches_a_longer_run(tmp_path):
     assert [seg["resumed_from_epoch"] for seg in meta["segments"]] == [None, 30]
     assert meta["resumed_from_epoch"] == 30 and meta["seed"] == cfg.seed
     assert all(seg["git_revision"] == meta["git_revision"] for seg in meta["segments"])
+    assert all(seg["cpu"] == cpu_kind() for seg in meta["segments"])
     assert json.loads((tmp_path / "full" / "run.json").read_text())["segments"][0][
         "resumed_from_epoch"] is None
 

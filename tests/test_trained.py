@@ -6,6 +6,8 @@ from pathlib import Path
 import pytest
 
 from protocolscope import evaluate, load_checkpoint
+from protocolscope.rundir import read_record, segments
+from protocolscope.storage import cpu_kind
 from protocolscope.train import EVAL_SEED_OFFSET
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"
@@ -31,4 +33,9 @@ def test_checkpoint_reproduces_its_final_evaluation(path):
     # the final evaluation of training: same episodes, same seed -> the same number
     cfg = ckpt.config
     result = evaluate(ckpt, episodes=cfg.eval_episodes, seed=cfg.seed + EVAL_SEED_OFFSET)
-    assert result["mean_reward"] == pytest.approx(float(last["test_reward"]), abs=1e-6)
+    # bit for bit on the kind of CPU that trained it; another kind's rounding can flip a
+    # near-tied greedy action: mpe_reference_nocomm (Intel AVX-512) gives -9.881633 on
+    # an AMD AVX-512 core against its -9.884060, 0.025 % (every other checkpoint exact)
+    kinds = {seg.get("cpu") for seg in segments(read_record(path.parent))}
+    tolerance = dict(abs=1e-6) if kinds == {cpu_kind()} else dict(rel=1e-3, abs=1e-6)
+    assert result["mean_reward"] == pytest.approx(float(last["test_reward"]), **tolerance)
