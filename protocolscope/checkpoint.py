@@ -32,10 +32,9 @@ import torch
 
 from protocolscope.cnet import CNet
 from protocolscope.config import TrainConfig
-from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.errors import ProtocolscopeError
 from protocolscope.games import Game
 from protocolscope.network import build_network
-from protocolscope.rundir import member_dir
 from protocolscope.storage import atomic_torch_save, git_revision
 from protocolscope.version import __version__
 
@@ -153,24 +152,9 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def init_checkpoint(path: str | Path, seed: int) -> Path:
-    """The checkpoint the run of seed ``seed`` starts from (``init_from``): ``path`` itself,
-    or, where ``path`` is a population's directory, its member of the same seed."""
-    path = Path(path)
-    if not path.is_dir():
-        return path
-    member = member_dir(path, seed) / "checkpoint.pt"
-    require(member.is_file(), f"{path}: a directory to start from must hold "
-                              f"seed-{seed}/checkpoint.pt (the layout of train --seeds) for "
-                              f"seed {seed}")
-    return member
-
-
 def initial_weights(path: str | Path, config: TrainConfig, game: Game) -> dict[str, Any]:
-    """The network ``state_dict`` that the run of ``config`` starts from (``init_from``:
-    :func:`init_checkpoint` of its seed), checked to fit the network that ``config``
-    builds for ``game``, or a one-line error."""
-    path = init_checkpoint(path, config.seed)
+    """The network ``state_dict`` of the checkpoint at ``path`` (``init_from``), checked to
+    fit the network that ``config`` builds for ``game``, or a one-line error."""
     data = read_checkpoint_file(path)
     _load_weights(build_network(config, game), data,
                   f"{path}: its weights do not fit this run's network",

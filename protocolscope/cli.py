@@ -264,10 +264,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         load_mnist(config.mnist_dir)
     if config.init_from is not None and not args.resume:  # a bad file: before DIR is made
         from protocolscope.checkpoint import initial_weights
+        from protocolscope.rundir import init_checkpoint
 
         game = config.make_game()
         for seed in args.seeds or [config.seed]:
-            initial_weights(config.init_from, dataclasses.replace(config, seed=seed), game)
+            initial_weights(init_checkpoint(config.init_from, seed), config, game)
     options = dict(resume=args.resume, overwrite=args.overwrite, quiet=args.quiet,
                    **RunOptions.from_args(args).train_kwargs())
     if args.seeds is not None and hasattr(args, "seed"):

@@ -157,8 +157,10 @@ class Learner:
         a population's directory: each run its member of the same seed), its target
         network a copy; the optimiser's state stays empty."""
         from protocolscope.checkpoint import initial_weights
+        from protocolscope.rundir import init_checkpoint
 
-        weights = [initial_weights(path, c, self.game) for c in self.configs]
+        weights = [initial_weights(init_checkpoint(path, c.seed), c, self.game)
+                   for c in self.configs]
         load_member_states(self.net, [{"model": w} for w in weights], "model")
         self.sync_target()
 

@@ -139,6 +139,19 @@ def member_dir(out_dir: str | Path, seed: int) -> Path:
     return Path(out_dir) / f"seed-{seed}"
 
 
+def init_checkpoint(path: str | Path, seed: int) -> Path:
+    """The checkpoint the run of seed ``seed`` starts from (``init_from``): ``path`` itself,
+    or, where ``path`` is a population's directory, its member of the same seed."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    member = member_dir(path, seed) / CHECKPOINT_FILE
+    require(member.is_file(), f"{path}: a directory to start from must hold "
+                              f"seed-{seed}/{CHECKPOINT_FILE} (the layout of train --seeds) "
+                              f"for seed {seed}")
+    return member
+
+
 def snapshot_path(directory: Path, epoch: int) -> Path:
     """``DIR/snapshots/epoch<NNNNNNN>.pt``, its folder created."""
     folder = Path(directory) / SNAPSHOT_DIR
