@@ -153,8 +153,8 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
 
 
 def initial_weights(path: str | Path, config: TrainConfig, game: Game) -> dict[str, Any]:
-    """The network ``state_dict`` of the checkpoint at ``path`` (``init_from``), checked to
-    fit the network that ``config`` builds for ``game``, or a one-line error."""
+    """The network ``state_dict`` of the checkpoint at ``path``, checked to fit the network
+    that ``config`` builds for ``game`` (``init_from``), or a one-line error."""
     data = read_checkpoint_file(path)
     _load_weights(build_network(config, game), data,
                   f"{path}: its weights do not fit this run's network",

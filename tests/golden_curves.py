@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from protocolscope import TrainConfig, train, train_population
-from protocolscope.storage import cpu_kind
+from protocolscope.storage import cpu_kind as cpu_key  # the key of an entry
 
 DATA = Path(__file__).parent / "data" / "golden_curves.json"
 
@@ -41,11 +41,6 @@ CASES = [
     ("switch_dial_pop", dict(game="switch", method="dial"), [0, 1]),
     ("colourdigit_rial_pop", dict(game="colour-digit", method="rial"), [0, 1]),
 ]
-
-
-def cpu_key() -> str:
-    """The CPU vendor and the vector width torch's kernels use here."""
-    return cpu_kind()
 
 
 def _config(fields: dict) -> TrainConfig:
