@@ -25,9 +25,9 @@ def config_and_seed(name: str) -> tuple[str, int] | None:
 
 def read_curve(path: Path) -> dict[str, np.ndarray]:
     """A CSV's columns as arrays: a run's ``metrics.csv`` (or a copy under results/)
-    through :func:`protocolscope.rundir.read_curve`, any other table as it is."""
-    from protocolscope.rundir import REQUIRED_METRICS
-    from protocolscope.rundir import read_curve as read_metrics_curve
+    through :func:`protocolscope.runs.rundir.read_curve`, any other table as it is."""
+    from protocolscope.runs.rundir import REQUIRED_METRICS
+    from protocolscope.runs.rundir import read_curve as read_metrics_curve
 
     with open(path, encoding="utf-8") as fh:
         header = next(csv.reader(fh), [])
@@ -241,7 +241,7 @@ def plot_methods(ax, prefix: str, title: str) -> list[str]:
 def trained(name: str):
     """The checkpoint ``trained/<name>``, or None when it has not been exported."""
     from protocolscope import load_checkpoint
-    from protocolscope.rundir import CHECKPOINT_FILE
+    from protocolscope.runs.rundir import CHECKPOINT_FILE
 
     path = TRAINED / name / CHECKPOINT_FILE
     return load_checkpoint(path) if path.exists() else None

@@ -1,46 +1,51 @@
-"""protocolscope: learn communication protocols with RIAL and DIAL, then open them up."""
+"""protocolscope: learn communication protocols with RIAL and DIAL, then open them up.
+
+The names below load their module on first use, so that ``import protocolscope.analysis``
+(or reading an :class:`Episodes` record) loads nothing of the model or the trainer.
+"""
 
 from __future__ import annotations
 
-from protocolscope.agents import decentralised_agents
-from protocolscope.checkpoint import Checkpoint, load_checkpoint
-from protocolscope.config import TrainConfig
-from protocolscope.episodes import Episodes
+import importlib
+
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.evaluate import evaluate
-from protocolscope.games import GAMES, Game, make_game, register
-from protocolscope.mnist import load_mnist
-from protocolscope.play import sample_episodes
-from protocolscope.train import TrainResult, train, train_population
 from protocolscope.version import __version__
 
-__all__ = [
-    "GAMES",
-    "Checkpoint",
-    "Episodes",
-    "Game",
-    "ProtocolscopeError",
-    "TrainConfig",
-    "TrainResult",
-    "__version__",
-    "decentralised_agents",
-    "evaluate",
-    "load_checkpoint",
-    "load_mnist",
-    "make_game",
-    "register",
-    "sample_episodes",
-    "train",
-    "train_population",
-]
+#: public name -> the module that defines it
+_EXPORTS = {
+    "GAMES": "protocolscope.games",
+    "Game": "protocolscope.games",
+    "make_game": "protocolscope.games",
+    "register": "protocolscope.games",
+    "load_mnist": "protocolscope.games.mnist",
+    "Episodes": "protocolscope.episodes",
+    "TrainConfig": "protocolscope.config",
+    "Checkpoint": "protocolscope.runs.checkpoint",
+    "load_checkpoint": "protocolscope.runs.checkpoint",
+    "evaluate": "protocolscope.execution.evaluate",
+    "sample_episodes": "protocolscope.execution.play",
+    "Callback": "protocolscope.training.callbacks",
+    "TrainResult": "protocolscope.training.loop",
+    "train": "protocolscope.training.loop",
+    "train_population": "protocolscope.training.loop",
+    "decentralised_agents": "protocolscope.interop.agents",
+    "parallel_env": "protocolscope.interop.pettingzoo_env",  # needs the pettingzoo extra
+}
+#: subpackages reachable as attributes (``ps.analysis``) without an explicit import
+_SUBPACKAGES = ("analysis", "games", "reports")
+
+__all__ = sorted([*_EXPORTS, "ProtocolscopeError", "__version__"])
 
 
 def __getattr__(name: str):
-    # ``protocolscope.analysis`` loads scikit-learn and matplotlib: import it on first use
-    import importlib
-
-    if name == "analysis":
-        return importlib.import_module("protocolscope.analysis")
-    if name == "parallel_env":  # needs the optional pettingzoo extra
-        return importlib.import_module("protocolscope.pettingzoo_env").parallel_env
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value  # the next lookup is a plain attribute
+        return value
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"protocolscope.{name}")
     raise AttributeError(f"module 'protocolscope' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*__all__, *_SUBPACKAGES])

@@ -22,11 +22,11 @@ from typing import Any
 import protocolscope
 from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.execution.play import random_policy_reward
 from protocolscope.games import GAMES, make_game
-from protocolscope.play import random_policy_reward
-from protocolscope.runoptions import RunOptions
-from protocolscope.signals import Interrupted, stopped_message
 from protocolscope.sweep.backends import BACKENDS, DEFAULT_BACKEND, SlurmOptions
+from protocolscope.training.runoptions import RunOptions
+from protocolscope.training.signals import Interrupted, stopped_message
 
 #: TrainConfig fields whose flag is not simply --field-name
 FLAG_NAMES = {"n_agents": "--agents", "n_steps": "--steps", "message_bits": "--bits"}
@@ -87,7 +87,7 @@ def check_threads(threads: int) -> None:
 
 def check_output(path: str | Path, overwrite: bool) -> None:
     """Refuse an output file that exists unless ``overwrite``; then check it can be written."""
-    from protocolscope.storage import check_writable
+    from protocolscope.runs.storage import check_writable
 
     require(overwrite or not os.path.lexists(path),
             f"{path} already exists; use --overwrite to replace it")
@@ -127,7 +127,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     # every game whose package is installed (the MPE games need mpe2)
     names = args.games or [n for n in GAMES if getattr(GAMES[n], "available", lambda: True)()]
     if args.mnist_dir:  # read first, and refused where no game would read it
-        from protocolscope.mnist import load_mnist
+        from protocolscope.games.mnist import load_mnist
 
         load_mnist(args.mnist_dir)
         require(any(hasattr(make_game(name), "mnist_dir") for name in names),
@@ -252,19 +252,19 @@ def seed_list(text: str) -> list[int]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one run or a population; a stop signal (SIGTERM, SIGINT, SIGUSR1) checkpoints
-    the current epoch and exits with 128 + signum (:mod:`protocolscope.signals`)."""
-    from protocolscope import signals
-    from protocolscope.train import TrainingStopped, member_dir, train, train_population
+    the current epoch and exits with 128 + signum (:mod:`protocolscope.training.signals`)."""
+    from protocolscope.training import signals
+    from protocolscope.training.loop import TrainingStopped, member_dir, train, train_population
 
     config = config_from_args(args)
     check_threads(config.threads)
     if config.mnist_dir is not None:  # its files are read now (and kept), before DIR is made
-        from protocolscope.mnist import load_mnist
+        from protocolscope.games.mnist import load_mnist
 
         load_mnist(config.mnist_dir)
     if config.init_from is not None and not args.resume:  # a bad file: before DIR is made
-        from protocolscope.checkpoint import initial_weights
-        from protocolscope.rundir import init_checkpoint
+        from protocolscope.runs.checkpoint import initial_weights
+        from protocolscope.runs.rundir import init_checkpoint
 
         game = config.make_game()
         for seed in args.seeds or [config.seed]:
@@ -317,8 +317,8 @@ SLURM_FLAGS = {
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Every run of a TOML spec; exit status 1 when a run failed or was held by another
     process (see summary.csv), 128 + signum when a stop signal ended the sweep."""
-    from protocolscope import signals
     from protocolscope.sweep import load_spec, run_sweep
+    from protocolscope.training import signals
 
     if args.dry_run:
         spec = load_spec(args.spec)
@@ -358,7 +358,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from protocolscope.plot import plot_runs, save_figure
+    from protocolscope.reports.plot import plot_runs, save_figure
 
     check_output(args.out, args.overwrite)  # before reading every run
     plot = plot_runs(args.runs, metric=args.metric)
@@ -371,8 +371,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from protocolscope.checkpoint import load_checkpoint
-    from protocolscope.evaluate import evaluate
+    from protocolscope.execution.evaluate import evaluate
+    from protocolscope.runs.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(args.checkpoint)
     result = evaluate(ckpt, episodes=args.episodes, seed=args.seed, split=args.split,
@@ -383,8 +383,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_sample(args: argparse.Namespace) -> int:
-    from protocolscope.checkpoint import load_checkpoint
-    from protocolscope.play import sample_episodes
+    from protocolscope.execution.play import sample_episodes
+    from protocolscope.runs.checkpoint import load_checkpoint
 
     check_output(args.out, args.overwrite)  # before sampling: a bad --out would lose them
     ckpt = load_checkpoint(args.checkpoint)
@@ -404,7 +404,7 @@ def cmd_capacity(args: argparse.Namespace) -> int:
         distinguishable_levels,
         plot_dru_density,
     )
-    from protocolscope.storage import atomic_save_figure
+    from protocolscope.runs.storage import atomic_save_figure
 
     for sigma in args.sigma:  # every sigma, before any result is printed
         check_sigma(sigma)
@@ -428,7 +428,7 @@ def cmd_capacity(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from protocolscope.bench import format_table, run_bench, write_json
+    from protocolscope.training.bench import format_table, run_bench, write_json
 
     for name in ("threads", "repeats"):
         if getattr(args, name) < 1:
@@ -451,8 +451,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from protocolscope.checkpoint import load_checkpoint
     from protocolscope.reports.analyze import analyze_checkpoint
+    from protocolscope.runs.checkpoint import load_checkpoint
 
     check_output_dir(args.out, args.overwrite)
     ckpt = load_checkpoint(args.checkpoint)
@@ -485,7 +485,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_timeline(args: argparse.Namespace) -> int:
     """When a run's protocol formed and whether it stayed: its snapshots, measured."""
     from protocolscope.reports.runs import snapshot_paths, snapshot_timeline
-    from protocolscope.storage import atomic_save_figure, atomic_write_text
+    from protocolscope.runs.storage import atomic_save_figure, atomic_write_text
 
     require(args.episodes > 0, f"--episodes must be a positive integer, got {args.episodes}")
     for path in (args.plot, args.json):  # before the minutes of sampling
@@ -520,10 +520,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train Switch n=3 with DIAL, then print and draw its protocol."""
-    from protocolscope.checkpoint import load_checkpoint
     from protocolscope.reports.analyze import analyze_checkpoint
-    from protocolscope.rundir import CHECKPOINT_FILE
-    from protocolscope.train import train
+    from protocolscope.runs.checkpoint import load_checkpoint
+    from protocolscope.runs.rundir import CHECKPOINT_FILE
+    from protocolscope.training.loop import train
 
     config = TrainConfig(game="switch", method="dial", n_agents=3, epochs=args.epochs,
                          eval_every=100, seed=args.seed, threads=args.threads)

@@ -10,10 +10,10 @@ from typing import Any
 
 from protocolscope.algorithms import METHODS, algorithm_class, get_channel
 from protocolscope.algorithms.qlearning import TD_LOSSES, QLearning
-from protocolscope.device import check_device_name
-from protocolscope.dru import DRU, EXECUTIONS
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
+from protocolscope.model.device import check_device_name
+from protocolscope.model.dru import DRU, EXECUTIONS
 
 NS_INITS = ("independent", "copy")
 OPTIMIZERS = ("rmsprop", "graves")
@@ -202,7 +202,7 @@ class TrainConfig:
     momentum: float = 0.0  # torch's heavy-ball term; the original code never had one
     rms_alpha: float = 0.99
     rms_eps: float = 1e-8
-    optimizer: str = "rmsprop"  # or "graves" (protocolscope.optim.Graves)
+    optimizer: str = "rmsprop"  # or "graves" (protocolscope.training.optim.Graves)
     graves_decay: float = 0.95
     graves_eps: float = 0.01
     grad_clip: float = 10.0  # max global L2 norm of the gradient (0: off)
@@ -237,7 +237,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1
     device: str = "cpu"  # part of the config: a CUDA run draws from CUDA generators
-    compile: bool = False  # train with the compiled epoch (protocolscope.compiled)
+    compile: bool = False  # train with the compiled epoch (protocolscope.training.compiled)
 
     def __post_init__(self) -> None:
         if self.sigma is None:
@@ -410,6 +410,16 @@ class TrainConfig:
         if unknown:
             raise ProtocolscopeError(f"game {self.game!r} has no option {unknown[0]!r}")
         return given
+
+    @property
+    def algorithm_class(self) -> type:
+        """The :class:`~protocolscope.algorithms.Algorithm` class of ``method``."""
+        return algorithm_class(self.method)
+
+    def channel(self, message_bits: int) -> Any:
+        """The algorithm's :class:`~protocolscope.algorithms.Channel` for ``message_bits``
+        digits, with this config's options."""
+        return algorithm_class(self.method).channel(message_bits, self)
 
     def make_game(self) -> Game:
         return make_game(self.game, **self.game_options())

@@ -2,7 +2,7 @@
 
 The record is data only: numpy arrays over (episode E, step T, agent n) and plain JSON
 values, and this module imports nothing of the trainer or the games.
-:func:`protocolscope.play.sample_episodes` plays a checkpoint's policy greedily and
+:func:`protocolscope.execution.play.sample_episodes` plays a checkpoint's policy greedily and
 returns one.
 Steps after an episode ended hold zeros and ``alive`` is False there.
 :meth:`Episodes.from_arrays` (and :meth:`Episodes.speaker_listener`) build the same
@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from protocolscope.errors import ProtocolscopeError, moved_names, require
-from protocolscope.storage import atomic_write_bytes
+from protocolscope.errors import ProtocolscopeError, require
+from protocolscope.runs.storage import atomic_write_bytes
 
 ARRAYS = ("actions", "messages", "messages_raw", "received", "q_values", "rewards", "alive")
 EPISODES_FORMAT = "protocolscope-episodes"
@@ -70,7 +70,7 @@ def register_describer(describer: Describer) -> None:
 class Episodes:
     """Recorded episodes (see the module docstring for each array).
 
-    Greedy episodes of a checkpoint (:func:`protocolscope.play.sample_episodes`), a
+    Greedy episodes of a checkpoint (:func:`protocolscope.execution.play.sample_episodes`), a
     scripted policy's, or any other trainer's (:meth:`from_arrays`).  ``features`` and
     ``received_from`` left empty are derived from the hidden state by the registered game
     the record names, once, when it is made (:mod:`protocolscope.games.describe`); a record
@@ -190,13 +190,6 @@ class Episodes:
         used[rows, steps, routing[rows, steps + 1, agents]] = True
         return used
 
-    def used_messages(self) -> np.ndarray:
-        """Deprecated name of :meth:`heard_messages` (one release)."""
-        import warnings
-
-        warnings.warn("Episodes.used_messages() is now Episodes.heard_messages()",
-                      DeprecationWarning, stacklevel=2)
-        return self.heard_messages()
 
     def save(self, path: str | Path) -> None:
         """Write a compressed ``.npz`` (atomically), schema version 2 (docs/analysis.md)."""
@@ -510,29 +503,3 @@ def _from_plain_arrays(arrays: dict[str, np.ndarray], path: Path) -> Episodes:
     except ProtocolscopeError as err:
         raise ProtocolscopeError(f"{path}: {err}") from None
 
-
-
-#: names this module held before the record became data only, and where they live now;
-#: ``from protocolscope.episodes import sample_episodes`` still works (a deprecated alias
-#: for one release, resolved on first use so that importing the record imports nothing
-#: of the trainer; tests/test_import_graph.py checks the table)
-MOVED = {
-    "sample_episodes": "protocolscope.play",
-    "load_episodes": "protocolscope.play",
-    "registered_game": "protocolscope.games",
-    "routing_from_heard": "protocolscope.games.describe",
-    "describe_game": "protocolscope.games.describe",
-}
-
-
-def derived_views(episodes: Episodes) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
-    """Deprecated: :func:`protocolscope.games.describe.derived_views` with the registered
-    game the record names (``protocolscope.games.registered_game(episodes)``)."""
-    import importlib
-
-    games = importlib.import_module(MOVED["registered_game"])
-    describe = importlib.import_module(MOVED["describe_game"])
-    return describe.derived_views(games.registered_game(episodes), episodes)
-
-
-__getattr__ = moved_names(__name__, MOVED)

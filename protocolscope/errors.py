@@ -16,19 +16,3 @@ def require(condition: bool, message: str) -> None:
     if not condition:
         raise ProtocolscopeError(message)
 
-
-def moved_names(module: str, moved: dict[str, str]):
-    """A module ``__getattr__`` for names that moved (``moved``: name -> new module): the
-    old import path still works for one release, with a ``DeprecationWarning``."""
-
-    def __getattr__(name: str):
-        if name in moved:
-            import importlib
-            import warnings
-
-            warnings.warn(f"{module}.{name} moved to {moved[name]}.{name}",
-                          DeprecationWarning, stacklevel=2)
-            return getattr(importlib.import_module(moved[name]), name)
-        raise AttributeError(f"module {module!r} has no attribute {name!r}")
-
-    return __getattr__

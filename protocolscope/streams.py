@@ -1,7 +1,7 @@
 """Random streams of one run or of a population of runs.
 
 A single run draws everything (episodes, exploration, channel noise) from one
-``torch.Generator``.  A population of S runs (:mod:`protocolscope.population`) stacks
+``torch.Generator``.  A population of S runs (:mod:`protocolscope.model.population`) stacks
 its members' episodes member-major (rows ``k*B .. (k+1)*B - 1`` are member k's) and
 keeps one generator per member, so that member k draws exactly the numbers that the
 single run with the same seed draws, in the same order.  :func:`per_member` is the
@@ -21,7 +21,7 @@ from protocolscope.errors import require
 class Tape:
     """A run's random numbers of one epoch, drawn ahead: what its generator would give.
 
-    A compiled epoch (:mod:`protocolscope.compiled`) cannot call a ``torch.Generator``
+    A compiled epoch (:mod:`protocolscope.training.compiled`) cannot call a ``torch.Generator``
     inside its graph and keep eager's numbers, so the epoch's draws are made before it,
     from the run's generator in the order eager makes them, and handed in as tensors.
     :func:`rand` and :func:`randn` given a tape return its next tensor.  With

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from protocolscope.mnist import ENV_VAR
+from protocolscope.games.mnist import ENV_VAR
 
 
 @pytest.fixture(autouse=True)

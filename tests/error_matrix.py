@@ -387,7 +387,7 @@ def snapshot(root: Path) -> dict[str, tuple[int, int]]:
 def no_benchmark() -> Iterator[None]:
     """``bench`` without the benchmark: its arguments are checked before it, and timing
     runs on a shared machine would measure nothing."""
-    import protocolscope.bench as bench
+    import protocolscope.training.bench as bench
 
     saved = bench.run_bench, bench.format_table
     bench.run_bench = lambda **kw: {"threads": kw.get("threads"), "sections": {}}
@@ -434,8 +434,8 @@ def _run(cell: Cell, fx: Fixtures, scratch: Path, become: Any) -> Outcome:
 
 #: what a command may import before it reads its input: imported before becoming nobody
 NOBODY_IMPORTS = ("html.entities", "matplotlib.figure", "matplotlib.backends.backend_agg",
-                  "protocolscope.plot", "protocolscope.sweep", "protocolscope.train",
-                  "protocolscope.evaluate", "protocolscope.bench", "protocolscope.episodes",
+                  "protocolscope.reports.plot", "protocolscope.sweep", "protocolscope.training.loop",
+                  "protocolscope.execution.evaluate", "protocolscope.training.bench", "protocolscope.episodes",
                   "protocolscope.reports.analyze", "protocolscope.reports.html_report",
                   "protocolscope.analysis.compare", "protocolscope.analysis.channel",
                   "protocolscope.reports.runs")
@@ -536,7 +536,7 @@ def committed_table(doc: Path) -> str:
 
 
 def write_table(doc: Path, new: str) -> None:
-    from protocolscope.storage import atomic_write_text
+    from protocolscope.runs.storage import atomic_write_text
 
     text = doc.read_text()
     start, end = text.index(BEGIN) + len(BEGIN) + 1, text.index(END)

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from protocolscope import TrainConfig, train, train_population
-from protocolscope.storage import cpu_kind as cpu_key  # the key of an entry
+from protocolscope.runs.storage import cpu_kind as cpu_key  # the key of an entry
 
 DATA = Path(__file__).parent / "data" / "golden_curves.json"
 

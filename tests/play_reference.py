@@ -44,7 +44,7 @@ def _digest(x: np.ndarray) -> str | list:
 
 def _random_policy_reward():
     try:
-        from protocolscope.play import random_policy_reward
+        from protocolscope.execution.play import random_policy_reward
     except ImportError:
         from protocolscope.games.base import random_policy_reward
     return random_policy_reward

@@ -13,8 +13,8 @@ from protocolscope import TrainConfig, train, train_population
 from protocolscope.algorithms import ALGORITHMS, METHODS, algorithm_class, get_channel
 from protocolscope.algorithms.gumbel import GumbelChannel, straight_through
 from protocolscope.algorithms.pg import PolicyGradient, returns, sample_categorical
-from protocolscope.dru import DRU
-from protocolscope.train import read_metrics
+from protocolscope.model.dru import DRU
+from protocolscope.training.loop import read_metrics
 
 
 def test_every_algorithm_is_one_file_with_a_channel():

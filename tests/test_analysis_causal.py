@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from protocolscope import Checkpoint, TrainConfig, evaluate, make_game, train
+from protocolscope.algorithms import index_to_bits
 from protocolscope.analysis import (
     CausalInfluence,
     MessageAblation,
@@ -20,14 +21,13 @@ from protocolscope.analysis import (
     message_ablation,
 )
 from protocolscope.analysis.causal import ablation_generator, receiving_agents
-from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.methods import index_to_bits
-from protocolscope.network import build_network
-from protocolscope.play import _ReceiverProbe
-from protocolscope.policy import Intervention
-from protocolscope.policy import _permute_within as _shuffle_within_receivers
-from protocolscope.rollout import rollout
+from protocolscope.execution.play import _ReceiverProbe
+from protocolscope.execution.policy import Intervention
+from protocolscope.execution.policy import _permute_within as _shuffle_within_receivers
+from protocolscope.execution.rollout import rollout
+from protocolscope.model.dru import DRU
+from protocolscope.model.network import build_network
 
 # --- scripted networks and checkpoints ----------------------------------------------------------
 

@@ -120,8 +120,8 @@ def test_shipped_colour_digit_runs_form_two_protocols():
 
 def _parity_record(listens: bool, seed: int = 0, n: int = 300):
     from protocolscope import make_game
-    from protocolscope.play import play, record_episodes
-    from protocolscope.policy import Policy
+    from protocolscope.execution.play import play, record_episodes
+    from protocolscope.execution.policy import Policy
     from tests.test_play import CopyingParity
 
     policy = Policy(CopyingParity(listens), make_game("parity"), method="dial")

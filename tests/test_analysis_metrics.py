@@ -245,8 +245,8 @@ def test_the_registry_runs_what_protocol_metrics_runs_and_takes_a_new_metric():
         protocol_metrics,
         register_metric,
     )
-    from protocolscope.play import play, record_episodes
-    from protocolscope.policy import Policy
+    from protocolscope.execution.play import play, record_episodes
+    from protocolscope.execution.policy import Policy
     from tests.test_play import CopyingParity
 
     policy = Policy(CopyingParity(), make_game("parity"), method="dial")

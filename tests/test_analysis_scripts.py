@@ -367,7 +367,7 @@ def test_a_curve_with_only_a_header_is_left_out(tmp_path, monkeypatch):
     _on_path(monkeypatch)
     import common
 
-    from protocolscope.rundir import METRICS_FIELDS
+    from protocolscope.runs.rundir import METRICS_FIELDS
 
     monkeypatch.setattr(common, "RESULTS", tmp_path)
     (tmp_path / "game_dial_s0.csv").write_text(",".join(METRICS_FIELDS) + "\n")

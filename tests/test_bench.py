@@ -1,8 +1,8 @@
 import pytest
 
-from protocolscope.bench import epoch_flops, format_table, run_bench
 from protocolscope.cli import main
 from protocolscope.config import TrainConfig
+from protocolscope.training.bench import epoch_flops, format_table, run_bench
 
 
 def test_epoch_flops_switch_n3_is_about_one_gflop():
@@ -30,7 +30,7 @@ def test_quick_bench_runs(tmp_path, capsys):
 
 
 def test_population_section_measures_every_size_against_the_single_run():
-    from protocolscope.bench import format_table, run_bench
+    from protocolscope.training.bench import format_table, run_bench
 
     result = run_bench(quick=True, warmup=1, repeats=2, sections=("population",))
     assert set(result["sections"]) == set()
@@ -44,7 +44,7 @@ def test_population_section_measures_every_size_against_the_single_run():
 
 def test_the_compiled_columns(monkeypatch):
     """--compile times every row compiled too (aot_eager here: the capture without C++)."""
-    from protocolscope import compiled
+    from protocolscope.training import compiled
 
     monkeypatch.setattr(compiled, "BACKEND", "aot_eager")
     result = run_bench(quick=True, warmup=1, repeats=2, sections=("methods", "population"),

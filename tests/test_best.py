@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from protocolscope import TrainConfig, evaluate, load_checkpoint, train
-from protocolscope.checkpoint import read_checkpoint_file
 from protocolscope.cli import main
-from protocolscope.rundir import REQUIRED_METRICS, read_metrics
-from protocolscope.train import EVAL_SEED_OFFSET, VALID_SEED_OFFSET, train_population
+from protocolscope.runs.checkpoint import read_checkpoint_file
+from protocolscope.runs.rundir import REQUIRED_METRICS, read_metrics
+from protocolscope.training.loop import EVAL_SEED_OFFSET, VALID_SEED_OFFSET, train_population
 
 CFG = TrainConfig(game="switch", hidden=32, epochs=300, eval_every=25, eval_episodes=100)
 
@@ -92,7 +92,7 @@ def test_a_population_members_best_is_the_single_runs(tmp_path):
 
 
 def test_a_run_directory_from_before_validation_loads_and_resumes(tmp_path):
-    from protocolscope.plot import plot_runs
+    from protocolscope.reports.plot import plot_runs
 
     cfg = TrainConfig(game="parity", hidden=8, epochs=40, eval_every=10, eval_episodes=20)
     out = tmp_path / "old"

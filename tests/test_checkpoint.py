@@ -9,9 +9,9 @@ import torch
 
 import protocolscope
 from protocolscope import TrainConfig, evaluate, load_checkpoint, train
-from protocolscope.checkpoint import save_checkpoint
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.train import EVAL_SEED_OFFSET
+from protocolscope.runs.checkpoint import save_checkpoint
+from protocolscope.training.loop import EVAL_SEED_OFFSET
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 import protocolscope
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.mnist import ENV_VAR
+from protocolscope.games.mnist import ENV_VAR
 
 ROOT = Path(__file__).resolve().parents[1]
 GAME_NAMES = ["switch", "colour-digit", "multi-step", "parity", "lewis"]

@@ -1,4 +1,4 @@
-"""The folded C-Net against the paper's (protocolscope.cnet_reference) on the same
+"""The folded C-Net against the paper's (protocolscope.model.cnet_reference) on the same
 weights: z is materialised (the sum of the lookups, TaskNet and MsgNet), then projected
 by the first GRU's W_ih.  Same outputs and same gradients, over two steps (so the
 recurrent path counts too)."""
@@ -6,9 +6,9 @@ recurrent path counts too)."""
 import pytest
 import torch
 
-from protocolscope.cnet_reference import reference_step
 from protocolscope.config import TrainConfig
-from protocolscope.network import build_network
+from protocolscope.model.cnet_reference import reference_step
+from protocolscope.model.network import build_network
 
 ORIGINAL = {"bn_stats": "per-agent", "receiver_layout": "full", "gru": "torch7",
             "bn_gamma_init": "uniform", "input_bn": True}

@@ -1,4 +1,4 @@
-"""The compiled epoch (protocolscope.compiled, ``--compile``) is the eager epoch's
+"""The compiled epoch (protocolscope.training.compiled, ``--compile``) is the eager epoch's
 computation: the same losses within float rounding, on every game and learning rule,
 for single runs and populations; training with it, resuming across it, and its errors.
 
@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from protocolscope import TrainConfig, train
-from protocolscope import compiled as compiled_module
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner
-from protocolscope.rundir import read_metrics
+from protocolscope.runs.rundir import read_metrics
+from protocolscope.training import compiled as compiled_module
+from protocolscope.training.learner import Learner
 
 #: compiled against eager loss, relative: the compiled batch norm is written out as
 #: elementwise operations (cnet._batch_norm_ops), which rounds differently; measured

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from protocolscope import TrainConfig, evaluate, load_checkpoint, sample_episodes, train
-from protocolscope.checkpoint import _on_cpu
 from protocolscope.cli import main
-from protocolscope.device import generator, on_device, resolve
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.model.device import generator, on_device, resolve
+from protocolscope.runs.checkpoint import _on_cpu
 
 TINY = dict(game="parity", hidden=8, epochs=20, eval_every=10, eval_episodes=20)
 no_cuda = not torch.cuda.is_available()

@@ -1,8 +1,8 @@
 import pytest
 import torch
 
-from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.model.dru import DRU
 
 
 def test_execution_thresholds_at_zero_by_default():

@@ -7,7 +7,7 @@ from protocolscope import TrainConfig, train
 from protocolscope.cli import main
 from protocolscope.episodes import ARRAYS, Episodes
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.play import sample_episodes
+from protocolscope.execution.play import sample_episodes
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_load_refuses_foreign_files(tmp_path):
 
 
 def test_cli_sample(switch_ckpt, tmp_path, capsys):
-    from protocolscope.checkpoint import save_checkpoint
+    from protocolscope.runs.checkpoint import save_checkpoint
 
     path = tmp_path / "c.pt"
     save_checkpoint(path, switch_ckpt.config, switch_ckpt.net, switch_ckpt.epoch)

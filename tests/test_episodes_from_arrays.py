@@ -198,7 +198,7 @@ def test_recorded_views_match_the_derived_ones(name):
     """What the rollout records (Game.heard, Game.features of the recorded state) equals
     what the game derives from the hidden state alone (old files, hand-built records)."""
     from protocolscope import TrainConfig, train
-    from protocolscope.play import sample_episodes
+    from protocolscope.execution.play import sample_episodes
 
     cfg = TrainConfig(game=name, hidden=8, batch_size=4, epochs=1, eval_every=1,
                       eval_episodes=4)

@@ -191,7 +191,7 @@ def test_episodes_of_another_game_are_refused(files):
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     from protocolscope import load_checkpoint
     from protocolscope.errors import ProtocolscopeError
-    from protocolscope.learner import Learner
+    from protocolscope.training.learner import Learner
 
     cfg = TrainConfig(game="parity", hidden=8, epochs=40, eval_every=10, eval_episodes=10)
     original = Learner.train_epoch

@@ -23,9 +23,9 @@ from protocolscope.analysis import (
 )
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.execution.play import random_policy_reward
 from protocolscope.games import GAMES, Game, GameBatch, make_game, register
 from protocolscope.games.base import sample_legal
-from protocolscope.play import random_policy_reward
 
 
 class CopyBit(Game):
@@ -153,8 +153,8 @@ def test_the_pettingzoo_env_plays_it(run):
     pettingzoo = pytest.importorskip("pettingzoo")
     from pettingzoo.test import parallel_api_test
 
-    from protocolscope.agents import play_decentralised
-    from protocolscope.pettingzoo_env import parallel_env
+    from protocolscope.interop.agents import play_decentralised
+    from protocolscope.interop.pettingzoo_env import parallel_env
 
     assert pettingzoo is not None
     parallel_api_test(parallel_env("copy-bit"), num_cycles=4)

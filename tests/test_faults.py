@@ -17,20 +17,20 @@ from pathlib import Path
 
 import pytest
 
-import protocolscope.memory as memory
-import protocolscope.storage as storage
+import protocolscope.runs.storage as storage
+import protocolscope.training.memory as memory
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner
-from protocolscope.rundir import LOCK_FILE, RunDirHeld
-from protocolscope.train import TrainingStopped, read_metrics, request_stop
+from protocolscope.runs.rundir import LOCK_FILE, RunDirHeld
+from protocolscope.training.learner import Learner
+from protocolscope.training.loop import TrainingStopped, read_metrics, request_stop
 
 TINY = TrainConfig(game="parity", hidden=8, epochs=30, eval_every=10, eval_episodes=20)
 TINY_ARGS = ["parity", "--hidden", "8", "--epochs", "30", "--eval-every", "10",
              "--eval-episodes", "20", "--quiet"]
 # the module, not the function that protocolscope/__init__.py exports under the same name
-train_module = importlib.import_module("protocolscope.train")
+train_module = importlib.import_module("protocolscope.training.loop")
 posix_only = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals and flock")
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
 
@@ -157,7 +157,7 @@ def test_an_os_error_that_escapes_a_command_is_still_one_line(monkeypatch, capsy
 
 HOLDER = textwrap.dedent("""
     import sys, time
-    from protocolscope.rundir import lock_run_dir
+    from protocolscope.runs.rundir import lock_run_dir
     lock = lock_run_dir(sys.argv[1])
     print("locked", flush=True)
     time.sleep(120)
@@ -573,9 +573,9 @@ def test_a_stopping_sweep_worker_outlives_its_driver_dying_until_it_has_checkpoi
     first, which happened under load.)"""
     code = (
         "import os, signal, sys, time\n"
-        "import protocolscope.train\n"
+        "import protocolscope.training.loop\n"
         "from protocolscope import signals\n"
-        "train = sys.modules['protocolscope.train']  # the module, not the function\n"
+        "train = sys.modules['protocolscope.training.loop']  # the module, not the function\n"
         "train._active[0] = 1  # as inside train()\n"
         "signals.install(idle='exit', grace_s=1e6)\n"
         "os.kill(os.getpid(), signal.SIGTERM)\n"

@@ -127,8 +127,8 @@ def test_the_package_has_no_import_cycle() -> None:
 def test_every_module_is_in_the_graph() -> None:
     graph = import_graph(PACKAGE)
     assert {"protocolscope", "protocolscope.games", "protocolscope.analysis",
-            "protocolscope.checkpoint", "protocolscope.analysis.causal"} <= set(graph)
-    assert "protocolscope.checkpoint" in graph["protocolscope"]
+            "protocolscope.runs.checkpoint", "protocolscope.analysis.causal"} <= set(graph)
+    assert graph["protocolscope"] == {"protocolscope.errors", "protocolscope.version"}
 
 
 def _write(root: Path, files: dict[str, str]) -> Path:
@@ -175,15 +175,84 @@ def test_a_submodule_import_inside_its_own_package_adds_no_init_edge(tmp_path: P
     assert find_cycle(graph) == []
 
 
-# --- analysis is a layer on two contracts (issue 29) ----------------------------------------
+# --- the layers are folders (issue 39) ------------------------------------------------------
 
-#: the record (``episodes``), the policy contract (``policy``) and the one play loop that
-#: plays a policy (``play``), and the leaf utilities they use
-CONTRACTS = {"protocolscope.episodes", "protocolscope.policy", "protocolscope.play"}
-UTILITIES = {"protocolscope.errors", "protocolscope.storage", "protocolscope.version"}
-#: the layer above analysis: what reads run directories and checkpoints (``reports``)
-REPORTS = "protocolscope.reports"
+#: each layer of the package, lowest first: a module may import its own layer and the layers
+#: before it, never one after it (the leaf utilities come first; ``runs.storage`` is one of
+#: them: the record writes through it)
+LAYERS = (
+    ("utilities", ("protocolscope.errors", "protocolscope.version", "protocolscope.streams",
+                   "protocolscope.runs.storage")),
+    ("record", ("protocolscope.episodes",)),
+    ("games", ("protocolscope.games",)),
+    ("model", ("protocolscope.model",)),
+    ("algorithms", ("protocolscope.algorithms",)),
+    ("config", ("protocolscope.config",)),
+    ("runs", ("protocolscope.runs",)),
+    ("execution", ("protocolscope.execution",)),
+    ("training", ("protocolscope.training",)),
+    ("interop", ("protocolscope.interop",)),
+    ("sweep", ("protocolscope.sweep",)),
+    ("cli", ("protocolscope.cli", "protocolscope")),
+)
+#: analysis is a side layer: it reads the record and plays policies through execution, and
+#: reaches nothing of the model, the algorithms or training; reports sit above it and
+#: above runs (they read run directories); training may hand a run to analysis's metric
+#: tracker (a callback), nothing else reaches analysis or reports
+ANALYSIS = ("protocolscope.analysis", ("utilities", "record", "execution"))
+REPORTS = ("protocolscope.reports", ("utilities", "record", "games", "model", "algorithms",
+                                     "config", "runs", "execution", "analysis"))
 _STDLIB = set(sys.stdlib_module_names) | {"__future__"}
+
+
+def layer_of(module: str) -> str:
+    """The layer of ``module``: the layer whose prefix is the longest that matches it."""
+    best, length = None, -1
+    named = [*LAYERS, (ANALYSIS[0].split(".")[-1], (ANALYSIS[0],)),
+             (REPORTS[0].split(".")[-1], (REPORTS[0],))]
+    for name, prefixes in named:
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > length:
+                best, length = name, len(prefix)
+    assert best is not None, module
+    return best
+
+
+def test_every_module_imports_only_its_own_layer_and_those_below() -> None:
+    order = {name: i for i, (name, _) in enumerate(LAYERS)}
+    allowed = {"analysis": set(ANALYSIS[1]), "reports": set(REPORTS[1])}
+    for name in order:
+        allowed[name] = {other for other, j in order.items() if j <= order[name]}
+    allowed["training"] |= {"analysis"}  # the metric tracker, a callback (training/callbacks.py)
+    allowed["cli"] |= {"analysis", "reports"}
+    allowed["sweep"] |= {"reports"}
+    graph = import_graph(PACKAGE)
+    # a package whose __init__ imports nothing (a docstring) is no edge of its own
+    empty = {m for m, edges in graph.items() if not edges and (
+        PACKAGE / m.removeprefix("protocolscope.").replace(".", "/") / "__init__.py").is_file()}
+    wrong = {}
+    for module, edges in graph.items():
+        mine = layer_of(module)
+        for edge in edges - empty:
+            if layer_of(edge) not in allowed[mine] | {mine}:
+                wrong.setdefault(module, set()).add(edge)
+    assert wrong == {}
+
+
+def test_games_never_reach_the_model_and_the_model_never_reaches_algorithms() -> None:
+    graph = import_graph(PACKAGE)
+    for module, edges in graph.items():
+        if layer_of(module) == "games":
+            assert {layer_of(e) for e in edges} <= {"utilities", "record", "games"}, module
+        if layer_of(module) == "model":
+            assert {layer_of(e) for e in edges} <= {"utilities", "model"}, module
+
+
+def test_the_top_level_is_the_architecture() -> None:
+    entries = sorted(p.name for p in PACKAGE.iterdir() if p.name != "__pycache__")
+    assert entries == ["__init__.py", "algorithms", "analysis", "cli.py", "config.py",
+                       "episodes.py", "errors.py", "execution", "games", "interop", "model",
+                       "reports", "runs", "streams.py", "sweep", "training", "version.py"]
 
 
 def _third_party(path: Path, top_level_only: bool = False) -> set[str]:
@@ -198,63 +267,42 @@ def _third_party(path: Path, top_level_only: bool = False) -> set[str]:
     return names - _STDLIB - {"protocolscope"}
 
 
-def test_analysis_imports_only_the_record_the_policy_contract_and_its_siblings() -> None:
-    graph = import_graph(PACKAGE)
-    reach = {}
-    for module, edges in graph.items():
-        if module.startswith("protocolscope.analysis"):
-            outside = {e for e in edges if not e.startswith("protocolscope.analysis")}
-            if outside - CONTRACTS - UTILITIES:
-                reach[module] = outside - CONTRACTS - UTILITIES
-    assert reach == {}
-
-
-def test_reports_sit_above_analysis_and_nothing_below_imports_them() -> None:
-    graph = import_graph(PACKAGE)
-    reports = {m for m in graph if m.startswith(REPORTS)}
-    assert {"protocolscope.reports.analyze", "protocolscope.reports.html_report",
-            "protocolscope.reports.runs"} <= reports
-    for module, edges in graph.items():
-        if module not in reports and module != "protocolscope.cli":
-            assert not edges & reports, f"{module} imports {sorted(edges & reports)}"
-
-
 def test_the_record_is_data_only() -> None:
     """``episodes`` imports numpy and the leaf utilities, nothing of the trainer or the
-    games (its deprecated aliases resolve lazily through ``MOVED``, a table of names)."""
+    games."""
     graph = import_graph(PACKAGE)
-    assert graph["protocolscope.episodes"] <= UTILITIES
+    utilities = set(LAYERS[0][1])
+    assert graph["protocolscope.episodes"] <= utilities | {"protocolscope.runs"}  # its docstring
     assert _third_party(PACKAGE / "episodes.py") == {"numpy"}
-    for utility in UTILITIES:
+    for utility in utilities:
         assert graph[utility] <= {"protocolscope.errors"}
-        assert not _third_party(PACKAGE / f"{utility.split('.')[-1]}.py", top_level_only=True)
+        path = PACKAGE / (utility.removeprefix("protocolscope.").replace(".", "/") + ".py")
+        third = _third_party(path, top_level_only=True)
+        assert third <= ({"torch"} if utility == "protocolscope.streams" else set()), utility
 
 
-def test_the_old_import_paths_still_work() -> None:
-    import protocolscope.analysis as analysis
-    import protocolscope.analysis.analyze as analyze
-    import protocolscope.analysis.codes as codes
-    import protocolscope.analysis.compare as compare
-    import protocolscope.analysis.html_report as html_report
-    import protocolscope.analysis.plugin as plugin
-    import protocolscope.analysis.report as report
-    import protocolscope.analysis.timeline as timeline
-    import protocolscope.episodes as episodes
-    import protocolscope.games.base as base
-    from protocolscope import games, play
-    from protocolscope.games import describe
+def test_analysis_and_a_record_load_no_model_algorithm_or_trainer() -> None:
+    """In a fresh interpreter: ``import protocolscope.analysis``, then a record made by
+    ``Episodes.from_arrays`` and an analysis of it, and no model, algorithm, training,
+    execution or runs module (but crash-safe storage) is loaded."""
+    code = """
+import sys
+import numpy as np
+import protocolscope.analysis as analysis
+from protocolscope.episodes import Episodes
+rng = np.random.default_rng(0)
+ep = Episodes.from_arrays(messages=rng.integers(0, 2, (50, 3, 2, 1)),
+                          actions=rng.integers(0, 2, (50, 3, 2)),
+                          rewards=rng.random((50, 3)), state={"x": rng.integers(0, 2, 50)})
+analysis.message_entropy(ep)
+heavy = sorted(m for m in sys.modules if m.startswith(("protocolscope.model",
+    "protocolscope.algorithms", "protocolscope.training", "protocolscope.execution",
+    "protocolscope.games", "protocolscope.config", "protocolscope.runs.checkpoint",
+    "protocolscope.runs.rundir")))
+print(heavy)
+"""
+    import subprocess
 
-    for module in (episodes, base, plugin, analysis, analyze, codes, compare, html_report,
-                   report, timeline):
-        for name, where in module.MOVED.items():
-            with pytest.warns(DeprecationWarning, match=f"moved to {where}"):
-                found = getattr(module, name)
-            assert found is getattr(importlib.import_module(where), name)
-    assert episodes.MOVED == {"sample_episodes": "protocolscope.play",
-                              "load_episodes": "protocolscope.play",
-                              "registered_game": "protocolscope.games",
-                              "routing_from_heard": "protocolscope.games.describe",
-                              "describe_game": "protocolscope.games.describe"}
-    assert base.MOVED == {"random_policy_reward": "protocolscope.play"}
-    assert play.sample_episodes and games.registered_game and describe.derived_views
-    from protocolscope.evaluate import check_rollout_request  # noqa: F401
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"

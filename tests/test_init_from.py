@@ -8,7 +8,7 @@ import torch
 from protocolscope import TrainConfig, load_checkpoint, train, train_population
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner
+from protocolscope.training.learner import Learner
 
 BASE = dict(game="parity", method="dial", hidden=8, batch_size=4, eval_every=2,
             eval_episodes=4, valid_episodes=0)

@@ -3,14 +3,14 @@
 import pytest
 import torch
 
-from protocolscope.algorithms.qlearning import QLearning
+from protocolscope.algorithms import index_to_bits
+from protocolscope.algorithms.qlearning import QLearning, td_loss
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner, td_loss
-from protocolscope.methods import index_to_bits
-from protocolscope.network import build_network
-from protocolscope.rollout import Trace, rollout
-from protocolscope.train import train
+from protocolscope.execution.rollout import Trace, rollout
+from protocolscope.model.network import build_network
+from protocolscope.training.learner import Learner
+from protocolscope.training.loop import train
 
 
 def _small(**kw):

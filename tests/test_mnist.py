@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from protocolscope import ProtocolscopeError, load_mnist, make_game
-from protocolscope.mnist import ENV_VAR, IDX_FILES, _load_embedded, read_idx
+from protocolscope.games.mnist import ENV_VAR, IDX_FILES, _load_embedded, read_idx
 
 CODES = {"u1": 0x08, "i1": 0x09, "i2": 0x0B, "i4": 0x0C, "f4": 0x0D, "f8": 0x0E}
 

@@ -18,8 +18,8 @@ from pettingzoo.test import parallel_api_test  # noqa: E402
 
 import protocolscope as ps  # noqa: E402
 from protocolscope.games.mpe import REFERENCE_DEFAULTS, reference_returns  # noqa: E402
-from protocolscope.pettingzoo_env import parallel_env  # noqa: E402
-from protocolscope.unwrapped import play_unwrapped  # noqa: E402
+from protocolscope.interop.pettingzoo_env import parallel_env  # noqa: E402
+from protocolscope.interop.unwrapped import play_unwrapped  # noqa: E402
 
 
 def test_the_games_declare_the_environments():
@@ -161,7 +161,7 @@ def test_an_unknown_speaker_is_a_one_line_error():
 
 def test_a_scripted_speakers_record_holds_the_words_it_said(tmp_path):
     from protocolscope.analysis import message_state_information
-    from protocolscope.play import sample_episodes
+    from protocolscope.execution.play import sample_episodes
 
     config = ps.TrainConfig(game="mpe-speaker-listener", method="dial", epochs=1,
                             batch_size=4, hidden=16, eval_every=1, eval_episodes=4,

@@ -184,7 +184,7 @@ def test_vector_observations_go_through_the_task_mlp():
     """CNet's "vector" kind: TaskNet = ReLU(fc2(ReLU(BN(fc1(o))))), by hand in eval mode
     (running statistics 0 and 1), and the whole step equals the image path's on the same
     weights with observations of shape (d,)."""
-    from protocolscope.cnet import CNet, CNetSpec
+    from protocolscope.model.cnet import CNet, CNetSpec
 
     torch.manual_seed(0)
     spec = CNetSpec(n_agents=2, n_actions=3, message_bits=2, message_outputs=2,

@@ -12,14 +12,14 @@ import torch
 
 from protocolscope import TrainConfig, load_checkpoint
 from protocolscope.cli import main
-from protocolscope.cnet import GroupBatchNorm, GroupGRUCell, StepBatchNorm
 from protocolscope.config import CHOICES, FIELD_HELP, GAME_FIELDS, PRESETS
-from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.evaluate import evaluate
-from protocolscope.learner import Learner
-from protocolscope.network import build_network
-from protocolscope.train import train
+from protocolscope.execution.evaluate import evaluate
+from protocolscope.model.cnet import GroupBatchNorm, GroupGRUCell, StepBatchNorm
+from protocolscope.model.dru import DRU
+from protocolscope.model.network import build_network
+from protocolscope.training.learner import Learner
+from protocolscope.training.loop import train
 
 NEW = {"bn_gamma_init": "uniform", "bn_stats": "per-agent", "receiver_layout": "full",
        "gru": "torch7", "rial_receiver": "one-hot", "message_logistic": False,

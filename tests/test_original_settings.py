@@ -7,15 +7,16 @@ import math
 import pytest
 import torch
 
+from protocolscope.algorithms.qlearning import td_loss
 from protocolscope.cli import main
 from protocolscope.config import PRESETS, TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.evaluate import recalibrate_message_norm
-from protocolscope.learner import Learner, td_loss
-from protocolscope.network import build_network
-from protocolscope.optim import Graves
-from protocolscope.rollout import Trace, rollout
+from protocolscope.execution.evaluate import recalibrate_message_norm
+from protocolscope.execution.rollout import Trace, rollout
+from protocolscope.model.network import build_network
 from protocolscope.sweep import parse_spec
+from protocolscope.training.learner import Learner
+from protocolscope.training.optim import Graves
 
 
 def _small(**kw):
@@ -75,7 +76,7 @@ def test_optimizer_choice_reaches_the_learner():
 
 
 def test_graves_resumes_exactly(tmp_path):
-    from protocolscope.train import train
+    from protocolscope.training.loop import train
 
     cfg = _small(optimizer="graves", epochs=100)
     whole = train(cfg, tmp_path / "whole", quiet=True)
@@ -126,8 +127,8 @@ def test_bn_eval_does_not_change_training():
 
 
 def test_bn_eval_batch_refused_by_decentralised_agents_and_recalibration():
-    from protocolscope.agents import AgentPolicy
-    from protocolscope.dru import DRU
+    from protocolscope.interop.agents import AgentPolicy
+    from protocolscope.model.dru import DRU
 
     cfg, game, net = _image_net(bn_eval="batch")
     with pytest.raises(ProtocolscopeError, match="bn_eval='running'"):

@@ -19,11 +19,11 @@ pytest.importorskip("pettingzoo")
 from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 
 import protocolscope  # noqa: E402
-from protocolscope.agents import AgentPolicy, decentralised_agents, play_decentralised  # noqa: E402
-from protocolscope.dru import DRU  # noqa: E402
 from protocolscope.errors import ProtocolscopeError  # noqa: E402
-from protocolscope.pettingzoo_env import parallel_env  # noqa: E402
-from protocolscope.rollout import rollout  # noqa: E402
+from protocolscope.execution.rollout import rollout  # noqa: E402
+from protocolscope.interop.agents import AgentPolicy, decentralised_agents, play_decentralised  # noqa: E402
+from protocolscope.interop.pettingzoo_env import parallel_env  # noqa: E402
+from protocolscope.model.dru import DRU  # noqa: E402
 
 GAME_NAMES = ("switch", "colour-digit", "multi-step", "parity", "lewis")
 

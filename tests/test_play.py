@@ -1,4 +1,4 @@
-"""The policy contract and the one play loop (protocolscope.policy, protocolscope.play)."""
+"""The policy contract and the one play loop (protocolscope.execution.policy, protocolscope.execution.play)."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from torch import Tensor
 from protocolscope import make_game
 from protocolscope.analysis import causal_influence, message_ablation
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.play import play, record_episodes
-from protocolscope.policy import Intervention, Policy
+from protocolscope.execution.play import play, record_episodes
+from protocolscope.execution.policy import Intervention, Policy
 
 HERE = Path(__file__).resolve().parent
 

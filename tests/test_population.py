@@ -6,13 +6,13 @@ import pytest
 import torch
 
 from protocolscope.config import TrainConfig
-from protocolscope.learner import Learner
-from protocolscope.network import build_network
-from protocolscope.population import (
+from protocolscope.model.network import build_network
+from protocolscope.model.population import (
     clip_per_member,
     member_network,
     stack_networks,
 )
+from protocolscope.training.learner import Learner
 
 SEEDS = (0, 3, 5)
 
@@ -126,7 +126,7 @@ def test_population_members_must_share_the_config():
 
 
 def _rows(path):
-    from protocolscope.train import read_metrics
+    from protocolscope.training.loop import read_metrics
 
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_metrics(path)]
 
@@ -134,7 +134,7 @@ def _rows(path):
 def test_train_population_writes_one_run_directory_per_member(tmp_path):
     import json
 
-    from protocolscope.train import member_dir, train, train_population
+    from protocolscope.training.loop import member_dir, train, train_population
 
     cfg = _config(epochs=200, eval_every=50)
     results = train_population(cfg, [0, 3], tmp_path / "pop", quiet=True)
@@ -159,7 +159,7 @@ def test_train_population_writes_one_run_directory_per_member(tmp_path):
 
 
 def test_population_resume_is_exact(tmp_path):
-    from protocolscope.train import member_dir, train_population
+    from protocolscope.training.loop import member_dir, train_population
 
     cfg = _config(epochs=150, eval_every=50)
     train_population(cfg, [1, 2], tmp_path / "whole", quiet=True)
@@ -172,7 +172,7 @@ def test_population_resume_is_exact(tmp_path):
 
 
 def test_population_with_a_diverging_member_goes_on(tmp_path, monkeypatch, capsys):
-    from protocolscope.train import member_dir, train_population
+    from protocolscope.training.loop import member_dir, train_population
 
     real = Learner.train_epoch
     calls = [0]

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import pytest
 
-import protocolscope.storage as storage
+import protocolscope.runs.storage as storage
 import protocolscope.sweep as sweep
 import protocolscope.sweep.backends.ray as ray_backend
 from protocolscope import TrainConfig, train
-from protocolscope.checkpoint import read_checkpoint_file
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.runs.checkpoint import read_checkpoint_file
 from protocolscope.sweep import RunMailbox, read_run_files, run_sweep, write_run_files
-from protocolscope.train import read_metrics, train_population
+from protocolscope.training.loop import read_metrics, train_population
 
 EPOCHS = 300
 SPEC = f"""
@@ -288,7 +288,7 @@ def test_a_run_held_on_the_driver_is_not_sent_and_a_rerun_skips_what_came_home(c
     """The driver locks each run directory before it sends the run: one another process
     holds is reported ``held`` at once; the others' files come home, and a rerun skips
     them and trains the one no longer held."""
-    from protocolscope.rundir import lock_run_dir
+    from protocolscope.runs.rundir import lock_run_dir
 
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC.replace(f"epochs = {EPOCHS}", "epochs = 20").replace(

@@ -13,8 +13,8 @@ from protocolscope import make_game
 from protocolscope.analysis import causal_influence, protocol_metrics
 from protocolscope.analysis.readable import Readable, plain, text_table
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.play import play, record_episodes
-from protocolscope.policy import Policy
+from protocolscope.execution.play import play, record_episodes
+from protocolscope.execution.policy import Policy
 from tests.test_play import CopyingParity
 
 

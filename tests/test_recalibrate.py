@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from protocolscope import evaluate, load_checkpoint
-from protocolscope.dru import DRU
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.evaluate import recalibrate_message_norm
-from protocolscope.rollout import rollout
+from protocolscope.execution.evaluate import recalibrate_message_norm
+from protocolscope.execution.rollout import rollout
+from protocolscope.model.dru import DRU
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"
 

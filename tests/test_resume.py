@@ -13,8 +13,8 @@ import pytest
 
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.storage import cpu_kind
-from protocolscope.train import read_metrics
+from protocolscope.runs.storage import cpu_kind
+from protocolscope.training.loop import read_metrics
 
 ARGS = ["parity", "--method", "dial", "--hidden", "16", "--epochs", "600", "--eval-every", "50",
         "--eval-episodes", "100", "--seed", "3"]

@@ -5,10 +5,11 @@ import pytest
 import torch
 
 from protocolscope.algorithms.pg import returns
+from protocolscope.algorithms.qlearning import td_loss
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner, td_loss
-from protocolscope.rollout import Trace
+from protocolscope.execution.rollout import Trace
+from protocolscope.training.learner import Learner
 
 
 def _trace():
@@ -46,7 +47,7 @@ def test_td_loss_matches_a_naive_oracle(scale, kind):
     rho = (lambda d: d * d) if kind == "squared" else (
         lambda d: d * d if abs(d) <= 1 else 2 * abs(d) - 1)
     expected = sum(rho(d) for d in errors) / 2  # B * n = 2
-    got = td_loss(trace, gamma=0.9, reward_scale=scale, td_loss=kind).item()
+    got = td_loss(trace, gamma=0.9, reward_scale=scale, rho=kind).item()
     assert got == pytest.approx(expected, rel=1e-6)
 
 
@@ -57,7 +58,7 @@ def test_huber_is_the_squared_error_below_one_and_linear_beyond():
     trace.q_taken = torch.tensor([[[0.5], [-0.25]], [[3.0], [-4.0]], [[0.0], [1.0]]])
     # alive errors: 0.5 (t0 b0), 3.0 -> -3 (t1 b0), 0.25, 4.0, -1.0 (b1)
     expected = (0.25 + 5.0 + 0.0625 + 7.0 + 1.0) / 2
-    assert td_loss(trace, 1.0, td_loss="huber").item() == pytest.approx(expected)
+    assert td_loss(trace, 1.0, rho="huber").item() == pytest.approx(expected)
 
 
 def test_pg_returns_scale_with_the_rewards():
@@ -81,7 +82,7 @@ def test_epsilon_decays_linearly_then_stays():
 ], ids=["epsilon", "sigma"])
 def test_the_learner_plays_each_epoch_with_its_scheduled_value(monkeypatch, fields, seen_in,
                                                                 expected):
-    import protocolscope.learner as learner_module
+    import protocolscope.training.learner as learner_module
 
     seen = []
     original = learner_module.rollout
@@ -119,7 +120,7 @@ def test_bad_settings_are_one_line_errors(fields, message):
 def test_reward_scale_changes_learning_not_the_reported_rewards():
     """Reported rewards are the game's: scaling changes the loss, not the episodes' rewards
     of the first epoch (the same seed plays the same episodes before any update)."""
-    from protocolscope.train import train
+    from protocolscope.training.loop import train
 
     base = dict(game="switch", n_agents=3, epochs=1, batch_size=8, hidden=8,
                 eval_every=1, eval_episodes=8, valid_episodes=0)

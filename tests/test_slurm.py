@@ -21,12 +21,12 @@ import pytest
 from protocolscope import TrainConfig, train, train_population
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.memory import check_held_at_once, parse_mem, slurm_allocation
-from protocolscope.rundir import read_metrics
+from protocolscope.runs.rundir import read_metrics
 from protocolscope.sweep import load_spec, parse_spec, run_sweep
 from protocolscope.sweep.backends.slurm import JobInfo, _log_reason, task_state
 from protocolscope.sweep.slurm_options import SlurmOptions, parse_time
 from protocolscope.sweep.task import RunTask, Task
+from protocolscope.training.memory import check_held_at_once, parse_mem, slurm_allocation
 
 BASE = {"game": "parity", "hidden": 16, "eval_every": 50, "eval_episodes": 20}
 
@@ -116,7 +116,7 @@ def test_the_log_line_with_slurms_reason_is_found(tmp_path):
 
 
 def test_the_memory_of_a_slurm_job_bounds_what_a_run_may_use(monkeypatch):
-    monkeypatch.setattr("protocolscope.memory._own_rss", lambda: 100 * 2**20)
+    monkeypatch.setattr("protocolscope.training.memory._own_rss", lambda: 100 * 2**20)
     assert slurm_allocation({"SLURM_MEM_PER_NODE": "1024"}) == 924 * 2**20
     assert slurm_allocation({"SLURM_MEM_PER_CPU": "512", "SLURM_CPUS_ON_NODE": "2"}) == \
         924 * 2**20
@@ -146,7 +146,7 @@ def test_a_slurm_task_too_big_for_its_mem_is_refused_before_submitting(tmp_path)
 
 
 def test_the_local_pool_refuses_runs_that_do_not_fit_together(tmp_path, monkeypatch):
-    import protocolscope.memory as memory
+    import protocolscope.training.memory as memory
 
     spec = parse_spec({"base": {**BASE, "epochs": 10}, "grid": {"hidden": [16, 32]}})
     one = memory.estimate_memory(spec.runs[1].config).total

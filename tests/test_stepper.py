@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from protocolscope.config import TrainConfig
-from protocolscope.network import build_network
-from protocolscope.population import stack_networks
+from protocolscope.model.network import build_network
+from protocolscope.model.population import stack_networks
 
 CASES = [
     ("switch", "dial", True, {}), ("switch", "dial", False, {}),

@@ -310,8 +310,8 @@ def test_resumed_tensorboard_run_drops_events_after_its_checkpoint(tmp_path):
 
 def test_backend_choices_and_run_option_defaults_come_from_the_code(monkeypatch, capsys):
     from protocolscope.cli import build_parser
-    from protocolscope.runoptions import RunOptions
     from protocolscope.sweep.backends import BACKENDS, LocalBackend
+    from protocolscope.training.runoptions import RunOptions
 
     args = build_parser().parse_args(["sweep", "s.toml", "--out", "o"])
     assert (args.backend, args.workers, args.address) == ("local", None, None)

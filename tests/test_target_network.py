@@ -8,8 +8,8 @@ import torch
 
 from protocolscope import TrainConfig, train
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.learner import Learner
-from protocolscope.train import read_metrics
+from protocolscope.training.learner import Learner
+from protocolscope.training.loop import read_metrics
 
 
 def _cfg(**kw):

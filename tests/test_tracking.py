@@ -12,10 +12,10 @@ from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.analysis import protocol_metrics
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.play import sample_episodes
+from protocolscope.execution.play import sample_episodes
 from protocolscope.reports.runs import read_tracked
-from protocolscope.rundir import METRICS_FIELDS, read_curve, read_metrics
-from protocolscope.train import EVAL_SEED_OFFSET
+from protocolscope.runs.rundir import METRICS_FIELDS, read_curve, read_metrics
+from protocolscope.training.loop import EVAL_SEED_OFFSET
 
 NAMES = "message_entropy,signalling_information"
 
@@ -80,8 +80,8 @@ def test_tracking_starts_on_a_resume_and_earlier_rows_stay_empty(tmp_path):
 
 def test_plot_timeline_and_report_read_the_tracked_columns(tmp_path):
     from protocolscope.analysis.timeline import protocol_timeline
-    from protocolscope.plot import plot_runs
     from protocolscope.reports.html_report import tracked_section
+    from protocolscope.reports.plot import plot_runs
 
     run = tmp_path / "run"
     train(_cfg(50), run, quiet=True, track_metrics="message_entropy", track_episodes=50)
@@ -109,7 +109,7 @@ def test_unknown_metric_names_are_one_line(tmp_path, capsys):
 
 def test_metrics_csv_adds_a_tracked_column_once_and_drops_a_torn_line(tmp_path):
     """The oracle is the file written by hand: fixed columns, then the tracked ones."""
-    from protocolscope.rundir import append_metrics, write_metrics
+    from protocolscope.runs.rundir import append_metrics, write_metrics
 
     base = {"epoch": 1, "wall_s": 0.5, "train_reward": 0.1, "test_reward": 0.2,
             "test_normalised": 0.3, "loss": 1.0}

@@ -6,9 +6,9 @@ from pathlib import Path
 import pytest
 
 from protocolscope import evaluate, load_checkpoint
-from protocolscope.rundir import read_record, segments
-from protocolscope.storage import cpu_kind
-from protocolscope.train import EVAL_SEED_OFFSET
+from protocolscope.runs.rundir import read_record, segments
+from protocolscope.runs.storage import cpu_kind
+from protocolscope.training.loop import EVAL_SEED_OFFSET
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"
 CHECKPOINTS = sorted(TRAINED.glob("*/checkpoint.pt"))

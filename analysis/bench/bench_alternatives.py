@@ -39,10 +39,10 @@ import time
 
 import torch
 
-import protocolscope.cnet as cnet
-from protocolscope.bench import alternating_medians
+import protocolscope.model.cnet as cnet
 from protocolscope.config import TrainConfig
-from protocolscope.learner import Learner
+from protocolscope.training.bench import alternating_medians
+from protocolscope.training.learner import Learner
 
 VARIANTS = ("eager", "unprepared", "fused_gates", "hand_backward", "fused_cpp")
 
@@ -259,7 +259,7 @@ def _patched(variant: str):
 def time_variants(variants: list[str], epochs: int, members: int = 1,
                   rounds: int = 5) -> dict[str, list[float]]:
     """Each variant's own learner (same seed), all in this process, taking turns epoch
-    by epoch (:func:`protocolscope.bench.alternating_medians`); prints each variant's
+    by epoch (:func:`protocolscope.training.bench.alternating_medians`); prints each variant's
     median ms per epoch and its speed relative to ``eager`` (median of the rounds)."""
     torch.set_num_threads(1)
     cfg = TrainConfig(game="switch", method="dial")

@@ -5,7 +5,7 @@ FLOP bound, all timed in one process (issue 27's targets, docs/performance.md).
                                       [--epochs 10] [--rounds 5] [--profile]
                                       [--backend inductor]
 
-Times, one thread, in alternating rounds (:func:`protocolscope.bench.alternating_medians`):
+Times, one thread, in alternating rounds (:func:`protocolscope.training.bench.alternating_medians`):
 the eager single run, the compiled single run, the plain ``nn.GRU`` baseline of
 ``analysis/bench/bench_plain.py`` (Switch only), and populations of ``--members`` runs, eager and
 compiled.  It prints each compile's seconds (the first epoch, less one eager epoch) and
@@ -30,10 +30,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from protocolscope import compiled as compiled_module  # noqa: E402
-from protocolscope.bench import alternating_medians, epoch_flops, peak_matmul_rate  # noqa: E402
 from protocolscope.config import TrainConfig  # noqa: E402
-from protocolscope.learner import Learner  # noqa: E402
+from protocolscope.training import compiled as compiled_module  # noqa: E402
+from protocolscope.training.bench import alternating_medians, epoch_flops, peak_matmul_rate  # noqa: E402
+from protocolscope.training.learner import Learner  # noqa: E402
 
 #: profiler events that are matrix products (their self time is the "matmul" share)
 MATMUL = re.compile(r"aten::(mm|addmm|bmm|baddbmm|addmv|mv|matmul|linear)$|mkldnn|_mkl")

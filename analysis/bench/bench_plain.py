@@ -27,10 +27,10 @@ import torch
 from torch import nn
 
 from protocolscope.algorithms.base import epsilon_greedy
-from protocolscope.bench import alternating_medians
 from protocolscope.config import TrainConfig
-from protocolscope.dru import DRU
-from protocolscope.learner import Learner
+from protocolscope.model.dru import DRU
+from protocolscope.training.bench import alternating_medians
+from protocolscope.training.learner import Learner
 
 
 class PlainCNet(nn.Module):

@@ -37,7 +37,7 @@ OUTPUTS = ()  # the figures go to stdout
 SNIPPET = r"""
 import dataclasses, sys, time, torch
 from protocolscope.config import TrainConfig
-from protocolscope.learner import Learner
+from protocolscope.training.learner import Learner
 members, epochs = int(sys.argv[1]), int(sys.argv[2])
 torch.set_num_threads(1)
 cfg = TrainConfig(game="switch", method="dial", n_agents=3)
@@ -47,7 +47,7 @@ if members == 1:
     learner, gens = Learner(cfg, game), torch.Generator().manual_seed(0)
 else:
     try:
-        from protocolscope.population import PopulationLearner as Many
+        from protocolscope.model.population import PopulationLearner as Many
     except ImportError:
         Many = Learner
     configs = [dataclasses.replace(cfg, seed=k) for k in range(members)]

@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from protocolscope import TrainConfig, evaluate, load_checkpoint, sample_episodes, train
-from protocolscope.rundir import CHECKPOINT_FILE
-from protocolscope.train import train_population
+from protocolscope.runs.rundir import CHECKPOINT_FILE
+from protocolscope.training.loop import train_population
 
 
 def _timed(label: str, fn):

@@ -19,7 +19,7 @@ import sys
 import torch
 
 from protocolscope.config import TrainConfig
-from protocolscope.learner import Learner
+from protocolscope.training.learner import Learner
 
 
 def _epoch_gradients(learner: Learner, gen: torch.Generator, params: list) -> list:

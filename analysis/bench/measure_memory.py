@@ -1,4 +1,4 @@
-"""Calibrate protocolscope/memory.py: peak RSS of real configurations against the estimate.
+"""Calibrate protocolscope/training/memory.py: peak RSS of real configurations against the estimate.
 
     python analysis/bench/measure_memory.py          # about 3 minutes on 2 cores, ~5 GB at peak
 
@@ -34,9 +34,9 @@ CONFIGS = [
 CHILD = r"""
 import json, sys, torch
 from protocolscope import TrainConfig
-from protocolscope.evaluate import evaluate_network
-from protocolscope.learner import Learner
-from protocolscope.memory import estimate_memory
+from protocolscope.execution.evaluate import evaluate_network
+from protocolscope.training.learner import Learner
+from protocolscope.training.memory import estimate_memory
 
 def rss(key):
     for line in open("/proc/self/status"):

@@ -56,7 +56,7 @@ from common import (
 
 import protocolscope
 from protocolscope.analysis import code_ceiling
-from protocolscope.rundir import CHECKPOINT_FILE
+from protocolscope.runs.rundir import CHECKPOINT_FILE
 
 SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0)
 STEPS = (2, 3, 4, 5)

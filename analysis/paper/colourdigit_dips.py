@@ -50,7 +50,7 @@ import protocolscope
 from protocolscope.analysis import colour_digit_protocol
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.reports.runs import snapshot_files
-from protocolscope.rundir import METRICS_FILE
+from protocolscope.runs.rundir import METRICS_FILE
 
 OUT_CSV = RESULTS / "colourdigit_dips.csv"
 OUTPUTS = ("colourdigit_dips.png",)

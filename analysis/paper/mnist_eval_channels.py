@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {cfg.game} | {cfg.method}{'' if cfg.share_parameters else '-NS'} "
               f"| {ckpt.epoch} | {cfg.sigma:g} | {cells} |")
     if args.csv is not None:
-        from protocolscope.storage import atomic_write_text
+        from protocolscope.runs.storage import atomic_write_text
 
         columns = list(rows[0])
         atomic_write_text(args.csv, ",".join(columns) + "\n" + "".join(

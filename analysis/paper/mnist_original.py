@@ -69,7 +69,7 @@ def cell_of(config: dict) -> str | None:
 
 def collect(sweep_dir: Path) -> int:
     """Copy the finished runs of ``sweep_dir`` into results/; returns how many."""
-    from protocolscope.rundir import CONFIG_FILE, METRICS_FILE, read_config
+    from protocolscope.runs.rundir import CONFIG_FILE, METRICS_FILE, read_config
 
     game_key = {v: k for k, v in GAMES.items()}
     copied = 0
@@ -94,7 +94,7 @@ BN_FIELDS = ("game", "method", "seed", "epoch", "episodes", "running", "batch")
 def evaluate_bn(sweep_dir: Path, episodes: int) -> list[dict]:
     """Both batch norm modes on the final checkpoint of each finished bnbatch run."""
     from protocolscope import evaluate, load_checkpoint
-    from protocolscope.rundir import CHECKPOINT_FILE, read_config
+    from protocolscope.runs.rundir import CHECKPOINT_FILE, read_config
 
     game_key = {v: k for k, v in GAMES.items()}
     rows = []

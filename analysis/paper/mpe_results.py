@@ -20,7 +20,7 @@ listener learns against the scripted speaker, its ceiling); for reference also
 the same total budget).  ``--at EPOCH`` reads the
 curves up to that epoch (a run that went on past it, read where the others stopped).
 Then each shipped checkpoint (``trained/<prefix>_<method>``, seed 0) is played in the
-original, unwrapped mpe2 environment (:func:`protocolscope.unwrapped.play_unwrapped`)
+original, unwrapped mpe2 environment (:func:`protocolscope.interop.unwrapped.play_unwrapped`)
 beside ``evaluate`` on the same seeds.  ``--collect DIR --game G`` first copies a finished
 sweep's curves (``DIR/method=M,seed=S/metrics.csv``) into ``analysis/results/``; with
 ``--as VARIANT``, a one-method sweep's or a population's (``DIR/seed=S``, ``DIR/seed-S`` or
@@ -114,7 +114,7 @@ def table(game: str, low: float, at: int | None = None) -> None:
 
 def unwrapped(game: str, episodes: int) -> None:
     from protocolscope import evaluate, load_checkpoint
-    from protocolscope.unwrapped import play_unwrapped
+    from protocolscope.interop.unwrapped import play_unwrapped
 
     for method in METHODS:
         path = TRAINED / f"{prefix(game)}_{method}" / "checkpoint.pt"

@@ -37,8 +37,8 @@ from pathlib import Path
 import torch
 
 from protocolscope import load_checkpoint
-from protocolscope.device import generator
-from protocolscope.rollout import rollout
+from protocolscope.execution.rollout import rollout
+from protocolscope.model.device import generator
 
 TRAINED = Path(__file__).resolve().parents[2] / "trained"
 OUTPUTS = ()  # the table goes to stdout; a missing checkpoint is a one-line error

@@ -17,8 +17,8 @@ from protocolscope.analysis import (
     most_informative_feature,
     signalling_information,
 )
-from protocolscope.play import load_episodes
-from protocolscope.rundir import CHECKPOINT_FILE
+from protocolscope.execution.play import load_episodes
+from protocolscope.runs.rundir import CHECKPOINT_FILE
 
 TRAINED = Path(__file__).resolve().parents[2] / "trained"
 OUTPUTS = ()  # the table goes to stdout; a missing checkpoint is a one-line error

@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # analysis/: commo
 from common import RESULTS, TRAINED
 
 from protocolscope import load_checkpoint
-from protocolscope.checkpoint import save_checkpoint
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.rundir import (
+from protocolscope.runs.checkpoint import save_checkpoint
+from protocolscope.runs.rundir import (
     BEST_FILE,
     CHECKPOINT_FILE,
     CONFIG_FILE,

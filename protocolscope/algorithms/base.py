@@ -19,13 +19,13 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from protocolscope.dru import DRU
 from protocolscope.games.base import sample_legal
+from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators, per_member, rand
 
 #: a :class:`protocolscope.config.TrainConfig` (not imported: config imports this package)
 TrainConfig = Any
-#: a :class:`protocolscope.rollout.Trace` (not imported: the rollout imports this package)
+#: a :class:`protocolscope.execution.rollout.Trace` (not imported: the rollout imports this package)
 Trace = Any
 
 
@@ -162,7 +162,7 @@ class StepCompanion:
 class Algorithm:
     """A learning rule over a channel (module docstring).
 
-    The learner (:class:`protocolscope.learner.Learner`) calls, per epoch:
+    The learner (:class:`protocolscope.training.learner.Learner`) calls, per epoch:
     :meth:`before_epoch`, then one rollout that acts with :meth:`act` and steps
     :meth:`companion`, then :meth:`loss`, then one optimiser step.  :meth:`extra_state`
     and :meth:`load_extra_state` say what a checkpoint holds besides the online network

@@ -2,7 +2,7 @@
 
 Each agent's C-Net outputs Q-values for its environment actions and ``message_bits``
 real-valued messages ``m``.  In training the messages go through the DRU,
-``Logistic(m + N(0, sigma^2))`` (:class:`protocolscope.dru.DRU`), and the receivers
+``Logistic(m + N(0, sigma^2))`` (:class:`protocolscope.model.dru.DRU`), and the receivers
 get that real value; at execution the DRU thresholds, ``1{m > threshold}``.
 
 The environment head learns by Q-learning with a target network
@@ -22,7 +22,7 @@ from torch import Tensor
 
 from protocolscope.algorithms.base import Channel, Sent
 from protocolscope.algorithms.qlearning import QLearning
-from protocolscope.dru import DRU
+from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators
 
 

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from protocolscope.algorithms.base import Channel, Sent, TrainConfig, word_codebook
 from protocolscope.algorithms.qlearning import QLearning
-from protocolscope.dru import DRU
+from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators, per_member, rand
 
 #: u is drawn in [TINY, 1): log(-log(u)) stays finite

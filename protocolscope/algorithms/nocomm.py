@@ -11,7 +11,7 @@ from torch import Tensor
 
 from protocolscope.algorithms.base import Channel, Sent
 from protocolscope.algorithms.qlearning import QLearning
-from protocolscope.dru import DRU
+from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators
 
 

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from protocolscope.algorithms.base import Algorithm, Channel, Sent, per_member_sum
-from protocolscope.dru import DRU
+from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators, per_member, rand
 
 #: what illegal actions' logits become: exp() underflows to exactly 0, and unlike

@@ -10,7 +10,7 @@ TD loss::
     L   = sum_{t, b, a} alive_t,b * rho(y_t - Q(t, u^a_t)) / (B * n)
 
 with ``c = reward_scale`` (1 in the paper) and ``rho(d) = d^2`` (the paper) or, with
-``td_loss="huber"``, ``d^2`` for ``|d| <= 1`` and ``2|d| - 1`` beyond: twice the Huber
+``td_loss="huber"`` (the config field; ``rho`` below), ``d^2`` for ``|d| <= 1`` and ``2|d| - 1`` beyond: twice the Huber
 loss of DQN (Mnih et al. 2015), so it is the squared error wherever that is below 1
 (docs/learners.md, "Rewards of any size").
 """
@@ -29,7 +29,7 @@ from protocolscope.algorithms.base import (
     epsilon_greedy,
     per_member_sum,
 )
-from protocolscope.population import load_member_states, member_network
+from protocolscope.model.population import load_member_states, member_network
 from protocolscope.streams import Generators
 
 # ------------------------------------------------------------------- the TD target
@@ -39,25 +39,20 @@ from protocolscope.streams import Generators
 TD_LOSSES = ("squared", "huber")
 
 
-def td_errors_sq(q_taken: Tensor, target_max: Tensor, trace: Any, gamma: float,
-                 reward_scale: float = 1.0, td_loss: str = "squared") -> Tensor:
-    """(T, B, n) masked TD losses rho(y - Q) of one Q-head (squared errors by default)."""
+def td_losses(q_taken: Tensor, target_max: Tensor, trace: Any, gamma: float,
+              reward_scale: float = 1.0, rho: str = "squared") -> Tensor:
+    """(T, B, n) masked TD losses rho(y - Q) of one Q-head: squared errors, or with
+    ``rho="huber"`` twice the Huber loss (module docstring)."""
     bootstrap = torch.zeros_like(target_max)
     bootstrap[:-1] = target_max[1:]
     not_terminal = (~trace.terminal).unsqueeze(-1)
     rewards = trace.rewards if reward_scale == 1 else trace.rewards * reward_scale
     y = rewards.unsqueeze(-1) + gamma * not_terminal * bootstrap
     err = (y - q_taken) * trace.alive.unsqueeze(-1)
-    if td_loss == "huber":
+    if rho == "huber":
         size = err.abs()
         return torch.where(size <= 1, err.pow(2), 2 * size - 1)
     return err.pow(2)
-
-
-def td_error_sq(q_taken: Tensor, target_max: Tensor, trace: Any, gamma: float,
-                reward_scale: float = 1.0, td_loss: str = "squared") -> Tensor:
-    """Sum over (t, b, a) of the masked TD losses, for one Q-head."""
-    return td_errors_sq(q_taken, target_max, trace, gamma, reward_scale, td_loss).sum()
 
 
 def bootstrap_maxima(trace: Any, avg_q: bool = False) -> tuple[Tensor, Tensor | None]:
@@ -73,24 +68,24 @@ def bootstrap_maxima(trace: Any, avg_q: bool = False) -> tuple[Tensor, Tensor | 
 
 
 def td_loss_per_member(trace: Any, gamma: float, members: int, avg_q: bool = False,
-                       reward_scale: float = 1.0, td_loss: str = "squared") -> Tensor:
+                       reward_scale: float = 1.0, rho: str = "squared") -> Tensor:
     """(S,) losses: each member's TD loss on its rows, environment head plus, for RIAL,
     the message head.  The two heads are summed apart, then added, so that one member
     rounds exactly as the single run always did."""
     t, rows, n = trace.q_taken.shape
     env_max, msg_max = bootstrap_maxima(trace, avg_q)
-    loss = per_member_sum(td_errors_sq(trace.q_taken, env_max, trace, gamma, reward_scale,
-                                       td_loss), members)
+    loss = per_member_sum(td_losses(trace.q_taken, env_max, trace, gamma, reward_scale, rho),
+                          members)
     if trace.qm_taken is not None:
-        loss = loss + per_member_sum(td_errors_sq(trace.qm_taken, msg_max, trace, gamma,
-                                                  reward_scale, td_loss), members)
+        loss = loss + per_member_sum(td_losses(trace.qm_taken, msg_max, trace, gamma,
+                                               reward_scale, rho), members)
     return loss / (rows // members * n)
 
 
 def td_loss(trace: Any, gamma: float, avg_q: bool = False, reward_scale: float = 1.0,
-            td_loss: str = "squared") -> Tensor:
+            rho: str = "squared") -> Tensor:
     """The loss of one run's batch (0-d): :func:`td_loss_per_member` of one member."""
-    return td_loss_per_member(trace, gamma, 1, avg_q, reward_scale, td_loss)[0]
+    return td_loss_per_member(trace, gamma, 1, avg_q, reward_scale, rho)[0]
 
 
 # --------------------------------------------------------------- the target network
@@ -214,7 +209,7 @@ class QLearning(Algorithm):
     def loss(self, trace: Any, members: int) -> Tensor:
         cfg = self.config
         return td_loss_per_member(trace, cfg.gamma, members, reward_scale=cfg.reward_scale,
-                                  td_loss=cfg.td_loss)
+                                  rho=cfg.td_loss)
 
     def extra_state(self, k: int) -> dict[str, Any]:
         return {"target": member_network(self.target, k)}

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from protocolscope.algorithms.base import Channel, Sent, epsilon_greedy
 from protocolscope.algorithms.qlearning import QLearning, td_loss_per_member
-from protocolscope.dru import DRU
+from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators
 
 
@@ -59,4 +59,4 @@ class RIAL(QLearning):
         # trace.qm_taken: Q_m of the word sent (QWordChannel.send); both heads' TD errors
         cfg = self.config
         return td_loss_per_member(trace, cfg.gamma, members, avg_q=cfg.rial_avg_q,
-                                  reward_scale=cfg.reward_scale, td_loss=cfg.td_loss)
+                                  reward_scale=cfg.reward_scale, rho=cfg.td_loss)

@@ -1,6 +1,13 @@
 """Analyses of trained and untrained protocols: functions of episode records
-(:mod:`protocolscope.episodes`) and of policies played through :mod:`protocolscope.play`.
-What reads run directories and checkpoints is one layer up, in :mod:`protocolscope.reports`."""
+(:mod:`protocolscope.episodes`) and of policies played through :mod:`protocolscope.execution.play`.
+What reads run directories and checkpoints is one layer up, in :mod:`protocolscope.reports`.
+
+The analyses that play a policy (:mod:`.causal`, :mod:`.switch_tree`) load on first use of
+one of their names: importing this package, or reading a record, loads no model, algorithm
+or training module (tests/test_import_graph.py).
+"""
+
+import importlib
 
 from protocolscope.analysis.activations import (
     Histogram,
@@ -10,13 +17,6 @@ from protocolscope.analysis.activations import (
     bimodality,
     heard_activations,
     plot_activation_histograms,
-)
-from protocolscope.analysis.causal import (
-    CausalInfluence,
-    MessageAblation,
-    causal_influence,
-    communication_report,
-    message_ablation,
 )
 from protocolscope.analysis.channel import (
     Capacity,
@@ -88,21 +88,12 @@ from protocolscope.analysis.metrics import (
     topographic_similarity,
     topsim_score,
 )
-from protocolscope.analysis.switch_tree import (
-    SwitchTree,
-    fit_switch_tree,
-    play_switch_policy,
-    switch_decisions,
-    switch_features,
-    three_prisoner_protocol,
-)
 from protocolscope.analysis.timeline import (
     Timeline,
     first_crossing,
     formation_epoch,
     protocol_timeline,
 )
-from protocolscope.errors import moved_names
 
 __all__ = [
     "METRICS",
@@ -187,12 +178,27 @@ __all__ = [
     "Separation",
 ]
 
-#: names that moved up to :mod:`protocolscope.reports` (they read run directories), and a
-#: fact of a game's rules that moved to the game
-MOVED = {"Report": "protocolscope.reports.html_report",
-         "build_report": "protocolscope.reports.html_report",
-         "write_report": "protocolscope.reports.html_report",
-         "compare_runs": "protocolscope.reports.runs",
-         "snapshot_timeline": "protocolscope.reports.runs",
-         "colour_digit_value": "protocolscope.games.colour_digit"}
-__getattr__ = moved_names(__name__, MOVED)
+#: the names of the analyses that play a policy, and their modules (loaded on first use)
+_PLAYING = {
+    "CausalInfluence": "protocolscope.analysis.causal",
+    "MessageAblation": "protocolscope.analysis.causal",
+    "causal_influence": "protocolscope.analysis.causal",
+    "communication_report": "protocolscope.analysis.causal",
+    "message_ablation": "protocolscope.analysis.causal",
+    "SwitchTree": "protocolscope.analysis.switch_tree",
+    "fit_switch_tree": "protocolscope.analysis.switch_tree",
+    "play_switch_policy": "protocolscope.analysis.switch_tree",
+    "switch_decisions": "protocolscope.analysis.switch_tree",
+    "switch_features": "protocolscope.analysis.switch_tree",
+    "three_prisoner_protocol": "protocolscope.analysis.switch_tree",
+}
+
+
+def __getattr__(name: str):
+    if name in _PLAYING:
+        return getattr(importlib.import_module(_PLAYING[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

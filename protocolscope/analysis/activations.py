@@ -12,7 +12,6 @@ differ.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -30,20 +29,6 @@ if TYPE_CHECKING:  # matplotlib is imported lazily: only the plot needs it
 
 #: at most this many values go into the mixture fit of :func:`bimodality` (a random subset)
 _MAX_FIT_VALUES = 50_000
-
-
-def used_message_mask(episodes: Episodes) -> NDArray[np.bool_]:
-    """Deprecated name of :meth:`Episodes.heard_messages` (one release)."""
-    warnings.warn("used_message_mask(episodes) is now episodes.heard_messages()",
-                  DeprecationWarning, stacklevel=2)
-    return episodes.heard_messages()
-
-
-def used_activations(episodes: Episodes) -> NDArray[np.float64]:
-    """Deprecated name of :func:`heard_activations` (one release)."""
-    warnings.warn("used_activations is now heard_activations", DeprecationWarning,
-                  stacklevel=2)
-    return heard_activations(episodes)
 
 
 def heard_activations(episodes: Episodes) -> NDArray[np.float64]:

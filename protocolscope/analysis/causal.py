@@ -30,11 +30,11 @@ from torch import Tensor
 
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.errors import require
-from protocolscope.play import play, receiving_agents
-from protocolscope.policy import Intervention, Policy, as_policy, intervention_generator
+from protocolscope.execution.play import play, receiving_agents
+from protocolscope.execution.policy import Intervention, Policy, as_policy, intervention_generator
 
 if TYPE_CHECKING:
-    from protocolscope.policy import PolicySource
+    from protocolscope.execution.policy import PolicySource
 
 #: the generator of the ablations' shuffles and coin flips (the intervention's)
 ablation_generator = intervention_generator
@@ -83,7 +83,7 @@ class CausalInfluence(Readable):
         The episodes rolled out (held-out split).
     mean_reward, normalised_reward : float
         Reward of the factual (not intervened) greedy rollout: the same numbers as
-        :func:`protocolscope.evaluate` gives for ``n_episodes`` and ``seed``.
+        :func:`protocolscope.execution.evaluate` gives for ``n_episodes`` and ``seed``.
     """
 
     cic_bits: float
@@ -346,7 +346,7 @@ def message_ablation(
     """Greedy reward with the channel intact and with it intervened on.
 
     Both rollouts play the same ``n_episodes`` held-out episodes (greedy, discrete channel)
-    through :func:`protocolscope.rollout.rollout`; the ablated one replaces what the agents
+    through :func:`protocolscope.execution.rollout.rollout`; the ablated one replaces what the agents
     receive through its ``channel_hook``:
 
     * ``"zero"``: every incoming message is all zeros (the channel is cut);

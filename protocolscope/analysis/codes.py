@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
-from protocolscope.errors import moved_names, require
+from protocolscope.errors import require
 
 if TYPE_CHECKING:  # matplotlib is imported lazily: only the plots need it
     from matplotlib.axes import Axes
@@ -464,5 +464,3 @@ PROTOCOL_VIEWS = {name: mnist_protocol_view for name in MNIST_GAMES}
 
 #: the value of a pair of verdicts is a fact of the game's rules (it describes it into the
 #: record, :func:`reveal_value`)
-MOVED = dict.fromkeys(("colour_digit_value", "REVEALS"), "protocolscope.games.colour_digit")
-__getattr__ = moved_names(__name__, MOVED)

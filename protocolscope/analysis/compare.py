@@ -26,7 +26,7 @@ from scipy.optimize import linear_sum_assignment
 from protocolscope.analysis.metrics import check_agent, heard_mask
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
-from protocolscope.errors import moved_names, require
+from protocolscope.errors import require
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -562,5 +562,3 @@ def _check_threshold(threshold: float) -> None:
 
 
 #: run-directory readers moved to the layer above (:mod:`protocolscope.reports.runs`)
-MOVED = {"compare_runs": "protocolscope.reports.runs"}
-__getattr__ = moved_names(__name__, MOVED)

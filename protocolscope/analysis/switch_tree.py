@@ -32,8 +32,8 @@ from torch import Tensor
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
-from protocolscope.play import make_game, play, record_episodes
-from protocolscope.policy import Policy
+from protocolscope.execution.play import make_game, play, record_episodes
+from protocolscope.execution.policy import Policy
 
 if TYPE_CHECKING:  # matplotlib is imported lazily: only the plot needs it
     from matplotlib.axes import Axes
@@ -276,7 +276,7 @@ def fit_switch_tree(
     Parameters
     ----------
     episodes : Episodes
-        Switch episodes, e.g. from :func:`protocolscope.play.sample_episodes`.
+        Switch episodes, e.g. from :func:`protocolscope.execution.play.sample_episodes`.
     max_depth : int, optional
         Depth limit of the tree; unlimited by default (a deterministic policy of the
         features is then fitted exactly).
@@ -411,7 +411,7 @@ def play_switch_policy(
 
 class _ScriptedSwitch:
     """A switch policy of the agent in the room as an actor of the policy contract
-    (:mod:`protocolscope.policy`): its memory is the days so far (who was in the room, the
+    (:mod:`protocolscope.execution.policy`): its memory is the days so far (who was in the room, the
     bulb they saw), from which :func:`switch_features` gives today's features; it scores
     Tell 1 when the policy tells (the legal action of highest score is played: Tell only
     in the room) and sends the bulb as a DIAL word (+1 on, -1 off)."""

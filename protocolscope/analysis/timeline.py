@@ -40,7 +40,7 @@ from protocolscope.analysis.metrics import (
 )
 from protocolscope.analysis.readable import Readable, plain
 from protocolscope.episodes import Episodes
-from protocolscope.errors import ProtocolscopeError, moved_names, require
+from protocolscope.errors import ProtocolscopeError, require
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -288,9 +288,3 @@ def protocol_timeline(
     return Timeline(epochs=epochs, metrics=metrics, thresholds=limits, formed=formed,
                     first_reached=first, formed_epoch=formed_epoch, stability=stability,
                     curve=curve_arrays, tracked=tracked_arrays)
-
-
-#: run-directory readers moved to the layer above (:mod:`protocolscope.reports.runs`)
-MOVED = dict.fromkeys(("snapshot_files", "snapshot_paths", "snapshot_timeline", "run_curve"),
-                      "protocolscope.reports.runs")
-__getattr__ = moved_names(__name__, MOVED)

@@ -1,6 +1,6 @@
 """Chosen protocol metrics recorded as training goes (``--track-metrics NAMES``).
 
-At every evaluation :func:`protocolscope.train.train` hands each run's network to a
+At every evaluation :func:`protocolscope.training.loop.train` hands each run's network to a
 :class:`MetricTracker`, which plays ``episodes`` greedy held-out episodes with it (the
 evaluation's seed), measures the named metrics of the registry
 (:data:`protocolscope.analysis.metrics.METRICS`) on that record and gives each result's
@@ -15,8 +15,8 @@ import math
 from typing import Any
 
 from protocolscope.analysis.metrics import METRICS, protocol_metrics
-from protocolscope.errors import moved_names, require
-from protocolscope.policy import Policy
+from protocolscope.errors import require
+from protocolscope.execution.policy import Policy
 
 
 def parse_names(text: str) -> tuple[str, ...]:
@@ -39,7 +39,7 @@ class MetricTracker:
     def measure(self, config: Any, net: Any, game: Any, seed: int) -> dict[str, float]:
         """Each metric's value and baseline mean (``KEY`` and ``KEY:baseline``); NaN where
         it does not apply."""
-        from protocolscope.play import play, record_episodes
+        from protocolscope.execution.play import play, record_episodes
 
         policy = Policy(actor=net, game=game, method=config.method,
                         dru=config.make_dru("discrete"), name="training")
@@ -59,5 +59,3 @@ class MetricTracker:
 
 
 #: reading a run directory is the reports' (:mod:`protocolscope.reports.runs`)
-MOVED = {"read_tracked": "protocolscope.reports.runs"}
-__getattr__ = moved_names(__name__, MOVED)

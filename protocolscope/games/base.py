@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from protocolscope.errors import moved_names, require
+from protocolscope.errors import require
 from protocolscope.streams import rand
 
 
@@ -296,11 +296,3 @@ def sample_legal(mask: Tensor, generator: torch.Generator) -> Tensor:
     """A uniformly random legal action for every (episode, agent) of a (B, n, |U|) mask."""
     scores = rand(mask.shape, generator).masked_fill_(~mask, -1.0)
     return scores.argmax(dim=-1)
-
-
-#: names this module held before the one play loop, and where they live now (deprecated
-#: aliases for one release, resolved on first use: the play loop imports this module)
-MOVED = {"random_policy_reward": "protocolscope.play"}
-
-
-__getattr__ = moved_names(__name__, MOVED)

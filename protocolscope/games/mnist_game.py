@@ -10,7 +10,7 @@ from torch import Tensor
 
 from protocolscope.errors import require
 from protocolscope.games.base import FeatureSpec, Game, GameBatch, StateSpec, swap_two_agents
-from protocolscope.mnist import MNIST, load_mnist
+from protocolscope.games.mnist import MNIST, load_mnist
 
 
 class TwoAgentMnistGame(Game):
@@ -41,7 +41,7 @@ class TwoAgentMnistGame(Game):
 
     @property
     def data(self) -> MNIST:
-        """The digits, loaded on first use (see :func:`protocolscope.mnist.load_mnist`)."""
+        """The digits, loaded on first use (see :func:`protocolscope.games.mnist.load_mnist`)."""
         if self._data is None:
             self._data = load_mnist(self.mnist_dir)
         return self._data

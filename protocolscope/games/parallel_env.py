@@ -302,7 +302,7 @@ class ParallelEnvGame(Game):
         when ``scripted_speakers`` is set (a subclass's option).
 
         Such a game plays them in :meth:`step` instead of the learned ones (and
-        :func:`~protocolscope.unwrapped.play_unwrapped` in the unwrapped environment), and
+        :func:`~protocolscope.interop.unwrapped.play_unwrapped` in the unwrapped environment), and
         its listeners hear what the environment delivered of them, not the channel.
         """
         raise NotImplementedError

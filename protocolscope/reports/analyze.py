@@ -23,15 +23,15 @@ from typing import Any
 
 import numpy as np
 
-from protocolscope.algorithms import get_channel as get_method
+from protocolscope.algorithms import get_channel
 from protocolscope.analysis.readable import plain
-from protocolscope.checkpoint import Checkpoint
-from protocolscope.device import resolve
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.evaluate import evaluate
-from protocolscope.play import sample_episodes
-from protocolscope.storage import atomic_save_figure, atomic_write_text
+from protocolscope.execution.evaluate import evaluate
+from protocolscope.execution.play import sample_episodes
+from protocolscope.model.device import resolve
+from protocolscope.runs.checkpoint import Checkpoint
+from protocolscope.runs.storage import atomic_save_figure, atomic_write_text
 
 
 def _save(fig: Any, path: Path) -> str:
@@ -113,7 +113,7 @@ def analyze_checkpoint(
     except OSError as err:
         raise ProtocolscopeError(f"cannot create output directory {out}: {err.strerror}") from None
     cfg = checkpoint.config
-    method = get_method(cfg.method, checkpoint.game.message_bits)
+    method = get_channel(cfg.method, checkpoint.game.message_bits)
     episodes = sample_episodes(checkpoint, n_episodes=n_episodes, seed=seed, device=device)
     episodes.save(out / "episodes.npz")
     text, metrics, figures = protocol_summary(episodes)

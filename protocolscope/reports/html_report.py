@@ -36,13 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from protocolscope.algorithms import ALGORITHMS
-from protocolscope.algorithms import get_channel as get_method
+from protocolscope.algorithms import ALGORITHMS, get_channel
 from protocolscope.episodes import Episodes
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.play import load_episodes
-from protocolscope.rundir import CHECKPOINT_FILE, METRICS_FILE, is_run, read_config
-from protocolscope.storage import atomic_write_text, check_writable
+from protocolscope.execution.play import load_episodes
+from protocolscope.runs.rundir import CHECKPOINT_FILE, METRICS_FILE, is_run, read_config
+from protocolscope.runs.storage import atomic_write_text, check_writable
 
 KINDS = ("record", "run", "sweep", "analysis")
 #: the figures' resolution in the page
@@ -324,7 +323,7 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
     parts = []
     # a record of another trainer may name a method of its own, with no DRU known of it
     dru = (method is not None and method in ALGORITHMS
-           and get_method(method, episodes.message_length).differentiable)
+           and get_channel(method, episodes.message_length).differentiable)
     if dru and sigma is not None and sigma > 0:
         from protocolscope.analysis.channel import plot_dru_density
 
@@ -499,7 +498,7 @@ def sweep_report(sweep: Path, n_episodes: int = 1000, seed: int = 0,
     from protocolscope.analysis.compare import cluster_protocols
     from protocolscope.analysis.message_table import most_informative_feature
     from protocolscope.analysis.metrics import message_entropy, signalling_information
-    from protocolscope.plot import expand_run_dirs, plot_runs
+    from protocolscope.reports.plot import expand_run_dirs, plot_runs
     from protocolscope.reports.runs import run_curve
 
     runs = expand_run_dirs([sweep])

@@ -2,8 +2,8 @@
 over one run's snapshots (:func:`snapshot_timeline`, ``protocolscope timeline``) and as
 tracked during training (:func:`read_tracked`, ``--track-metrics``).
 
-These read run directories, checkpoints and ``.npz`` records (``protocolscope.rundir``,
-``protocolscope.play.load_episodes``) and hand the episode records to
+These read run directories, checkpoints and ``.npz`` records (``protocolscope.runs.rundir``,
+``protocolscope.execution.play.load_episodes``) and hand the episode records to
 :mod:`protocolscope.analysis.compare` and :mod:`protocolscope.analysis.timeline`.
 """
 
@@ -17,13 +17,13 @@ from typing import Any
 
 from protocolscope.analysis.compare import ProtocolClusters, cluster_protocols, compare_behaviour
 from protocolscope.analysis.timeline import Timeline, protocol_timeline
-from protocolscope.checkpoint import load_checkpoint, read_checkpoint_file
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.play import load_episodes, sample_episodes
-from protocolscope.rundir import CHECKPOINT_FILE, METRICS_FIELDS, SNAPSHOT_DIR, read_curve
+from protocolscope.execution.play import load_episodes, sample_episodes
+from protocolscope.runs.checkpoint import load_checkpoint, read_checkpoint_file
+from protocolscope.runs.rundir import CHECKPOINT_FILE, METRICS_FIELDS, SNAPSHOT_DIR, read_curve
 
 _SNAPSHOT = re.compile(r"epoch(\d+)\.pt$")
-#: a run's ``metrics.csv`` by column (the one runs reader, :func:`protocolscope.rundir.read_curve`)
+#: a run's ``metrics.csv`` by column (the one runs reader, :func:`protocolscope.runs.rundir.read_curve`)
 run_curve = read_curve
 
 
@@ -36,7 +36,7 @@ def compare_runs(
 ) -> ProtocolClusters:
     """:func:`cluster_protocols` of checkpoints, run directories or ``.npz`` records.
 
-    Each path is read with :func:`protocolscope.play.load_episodes` (checkpoints are
+    Each path is read with :func:`protocolscope.execution.play.load_episodes` (checkpoints are
     sampled greedily, ``n_episodes`` with ``seed``, on the held-out split).
 
     Parameters

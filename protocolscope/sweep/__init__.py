@@ -14,7 +14,7 @@ The package's parts, in the order a sweep uses them:
 :func:`run_sweep` validates every run's config before it starts any, skips the
 finished runs, resumes the interrupted ones, reports a failing run without stopping
 the others and finally writes ``summary.csv`` (one row per run) atomically.  A run
-whose directory another live process holds (:mod:`protocolscope.rundir`) is reported
+whose directory another live process holds (:mod:`protocolscope.runs.rundir`) is reported
 ``held`` and left alone.
 """
 
@@ -27,8 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.runoptions import RunOptions
-from protocolscope.storage import atomic_write_text
+from protocolscope.runs.storage import atomic_write_text
 from protocolscope.sweep.backends import (
     BACKENDS,
     DEFAULT_BACKEND,
@@ -74,6 +73,7 @@ from protocolscope.sweep.summary import (
 )
 from protocolscope.sweep.task import RunResult, RunTask, Task, group_populations, single_tasks
 from protocolscope.sweep.worker import plan_run, run_one, run_population, run_task
+from protocolscope.training.runoptions import RunOptions
 
 __all__ = [
     "BACKENDS", "DEFAULT_BACKEND", "FIELD_DEFAULTS", "FIELD_TYPES", "RAY_MAX_RETRIES",
@@ -153,7 +153,7 @@ def run_sweep(
     slurm_opts = _slurm_options(spec, slurm) if backend == "slurm" else None
     cls.available()
     if opts.tensorboard:
-        from protocolscope.rundir import summary_writer_class
+        from protocolscope.runs.rundir import summary_writer_class
 
         summary_writer_class()  # fail now, not in every run
     out = Path(out_dir)

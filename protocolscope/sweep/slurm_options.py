@@ -93,7 +93,7 @@ class SlurmOptions:
                                       and value > 0),
                     f"{name} must be a positive integer, got {value!r}")
         if self.mem is not None:
-            from protocolscope.memory import parse_mem
+            from protocolscope.training.memory import parse_mem
 
             parse_mem(self.mem)
         require(isinstance(self.signal_delay_s, int) and self.signal_delay_s > 0,

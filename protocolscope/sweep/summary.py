@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from protocolscope.storage import atomic_write_text
+from protocolscope.runs.storage import atomic_write_text
 from protocolscope.sweep.spec import SweepSpec, format_value
 from protocolscope.sweep.task import RunResult
 
@@ -37,7 +37,7 @@ def one_line(message: str) -> str:
 
 
 def metrics_summary(out: Path) -> dict[str, Any]:
-    from protocolscope.rundir import METRICS_FILE, read_metrics
+    from protocolscope.runs.rundir import METRICS_FILE, read_metrics
 
     path = out / METRICS_FILE
     try:

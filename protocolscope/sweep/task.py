@@ -15,7 +15,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocolscope.runoptions import RunOptions
+from protocolscope.training.runoptions import RunOptions
 
 
 @dataclass(frozen=True)

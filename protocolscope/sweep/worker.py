@@ -1,7 +1,7 @@
 """One task of a sweep, as every backend's worker trains it: skip, resume or train.
 
 :func:`run_task` never raises: a run directory another live process holds is ``held``,
-a stop signal (:mod:`protocolscope.signals`) ``stopped`` after its checkpoint, anything
+a stop signal (:mod:`protocolscope.training.signals`) ``stopped`` after its checkpoint, anything
 else ``failed`` with its traceback in the run's ``error.txt``.  The result is read where
 the run's files are (on a Ray node, in its scratch directory).
 """
@@ -12,12 +12,13 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-from protocolscope import rundir, signals
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.storage import atomic_write_text
+from protocolscope.runs import rundir
+from protocolscope.runs.storage import atomic_write_text
 from protocolscope.sweep.summary import result_of
 from protocolscope.sweep.task import RunResult, RunTask, Task
+from protocolscope.training import signals
 
 ERROR_FILE = "error.txt"
 
@@ -30,8 +31,8 @@ def _guarded(work: Callable[[], tuple[str, list[str]]],
              outs: list[Path]) -> tuple[str, list[str]]:
     """Run ``work`` (it trains and returns a status and one error per run, "" for none)
     so that nothing is raised (module docstring)."""
-    from protocolscope.rundir import RunDirHeld
-    from protocolscope.train import TrainingStopped
+    from protocolscope.runs.rundir import RunDirHeld
+    from protocolscope.training.loop import TrainingStopped
 
     try:
         return work()
@@ -69,7 +70,7 @@ def _stopped_before(run: RunTask) -> RunResult | None:
 
 def run_one(run: RunTask) -> RunResult:
     """Skip, resume or train one run of a sweep (never raises)."""
-    from protocolscope.train import train
+    from protocolscope.training.loop import train
 
     out = Path(run.out)
     early = _stopped_before(run)
@@ -98,7 +99,7 @@ def run_population(task: Task) -> list[RunResult]:
     epochs) are run one by one instead.  A member that diverges is reported as failed;
     the others finish.
     """
-    from protocolscope.train import train_population
+    from protocolscope.training.loop import train_population
 
     members = list(task.runs)
     outs = [Path(m.out) for m in members]
@@ -135,7 +136,7 @@ def run_task(task: Task) -> list[RunResult]:
 
 
 def _checkpoint_epoch(out: Path) -> int | None:
-    from protocolscope.checkpoint import read_checkpoint_file
+    from protocolscope.runs.checkpoint import read_checkpoint_file
 
     try:
         return int(read_checkpoint_file(out / rundir.CHECKPOINT_FILE)["epoch"])
@@ -144,7 +145,7 @@ def _checkpoint_epoch(out: Path) -> int | None:
 
 
 def plan_run(config: TrainConfig, out: Path) -> tuple[str, str]:
-    """(action, error) for a run directory: :func:`protocolscope.rundir.plan`."""
-    from protocolscope.rundir import plan
+    """(action, error) for a run directory: :func:`protocolscope.runs.rundir.plan`."""
+    from protocolscope.runs.rundir import plan
 
     return plan(config, out)

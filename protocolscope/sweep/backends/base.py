@@ -106,7 +106,7 @@ class Backend(abc.ABC):
 def task_memory(task: Task) -> int:
     """Estimated peak bytes of a task: its population's members, each one run."""
     from protocolscope.config import TrainConfig
-    from protocolscope.memory import estimate_memory
+    from protocolscope.training.memory import estimate_memory
 
     return estimate_memory(TrainConfig.from_dict(task.runs[0].config)).total * len(task.runs)
 

@@ -16,11 +16,11 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from protocolscope import signals
 from protocolscope.sweep.backends.base import Backend, memory_needs
 from protocolscope.sweep.summary import result_of
 from protocolscope.sweep.task import RunResult, Task
 from protocolscope.sweep.worker import run_task
+from protocolscope.training import signals
 
 #: Linux prctl option: the signal a process gets when its parent dies
 PR_SET_PDEATHSIG = 1
@@ -65,7 +65,7 @@ def _worker_init(driver_pid: int) -> None:
     forkserver, which exits as soon as the driver is gone (it reads EOF on a pipe from
     the driver).  (2) A watchdog thread polls the driver itself, so a worker whose parent
     died before prctl, or on a platform without prctl, still stops within a second or
-    two.  (3) The stop signals (:mod:`protocolscope.signals`: SIGTERM, SIGINT, SIGUSR1)
+    two.  (3) The stop signals (:mod:`protocolscope.training.signals`: SIGTERM, SIGINT, SIGUSR1)
     ask the run to checkpoint its current epoch, then the worker exits with 128 + signum,
     at most :data:`STOP_GRACE_S` later; an idle worker exits at once.  Rerunning the
     sweep resumes the runs.
@@ -126,7 +126,7 @@ class LocalBackend(Backend):
 
     def check_memory(self, tasks: Sequence[Task], force: bool) -> None:
         """The ``workers`` largest tasks may run at once: their sum must fit now."""
-        from protocolscope.memory import available_memory, check_held_at_once
+        from protocolscope.training.memory import available_memory, check_held_at_once
 
         if force or not tasks:
             return
@@ -143,7 +143,7 @@ class LocalBackend(Backend):
         # workers from a clean server that imported torch once; "spawn" where there is none.
         if sys.platform.startswith("linux"):
             context = multiprocessing.get_context("forkserver")
-            context.set_forkserver_preload(["protocolscope.sweep", "protocolscope.train"])
+            context.set_forkserver_preload(["protocolscope.sweep", "protocolscope.training.loop"])
         else:  # macOS and Windows: spawn, their safe default
             context = multiprocessing.get_context("spawn")
         self._pool = ProcessPoolExecutor(max_workers=self._workers(len(tasks)),

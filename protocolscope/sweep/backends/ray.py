@@ -17,9 +17,9 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from protocolscope import rundir
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.storage import atomic_write_text
+from protocolscope.runs import rundir
+from protocolscope.runs.storage import atomic_write_text
 from protocolscope.sweep.backends.base import Backend
 from protocolscope.sweep.backends.local import _driver_alive
 from protocolscope.sweep.summary import one_line, result_of
@@ -86,7 +86,7 @@ def write_run_files(directory: str | Path, files: dict[str, bytes],
     """Write files a Ray task shipped into ``directory``, each atomically, ``checkpoint.pt``
     last (a crash in between leaves the old checkpoint with at least its metrics rows);
     with ``manifest`` (the task's final list of files) remove the files not in it."""
-    from protocolscope.storage import atomic_write_bytes
+    from protocolscope.runs.storage import atomic_write_bytes
 
     directory = Path(directory)
     for rel in sorted(files, key=lambda r: (r == _CHECKPOINT, r)):
@@ -155,7 +155,7 @@ class RunMailbox:
 
 class _Shipper:
     """Ships a task's run files to the mailbox, in one push for all the task's runs: right
-    after every checkpoint (:data:`protocolscope.train.checkpoint_hooks`: every member's
+    after every checkpoint (:data:`protocolscope.training.loop.checkpoint_hooks`: every member's
     ``checkpoint.pt`` is then written, so a population's members travel at one epoch),
     the other files that changed every ``interval`` seconds on a thread, and at the end
     whatever changed with the list of all files."""
@@ -193,7 +193,7 @@ class _Shipper:
     def ship(self, checkpoints: bool, final: bool = False) -> None:
         import ray
 
-        from protocolscope.train import is_training, request_stop
+        from protocolscope.training.loop import is_training, request_stop
 
         with self._lock:
             if self.refused:
@@ -247,7 +247,7 @@ def run_task_remote(task: Task, mailbox: Any, sync_seconds: float) -> list[RunRe
 
     import ray
 
-    from protocolscope.train import checkpoint_hooks
+    from protocolscope.training.loop import checkpoint_hooks
 
     root = Path(os.environ.get(SCRATCH_ENV) or _temp_dir()) / f"protocolscope-{task.runs[0].key}"
     try:
@@ -329,7 +329,7 @@ def _claim(task: Task) -> tuple[Task | None, list[Any], list[RunResult]]:
     """Lock the run directories of ``task`` on the driver; a run another process holds is
     ``held`` and left out.  Returns (the task of the rest or None, the locks, the results
     of the runs left out)."""
-    from protocolscope.rundir import RunDirHeld, lock_run_dir
+    from protocolscope.runs.rundir import RunDirHeld, lock_run_dir
 
     kept, locks, left = [], [], []
     for run in task.runs:

@@ -8,7 +8,7 @@ in their run directories under ``DIR``, which must be on a filesystem the nodes 
 
 Preemption and time limits lose at most an epoch: each task asks Slurm for SIGUSR1
 ``signal_delay_s`` seconds before its time limit (``--signal=USR1@S``) and catches the
-stop signals (:mod:`protocolscope.signals`, and submitit's SIGUSR2): the run finishes
+stop signals (:mod:`protocolscope.training.signals`, and submitit's SIGUSR2): the run finishes
 its epoch, checkpoints, and the task requeues itself (``scontrol requeue``, what
 submitit's checkpointing does; :meth:`SlurmTask.checkpoint` is also submitit's hook).
 The requeued task finds the checkpoint and resumes.  A task that Slurm itself
@@ -37,14 +37,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from protocolscope import signals
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.storage import atomic_write_text
+from protocolscope.runs.storage import atomic_write_text
 from protocolscope.sweep.backends.base import Backend, memory_needs
 from protocolscope.sweep.slurm_options import SlurmOptions, parse_time
 from protocolscope.sweep.summary import one_line, result_of
 from protocolscope.sweep.task import RunResult, Task
 from protocolscope.sweep.worker import run_task
+from protocolscope.training import signals
 
 SUBMITIT_MISSING = 'the slurm backend needs submitit: pip install "protocolscope[slurm]"'
 #: the sweep directory's folder of Slurm logs, pickled tasks and results
@@ -268,7 +268,7 @@ class SlurmBackend(Backend):
 
     def check_memory(self, tasks: Sequence[Task], force: bool) -> None:
         """Each task holds its population's runs at once: each must fit in ``mem``."""
-        from protocolscope.memory import check_held_at_once, parse_mem
+        from protocolscope.training.memory import check_held_at_once, parse_mem
 
         if force or not self.options.mem:
             return
@@ -405,8 +405,8 @@ class SlurmBackend(Backend):
 
 
 def _run_task_of(data: dict[str, Any]) -> Any:
-    from protocolscope.runoptions import RunOptions
     from protocolscope.sweep.task import RunTask
+    from protocolscope.training.runoptions import RunOptions
 
     return RunTask(name=data["name"], config=data["config"], out=data["out"],
                    options=RunOptions.from_dict(data["options"]), key=data.get("key", ""))
