@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import importlib
 
-from protocolscope.errors import ProtocolscopeError
-from protocolscope.version import __version__
+from protocolscope.errors import ProtocolscopeError as ProtocolscopeError
+from protocolscope.version import __version__ as __version__
 
 #: public name -> the module that defines it
 _EXPORTS = {

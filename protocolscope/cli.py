@@ -20,7 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import protocolscope
-from protocolscope.config import CHOICES, FIELD_HELP, METHODS, PRESETS, TrainConfig
+from protocolscope.config import (
+    CHOICES,
+    FIELD_GROUPS,
+    FIELD_HELP,
+    METHODS,
+    PRESETS,
+    TrainConfig,
+    config_fields,
+)
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.execution.play import random_policy_reward
 from protocolscope.games import GAMES, make_game
@@ -148,44 +156,52 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_config_flags(p: argparse.ArgumentParser) -> None:
-    """One flag per TrainConfig field (game is positional, sharing is --no-sharing).
+def add_config_flags(p: argparse.ArgumentParser) -> dict[str, Any]:
+    """One flag per TrainConfig setting (game is positional, sharing is --no-sharing), in
+    the argument groups of :data:`~protocolscope.config.FIELD_GROUPS`; returns the groups
+    by name (the caller adds the output flags to ``"output"``).
 
     A flag left out is absent from the namespace (``SUPPRESS``), so that
     :func:`config_from_args` can tell an explicit value from a default: explicit
     flags win over ``--preset``.
     """
-    p.add_argument("game", metavar="GAME", help=f"one of: {', '.join(GAMES)}")
-    p.add_argument("--preset", choices=tuple(PRESETS), default=None,
-                   help="a named combination of the fields below, explicit flags win: "
-                        "'paper' (the paper's text), 'original' (the original code's final "
-                        "release), 'first-release' (its first public commit); "
-                        "docs/learners.md")
-    p.add_argument("--method", choices=METHODS, default=argparse.SUPPRESS,
-                   help="dial, rial, nocomm, pg (actor-critic policy gradient) or gumbel "
-                        "(DIAL with a Gumbel-softmax channel); default: dial")
-    p.add_argument("--no-sharing", dest="share_parameters", action="store_false",
-                   default=argparse.SUPPRESS, help="one network per agent (the paper's -NS)")
+    groups = {name: p.add_argument_group(name) for name in FIELD_GROUPS}
+    where = {field: groups[name] for name, fields in FIELD_GROUPS.items() for field in fields}
+    where["game"].add_argument("game", metavar="GAME", help=f"one of: {', '.join(GAMES)}")
+    original = where["bn_eval"]
+    original.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                          help="a named combination of settings, explicit flags win: "
+                               "'paper' (the paper's text), 'original' (the original code's "
+                               "final release), 'first-release' (its first public commit)")
+    where["method"].add_argument(
+        "--method", choices=METHODS, default=argparse.SUPPRESS,
+        help="dial, rial, nocomm, pg (actor-critic policy gradient) or gumbel (DIAL with a "
+             "Gumbel-softmax channel); default: dial")
+    where["share_parameters"].add_argument(
+        "--no-sharing", dest="share_parameters", action="store_false",
+        default=argparse.SUPPRESS, help="one network per agent (the paper's -NS)")
     types = {"int": int, "float": float, "str": str, "int | None": int,
              "float | None": float, "str | None": str}
-    p.add_argument("--game-param", dest="game_params", type=game_param, action="append",
-                   default=argparse.SUPPRESS, metavar="NAME=VALUE",
-                   help=FIELD_HELP["game_params"])
-    for f in dataclasses.fields(TrainConfig):
+    where["game_params"].add_argument(
+        "--game-param", dest="game_params", type=game_param, action="append",
+        default=argparse.SUPPRESS, metavar="NAME=VALUE", help=FIELD_HELP["game_params"])
+    for f in config_fields():
         if f.name in ("game", "method", "share_parameters", "game_params"):
             continue
+        group = where[f.name]
         flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
         text = FIELD_HELP.get(f.name, "") + ("" if f.default is None
                                              else f" (default: {f.default})")
         if str(f.type) == "bool":
-            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
-                           default=argparse.SUPPRESS, help=text)
+            group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
+                               default=argparse.SUPPRESS, help=text)
             continue
         kind = {"mnist_dir": PathArg("input", "mnist"),
                 "init_from": PathArg("input", "checkpoint")}.get(f.name, types[str(f.type)])
-        p.add_argument(flag, dest=f.name, type=kind, default=argparse.SUPPRESS,
-                       choices=CHOICES.get(f.name), metavar=f.name.split("_")[-1].upper(),
-                       help=text)
+        group.add_argument(flag, dest=f.name, type=kind, default=argparse.SUPPRESS,
+                           choices=CHOICES.get(f.name), metavar=f.name.split("_")[-1].upper(),
+                           help=text)
+    return groups
 
 
 def add_rollout_flags(p: argparse.ArgumentParser, evaluate: bool = False) -> None:
@@ -219,7 +235,7 @@ def game_param(text: str) -> tuple[str, Any]:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    names = [f.name for f in config_fields()]
     given = {name: getattr(args, name) for name in names if hasattr(args, name)}
     if "game_params" in given:
         names = [name for name, _ in given["game_params"]]
@@ -560,17 +576,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print the results as JSON")
     p.set_defaults(func=cmd_rollout)
 
-    p = sub.add_parser("train", help="train agents with DIAL, RIAL or NoComm")
-    add_config_flags(p)
-    p.add_argument("--out", required=True, metavar="DIR", type=PathArg("output", "run"),
-                   help="run directory (with --seeds: one DIR/seed-K per seed)")
-    p.add_argument("--seeds", type=seed_list, default=None, metavar="LIST",
-                   help="train a population, one run per seed, in one process: "
-                        "0-7 or 0,3,5 (docs/population.md)")
-    p.add_argument("--resume", action="store_true", help="continue the run in DIR")
-    p.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
-    RunOptions.add_flags(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p = sub.add_parser("train", help=f"train agents with one of the {len(METHODS)} methods "
+                                     f"({', '.join(METHODS)})")
+    groups = add_config_flags(p)
+    groups["runtime"].add_argument(
+        "--seeds", type=seed_list, default=None, metavar="LIST",
+        help="train a population, one run per seed, in one process: 0-7 or 0,3,5 "
+             "(docs/population.md)")
+    output = groups["output"]
+    output.add_argument("--out", required=True, metavar="DIR", type=PathArg("output", "run"),
+                        help="run directory (with --seeds: one DIR/seed-K per seed)")
+    output.add_argument("--resume", action="store_true", help="continue the run in DIR")
+    output.add_argument("--overwrite", action="store_true", help="replace the run in DIR")
+    RunOptions.add_flags(output)
+    output.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("sweep", help="train every run of a TOML sweep spec (docs/sweeps.md)")

@@ -73,6 +73,27 @@ PRESETS: dict[str, dict[str, Any]] = {
 DEFAULT_SIGMA = {"multi-step": 0.5}
 
 
+#: the argument groups of ``protocolscope train --help``, each with its settings in order
+#: (every setting of :func:`config_fields` in exactly one; "output" also holds the run
+#: options, :class:`~protocolscope.training.runoptions.RunOptions`)
+FIELD_GROUPS: dict[str, tuple[str, ...]] = {
+    "game": ("game", "n_agents", "n_steps", "message_bits", "mnist_dir", "game_params",
+             "share_parameters", "ns_init"),
+    "learning": ("method", "epochs", "batch_size", "hidden", "epsilon", "epsilon_start",
+                 "epsilon_decay", "td_loss", "gamma", "lr", "momentum", "rms_alpha", "rms_eps",
+                 "optimizer", "graves_decay", "graves_eps", "grad_clip", "target_update",
+                 "init_from", "gumbel_temperature", "entropy_coef", "value_coef"),
+    "channel": ("sigma", "threshold", "sigma_start", "sigma_ramp"),
+    "original code's differences (--preset original sets them; docs/learners.md)": (
+        "bn_eval", "message_relu", "input_bn", "target_messages", "target_bn", "pixel_scale",
+        "bn_gamma_init", "bn_stats", "receiver_layout", "gru", "rial_receiver",
+        "message_logistic", "first_actions", "test_channel", "rial_avg_q", "grad_clip_value",
+        "loss_scale"),
+    "rewards": ("reward_scale",),
+    "runtime": ("seed", "threads", "device", "compile"),
+    "output": ("eval_every", "eval_episodes", "valid_episodes"),
+}
+
 #: one line per TrainConfig field, for ``protocolscope train --help``
 FIELD_HELP = {
     "n_agents": "number of agents (switch; default 3)",
@@ -164,19 +185,55 @@ FIELD_HELP = {
                "epoch compiles for about a minute (seconds once inductor's cache holds the "
                "same shapes), so it pays only for runs of several thousand epochs "
                "(docs/performance.md, 'The compiled epoch')",
-    "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights, "
-               "'copy' starts all agents from one draw (the original code)",
+    "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights (the "
+               "original code: util.lua's copyManyTimes resets every copy), 'copy' starts "
+               "all agents from one draw (an identical start the original did not use)",
 }
 
 
 @dataclass
+class OriginalCode:
+    """The switches for where the original Lua code differs from the paper and from
+    today's defaults (docs/learners.md, "The original code's settings"): each field's
+    default is today's, ``--preset original`` sets them as the final release does.
+
+    A :class:`TrainConfig` holds one as ``config.original`` and reads its fields as its
+    own (``config.target_bn``); ``TrainConfig(target_bn="initial")`` sets them, and
+    ``config.json`` keeps them flat, as it always has.
+    """
+
+    bn_eval: str = "running"
+    message_relu: bool = False
+    input_bn: bool = False
+    target_messages: str = "online"
+    target_bn: str = "batch"
+    pixel_scale: float = 1.0
+    bn_gamma_init: str = "one"
+    bn_stats: str = "pooled"
+    receiver_layout: str = "slot"
+    gru: str = "pytorch"
+    rial_receiver: str = "bits"
+    message_logistic: bool = True
+    first_actions: str = "zero"
+    test_channel: str = "discrete"
+    rial_avg_q: bool = False
+    grad_clip_value: float = 0.0  # element-wise clamp after the norm clip (0: off)
+    loss_scale: float = 1.0
+
+
+#: the names of :class:`OriginalCode`'s fields
+ORIGINAL_FIELDS = tuple(f.name for f in dataclasses.fields(OriginalCode))
+
+
+@dataclass
 class TrainConfig:
-    """Everything that defines a training run (the paper's defaults)."""
+    """Everything that defines a training run (the paper's defaults): the core
+    hyperparameters, and the original code's differences in :attr:`original`."""
 
     game: str = "switch"
     method: str = "dial"
     share_parameters: bool = True
-    ns_init: str = "independent"  # -NS only: "copy" starts every agent from one network
+    ns_init: str = "independent"  # -NS only: "copy" starts every agent from one draw
     # game options (None: the game's default)
     n_agents: int | None = None
     n_steps: int | None = None
@@ -206,26 +263,10 @@ class TrainConfig:
     graves_decay: float = 0.95
     graves_eps: float = 0.01
     grad_clip: float = 10.0  # max global L2 norm of the gradient (0: off)
-    grad_clip_value: float = 0.0  # element-wise clamp after the norm clip (0: off)
-    loss_scale: float = 1.0
-    # where the original code differs from the paper (docs/learners.md)
-    bn_eval: str = "running"
-    message_relu: bool = False
-    input_bn: bool = False
-    target_messages: str = "online"
-    target_bn: str = "batch"
-    pixel_scale: float = 1.0
-    bn_gamma_init: str = "one"
-    bn_stats: str = "pooled"
-    receiver_layout: str = "slot"
-    gru: str = "pytorch"
-    rial_receiver: str = "bits"
-    message_logistic: bool = True
-    first_actions: str = "zero"
-    test_channel: str = "discrete"
-    rial_avg_q: bool = False
     target_update: int = 100  # epochs between target network resets
     init_from: str | None = None  # a checkpoint whose network weights every run starts from
+    #: where the original Lua code differs from the paper and today's defaults
+    original: OriginalCode = field(default_factory=lambda: OriginalCode())
     # the other algorithms' options (docs/learners.md, "Algorithms")
     gumbel_temperature: float = 1.0
     entropy_coef: float = 0.01
@@ -238,6 +279,13 @@ class TrainConfig:
     threads: int = 1
     device: str = "cpu"  # part of the config: a CUDA run draws from CUDA generators
     compile: bool = False  # train with the compiled epoch (protocolscope.training.compiled)
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached when ``name`` is no attribute of its own: an OriginalCode field
+        original = self.__dict__.get("original")
+        if original is not None and name in ORIGINAL_FIELDS:
+            return getattr(original, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def __post_init__(self) -> None:
         if self.sigma is None:
@@ -253,7 +301,7 @@ class TrainConfig:
         a NaN or a string where a number belongs.  A float must also fit a float32
         (:data:`FLOAT32_MAX`): ``lr = 1e308`` made torch's optimiser raise an overflow.
         """
-        for f in dataclasses.fields(self):
+        for f in config_fields():
             kind = str(f.type).split(" | ")[0]
             value = getattr(self, f.name)
             if kind not in ("int", "float") or (value is None and "None" in str(f.type)):
@@ -430,7 +478,10 @@ class TrainConfig:
                    execution=self.test_channel if execution is None else execution)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every field by name, the original code's switches among them (flat)."""
+        data = dataclasses.asdict(self)
+        original = data.pop("original")
+        return {**data, **original}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
@@ -440,7 +491,9 @@ class TrainConfig:
         """A config from its fields; a ``"preset"`` key applies :data:`PRESETS` first."""
         data = dict(data)
         preset = data.pop("preset", None)
-        fields = {f.name for f in dataclasses.fields(cls)}
+        if isinstance(data.get("original"), dict):
+            data.update(data.pop("original"))
+        fields = {f.name for f in config_fields()}
         unknown = sorted(set(data) - fields)
         require(not unknown, f"unknown config key {unknown[0]!r}" if unknown else "")
         if preset is not None:
@@ -463,6 +516,35 @@ class TrainConfig:
                 if not applies:
                     preset.pop(key, None)
         return cls(**{**preset, **fields})
+
+
+_dataclass_init = TrainConfig.__init__
+
+
+def _init(self: TrainConfig, *args: Any, original: OriginalCode | None = None,
+          **fields: Any) -> None:
+    # the original code's switches may be given flat, as every caller always has
+    flat = {name: fields.pop(name) for name in ORIGINAL_FIELDS if name in fields}
+    require(original is None or isinstance(original, OriginalCode),
+            f"original must be an OriginalCode, got {original!r}")
+    _dataclass_init(self, *args, original=dataclasses.replace(original or OriginalCode(),
+                                                              **flat), **fields)
+
+
+_init.__doc__ = _dataclass_init.__doc__
+TrainConfig.__init__ = _init  # type: ignore[method-assign]
+
+
+def config_fields() -> list[dataclasses.Field]:
+    """Every setting of a :class:`TrainConfig`, flat: its own fields (but ``original``),
+    then :class:`OriginalCode`'s (what ``config.json``, the CLI and sweep specs name)."""
+    own = [f for f in dataclasses.fields(TrainConfig) if f.name != "original"]
+    return own + list(dataclasses.fields(OriginalCode))
+
+
+def core_fields() -> list[str]:
+    """The names of the core hyperparameters: every setting but the original code's."""
+    return [f.name for f in dataclasses.fields(TrainConfig) if f.name != "original"]
 
 
 def format_value(value: Any) -> str:

@@ -434,8 +434,9 @@ def _run(cell: Cell, fx: Fixtures, scratch: Path, become: Any) -> Outcome:
 
 #: what a command may import before it reads its input: imported before becoming nobody
 NOBODY_IMPORTS = ("html.entities", "matplotlib.figure", "matplotlib.backends.backend_agg",
-                  "protocolscope.reports.plot", "protocolscope.sweep", "protocolscope.training.loop",
-                  "protocolscope.execution.evaluate", "protocolscope.training.bench", "protocolscope.episodes",
+                  "protocolscope.reports.plot", "protocolscope.sweep",
+                  "protocolscope.training.loop", "protocolscope.execution.evaluate",
+                  "protocolscope.training.bench", "protocolscope.episodes",
                   "protocolscope.reports.analyze", "protocolscope.reports.html_report",
                   "protocolscope.analysis.compare", "protocolscope.analysis.channel",
                   "protocolscope.reports.runs")

@@ -42,10 +42,10 @@ def test_policy_gradient_loss_and_gradient_on_one_step_two_actions():
     logits = torch.tensor([[[a, b]]], requires_grad=True)  # (B=1, n=1, 2)
     value = torch.tensor([[[v]]], requires_grad=True)
     trace = SimpleNamespace(
-        scores=logits.unsqueeze(0), masks=torch.ones(1, 1, 1, 2, dtype=torch.bool),
-        actions=torch.zeros(1, 1, 1, dtype=torch.long), rewards=torch.tensor([[r]]),
-        alive=torch.ones(1, 1, dtype=torch.bool), extra=value.unsqueeze(0), words=None,
-        message_scores=None)
+        scores=logits.unsqueeze(0), actions=torch.zeros(1, 1, 1, dtype=torch.long),
+        rewards=torch.tensor([[r]]), alive=torch.ones(1, 1, dtype=torch.bool),
+        extras={"masks": torch.ones(1, 1, 1, 2, dtype=torch.bool),
+                "values": value.unsqueeze(0)[..., 0]})
     loss = _pg(value_coef=c_v, entropy_coef=c_e).loss(trace, 1)
     p0 = math.exp(a) / (math.exp(a) + math.exp(b))
     p1 = 1 - p0
@@ -67,10 +67,11 @@ def test_the_word_enters_the_policy_gradient():
     logits = torch.tensor([[[0.0, 0.0]]])
     words = torch.tensor([[[0.7, -0.2]]], requires_grad=True)
     trace = SimpleNamespace(
-        scores=logits.unsqueeze(0), masks=torch.ones(1, 1, 1, 2, dtype=torch.bool),
-        actions=torch.zeros(1, 1, 1, dtype=torch.long), rewards=torch.tensor([[2.0]]),
-        alive=torch.ones(1, 1, dtype=torch.bool), extra=torch.zeros(1, 1, 1, 1),
-        words=torch.ones(1, 1, 1, dtype=torch.long), message_scores=words.unsqueeze(0))
+        scores=logits.unsqueeze(0), actions=torch.zeros(1, 1, 1, dtype=torch.long),
+        rewards=torch.tensor([[2.0]]), alive=torch.ones(1, 1, dtype=torch.bool),
+        extras={"masks": torch.ones(1, 1, 1, 2, dtype=torch.bool),
+                "values": torch.zeros(1, 1, 1), "words": torch.ones(1, 1, 1, dtype=torch.long),
+                "message_scores": words.unsqueeze(0)})
     loss = _pg(entropy_coef=0.0).loss(trace, 1)
     q1 = math.exp(-0.2) / (math.exp(0.7) + math.exp(-0.2))
     expected = -2.0 * (math.log(0.5) + math.log(q1)) + 0.5 * 4.0
@@ -82,10 +83,10 @@ def test_the_word_enters_the_policy_gradient():
 def test_dead_steps_and_illegal_actions_are_masked():
     trace = SimpleNamespace(
         scores=torch.tensor([[[[5.0, 1.0]]], [[[0.0, 3.0]]]]),
-        masks=torch.tensor([[[[False, True]]], [[[True, True]]]]),
         actions=torch.tensor([[[1]], [[0]]]), rewards=torch.tensor([[1.0], [0.0]]),
-        alive=torch.tensor([[True], [False]]), extra=torch.zeros(2, 1, 1, 1), words=None,
-        message_scores=None)
+        alive=torch.tensor([[True], [False]]),
+        extras={"masks": torch.tensor([[[[False, True]]], [[[True, True]]]]),
+                "values": torch.zeros(2, 1, 1)})
     loss = _pg(entropy_coef=0.5).loss(trace, 1)
     # step 0: the only legal action has probability 1: log p = 0 and H = 0; step 1 is dead
     assert float(loss[0].detach()) == pytest.approx(0.5 * 1.0, abs=1e-6)

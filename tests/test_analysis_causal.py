@@ -12,7 +12,8 @@ import torch
 from torch import Tensor
 
 from protocolscope import Checkpoint, TrainConfig, evaluate, make_game, train
-from protocolscope.algorithms import index_to_bits
+from protocolscope.algorithms import get_channel, index_to_bits
+from protocolscope.algorithms.rollout import rollout
 from protocolscope.analysis import (
     CausalInfluence,
     MessageAblation,
@@ -25,7 +26,6 @@ from protocolscope.errors import ProtocolscopeError
 from protocolscope.execution.play import _ReceiverProbe
 from protocolscope.execution.policy import Intervention
 from protocolscope.execution.policy import _permute_within as _shuffle_within_receivers
-from protocolscope.execution.rollout import rollout
 from protocolscope.model.dru import DRU
 from protocolscope.model.network import build_network
 
@@ -252,7 +252,7 @@ def test_switch_events_are_the_steps_someone_hears_the_bulb() -> None:
     result = causal_influence(ckpt, n_episodes=50, seed=2)
     with torch.inference_mode():
         trace = rollout(ckpt.net, ckpt.game, 50, torch.Generator().manual_seed(2),
-                        method="dial", dru=DRU(), epsilon=0.0, noisy_channel=False,
+                        channel=get_channel("dial", ckpt.game.message_bits), dru=DRU(),
                         split="test")
     alive = trace.alive.sum(dim=1).tolist()  # exactly one agent is in the room per day
     assert result.per_step_events == (0, *alive[1:])
@@ -343,8 +343,9 @@ def test_random_and_shuffle_leave_switch_agents_outside_the_room_alone() -> None
             return out
 
         with torch.inference_mode():
-            rollout(ckpt.net, probe, 64, torch.Generator().manual_seed(0), method="dial",
-                    dru=DRU(), epsilon=0.0, noisy_channel=False, split="test", channel_hook=spy)
+            rollout(ckpt.net, probe, 64, torch.Generator().manual_seed(0),
+                    channel=get_channel("dial", probe.message_bits), dru=DRU(), split="test",
+                    channel_hook=spy)
         assert not seen[0][0].any()  # nobody hears anything on day 1
         for receivers, out in seen:
             assert receivers.sum(dim=1).le(1).all()

@@ -157,11 +157,10 @@ def test_subprocess_unknown_game(cli_runs):
 
 
 def test_every_train_config_field_has_a_documented_flag(capsys):
-    import dataclasses
 
-    from protocolscope.config import FIELD_HELP, TrainConfig
+    from protocolscope.config import FIELD_HELP, config_fields
 
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    fields = {f.name for f in config_fields()}
     assert fields - {"game", "method", "share_parameters"} <= set(FIELD_HELP)
     with pytest.raises(SystemExit):
         main(["train", "--help"])

@@ -14,11 +14,8 @@ closes a cycle: modules import the submodules they need.
 from __future__ import annotations
 
 import ast
-import importlib
 import sys
 from pathlib import Path
-
-import pytest
 
 import protocolscope
 

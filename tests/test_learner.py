@@ -2,12 +2,13 @@
 
 import pytest
 import torch
+from conftest import td_trace
 
-from protocolscope.algorithms import index_to_bits
-from protocolscope.algorithms.qlearning import QLearning, td_loss
+from protocolscope.algorithms import get_channel, index_to_bits
+from protocolscope.algorithms.qlearning import QLearning, TargetStep, td_loss
+from protocolscope.algorithms.rollout import rollout
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.execution.rollout import Trace, rollout
 from protocolscope.model.network import build_network
 from protocolscope.training.learner import Learner
 from protocolscope.training.loop import train
@@ -26,8 +27,10 @@ def _sender_grad_from_receiver(method: str) -> float:
     game = cfg.make_game()
     learner = Learner(cfg, game)
     learner.net.train()
-    trace = rollout(learner.net, game, 64, torch.Generator().manual_seed(1), method=method,
-                    dru=learner.dru, epsilon=0.0, noisy_channel=True, target=learner.target)
+    channel = get_channel(method, game.message_bits)
+    target = TargetStep(learner.target, channel, False, message_q=method == "rial")
+    trace = rollout(learner.net, game, 64, torch.Generator().manual_seed(1), channel=channel,
+                    dru=learner.dru, noisy_channel=True, observers=[target])
     # the receiver's (agent index 1) Q-value at the last step only
     trace.q_taken[1, :, 1].sum().backward()
     net = learner.net
@@ -121,8 +124,7 @@ def test_td_target_gamma_one_with_terminal_masking():
     # T=3, B=2, n=1.  Episode 0 ends at step 1 (Tell, reward -1); episode 1 runs to the end.
     q = torch.tensor([[[0.5], [0.1]], [[0.2], [0.3]], [[9.0], [0.4]]])
     target_max = torch.tensor([[[7.0], [7.0]], [[0.6], [0.8]], [[5.0], [0.9]]])
-    trace = Trace(
-        batch=None,
+    trace = td_trace(
         rewards=torch.tensor([[0.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]),
         alive=torch.tensor([[True, True], [True, True], [False, True]]),
         terminal=torch.tensor([[False, False], [True, False], [False, True]]),

@@ -12,7 +12,7 @@ import torch
 
 from protocolscope import TrainConfig, load_checkpoint
 from protocolscope.cli import main
-from protocolscope.config import CHOICES, FIELD_HELP, GAME_FIELDS, PRESETS
+from protocolscope.config import CHOICES, FIELD_HELP, GAME_FIELDS, PRESETS, config_fields
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.execution.evaluate import evaluate
 from protocolscope.model.cnet import GroupBatchNorm, GroupGRUCell, StepBatchNorm
@@ -48,7 +48,7 @@ def test_every_new_field_has_help_choices_and_todays_default():
 
 
 def test_every_preset_field_exists_and_the_presets_differ_where_documented():
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    fields = {f.name for f in config_fields()}
     for preset in PRESETS.values():
         assert set(preset) <= fields
     original, first = PRESETS["original"], PRESETS["first-release"]

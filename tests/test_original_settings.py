@@ -6,13 +6,15 @@ import math
 
 import pytest
 import torch
+from conftest import td_trace
 
-from protocolscope.algorithms.qlearning import td_loss
+from protocolscope.algorithms import get_channel
+from protocolscope.algorithms.qlearning import TargetStep, td_loss
+from protocolscope.algorithms.rollout import rollout
 from protocolscope.cli import main
 from protocolscope.config import PRESETS, TrainConfig
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.execution.evaluate import recalibrate_message_norm
-from protocolscope.execution.rollout import Trace, rollout
 from protocolscope.model.network import build_network
 from protocolscope.sweep import parse_spec
 from protocolscope.training.learner import Learner
@@ -194,10 +196,11 @@ def _dial_target_max(sigma: float, target_messages: str) -> torch.Tensor:
     with torch.no_grad():  # a target that differs from the online network
         for p in learner.target.parameters():
             p.add_(0.3 * torch.randn_like(p))
-    trace = rollout(learner.net, game, 16, torch.Generator().manual_seed(1), method="dial",
-                    dru=learner.dru, epsilon=0.05, noisy_channel=True, target=learner.target,
-                    target_messages=target_messages)
-    return trace.target_max
+    channel = get_channel("dial", game.message_bits)
+    target = TargetStep(learner.target, channel, target_messages == "own", message_q=False)
+    trace = rollout(learner.net, game, 16, torch.Generator().manual_seed(1), channel=channel,
+                    dru=learner.dru, epsilon=0.05, noisy_channel=True, observers=[target])
+    return trace.extras["target_max"]
 
 
 def test_target_messages_own_feeds_the_target_its_own_messages():
@@ -219,8 +222,7 @@ def test_target_messages_is_the_same_for_rial():
 
 def test_rial_avg_q_bootstraps_both_heads_on_the_mean():
     # T=2, B=1, n=1; not terminal at t=0, terminal at t=1
-    trace = Trace(
-        batch=None,
+    trace = td_trace(
         rewards=torch.tensor([[0.0], [1.0]]),
         alive=torch.tensor([[True], [True]]),
         terminal=torch.tensor([[False], [True]]),

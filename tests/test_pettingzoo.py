@@ -19,8 +19,10 @@ pytest.importorskip("pettingzoo")
 from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 
 import protocolscope  # noqa: E402
+from protocolscope.algorithms import get_channel  # noqa: E402
+from protocolscope.algorithms.rollout import rollout  # noqa: E402
 from protocolscope.errors import ProtocolscopeError  # noqa: E402
-from protocolscope.execution.rollout import rollout  # noqa: E402
+from protocolscope.execution.play import Recorder  # noqa: E402
 from protocolscope.interop.agents import AgentPolicy, decentralised_agents, play_decentralised  # noqa: E402
 from protocolscope.interop.pettingzoo_env import parallel_env  # noqa: E402
 from protocolscope.model.dru import DRU  # noqa: E402
@@ -185,10 +187,11 @@ def test_decentralised_agents_replay_the_batched_rollout_exactly(checkpoints, ke
     n_episodes, seed = 25, 100
     for i in range(n_episodes):
         with torch.inference_mode():
+            recorder = Recorder(game)
             trace = rollout(net, game, 1, torch.Generator().manual_seed(seed + i),
-                            method=cfg.method, dru=DRU(cfg.sigma, cfg.threshold), epsilon=0.0,
-                            noisy_channel=False, split="test", record=True)
-        rec = trace.records
+                    channel=get_channel(cfg.method, game.message_bits),
+                    dru=DRU(cfg.sigma, cfg.threshold), split="test", observers=[recorder])
+        rec = recorder.records
         observations, _ = env.reset(seed=seed + i)
         for policy in agents:
             policy.reset()
@@ -213,8 +216,8 @@ def test_decentralised_agents_replay_the_batched_rollout_exactly(checkpoints, ke
     played = play_decentralised(ckpt, n_episodes=n_episodes, seed=seed)
     with torch.inference_mode():
         batched = [float(rollout(net, game, 1, torch.Generator().manual_seed(seed + i),
-                                 method=cfg.method, dru=DRU(cfg.sigma, cfg.threshold),
-                                 epsilon=0.0, noisy_channel=False,
+                                 channel=get_channel(cfg.method, game.message_bits),
+                                 dru=DRU(cfg.sigma, cfg.threshold),
                                  split="test").episode_reward[0]) for i in range(n_episodes)]
     assert played["mean_reward"] == pytest.approx(np.mean(batched), abs=1e-9)
     assert played["normalised_reward"] == pytest.approx(

@@ -1,4 +1,4 @@
-"""The policy contract and the one play loop (protocolscope.execution.policy, protocolscope.execution.play)."""
+"""The policy contract and the one play loop (execution.policy, execution.play)."""
 
 from __future__ import annotations
 

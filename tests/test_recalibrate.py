@@ -6,9 +6,11 @@ import pytest
 import torch
 
 from protocolscope import evaluate, load_checkpoint
+from protocolscope.algorithms import get_channel
+from protocolscope.algorithms.rollout import rollout
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.execution.evaluate import recalibrate_message_norm
-from protocolscope.execution.rollout import rollout
+from protocolscope.execution.play import Recorder
 from protocolscope.model.dru import DRU
 
 TRAINED = Path(__file__).resolve().parent.parent / "trained"
@@ -24,10 +26,11 @@ def test_recalibrated_statistics_are_those_of_the_discrete_channel():
     assert not calibrated.training and not calibrated.msg_bn.training
     # step 1's incoming messages of the same discrete rollout: their mean is the statistic
     with torch.inference_mode():
-        trace = rollout(calibrated, game, 500, torch.Generator().manual_seed(3),
-                        method="dial", dru=dru, epsilon=0.0, noisy_channel=False,
-                        split="train", record=True)
-    received = trace.records["received"][1].reshape(-1, game.message_bits)  # (B*n, bits)
+        recorder = Recorder(game)
+        rollout(calibrated, game, 500, torch.Generator().manual_seed(3),
+                channel=get_channel("dial", game.message_bits), dru=dru, split="train",
+                observers=[recorder])
+    received = recorder.records["received"][1].reshape(-1, game.message_bits)  # (B*n, bits)
     assert set(received.unique().tolist()) <= {0.0, 1.0}
     torch.testing.assert_close(calibrated.msg_bn.running_mean[1], received.mean(0),
                                rtol=1e-4, atol=1e-6)

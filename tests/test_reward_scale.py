@@ -3,19 +3,18 @@ epsilon decay (docs/learners.md, "Rewards of any size")."""
 
 import pytest
 import torch
+from conftest import td_trace
 
 from protocolscope.algorithms.pg import returns
 from protocolscope.algorithms.qlearning import td_loss
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
-from protocolscope.execution.rollout import Trace
 from protocolscope.training.learner import Learner
 
 
 def _trace():
     # T=3, B=2, n=1: episode 0 ends at step 1, episode 1 runs to the end
-    return Trace(
-        batch=None,
+    return td_trace(
         rewards=torch.tensor([[0.0, -20.0], [-10.0, 0.0], [0.0, 30.0]]),
         alive=torch.tensor([[True, True], [True, True], [False, True]]),
         terminal=torch.tensor([[False, False], [True, False], [False, True]]),
@@ -34,7 +33,7 @@ def _naive_errors(trace, gamma, scale):
                 continue
             y = scale * float(trace.rewards[t, b])
             if not trace.terminal[t, b] and t + 1 < t_len:
-                y += gamma * float(trace.target_max[t + 1, b, 0])
+                y += gamma * float(trace.extras["target_max"][t + 1, b, 0])
             out.append(y - float(trace.q_taken[t, b, 0]))
     return out
 
@@ -52,10 +51,10 @@ def test_td_loss_matches_a_naive_oracle(scale, kind):
 
 
 def test_huber_is_the_squared_error_below_one_and_linear_beyond():
-    trace = _trace()
-    trace.rewards = torch.zeros_like(trace.rewards)
-    trace.target_max = torch.zeros_like(trace.target_max)
-    trace.q_taken = torch.tensor([[[0.5], [-0.25]], [[3.0], [-4.0]], [[0.0], [1.0]]])
+    base = _trace()
+    trace = td_trace(torch.zeros_like(base.rewards), base.alive, base.terminal,
+                     torch.tensor([[[0.5], [-0.25]], [[3.0], [-4.0]], [[0.0], [1.0]]]),
+                     target_max=torch.zeros_like(base.extras["target_max"]))
     # alive errors: 0.5 (t0 b0), 3.0 -> -3 (t1 b0), 0.25, 4.0, -1.0 (b1)
     expected = (0.25 + 5.0 + 0.0625 + 7.0 + 1.0) / 2
     assert td_loss(trace, 1.0, rho="huber").item() == pytest.approx(expected)
@@ -82,7 +81,7 @@ def test_epsilon_decays_linearly_then_stays():
 ], ids=["epsilon", "sigma"])
 def test_the_learner_plays_each_epoch_with_its_scheduled_value(monkeypatch, fields, seen_in,
                                                                 expected):
-    import protocolscope.training.learner as learner_module
+    import protocolscope.algorithms.dial as learner_module  # DIAL's epoch plays the rollout
 
     seen = []
     original = learner_module.rollout

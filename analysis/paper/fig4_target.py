@@ -11,7 +11,9 @@ of analysis/sweeps/fig4_target.toml.
 committed curves.  Per game, method and cell: the seeds, the epochs every seed has
 reached (the curves are cut there), the final test reward (the mean of the last five
 evaluations; mean +- sample std over the seeds, ddof = 1, and each seed's), how many
-seeds ever reached 0.9 and the median first epoch of those.  ``--figure PATH`` also
+seeds ever reached 0.9 and the median first epoch over all seeds, a seed that never got
+there counting as later than every other ("-" when that median is infinite): the one
+rule of docs/results.md, :func:`claims.median_epoch`.  ``--figure PATH`` also
 draws the curves (mean +- sample std over the seeds): per game, DIAL and RIAL in cell (b)
 (solid) and in cell (a) (dashed; the sweep's own cell (a) runs where collected, else the
 Figure 4 runs ``analysis/results/{multistep,colourdigit}_{dial,rial}_s*.csv``).
@@ -27,6 +29,9 @@ import statistics
 import sys
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # analysis/paper/: claims.py
+from claims import NEVER, median_epoch
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 PREFIX = "fig4t_"
@@ -107,16 +112,16 @@ def table(at: int | None = None) -> int:
     for (game, method, cellname), seeds in sorted(groups.items(), key=_row_order):
         budget = min(int(rows[-1]["epoch"]) for rows in seeds.values())
         budget = budget if at is None else min(budget, at)
-        finals, reached = [], []
+        finals, firsts = [], []
         for _, rows in sorted(seeds.items()):
             cut = [r for r in rows if r["epoch"] <= budget]
             finals.append(statistics.mean(r["test_normalised"] for r in cut[-5:]))
-            first = next((r["epoch"] for r in cut if r["test_normalised"] >= 0.9), None)
-            if first is not None:
-                reached.append(first)
+            firsts.append(next((r["epoch"] for r in cut if r["test_normalised"] >= 0.9), NEVER))
+        reached = [e for e in firsts if e != NEVER]
         spread = f" +- {statistics.stdev(finals):.3f}" if len(finals) > 1 else ""
         cell = cell_label(cellname)
-        median = f"{statistics.median(reached):.0f}" if reached else "-"
+        median = median_epoch(firsts)
+        median = "-" if median == NEVER else f"{median:.0f}"
         print(f"| {game} | {method} | {cell} | {len(seeds)} | {budget} "
               f"| {statistics.mean(finals):.3f}{spread} "
               f"| {' / '.join(f'{f:.2f}' for f in finals)} | {len(reached)} of {len(seeds)} "

@@ -37,7 +37,9 @@ from pathlib import Path
 import torch
 
 from protocolscope import load_checkpoint
-from protocolscope.execution.rollout import rollout
+from protocolscope.algorithms import get_channel
+from protocolscope.algorithms.qlearning import TargetStep
+from protocolscope.algorithms.rollout import rollout
 from protocolscope.model.device import generator
 
 TRAINED = Path(__file__).resolve().parents[2] / "trained"
@@ -95,9 +97,12 @@ def _play(net, target, ckpt, episodes: int, seed: int, flip_at: int | None):
         return 1.0 - incoming if t == flip_at else incoming
 
     with torch.inference_mode():
-        return rollout(net, ckpt.game, episodes, generator(seed), method=cfg.method,
-                       dru=cfg.make_dru("discrete"), epsilon=0.0, noisy_channel=False,
-                       target=target, split="train", channel_hook=hook)
+        channel = get_channel(cfg.method, ckpt.game.message_bits)
+        observer = TargetStep(target, channel, own_messages=False, message_q=False)
+        trace = rollout(net, ckpt.game, episodes, generator(seed), channel=channel,
+                        dru=cfg.make_dru("discrete"), observers=[observer], split="train",
+                        channel_hook=hook)
+        return trace
 
 
 def measure(name: str, episodes: int, seed: int = 0) -> list[dict]:

@@ -10,8 +10,12 @@ pg         :mod:`~protocolscope.algorithms.pg`         a word sampled from a pol
 gumbel     :mod:`~protocolscope.algorithms.gumbel`     straight-through Gumbel-softmax
 =========  ==========================================  ===============================
 
-What they share: :mod:`~protocolscope.algorithms.base` (the interface) and
-:mod:`~protocolscope.algorithms.qlearning` (TD target and target network).
+What they share: :mod:`~protocolscope.algorithms.rollout` (the engine that plays a batch
+of episodes), :mod:`~protocolscope.algorithms.base` (the interface) and
+:mod:`~protocolscope.algorithms.qlearning` (TD target and target network).  Each
+algorithm's :meth:`~protocolscope.algorithms.base.Algorithm.epoch_loss` reads top to
+bottom in its file; :mod:`~protocolscope.algorithms.dial_textbook` is DIAL in one file,
+as the paper writes it.
 """
 
 from __future__ import annotations
@@ -21,7 +25,6 @@ from protocolscope.algorithms.base import (
     Channel,
     Sent,
     epsilon_greedy,
-    greedy_action,
     index_to_bits,
 )
 from protocolscope.algorithms.dial import DIAL, DRUChannel
@@ -29,6 +32,7 @@ from protocolscope.algorithms.gumbel import Gumbel, GumbelChannel
 from protocolscope.algorithms.nocomm import NoComm, SilentChannel
 from protocolscope.algorithms.pg import PolicyGradient, PolicyWordChannel
 from protocolscope.algorithms.rial import RIAL, QWordChannel
+from protocolscope.algorithms.rollout import Trace, greedy_action, rollout
 from protocolscope.errors import require
 
 #: name -> algorithm class (the CLI's ``--method`` choices, in this order)
@@ -52,5 +56,5 @@ def get_channel(name: str, message_bits: int) -> Channel:
 
 __all__ = ["ALGORITHMS", "METHODS", "Algorithm", "Channel", "DIAL", "DRUChannel", "Gumbel",
            "GumbelChannel", "NoComm", "PolicyGradient", "PolicyWordChannel", "QWordChannel",
-           "RIAL", "Sent", "SilentChannel", "algorithm_class", "epsilon_greedy",
-           "get_channel", "greedy_action", "index_to_bits"]
+           "RIAL", "Sent", "SilentChannel", "Trace", "algorithm_class", "epsilon_greedy",
+           "get_channel", "greedy_action", "index_to_bits", "rollout"]

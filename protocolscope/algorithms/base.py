@@ -5,10 +5,11 @@ C-Net's message head, what is sent in training (:meth:`Channel.send`) and at exe
 (:meth:`Channel.greedy`), and the previous-message input.  Every channel carries
 ``message_bits`` binary digits at execution; the algorithms differ in how they get there.
 
-An :class:`Algorithm` is the learning rule around a channel: how it acts while it
-learns, what runs beside the online network during a rollout (a target network), the
-loss of a batch, and what it does between epochs.  docs/learners.md, "Algorithms",
-documents the interface and each algorithm; each one is a file of this package.
+An :class:`Algorithm` is the learning rule around a channel: its
+:meth:`Algorithm.epoch_loss` plays one batch with the rollout engine
+(:mod:`protocolscope.algorithms.rollout`) and scores it, top to bottom in the algorithm's
+own file; what it keeps beside the online network (a target network) and does between
+epochs.  docs/learners.md, "Algorithms", documents the interface and each algorithm.
 """
 
 from __future__ import annotations
@@ -19,21 +20,15 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from protocolscope.algorithms.rollout import Act, Trace, greedy_action
 from protocolscope.games.base import sample_legal
 from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators, per_member, rand
 
 #: a :class:`protocolscope.config.TrainConfig` (not imported: config imports this package)
 TrainConfig = Any
-#: a :class:`protocolscope.execution.rollout.Trace` (not imported: the rollout imports this package)
-Trace = Any
-
-
-def greedy_action(scores: Tensor, mask: Tensor | None) -> Tensor:
-    """The legal action of highest score (Q-value or policy logit)."""
-    if mask is not None:
-        scores = scores.masked_fill(~mask, float("-inf"))
-    return scores.argmax(dim=-1)
+#: a :class:`protocolscope.training.learner.Learner` (not imported: training is above)
+Learner = Any
 
 
 def epsilon_greedy(q: Tensor, mask: Tensor | None, epsilon: float,
@@ -48,6 +43,11 @@ def epsilon_greedy(q: Tensor, mask: Tensor | None, epsilon: float,
     explore = per_member(generator, greedy, lambda g, x: rand(x.shape, g))
     explore = explore < epsilon
     return torch.where(explore, random, greedy)
+
+
+def explore(epsilon: float, generator: Generators) -> Act:
+    """The rollout's ``act`` of epsilon-greedy Q-learning (:func:`epsilon_greedy`)."""
+    return lambda q, mask: epsilon_greedy(q, mask, epsilon, generator)
 
 
 def index_to_bits(index: Tensor, bits: int) -> Tensor:
@@ -145,36 +145,20 @@ class Channel:
         return Sent(channel=bits, discrete=bits, raw=bits, message_input=index)
 
 
-class StepCompanion:
-    """What runs beside the online network at every step of a training rollout (a
-    target network): :meth:`step` sees each step's inputs, :meth:`finish` returns what
-    the loss needs, stacked over time."""
-
-    def step(self, t: int, *, obs: Tensor, incoming: Tensor, prev_action: Tensor,
-             prev_message: Tensor | None, mask: Tensor, receive: Any, embed_once: bool,
-             send_kwargs: dict[str, Any]) -> None:
-        raise NotImplementedError
-
-    def finish(self) -> dict[str, Tensor | None]:
-        raise NotImplementedError
-
-
 class Algorithm:
     """A learning rule over a channel (module docstring).
 
     The learner (:class:`protocolscope.training.learner.Learner`) calls, per epoch:
-    :meth:`before_epoch`, then one rollout that acts with :meth:`act` and steps
-    :meth:`companion`, then :meth:`loss`, then one optimiser step.  :meth:`extra_state`
-    and :meth:`load_extra_state` say what a checkpoint holds besides the online network
-    and the optimiser.
+    :meth:`before_epoch`, then :meth:`epoch_loss` (one batch played and scored), then
+    backpropagates the loss and takes one optimiser step.  :meth:`extra_state` and
+    :meth:`load_extra_state` say what a checkpoint holds besides the online network and
+    the optimiser.
     """
 
     name: ClassVar[str]
     channel_class: ClassVar[type[Channel]]
     #: network outputs after the action scores and the message head (a value baseline)
     extra_outputs: ClassVar[int] = 0
-    #: the rollout stacks the message head's outputs and the legal masks for :meth:`loss`
-    needs_scores: ClassVar[bool] = False
     #: the checkpoint holds a target network
     has_target: ClassVar[bool] = False
 
@@ -196,17 +180,10 @@ class Algorithm:
     def sync_target(self, net: torch.nn.Module) -> None:
         """Reset a target network to ``net`` now (nothing, without one)."""
 
-    def act(self, scores: Tensor, mask: Tensor, epsilon: float,
-            generator: Generators) -> Tensor:
-        """The actions of one step while learning, from the (detached) action scores."""
-        raise NotImplementedError
-
-    def companion(self, net: torch.nn.Module) -> StepCompanion | None:
-        """What steps beside ``net`` in this epoch's rollout; None for nothing."""
-        return None
-
-    def loss(self, trace: Trace, members: int) -> Tensor:
-        """(S,) each member's loss of one batch."""
+    def epoch_loss(self, learner: Learner, generators: Generators,
+                   batch: Any = None) -> tuple[Tensor, Trace]:
+        """(S,) each member's loss of one batch played with exploration and the training
+        channel, and its trace; ``batch``: episodes already started (a compiled epoch)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------- checkpoints

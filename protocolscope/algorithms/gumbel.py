@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from protocolscope.algorithms.base import Channel, Sent, TrainConfig, word_codebook
-from protocolscope.algorithms.qlearning import QLearning
+from protocolscope.algorithms.dial import DIAL
 from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators, per_member, rand
 
@@ -76,8 +76,9 @@ class GumbelChannel(Channel):
         return sent
 
 
-class Gumbel(QLearning):
-    """DIAL's learner with the Gumbel-softmax channel."""
+class Gumbel(DIAL):
+    """DIAL's learner with the Gumbel-softmax channel: the update is
+    :meth:`protocolscope.algorithms.dial.DIAL.epoch_loss` over :class:`GumbelChannel`."""
 
     name: ClassVar[str] = "gumbel"
     channel_class: ClassVar[type[Channel]] = GumbelChannel

@@ -1,5 +1,9 @@
 """NoComm, the baseline without communication: Q-learning of the actions alone, with
-a silent channel (no message head, no MsgNet; the channel carries zeros)."""
+a silent channel (no message head, no MsgNet; the channel carries zeros).
+
+Its update is DIAL's (:meth:`protocolscope.algorithms.dial.DIAL.epoch_loss`) over this
+channel: with nothing on the wire, only the environment head's TD loss is left.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ import torch
 from torch import Tensor
 
 from protocolscope.algorithms.base import Channel, Sent
-from protocolscope.algorithms.qlearning import QLearning
+from protocolscope.algorithms.dial import DIAL
 from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators
 
@@ -38,7 +42,7 @@ class SilentChannel(Channel):
         return self._zeros(m)
 
 
-class NoComm(QLearning):
+class NoComm(DIAL):
     """Q-learning of the actions; nothing is sent."""
 
     name: ClassVar[str] = "nocomm"

@@ -24,7 +24,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from protocolscope.algorithms.base import Algorithm, Channel, Sent, per_member_sum
+from protocolscope.algorithms.base import Algorithm, Channel, Learner, Sent, per_member_sum
+from protocolscope.algorithms.rollout import Step, StepObserver, Trace, rollout
 from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators, per_member, rand
 
@@ -83,31 +84,68 @@ class PolicyWordChannel(Channel):
         return self._word(m.argmax(dim=-1))
 
 
+class PolicySteps(StepObserver):
+    """What the loss scores, per step: the legal actions (``masks``), the word scores
+    (``message_scores``) and the word each agent sent (``words``), the value (``values``)."""
+
+    def __init__(self) -> None:
+        self.masks: list[Tensor] = []
+        self.message_scores: list[Tensor] = []
+        self.words: list[Tensor] = []
+        self.values: list[Tensor] = []
+
+    def after_step(self, step: Step) -> None:
+        self.masks.append(step.mask)
+        self.values.append(step.extra_out[..., 0])
+        if step.sent.message_input is not None:
+            self.message_scores.append(step.message_out)
+            self.words.append(step.sent.message_input)
+
+    def finish(self) -> dict[str, Tensor]:
+        out = {"masks": torch.stack(self.masks), "values": torch.stack(self.values)}
+        if self.words:
+            out["message_scores"] = torch.stack(self.message_scores)
+            out["words"] = torch.stack(self.words)
+        return out
+
+
 class PolicyGradient(Algorithm):
     """Actor-critic: sampled actions and words, REINFORCE with a value baseline."""
 
     name: ClassVar[str] = "pg"
     channel_class: ClassVar[type[Channel]] = PolicyWordChannel
     extra_outputs: ClassVar[int] = 1  # V
-    needs_scores: ClassVar[bool] = True
 
-    def act(self, scores: Tensor, mask: Tensor, epsilon: float,
-            generator: Generators) -> Tensor:
-        # epsilon is not used: the policy's own sampling explores
-        return sample_categorical(log_policy(scores, mask).exp(), generator)
-
-    def loss(self, trace: Any, members: int) -> Tensor:
+    def epoch_loss(self, learner: Learner, generators: Generators,
+                   batch: Any = None) -> tuple[Tensor, Trace]:
         cfg = self.config
+        channel = self.channel(learner.game.message_bits, cfg)
+
+        def act(scores: Tensor, mask: Tensor) -> Tensor:  # the policy's own sampling explores
+            return sample_categorical(log_policy(scores, mask).exp(), generators)
+
+        # 1. The rollout: actions and words sampled from the softmax policies; nothing
+        #    crosses the channel.  PolicySteps keeps what the loss scores.
+        trace = rollout(learner.net, learner.game, cfg.batch_size, generators,
+                        channel=channel, dru=learner.dru, act=act, noisy_channel=True,
+                        observers=[PolicySteps()], batch=batch)
+        # 2. The returns, the advantage against the value baseline, and 3. the loss
+        #    (module docstring); the learner backpropagates it.
+        return self.loss(trace, learner.size), trace
+
+    def loss(self, trace: Trace, members: int) -> Tensor:
+        """(S,) each member's actor-critic loss of a played batch (module docstring)."""
+        cfg, extras = self.config, trace.extras
         alive = trace.alive.unsqueeze(-1).to(trace.scores.dtype)  # (T, B, 1)
         rewards = trace.rewards * cfg.reward_scale if cfg.reward_scale != 1 else trace.rewards
         g = returns(rewards, cfg.gamma).unsqueeze(-1)  # (T, B, 1): the team's return
-        value = trace.extra[..., 0]  # (T, B, n)
-        logp_u = log_policy(trace.scores, trace.masks)
+        value = extras["values"]  # (T, B, n)
+        logp_u = log_policy(trace.scores, extras["masks"])
         log_prob = logp_u.gather(-1, trace.actions.unsqueeze(-1)).squeeze(-1)
         ent = entropy(logp_u)
-        if trace.words is not None:  # the word each agent sent, scored by its policy
-            logp_m = log_policy(trace.message_scores, None)
-            log_prob = log_prob + logp_m.gather(-1, trace.words.unsqueeze(-1)).squeeze(-1)
+        if "words" in extras:  # the word each agent sent, scored by its policy
+            logp_m = log_policy(extras["message_scores"], None)
+            log_prob = log_prob + logp_m.gather(-1, extras["words"].unsqueeze(-1)).squeeze(-1)
             ent = ent + entropy(logp_m)
         advantage = (g - value).detach()
         per_step = (-advantage * log_prob + cfg.value_coef * (g - value).pow(2)

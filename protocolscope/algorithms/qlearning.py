@@ -2,17 +2,18 @@
 Gumbel-softmax channel share (section 5 of the paper; docs/learners.md, "Loss").
 
 Read top to bottom: the TD target, the target network (made, stepped beside the
-online network, synced), then :class:`QLearning`, the algorithm that puts them
-together.  Each subclass adds only its channel and, for RIAL, the message head's own
-TD loss::
+online network as a rollout observer, synced), then :class:`QLearning`, what the
+Q-learning algorithms keep between epochs.  Each algorithm's file plays its epoch with
+these helpers: DIAL (and NoComm, Gumbel) the environment head's TD loss, RIAL also the
+message head's::
 
     y_t = c r_t + gamma * (1 - terminal_t) * max_u' Q^-(t+1, u')    (legal u' only)
     L   = sum_{t, b, a} alive_t,b * rho(y_t - Q(t, u^a_t)) / (B * n)
 
 with ``c = reward_scale`` (1 in the paper) and ``rho(d) = d^2`` (the paper) or, with
-``td_loss="huber"`` (the config field; ``rho`` below), ``d^2`` for ``|d| <= 1`` and ``2|d| - 1`` beyond: twice the Huber
-loss of DQN (Mnih et al. 2015), so it is the squared error wherever that is below 1
-(docs/learners.md, "Rewards of any size").
+``td_loss="huber"`` (the config field; ``rho`` below), ``d^2`` for ``|d| <= 1`` and
+``2|d| - 1`` beyond: twice the Huber loss of DQN (Mnih et al. 2015), so it is the squared
+error wherever that is below 1 (docs/learners.md, "Rewards of any size").
 """
 
 from __future__ import annotations
@@ -23,14 +24,9 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from protocolscope.algorithms.base import (
-    Algorithm,
-    StepCompanion,
-    epsilon_greedy,
-    per_member_sum,
-)
+from protocolscope.algorithms.base import Algorithm, per_member_sum
+from protocolscope.algorithms.rollout import Step, StepObserver
 from protocolscope.model.population import load_member_states, member_network
-from protocolscope.streams import Generators
 
 # ------------------------------------------------------------------- the TD target
 
@@ -61,7 +57,7 @@ def bootstrap_maxima(trace: Any, avg_q: bool = False) -> tuple[Tensor, Tensor | 
     ``avg_q`` (RIAL): both heads bootstrap on the mean of the two target maxima,
     ``(max_u' Q_u^- + max_m' Q_m^-) / 2``, as the original code's ``model_avg_q``.
     """
-    env_max, msg_max = trace.target_max, trace.qm_target_max
+    env_max, msg_max = trace.extras["target_max"], trace.extras.get("qm_target_max")
     if avg_q and msg_max is not None:
         env_max = msg_max = (env_max + msg_max) / 2
     return env_max, msg_max
@@ -72,13 +68,14 @@ def td_loss_per_member(trace: Any, gamma: float, members: int, avg_q: bool = Fal
     """(S,) losses: each member's TD loss on its rows, environment head plus, for RIAL,
     the message head.  The two heads are summed apart, then added, so that one member
     rounds exactly as the single run always did."""
-    t, rows, n = trace.q_taken.shape
+    q_taken = trace.q_taken
+    t, rows, n = q_taken.shape
     env_max, msg_max = bootstrap_maxima(trace, avg_q)
-    loss = per_member_sum(td_losses(trace.q_taken, env_max, trace, gamma, reward_scale, rho),
+    loss = per_member_sum(td_losses(q_taken, env_max, trace, gamma, reward_scale, rho),
                           members)
-    if trace.qm_taken is not None:
-        loss = loss + per_member_sum(td_losses(trace.qm_taken, msg_max, trace, gamma,
-                                               reward_scale, rho), members)
+    if "qm_taken" in trace.extras:  # RIAL: the Q-value of the word sent (MessageQ)
+        loss = loss + per_member_sum(td_losses(trace.extras["qm_taken"], msg_max, trace,
+                                               gamma, reward_scale, rho), members)
     return loss / (rows // members * n)
 
 
@@ -129,9 +126,10 @@ def sync_target(target: torch.nn.Module, net: torch.nn.Module, target_bn: str) -
             p_target.copy_(p)
 
 
-class TargetStep(StepCompanion):
+class TargetStep(StepObserver):
     """The target network played beside the online network, step by step, without
-    gradients: its Q-values give the bootstrap ``max_u' Q^-(t, u')``.
+    gradients: its Q-values give the bootstrap ``max_u' Q^-(t, u')`` (``target_max``) and,
+    with ``message_q`` (RIAL), ``max_m' Q_m^-(t, m')`` (``qm_target_max``).
 
     ``own_messages`` (DIAL's ``target_messages="own"``, the original code): the target
     receives the messages that its own senders put through their own channel, instead
@@ -148,42 +146,39 @@ class TargetStep(StepCompanion):
         self.masks: list[Tensor] = []
         self.qm_max: list[Tensor] = []
 
-    def step(self, t: int, *, obs: Tensor, incoming: Tensor, prev_action: Tensor,
-             prev_message: Tensor | None, mask: Tensor, receive: Any, embed_once: bool,
-             send_kwargs: dict[str, Any]) -> None:
+    def before_act(self, step: Step) -> None:
         with torch.no_grad():
-            if embed_once and t == 0:
-                self.task = self.run.task_gates(obs)
-            heard = receive(self.sent) if self.own else incoming.detach()
-            q, m, self.h = self.run(obs, heard, prev_action, self.h, prev_message, self.task,
-                                    step=t)
+            if step.embed_once and step.t == 0:
+                self.task = self.run.task_gates(step.obs)
+            heard = step.receive(self.sent) if self.own else step.incoming.detach()
+            q, m, self.h = self.run(step.obs, heard, step.prev_action, self.h,
+                                    step.prev_message, self.task, step=step.t)
             if self.own:
-                self.sent = self.channel.send(m, **send_kwargs).channel
+                self.sent = self.channel.send(m, **step.send_kwargs).channel
             self.q.append(q)
-            self.masks.append(mask)
+            self.masks.append(step.mask)
             if self.message_q:  # RIAL: the message head's bootstrap, max_m' Q_m^-
                 self.qm_max.append(m.amax(-1))
 
-    def finish(self) -> dict[str, Tensor | None]:
+    def finish(self) -> dict[str, Tensor]:
         # once over all steps, not once per step: 2 kernels (and graph nodes) instead of 2T
         target_max = torch.stack(self.q).masked_fill_(~torch.stack(self.masks),
                                                       float("-inf")).amax(-1)
-        return {"target_max": target_max,
-                "qm_target_max": torch.stack(self.qm_max) if self.qm_max else None}
+        out = {"target_max": target_max}
+        if self.qm_max:
+            out["qm_target_max"] = torch.stack(self.qm_max)
+        return out
 
 
 # ----------------------------------------------------------------- the algorithm
 
 
 class QLearning(Algorithm):
-    """Epsilon-greedy Q-learning of the environment head with a target network, reset
-    to the online network every ``target_update`` epochs.  A subclass names its channel;
-    the message head learns through that channel (DIAL, Gumbel) or from a loss of its
-    own (RIAL, :meth:`loss`)."""
+    """What the Q-learning algorithms keep beside the online network: a target network,
+    reset to it every ``target_update`` epochs (:meth:`before_epoch`).  Each subclass's
+    :meth:`epoch_loss` plays the epoch with :meth:`target_step` beside it."""
 
     has_target: ClassVar[bool] = True
-    #: the message head has Q-values with a TD loss of their own (RIAL)
-    message_q: ClassVar[bool] = False
 
     def setup(self, net: torch.nn.Module) -> None:
         self.target = make_target(net, self.config.target_bn)
@@ -196,20 +191,12 @@ class QLearning(Algorithm):
         """theta^- <- theta now (:func:`sync_target`)."""
         sync_target(self.target, net, self.config.target_bn)
 
-    def act(self, scores: Tensor, mask: Tensor, epsilon: float,
-            generator: Generators) -> Tensor:
-        return epsilon_greedy(scores, mask, epsilon, generator)
-
-    def companion(self, net: torch.nn.Module) -> TargetStep:
+    def target_step(self, channel: Any, message_q: bool = False) -> TargetStep:
+        """The target network, in its epoch's mode, as an observer of this epoch's
+        rollout over ``channel`` (:class:`TargetStep`)."""
         target_mode(self.target, self.config.target_bn)
-        channel = self.channel(net.spec.message_bits, self.config)
         return TargetStep(self.target, channel, self.config.target_messages == "own",
-                          self.message_q)
-
-    def loss(self, trace: Any, members: int) -> Tensor:
-        cfg = self.config
-        return td_loss_per_member(trace, cfg.gamma, members, reward_scale=cfg.reward_scale,
-                                  rho=cfg.td_loss)
+                          message_q)
 
     def extra_state(self, k: int) -> dict[str, Any]:
         return {"target": member_network(self.target, k)}

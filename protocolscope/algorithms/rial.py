@@ -18,10 +18,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import torch
 from torch import Tensor
 
-from protocolscope.algorithms.base import Channel, Sent, epsilon_greedy
+from protocolscope.algorithms.base import Channel, Learner, Sent, epsilon_greedy, explore
 from protocolscope.algorithms.qlearning import QLearning, td_loss_per_member
+from protocolscope.algorithms.rollout import Step, StepObserver, Trace, rollout
 from protocolscope.model.dru import DRU
 from protocolscope.streams import Generators
 
@@ -48,15 +50,42 @@ class QWordChannel(Channel):
         return self._sent(m, m.argmax(dim=-1), False)
 
 
+class MessageQ(StepObserver):
+    """The online Q-value of the word each agent sent (``qm_taken``: its TD loss)."""
+
+    def __init__(self) -> None:
+        self.q_taken: list[Tensor] = []
+
+    def after_step(self, step: Step) -> None:
+        self.q_taken.append(step.sent.q_taken)
+
+    def finish(self) -> dict[str, Tensor]:
+        return {"qm_taken": torch.stack(self.q_taken)}
+
+
 class RIAL(QLearning):
     """Q-learning of the actions and, separately, of the words."""
 
     name: ClassVar[str] = "rial"
     channel_class: ClassVar[type[Channel]] = QWordChannel
-    message_q: ClassVar[bool] = True  # the target steps give max_m' Q_m^- too
 
-    def loss(self, trace: Any, members: int) -> Tensor:
-        # trace.qm_taken: Q_m of the word sent (QWordChannel.send); both heads' TD errors
+    def epoch_loss(self, learner: Learner, generators: Generators,
+                   batch: Any = None) -> tuple[Tensor, Trace]:
         cfg = self.config
-        return td_loss_per_member(trace, cfg.gamma, members, avg_q=cfg.rial_avg_q,
-                                  reward_scale=cfg.reward_scale, rho=cfg.td_loss)
+        channel = self.channel(learner.game.message_bits, cfg)
+        # 1. The rollout: actions and words epsilon-greedy (the word by QWordChannel.send),
+        #    nothing crosses the channel (Channel.deliver detaches).  The target network
+        #    steps beside the online one and also gives max_m' Q_m^-; MessageQ keeps the
+        #    online Q-value of each word sent.
+        target = self.target_step(channel, message_q=True)
+        trace = rollout(learner.net, learner.game, cfg.batch_size, generators,
+                        channel=channel, dru=learner.dru,
+                        act=explore(learner.epsilon, generators), epsilon=learner.epsilon,
+                        noisy_channel=True, observers=[target, MessageQ()], batch=batch)
+        # 2. The TD targets of both heads with the target network (with rial_avg_q, the
+        #    mean of the two maxima), and 3. the loss: the environment head's TD loss plus
+        #    the message head's.  The learner backpropagates it, each head into its own
+        #    agent only.
+        losses = td_loss_per_member(trace, cfg.gamma, learner.size, avg_q=cfg.rial_avg_q,
+                                    reward_scale=cfg.reward_scale, rho=cfg.td_loss)
+        return losses, trace

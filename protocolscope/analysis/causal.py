@@ -346,8 +346,8 @@ def message_ablation(
     """Greedy reward with the channel intact and with it intervened on.
 
     Both rollouts play the same ``n_episodes`` held-out episodes (greedy, discrete channel)
-    through :func:`protocolscope.execution.rollout.rollout`; the ablated one replaces what the agents
-    receive through its ``channel_hook``:
+    through :func:`protocolscope.algorithms.rollout.rollout`; the ablated one replaces what
+    the agents receive through its ``channel_hook``:
 
     * ``"zero"``: every incoming message is all zeros (the channel is cut);
     * ``"shuffle"``: each receiver hears what the same agent heard at the same step in

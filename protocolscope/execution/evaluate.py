@@ -7,10 +7,10 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from protocolscope.algorithms import get_channel
+from protocolscope.algorithms.rollout import Trace
 from protocolscope.errors import require
 from protocolscope.execution.play import check_rollout_request, play
 from protocolscope.execution.policy import Policy
-from protocolscope.execution.rollout import Trace
 from protocolscope.games import Game
 from protocolscope.model.cnet import CNet
 from protocolscope.model.device import network_on
@@ -49,26 +49,6 @@ def _reward_record(mean: float, game: Game, episodes: int, seed: int, split: str
     oracle = game.oracle_reward()
     return {"mean_reward": mean, "normalised_reward": mean / oracle, "oracle_reward": oracle,
             "episodes": episodes, "seed": seed, "split": split, "channel": channel}
-
-
-def evaluate_members(net: CNet, game: Game, method: str, dru: DRU, episodes: int,
-                     seeds: Sequence[int], split: str = "test") -> list[dict[str, float]]:
-    """:func:`evaluate_network` of every member of a population network at once:
-    member k plays ``episodes`` greedy episodes from its own generator ``seeds[k]``,
-    the episodes that the single run of that member evaluates on (through ``dru``'s
-    execution channel)."""
-    check_rollout_request(episodes, "discrete")
-    channel = dru.execution
-    was_training = net.training
-    net.eval()
-    try:
-        trace = _greedy_rollout(net, game, method, dru, episodes, list(seeds), split,
-                                noisy_channel=False)
-    finally:
-        net.train(was_training)
-    means = trace.episode_reward.view(len(seeds), episodes).mean(1).tolist()
-    return [_reward_record(m, game, episodes, s, split, channel)
-            for m, s in zip(means, seeds, strict=True)]
 
 
 def evaluate_network(

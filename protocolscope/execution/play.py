@@ -1,8 +1,8 @@
 """Playing a policy at execution: the one play loop behind evaluation, episode sampling,
 interventions, causal influence and scripted play.
 
-:func:`play` is :func:`protocolscope.execution.rollout.rollout` (the loop training plays too) at
-execution: greedy actions (epsilon 0), no autograd, batch norm in eval mode, the
+:func:`play` is :func:`protocolscope.algorithms.rollout.rollout` (the engine training plays
+too) at execution: greedy actions (epsilon 0), no autograd, batch norm in eval mode, the
 held-out split by default.  It takes a :class:`~protocolscope.execution.policy.Policy` (a
 checkpoint's, or any actor's) and optionally an
 :class:`~protocolscope.execution.policy.Intervention` on what the agents hear, and a ``branch``
@@ -23,11 +23,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from protocolscope.algorithms.base import StepCompanion, word_codebook
+from protocolscope.algorithms import get_channel
+from protocolscope.algorithms.base import word_codebook
+from protocolscope.algorithms.rollout import Step, StepObserver, Trace, rollout
 from protocolscope.episodes import Episodes
 from protocolscope.errors import require
 from protocolscope.execution.policy import Intervention, Policy, as_policy
-from protocolscope.execution.rollout import Trace, rollout
 from protocolscope.games import make_game
 from protocolscope.games.base import Game, GameBatch
 from protocolscope.games.describe import describe_game, routing_from_heard
@@ -61,10 +62,43 @@ def receiving_agents(game: Game, batch: GameBatch, t: int) -> Tensor:
     return game.heard(batch, t).any(dim=-1)
 
 
+class Recorder(StepObserver):
+    """What an episode record holds, per step (:func:`record_episodes`): who heard whom
+    and the observations (before the game steps: its state may move on), then the
+    messages as the game says them, their raw values, the Q-values and what was received.
+    :attr:`records` holds them stacked once the rollout has finished."""
+
+    def __init__(self, game: Game) -> None:
+        self.game = game
+        self.cols: dict[str, list[Tensor]] = {
+            k: [] for k in ("heard", "observations", "messages", "messages_raw", "q_values",
+                            "received", "actions")}
+        self.records: dict[str, Tensor] = {}
+
+    def before_act(self, step: Step) -> None:
+        self.cols["heard"].append(self.game.heard(step.batch, step.t))
+        if self.game.obs_kind == "discrete":
+            self.cols["observations"].append(step.obs)
+
+    def after_step(self, step: Step) -> None:
+        discrete = step.sent.discrete
+        said = self.game.said(step.batch, step.t, discrete)
+        self.cols["messages"].append(said)
+        # a game that spoke for the agents: its words are the messages, before and after
+        self.cols["messages_raw"].append(step.sent.raw if said is discrete else said)
+        self.cols["q_values"].append(step.scores.detach())
+        self.cols["received"].append(step.incoming.detach())
+        self.cols["actions"].append(step.actions)
+
+    def finish(self) -> dict[str, Tensor]:
+        self.records = {k: torch.stack(v) for k, v in self.cols.items() if v}
+        return {}
+
+
 class _ReceiverProbe:
     """A game, unchanged, that remembers at each :meth:`receive` who receives and which
     episodes are still running (the rollout calls ``receive`` once per step, before its
-    channel hook and the step's companion)."""
+    channel hook and the step's observers)."""
 
     def __init__(self, game: Game) -> None:
         self._game = game
@@ -80,7 +114,7 @@ class _ReceiverProbe:
         return self._game.receive(batch, t, sent)
 
 
-class _Branches(StepCompanion):
+class _Branches(StepObserver):
     """Beside each factual step: the policy's scores with every value of ``values``
     heard by the receiving agents, from the same memory (:meth:`Policy.branch`).
 
@@ -92,13 +126,13 @@ class _Branches(StepCompanion):
         self.h: Any = None
         self.task: Tensor | None = None
 
-    def step(self, t: int, *, obs: Tensor, incoming: Tensor, prev_action: Tensor,
-             prev_message: Tensor | None, mask: Tensor, receive: Any, embed_once: bool,
-             send_kwargs: dict[str, Any]) -> None:
+    def before_act(self, step: Step) -> None:
+        t, obs, incoming, mask = step.t, step.obs, step.incoming, step.mask
+        prev_action, prev_message = step.prev_action, step.prev_message
         actor = self.policy.actor
         if self.h is None:
             self.h = actor.initial_state(obs.shape[0])
-        if embed_once and t == 0:
+        if step.embed_once and t == 0:
             self.task = actor.task_gates(obs)
         events = self.probe.receivers & self.probe.alive.unsqueeze(1)
         if events.any():
@@ -111,9 +145,6 @@ class _Branches(StepCompanion):
             self.callback(t, scores.reshape(k, *mask.shape), mask, events)
         _, _, self.h = actor(obs, incoming, prev_action, self.h, prev_message, self.task,
                              step=t)
-
-    def finish(self) -> dict[str, Tensor | None]:
-        return {}
 
 
 def play(
@@ -149,11 +180,14 @@ def play(
     if intervene is not None or branch is not None:
         probe = game = _ReceiverProbe(policy.game)
     hook = None if intervene is None else intervene.hook(lambda: probe.receivers)
-    companion = None
+    observers: list[StepObserver] = []
     if branch is not None:
         if branch_values is None:
             branch_values = word_codebook(policy.game.message_bits)
-        companion = _Branches(policy, branch_values, probe, branch)
+        observers.append(_Branches(policy, branch_values, probe, branch))
+    recorder = Recorder(game) if record else None
+    if recorder is not None:
+        observers.append(recorder)
     was_training = getattr(actor, "training", None) if eval_mode else None
     if was_training is not None:
         actor.eval()
@@ -163,9 +197,13 @@ def play(
         with torch.inference_mode(), on_device(device):
             gen: torch.Generator | list[torch.Generator] = (
                 generator(seed) if isinstance(seed, int) else [generator(s) for s in seed])
-            return rollout(actor, game, n_episodes, gen, method=policy.method, dru=policy.dru,
-                           epsilon=0.0, noisy_channel=noisy_channel, split=split,
-                           record=record, channel_hook=hook, companion=companion)
+            trace = rollout(actor, game, n_episodes, gen,
+                            channel=get_channel(policy.method, policy.game.message_bits),
+                            dru=policy.dru, noisy_channel=noisy_channel, observers=observers,
+                            split=split, channel_hook=hook)
+        if recorder is not None:
+            trace.records = recorder.records
+        return trace
     finally:
         if was_training is not None:
             actor.train(was_training)
@@ -276,6 +314,7 @@ def random_policy_reward(game: Game, n_episodes: int = 1000, seed: int = 0) -> f
     gen = torch.Generator().manual_seed(seed)
     policy = Policy(_RandomActor(game, gen), game, method="dial")
     with torch.inference_mode():
-        trace = rollout(policy.actor, game, n_episodes, gen, method="dial", dru=policy.dru,
-                        epsilon=0.0, noisy_channel=False, split="test")
+        trace = rollout(policy.actor, game, n_episodes, gen,
+                        channel=get_channel("dial", game.message_bits), dru=policy.dru,
+                        split="test")
     return float(trace.episode_reward.mean())

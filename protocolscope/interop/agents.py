@@ -8,7 +8,7 @@ observation, the discrete bits it receives, its legal actions, the step) and
 returns ``{"action": int, "message": bits}``.  It runs the checkpoint's C-Net on a
 batch of one agent row (:meth:`CNet.for_agent` and ``forward(agents=)``); batch
 norm is in eval mode, so that row computes what it computes inside the batched
-evaluator, and play is greedy exactly as in :func:`protocolscope.execution.rollout.rollout`
+evaluator, and play is greedy exactly as in :func:`protocolscope.algorithms.rollout.rollout`
 with ``epsilon=0`` and the discrete channel (:meth:`protocolscope.algorithms.Channel.greedy`).
 
 :func:`play_decentralised` drives the PettingZoo environment with these agents

@@ -23,7 +23,8 @@ from protocolscope.runs.checkpoint import load_checkpoint, read_checkpoint_file
 from protocolscope.runs.rundir import CHECKPOINT_FILE, METRICS_FIELDS, SNAPSHOT_DIR, read_curve
 
 _SNAPSHOT = re.compile(r"epoch(\d+)\.pt$")
-#: a run's ``metrics.csv`` by column (the one runs reader, :func:`protocolscope.runs.rundir.read_curve`)
+#: a run's ``metrics.csv`` by column (the one runs reader,
+#: :func:`protocolscope.runs.rundir.read_curve`)
 run_curve = read_curve
 
 

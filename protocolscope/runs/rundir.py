@@ -23,7 +23,6 @@ because deleting a lock file races with a process that has just opened it.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import json
 import math
@@ -37,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from protocolscope.config import TrainConfig
+from protocolscope.config import TrainConfig, config_fields
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.runs.storage import append_line, atomic_write_text, reason
 
@@ -317,7 +316,7 @@ RESUME_MAY_CHANGE = ("epochs", "compile")
 def changed_fields(saved: TrainConfig, config: TrainConfig) -> list[str]:
     """The config fields in which ``config`` differs from a saved run's, less
     :data:`RESUME_MAY_CHANGE`."""
-    changed = [f.name for f in dataclasses.fields(TrainConfig)
+    changed = [f.name for f in config_fields()
                if f.name not in RESUME_MAY_CHANGE
                and getattr(saved, f.name) != getattr(config, f.name)]
     if any(name in _GAME_FIELDS for name in changed) and saved.game == config.game:

@@ -11,7 +11,6 @@ directory, named by its grid values (or the spec's ``name`` template).  An optio
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import re
@@ -20,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from protocolscope.config import TrainConfig, format_value
+from protocolscope.config import TrainConfig, config_fields, format_value
 from protocolscope.errors import ProtocolscopeError, require
 
 if sys.version_info >= (3, 11):
@@ -31,9 +30,8 @@ else:  # pragma: no cover - Python 3.10
 SPEC_KEYS = ("name", "description", "base", "grid", "exclude", "include", "slurm")
 #: TrainConfig field -> its TOML type ("int", "float", "str", "bool" or "dict", a table
 #: such as ``game_params = {n_objects = 8}``; None is never given)
-FIELD_TYPES = {f.name: str(f.type).split(" | ")[0].split("[")[0]
-               for f in dataclasses.fields(TrainConfig)}
-FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+FIELD_TYPES = {f.name: str(f.type).split(" | ")[0].split("[")[0] for f in config_fields()}
+FIELD_DEFAULTS = {f.name: f.default for f in config_fields()}
 # ``preset`` is no field but a spec key: TrainConfig.from_dict applies it, fields win
 FIELD_TYPES["preset"], FIELD_DEFAULTS["preset"] = "str", None
 _UNSAFE = re.compile(r"[^A-Za-z0-9._,=+-]")

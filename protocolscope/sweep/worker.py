@@ -9,8 +9,9 @@ the run's files are (on a Ray node, in its scratch directory).
 from __future__ import annotations
 
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError
@@ -68,8 +69,9 @@ def _stopped_before(run: RunTask) -> RunResult | None:
     return _result(run, "stopped", signals.stopped_message(signum, "not started"))
 
 
-def run_one(run: RunTask) -> RunResult:
-    """Skip, resume or train one run of a sweep (never raises)."""
+def run_one(run: RunTask, callbacks: Sequence[Any] = ()) -> RunResult:
+    """Skip, resume or train one run of a sweep (never raises); ``callbacks`` go to
+    :func:`~protocolscope.training.loop.train`."""
     from protocolscope.training.loop import train
 
     out = Path(run.out)
@@ -83,7 +85,7 @@ def run_one(run: RunTask) -> RunResult:
         if action in ("skip", "fail"):
             return {"skip": "skipped", "fail": "failed"}[action], [error]
         train(config, out, resume=action == "resume", overwrite=action == "overwrite",
-              **_train_kwargs(run))
+              callbacks=callbacks, **_train_kwargs(run))
         (out / ERROR_FILE).unlink(missing_ok=True)
         return "done", [""]
 
@@ -91,7 +93,7 @@ def run_one(run: RunTask) -> RunResult:
     return _result(run, status, errors[0])
 
 
-def run_population(task: Task) -> list[RunResult]:
+def run_population(task: Task, callbacks: Sequence[Any] = ()) -> list[RunResult]:
     """Train the runs of ``task`` (one config, several seeds) as one population
     (docs/population.md); a result per member, as :func:`run_one` gives.
 
@@ -121,7 +123,7 @@ def run_population(task: Task) -> list[RunResult]:
         results = train_population(
             configs[0], [c.seed for c in configs], out_dirs=outs,
             resume=plans[0] == "resume", overwrite="overwrite" in plans,
-            **_train_kwargs(members[0]))
+            callbacks=callbacks, **_train_kwargs(members[0]))
         for out in outs:
             (out / ERROR_FILE).unlink(missing_ok=True)
         return "done", [r.extra.get("diverged", "") for r in results]
@@ -130,9 +132,10 @@ def run_population(task: Task) -> list[RunResult]:
     return [_result(m, status, e) for m, e in zip(members, errors, strict=True)]
 
 
-def run_task(task: Task) -> list[RunResult]:
-    """One task of a sweep: a population or a single run."""
-    return run_population(task) if task.is_population else [run_one(task.runs[0])]
+def run_task(task: Task, callbacks: Sequence[Any] = ()) -> list[RunResult]:
+    """One task of a sweep: a population or a single run (``callbacks``: training's)."""
+    return (run_population(task, callbacks) if task.is_population
+            else [run_one(task.runs[0], callbacks)])
 
 
 def _checkpoint_epoch(out: Path) -> int | None:

@@ -26,8 +26,8 @@ import shutil
 import torch
 from torch import Tensor
 
+from protocolscope.algorithms.rollout import reset_batch
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.execution.rollout import reset_batch
 from protocolscope.games.base import GameBatch
 from protocolscope.model.population import clip_per_member
 from protocolscope.streams import Generators, Tape, draw_plan

@@ -21,7 +21,6 @@ from torch import Tensor
 from protocolscope.algorithms import algorithm_class
 from protocolscope.config import TrainConfig
 from protocolscope.errors import require
-from protocolscope.execution.rollout import rollout
 from protocolscope.games import Game
 from protocolscope.games.base import GameBatch
 from protocolscope.model.network import build_network
@@ -127,12 +126,7 @@ class Learner:
         """One batch per run played and scored: (the loss to minimise, (S,) losses,
         (S,) mean episode rewards).  ``batch``: episodes already started (a compiled
         epoch, whose ``generators`` are :class:`~protocolscope.streams.Tape` s)."""
-        cfg, algo = self.config, self.algorithm
-        trace = rollout(self.net, self.game, cfg.batch_size, generators, method=algo,
-                        dru=self.dru, epsilon=self.epsilon,
-                        noisy_channel=True, explore=True,
-                        companion=algo.companion(self.net), batch=batch)
-        losses = algo.loss(trace, self.size)
+        losses, trace = self.algorithm.epoch_loss(self, generators, batch)
         # a diverged member leaves the loss: where() gives it an exact zero gradient
         total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
         rewards = trace.episode_reward.view(self.size, -1).mean(1)

@@ -1,4 +1,5 @@
-"""The training loop: CleanRL-style, one readable function (:func:`_train`).
+"""The training loop (:func:`_train`): epochs of the learner, evaluations, checkpoints,
+and the callbacks (:mod:`protocolscope.training.callbacks`) that do the rest.
 
 ``train(config, out_dir)`` trains and writes the run directory that
 :mod:`protocolscope.runs.rundir` defines (docs/rundir.md): ``config.json``, ``run.json``,
@@ -22,19 +23,20 @@ from typing import Any
 
 import torch
 
+from protocolscope.algorithms import get_channel
+from protocolscope.algorithms.rollout import rollout
 from protocolscope.config import TrainConfig
 from protocolscope.errors import ProtocolscopeError, require
-from protocolscope.execution.evaluate import evaluate_members
 from protocolscope.model.device import generator, on_device, resolve
 from protocolscope.runs import rundir
 from protocolscope.runs.checkpoint import Checkpoint, save_checkpoint
 from protocolscope.runs.rundir import (
-    METRICS_FIELDS,
     RunLock,
     member_dir,
     read_metrics,
 )
 from protocolscope.runs.storage import git_revision
+from protocolscope.training.callbacks import Callback, default_callbacks
 from protocolscope.training.learner import Learner
 from protocolscope.training.memory import check_memory
 from protocolscope.training.runoptions import RunOptions
@@ -48,9 +50,6 @@ VALID_SPLIT = "train"
 _clock = time.monotonic  # the checkpoint cadence's clock (a test may replace it)
 _stop = threading.Event()  # set by request_stop(), e.g. from a signal handler
 _active = [0]  # train() calls in progress in this process
-#: callables run after every checkpoint, once each member's checkpoint.pt is written (a
-#: Ray sweep ships the run's files home from there: protocolscope.sweep.run_task_remote)
-checkpoint_hooks: list[Callable[[], None]] = []
 
 
 class TrainingDiverged(ProtocolscopeError):
@@ -94,9 +93,13 @@ def train(
     overwrite: bool = False,
     quiet: bool = False,
     progress: bool | None = None,
+    callbacks: Sequence[Callback] = (),
     **options: Any,
 ) -> TrainResult:
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
+
+    ``callbacks`` (:class:`~protocolscope.training.callbacks.Callback`) run after the
+    built-in ones at every event of the loop.
 
     ``resume`` continues from ``out_dir``'s checkpoint, ``overwrite`` replaces what is
     there; ``progress`` shows a tqdm bar (default: only when stderr is a terminal and
@@ -109,7 +112,8 @@ def train(
     """
     outs = [Path(out_dir)] if out_dir is not None else [None]
     return _train_runs([config], outs, _run_options(options, "train"), resume=resume,
-                       overwrite=overwrite, quiet=quiet, progress=progress)[0]
+                       overwrite=overwrite, quiet=quiet, progress=progress,
+                       callbacks=callbacks)[0]
 
 
 def _run_options(options: dict[str, Any], caller: str) -> RunOptions:
@@ -129,6 +133,7 @@ def train_population(
     overwrite: bool = False,
     quiet: bool = False,
     progress: bool | None = None,
+    callbacks: Sequence[Callback] = (),
     **options: Any,
 ) -> list[TrainResult]:
     """Train ``config`` once per seed, as one population (docs/population.md).
@@ -154,12 +159,13 @@ def train_population(
     else:
         outs = [None] * len(seeds)
     return _train_runs(configs, outs, _run_options(options, "train_population"),
-                       resume=resume, overwrite=overwrite, quiet=quiet, progress=progress)
+                       resume=resume, overwrite=overwrite, quiet=quiet, progress=progress,
+                       callbacks=callbacks)
 
 
 def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: RunOptions, *,
-                resume: bool, overwrite: bool, quiet: bool,
-                progress: bool | None) -> list[TrainResult]:
+                resume: bool, overwrite: bool, quiet: bool, progress: bool | None,
+                callbacks: Sequence[Callback] = ()) -> list[TrainResult]:
     """Check the arguments, lock every run directory, then :func:`_train`."""
     for config in configs:
         config.validate()
@@ -169,8 +175,9 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
     require(has_out or not resume, "resume needs an output directory")
     require(has_out or not options.tensorboard, "tensorboard needs an output directory")
     require(has_out or not options.track_metrics, "--track-metrics needs an output directory")
-    tracker = _tracker(options)  # unknown metric names: before anything is written
-    summary_writer = rundir.summary_writer_class() if options.tensorboard else None
+    # unknown metric names, a missing TensorBoard: before anything is written
+    sinks = [*default_callbacks(options, has_out, quiet, progress, EVAL_SEED_OFFSET),
+             *callbacks]
     check_memory(configs[0], force=options.force, members=len(configs))  # before any write
     locks: list[RunLock] = []
     resumes = []
@@ -188,8 +195,7 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
         _active[0] += 1
         try:
             with on_device(device):  # every tensor of the runs is created there
-                return _train(configs, outs, resumes[0], options, summary_writer,
-                              quiet=quiet, progress=progress, tracker=tracker)
+                return _train(configs, outs, resumes[0], options, sinks)
         finally:
             _active[0] -= 1
     finally:
@@ -199,70 +205,73 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
 
 def _evaluate(learner: Any, game: Any, method: str, episodes: int, seeds: list[int],
               split: str) -> list[dict[str, Any]] | None:
-    """Greedy evaluation of every run (one record each) on ``split``; None for 0 episodes."""
+    """Greedy evaluation of every run on ``split`` (None for 0 episodes): member k plays
+    ``episodes`` episodes from generator ``seeds[k]`` through the DRU's execution channel,
+    in eval mode (batch norm on running statistics), the episodes that
+    :func:`protocolscope.evaluate` of its checkpoint plays."""
     if not episodes:
         return None
-    return evaluate_members(learner.net, game, method, learner.dru, episodes=episodes,
-                            seeds=seeds, split=split)
-
-
-def _improves(row: dict[str, float], best: dict[str, Any] | None) -> bool:
-    """Whether ``row``'s validation beats ``best`` (strictly: the first of equals stays)."""
-    return best is None or row["valid_normalised"] > best["valid_normalised"]
-
-
-
-def _tracker(options: RunOptions) -> Any:
-    """The :class:`~protocolscope.analysis.tracking.MetricTracker` of ``--track-metrics``
-    (None without it): the one place training calls analysis, as a callback."""
-    if not options.track_metrics:
-        return None
-    from protocolscope.analysis.tracking import MetricTracker, parse_names
-
-    names = parse_names(options.track_metrics)
-    require(not set(names) & set(METRICS_FIELDS),
-            f"--track-metrics: {', '.join(sorted(set(names) & set(METRICS_FIELDS)))} is a "
-            "column of metrics.csv already; register the metric under another name")
-    return MetricTracker(names, options.track_episodes)
+    net = learner.net
+    was_training = net.training
+    net.eval()
+    try:
+        with torch.inference_mode():
+            trace = rollout(net, game, episodes, [generator(s) for s in seeds],
+                            channel=get_channel(method, game.message_bits), dru=learner.dru,
+                            split=split)
+    finally:
+        net.train(was_training)
+    means = trace.episode_reward.view(len(seeds), episodes).mean(1).tolist()
+    oracle = game.oracle_reward()
+    return [{"mean_reward": m, "normalised_reward": m / oracle} for m in means]
 
 
 def _train(configs: list[TrainConfig], outs: list[Path | None], resume: bool,
-           options: RunOptions, summary_writer: Any, *, quiet: bool,
-           progress: bool | None, tracker: Any = None) -> list[TrainResult]:
+           options: RunOptions, callbacks: Sequence[Callback]) -> list[TrainResult]:
     """The loop of :func:`train` for S >= 1 runs of one config, once every ``out`` is
-    locked: an epoch of the algorithm, every ``eval_every`` epochs an evaluation that is
-    logged, and a checkpoint when one is due.  The run directories' files are
+    locked: an epoch of the algorithm, every ``eval_every`` epochs an evaluation that the
+    callbacks log, and a checkpoint when one is due.  The run directories' files are
     :mod:`protocolscope.runs.rundir`'s."""
     config = configs[0]
     torch.set_num_threads(config.threads)
     runs = _start(configs, outs, resume)
     every = max(1, math.ceil(options.checkpoint_every / config.eval_every)) * config.eval_every
-    bar = _progress_bar(config, len(configs), runs.epoch, quiet, progress)
-    writers = [rundir.open_summary_writer(summary_writer, out, runs.epoch + 1)
-               if summary_writer is not None else None for out in outs]
     t0, last_save, stopped_at = time.perf_counter(), _clock(), None
 
     def wall() -> float:
         return runs.wall_before + time.perf_counter() - t0
 
-    for epoch in range(runs.epoch, config.epochs):
-        runs.tally.add(*runs.learner.train_epoch(runs.gens, epoch))
-        done = epoch + 1
-        if done % config.eval_every == 0 or done == config.epochs:
-            rows = _evaluation(runs, done, wall)
-            if tracker is not None:
-                _track(runs, rows, tracker)
-            _log(runs, rows, writers, options.snapshot_every, bar)
-        overdue = _stop.is_set() or _clock() - last_save >= options.checkpoint_seconds
-        if outs[0] is not None and (done % every == 0 or done == config.epochs or overdue):
-            _checkpoint(runs, done, wall())
-            last_save = _clock()
-        if _stop.is_set():
-            stopped_at = done
-            break
-    for sink in [bar, *writers]:
-        if sink is not None:
-            sink.close()
+    started: list[Callback] = []
+    runs.done = runs.epoch
+    try:
+        for callback in callbacks:
+            callback.on_train_start(runs)
+            started.append(callback)
+        for epoch in range(runs.epoch, config.epochs):
+            runs.tally.add(*runs.learner.train_epoch(runs.gens, epoch))
+            done = runs.done = epoch + 1
+            for callback in callbacks:
+                callback.on_epoch_end(runs, done)
+            if done % config.eval_every == 0 or done == config.epochs:
+                rows = _evaluation(runs, done, wall)
+                for k, row in enumerate(rows):
+                    if row is not None:
+                        runs.histories[k].append(row)
+                for callback in callbacks:
+                    callback.on_evaluation(runs, rows)
+            finished = runs.stop_training or done == config.epochs
+            overdue = _stop.is_set() or _clock() - last_save >= options.checkpoint_seconds
+            if outs[0] is not None and (done % every == 0 or finished or overdue):
+                _checkpoint(runs, done, wall(), callbacks)
+                last_save = _clock()
+            if _stop.is_set():
+                stopped_at = done
+                break
+            if runs.stop_training:
+                break
+    finally:
+        for callback in started:
+            callback.on_train_end(runs)
     if stopped_at is not None:
         _stop.clear()
         raise TrainingStopped(f"training stopped on request at epoch {stopped_at}"
@@ -310,9 +319,10 @@ class _Tally:
 
 
 @dataclass
-class _Runs:
+class Runs:
     """The S >= 1 runs being trained: one :class:`Learner` and, per run, its generator,
-    run directory (or None), history, best validation and state."""
+    run directory (or None), history, best validation and state.  What every callback
+    gets; a callback sets :attr:`stop_training` to end the loop after this epoch."""
 
     configs: list[TrainConfig]
     outs: list[Path | None]
@@ -327,6 +337,8 @@ class _Runs:
     bests: list[dict[str, Any] | None] = field(default_factory=list)
     alive: list[bool] = field(default_factory=list)  # False: diverged, stopped
     diverged: list[str | None] = field(default_factory=list)
+    done: int = 0  # epochs trained so far
+    stop_training: bool = False
 
     def __post_init__(self) -> None:
         size = len(self.configs)
@@ -342,13 +354,13 @@ class _Runs:
         return self.learner.member(k)
 
 
-def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) -> _Runs:
+def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) -> Runs:
     """Every run's network and generator (restored from its checkpoint with ``resume``),
     and its run directory's files for this sitting."""
     config, size = configs[0], len(configs)
     game = config.make_game()
     learner = Learner(configs, game)  # seeds each member's initialisation
-    runs = _Runs(configs, outs, game, learner,
+    runs = Runs(configs, outs, game, learner,
                  [generator(c.seed) for c in configs])
     if config.init_from is not None and not resume:  # a resumed run has its own weights
         learner.start_from(config.init_from)
@@ -364,7 +376,7 @@ def _start(configs: list[TrainConfig], outs: list[Path | None], resume: bool) ->
     return runs
 
 
-def _restore(runs: _Runs) -> list[Any]:
+def _restore(runs: Runs) -> list[Any]:
     """Load every run's checkpoint (all at one epoch) into the learner and generators and
     its ``metrics.csv`` rows up to it; returns the checkpoints' ``partial`` sums."""
     datas = [rundir.resumable_checkpoint(out, cfg)
@@ -386,7 +398,7 @@ def _restore(runs: _Runs) -> list[Any]:
     return [d.get("partial") for d in datas]
 
 
-def _evaluation(runs: _Runs, done: int, wall: Callable[[], float]) -> list[dict | None]:
+def _evaluation(runs: Runs, done: int, wall: Callable[[], float]) -> list[dict | None]:
     """Every run's row of ``metrics.csv`` after epoch ``done`` (None for a stopped run):
     the means since the last row, the test and the validation evaluation.  A run whose
     loss is no longer finite is stopped first (raised when none is left)."""
@@ -411,7 +423,7 @@ def _evaluation(runs: _Runs, done: int, wall: Callable[[], float]) -> list[dict 
     return rows
 
 
-def _stop_diverged(runs: _Runs, mean_loss: list[float], done: int) -> None:
+def _stop_diverged(runs: Runs, mean_loss: list[float], done: int) -> None:
     """Stop every run whose mean loss is NaN or infinite; raise when none is left."""
     for k in range(runs.size):
         if runs.alive[k] and not math.isfinite(mean_loss[k]):
@@ -430,46 +442,9 @@ def _stop_diverged(runs: _Runs, mean_loss: list[float], done: int) -> None:
                                f"every member of the population diverged by epoch {done}")
 
 
-def _log(runs: _Runs, rows: list[dict | None], writers: list[Any], snapshot_every: int,
-         bar: Any) -> None:
-    """Each row into its history, ``metrics.csv`` and TensorBoard; ``best.pt`` where the
-    validation improved and a snapshot where one is due; the progress bar."""
-    for k, row in enumerate(rows):
-        if row is None:
-            continue
-        runs.histories[k].append(row)
-        out, net, epoch = runs.outs[k], runs.member(k)[0], row["epoch"]
-        if out is not None:
-            rundir.append_metrics(out, row)
-        if "valid_normalised" in row and _improves(row, runs.bests[k]):
-            runs.bests[k] = {key: row[key] for key in ("epoch", *rundir.OPTIONAL_METRICS)}
-            if out is not None:  # before the checkpoint that records it
-                save_checkpoint(out / rundir.BEST_FILE, runs.configs[k], net, epoch,
-                                wall_s=row["wall_s"], best=runs.bests[k])
-        if writers[k] is not None:
-            rundir.log_scalars(writers[k], row)
-        if out is not None and snapshot_every and epoch % snapshot_every == 0:
-            save_checkpoint(rundir.snapshot_path(out, epoch), runs.configs[k], net, epoch,
-                            wall_s=row["wall_s"])
-    if bar is not None:
-        first = next(row for row in rows if row is not None)
-        bar.update(first["epoch"] - bar.n)
-        bar.set_postfix(test=f"{first['test_normalised']:.3f}", loss=f"{first['loss']:.3g}")
-
-
-def _track(runs: _Runs, rows: list[dict | None], tracker: Any) -> None:
-    """Each live run's tracked metrics after this evaluation (its own episodes' seed), into
-    its row: ``metrics.csv`` keeps them in columns after the fixed ones."""
-    for k, row in enumerate(rows):
-        if row is None or runs.outs[k] is None:
-            continue
-        config = runs.configs[k]
-        row.update(tracker.measure(config, runs.learner.member_network(k), runs.game,
-                                   config.seed + EVAL_SEED_OFFSET))
-
-
-def _checkpoint(runs: _Runs, done: int, wall: float) -> None:
-    """Every live run's ``checkpoint.pt`` at epoch ``done``, then :data:`checkpoint_hooks`."""
+def _checkpoint(runs: Runs, done: int, wall: float, callbacks: Sequence[Callback]) -> None:
+    """Every live run's ``checkpoint.pt`` at epoch ``done``, then the callbacks'
+    :meth:`~protocolscope.training.callbacks.Callback.on_checkpoint`."""
     runs.wall = wall
     for k, out in enumerate(runs.outs):
         if out is None or not runs.alive[k]:
@@ -478,21 +453,8 @@ def _checkpoint(runs: _Runs, done: int, wall: float) -> None:
         save_checkpoint(out / rundir.CHECKPOINT_FILE, runs.configs[k], net, done,
                         target=extra.get("target"), optimizer=optimizer, generator=runs.gens[k],
                         wall_s=wall, partial=runs.tally.partial(k), best=runs.bests[k])
-    for hook in checkpoint_hooks:
-        hook()
-
-
-def _progress_bar(config: TrainConfig, size: int, start: int, quiet: bool,
-                  progress: bool | None) -> Any:
-    """A tqdm bar (default: only when stderr is a terminal and not ``quiet``), or None."""
-    show = (not quiet and sys.stderr.isatty()) if progress is None else progress
-    if not show:
-        return None
-    from tqdm import tqdm
-
-    what = f"{config.game}/{config.method}" + (f" x{size}" if size > 1 else "")
-    return tqdm(total=config.epochs, initial=start, desc=what, unit="ep",
-                dynamic_ncols=True, leave=False)
+    for callback in callbacks:
+        callback.on_checkpoint(runs, done)
 
 
 def _where(outs: list[Path | None], epoch: int) -> str:
@@ -503,14 +465,14 @@ def _where(outs: list[Path | None], epoch: int) -> str:
     return f"; {where} holds epoch {epoch}, continue with --resume"
 
 
-def _results(runs: _Runs) -> list[TrainResult]:
+def _results(runs: Runs) -> list[TrainResult]:
     """One :class:`TrainResult` per run, its network in eval mode."""
     meta = {"version": __version__, "git_revision": git_revision(), "wall_s": runs.wall}
     results = []
     for k, (config, out) in enumerate(zip(runs.configs, runs.outs, strict=True)):
         path = out / rundir.CHECKPOINT_FILE if out is not None else None
         checkpoint = Checkpoint(path=path or Path("<memory>"), config=config, game=runs.game,
-                                net=runs.member(k)[0].eval(), epoch=config.epochs,
+                                net=runs.member(k)[0].eval(), epoch=runs.done,
                                 meta=dict(meta))
         extra: dict[str, Any] = {"learner": runs.learner}
         if runs.diverged[k]:

@@ -155,7 +155,7 @@ class RunMailbox:
 
 class _Shipper:
     """Ships a task's run files to the mailbox, in one push for all the task's runs: right
-    after every checkpoint (:data:`protocolscope.training.loop.checkpoint_hooks`: every member's
+    after every checkpoint (a training callback's ``on_checkpoint``: every member's
     ``checkpoint.pt`` is then written, so a population's members travel at one epoch),
     the other files that changed every ``interval`` seconds on a thread, and at the end
     whatever changed with the list of all files."""
@@ -247,7 +247,11 @@ def run_task_remote(task: Task, mailbox: Any, sync_seconds: float) -> list[RunRe
 
     import ray
 
-    from protocolscope.training.loop import checkpoint_hooks
+    from protocolscope.training.callbacks import Callback
+
+    class ShipCheckpoints(Callback):
+        def on_checkpoint(self, run: Any, epoch: int) -> None:
+            shipper.after_checkpoint()
 
     root = Path(os.environ.get(SCRATCH_ENV) or _temp_dir()) / f"protocolscope-{task.runs[0].key}"
     try:
@@ -269,11 +273,9 @@ def run_task_remote(task: Task, mailbox: Any, sync_seconds: float) -> list[RunRe
         shipped.append((run.name, attempt, local))
     shipper = _Shipper(mailbox, shipped, sync_seconds)
     shipper.start()
-    checkpoint_hooks.append(shipper.after_checkpoint)
     try:
-        results = run_task(Task(runs=tuple(local_runs)))
+        results = run_task(Task(runs=tuple(local_runs)), callbacks=[ShipCheckpoints()])
     finally:
-        checkpoint_hooks.remove(shipper.after_checkpoint)
         shipper.stop()
     shipper.ship(checkpoints=True, final=True)
     for name, _, local in shipped:
