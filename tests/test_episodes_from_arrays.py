@@ -45,9 +45,6 @@ def test_builtin_routing_matches_the_game_engine(name):
         rewards=np.zeros((e, t), dtype=np.float32), alive=np.ones((e, t), dtype=bool),
         state=_record_state(game, batch))
     assert np.array_equal(episodes.received_from, _probe_routing(game, batch))
-    # the generic used-message mask agrees with the game-specific one
-    with pytest.warns(DeprecationWarning, match="heard_messages"):
-        assert np.array_equal(episodes.used_messages(), episodes.heard_messages())
 
 
 def test_switch_features_from_the_hidden_state():

@@ -22,9 +22,11 @@ import protocolscope.training.memory as memory
 from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
+from protocolscope.runs import rundir
 from protocolscope.runs.rundir import LOCK_FILE, RunDirHeld
 from protocolscope.training.learner import Learner
-from protocolscope.training.loop import TrainingStopped, read_metrics, request_stop
+from protocolscope.runs.rundir import read_metrics
+from protocolscope.training.loop import TrainingStopped, request_stop
 
 TINY = TrainConfig(game="parity", hidden=8, epochs=30, eval_every=10, eval_episodes=20)
 TINY_ARGS = ["parity", "--hidden", "8", "--epochs", "30", "--eval-every", "10",
@@ -200,8 +202,8 @@ def test_a_lock_file_of_a_dead_process_is_taken_over(tmp_path):
     train(TINY, out, quiet=True)
     assert json.loads((out / LOCK_FILE).read_text())["pid"] == os.getpid()
     with pytest.raises(RunDirHeld):  # while held, even this process cannot take it twice
-        with train_module.lock_run_dir(out):
-            train_module.lock_run_dir(out)
+        with rundir.lock_run_dir(out):
+            rundir.lock_run_dir(out)
 
 
 @posix_only
@@ -453,7 +455,7 @@ def test_a_stop_signal_checkpoints_the_current_epoch_and_the_resume_is_exact(
     assert [r["epoch"] for r in read_metrics(out / "metrics.csv")] == [10]
     assert len(calls) == 13  # no epoch after it
     assert signal.getsignal(signum) is before  # the handler is put back
-    with train_module.lock_run_dir(out):  # the lock was given back
+    with rundir.lock_run_dir(out):  # the lock was given back
         pass
     monkeypatch.setattr(Learner, "train_epoch", real)
     assert main(["train", *TINY_ARGS, "--out", str(out), "--resume"]) == 0
@@ -574,7 +576,7 @@ def test_a_stopping_sweep_worker_outlives_its_driver_dying_until_it_has_checkpoi
     code = (
         "import os, signal, sys, time\n"
         "import protocolscope.training.loop\n"
-        "from protocolscope import signals\n"
+        "from protocolscope.training import signals\n"
         "train = sys.modules['protocolscope.training.loop']  # the module, not the function\n"
         "train._active[0] = 1  # as inside train()\n"
         "signals.install(idle='exit', grace_s=1e6)\n"

@@ -303,3 +303,12 @@ print(heavy)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_no_deprecated_alias_is_left() -> None:
+    """0.2.0 removed every deprecated name (CHANGELOG.md): nothing in the package warns of
+    a move or keeps a table of moved names."""
+    for path in PACKAGE.rglob("*.py"):
+        text = path.read_text()
+        for marker in ("DeprecationWarning", "moved_names", "MOVED = ", "importable from here"):
+            assert marker not in text, f"{path.relative_to(PACKAGE)}: {marker}"

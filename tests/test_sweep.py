@@ -37,7 +37,8 @@ SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.
            "learning_rules.toml": 48, "mpe_speaker_listener.toml": 9, "mpe_reference.toml": 9,
            "mpe_speaker_listener_scripted.toml": 3, "mpe_speaker_listener_b16.toml": 6,
            "mpe_speaker_listener_scripted_b16.toml": 3,
-           "fig4_target_compiled.toml": 18, "fig4_differences.toml": 24}
+           "fig4_target_compiled.toml": 18, "fig4_differences.toml": 24,
+           "fig4_colourdigit_8seeds.toml": 48, "switch5.toml": 6}
 
 
 def _summary(path):

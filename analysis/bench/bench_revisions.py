@@ -37,7 +37,10 @@ OUTPUTS = ()  # the figures go to stdout
 SNIPPET = r"""
 import dataclasses, sys, time, torch
 from protocolscope.config import TrainConfig
-from protocolscope.training.learner import Learner
+try:  # 0.2.0's layout, then 0.1.0's
+    from protocolscope.training.learner import Learner
+except ImportError:
+    from protocolscope.learner import Learner
 members, epochs = int(sys.argv[1]), int(sys.argv[2])
 torch.set_num_threads(1)
 cfg = TrainConfig(game="switch", method="dial", n_agents=3)
@@ -46,8 +49,8 @@ if members == 1:
     torch.manual_seed(0)
     learner, gens = Learner(cfg, game), torch.Generator().manual_seed(0)
 else:
-    try:
-        from protocolscope.model.population import PopulationLearner as Many
+    try:  # a revision older than the one learner for any number of runs
+        from protocolscope.population import PopulationLearner as Many
     except ImportError:
         Many = Learner
     configs = [dataclasses.replace(cfg, seed=k) for k in range(members)]
@@ -89,7 +92,10 @@ def _learner(package: str, members: int):
     import torch
 
     config = importlib.import_module(f"{package}.config")
-    learner_mod = importlib.import_module(f"{package}.learner")
+    try:  # 0.2.0's layout, then 0.1.0's
+        learner_mod = importlib.import_module(f"{package}.training.learner")
+    except ImportError:
+        learner_mod = importlib.import_module(f"{package}.learner")
     cfg = config.TrainConfig(game="switch", method="dial", n_agents=3)
     game = cfg.make_game()
     if members == 1:

@@ -98,7 +98,8 @@ def _play(net, target, ckpt, episodes: int, seed: int, flip_at: int | None):
 
     with torch.inference_mode():
         channel = get_channel(cfg.method, ckpt.game.message_bits)
-        observer = TargetStep(target, channel, own_messages=False, message_q=False)
+        observer = TargetStep(target, channel, own_messages=False,
+                              message_q=cfg.method == "rial")
         trace = rollout(net, ckpt.game, episodes, generator(seed), channel=channel,
                         dru=cfg.make_dru("discrete"), observers=[observer], split="train",
                         channel_hook=hook)
@@ -116,12 +117,13 @@ def measure(name: str, episodes: int, seed: int = 0) -> list[dict]:
         for t in range(1, ckpt.game.n_steps):
             flipped = _play(net, target, ckpt, episodes, seed, t)
             row = {"checkpoint": name, "target": kind, "t": t,
-                   "q": float(base.target_max[t].abs().mean()),
-                   "dq": float((flipped.target_max[t] - base.target_max[t]).abs().mean())}
-            if base.qm_target_max is not None:
-                row["qm"] = float(base.qm_target_max[t].abs().mean())
-                row["dqm"] = float((flipped.qm_target_max[t]
-                                    - base.qm_target_max[t]).abs().mean())
+                   "q": float(base.extras["target_max"][t].abs().mean()),
+                   "dq": float((flipped.extras["target_max"][t]
+                                - base.extras["target_max"][t]).abs().mean())}
+            if "qm_target_max" in base.extras:
+                qm, qm_flipped = base.extras["qm_target_max"], flipped.extras["qm_target_max"]
+                row["qm"] = float(qm[t].abs().mean())
+                row["dqm"] = float((qm_flipped[t] - qm[t]).abs().mean())
             rows.append(row)
     return rows
 

@@ -1,9 +1,9 @@
 """Training callbacks: what the loop does at its events, beside training itself.
 
-:func:`protocolscope.training.loop.train` calls every callback's hooks in order, the
-built-in ones first (:func:`default_callbacks`: the metric tracker, ``metrics.csv``,
-``best.pt``, snapshots, TensorBoard, the progress bar), then those the caller passes
-(``train(..., callbacks=[...])``).  docs/learners.md, "Callbacks", has an example.
+:func:`protocolscope.training.loop.train` calls every callback's hooks in the order of
+:func:`default_callbacks`: the metric tracker, then those the caller passes
+(``train(..., callbacks=[...])``), then ``metrics.csv``, ``best.pt``, snapshots,
+TensorBoard and the progress bar.  docs/learners.md, "Callbacks", has an example.
 
 ``run`` is the loop's :class:`~protocolscope.training.loop.Runs`: the S >= 1 runs of one
 configuration (``run.configs``, ``run.outs``, ``run.game``, ``run.learner``,
@@ -15,6 +15,7 @@ normally (``--resume`` continues from there).
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from typing import Any
 
 from protocolscope.errors import require
@@ -156,14 +157,16 @@ class ProgressBar(Callback):
 
 
 def default_callbacks(options: RunOptions, has_out: bool, quiet: bool, progress: bool | None,
-                      eval_seed_offset: int) -> list[Callback]:
-    """The built-in callbacks that ``options`` ask for, in the order they run (the tracker
-    first, measuring on the test episodes of seed + ``eval_seed_offset``: its columns go
-    into the row that ``metrics.csv`` gets)."""
+                      eval_seed_offset: int, user: Sequence[Callback] = ()) -> list[Callback]:
+    """Every callback of a run, in the order they run: those that measure first (the
+    metric tracker, on the test episodes of seed + ``eval_seed_offset``, then the
+    caller's ``user`` callbacks), so that the columns they add go into the row that
+    ``metrics.csv`` gets; then those that write what ``options`` ask for."""
     callbacks: list[Callback] = []
     if options.track_metrics:
         callbacks.append(MetricTracker(options.track_metrics, options.track_episodes,
                                        eval_seed_offset))
+    callbacks.extend(user)
     if has_out:
         callbacks.append(MetricsFile())
     callbacks.append(BestCheckpoint())

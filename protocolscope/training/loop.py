@@ -98,8 +98,9 @@ def train(
 ) -> TrainResult:
     """Train ``config``; with ``out_dir`` write the run's files there (module docstring).
 
-    ``callbacks`` (:class:`~protocolscope.training.callbacks.Callback`) run after the
-    built-in ones at every event of the loop.
+    ``callbacks`` (:class:`~protocolscope.training.callbacks.Callback`) run at every event
+    of the loop, before the built-in ones that write files (so a column they add to a
+    row reaches ``metrics.csv``).
 
     ``resume`` continues from ``out_dir``'s checkpoint, ``overwrite`` replaces what is
     there; ``progress`` shows a tqdm bar (default: only when stderr is a terminal and
@@ -176,8 +177,7 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
     require(has_out or not options.tensorboard, "tensorboard needs an output directory")
     require(has_out or not options.track_metrics, "--track-metrics needs an output directory")
     # unknown metric names, a missing TensorBoard: before anything is written
-    sinks = [*default_callbacks(options, has_out, quiet, progress, EVAL_SEED_OFFSET),
-             *callbacks]
+    sinks = default_callbacks(options, has_out, quiet, progress, EVAL_SEED_OFFSET, callbacks)
     check_memory(configs[0], force=options.force, members=len(configs))  # before any write
     locks: list[RunLock] = []
     resumes = []
