@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from sklearn.mixture import GaussianMixture
 
 from protocolscope.analysis.readable import Readable
 from protocolscope.episodes import Episodes
@@ -90,6 +89,9 @@ def bimodality(
         x = np.random.default_rng(seed).choice(x, _MAX_FIT_VALUES, replace=False)
     spread = float(x.std())
     z = (x - x.mean()) / spread  # fit in standard units: reg_covar is then relative
+    # scikit-learn on first use: it is 1.07 of the 1.21 s that importing the analyses took
+    from sklearn.mixture import GaussianMixture
+
     gmm = GaussianMixture(n_components=2, n_init=3, random_state=seed, reg_covar=1e-6)
     gmm.fit(z[:, None])
     if float(gmm.weights_.min()) < min_weight:
