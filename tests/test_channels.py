@@ -29,7 +29,7 @@ def test_names_widths_and_inputs():
     assert [m.message_outputs for m in (dial, rial, nocomm)] == [BITS, 2**BITS, 0]
     assert [m.listens for m in (dial, rial, nocomm)] == [True, True, False]
     assert [m.own_message_input for m in (dial, rial, nocomm)] == [False, True, False]
-    assert [m.differentiable for m in (dial, rial, nocomm)] == [True, False, False]
+    assert [m.changes_at_execution for m in (dial, rial, nocomm)] == [True, False, False]
     assert dial.initial_message_input(B, N) is None
     assert nocomm.initial_message_input(B, N) is None
     first = rial.initial_message_input(B, N)

@@ -23,9 +23,8 @@ from protocolscope import TrainConfig, load_checkpoint, train
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.runs import rundir
-from protocolscope.runs.rundir import LOCK_FILE, RunDirHeld
+from protocolscope.runs.rundir import LOCK_FILE, RunDirHeld, read_metrics
 from protocolscope.training.learner import Learner
-from protocolscope.runs.rundir import read_metrics
 from protocolscope.training.loop import TrainingStopped, request_stop
 
 TINY = TrainConfig(game="parity", hidden=8, epochs=30, eval_every=10, eval_episodes=20)

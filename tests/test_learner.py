@@ -166,7 +166,7 @@ def test_target_network_frozen_between_resets():
     assert all(torch.equal(before[k], after[k]) for k in before if "running" not in k
                and "num_batches" not in k)
     assert not torch.equal(learner.net.gru1.w_hh, learner.target.gru1.w_hh)
-    learner.sync_target()
+    learner.algorithm.sync_target(learner.net)
     assert torch.equal(learner.net.gru1.w_hh, learner.target.gru1.w_hh)
 
 

@@ -145,7 +145,7 @@ def test_population_members_match_single_runs_with_the_original_network():
         losses = []
         for epoch in range(3):
             if epoch == 2:
-                learner.sync_target()
+                learner.algorithm.sync_target(learner.net)
             losses.append(float(learner.train_epoch(gen)[0]))
         singles.append(losses)
     configs = [dataclasses.replace(cfg, seed=s) for s in (0, 1)]
@@ -154,7 +154,7 @@ def test_population_members_match_single_runs_with_the_original_network():
     pops = [[], []]
     for epoch in range(3):
         if epoch == 2:
-            pop.sync_target()
+            pop.algorithm.sync_target(pop.net)
         losses, _ = pop.train_epoch(gens)
         for k in range(2):
             pops[k].append(float(losses[k]))

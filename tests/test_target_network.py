@@ -33,7 +33,7 @@ def test_initial_target_stays_in_eval_mode_on_the_initial_statistics():
     gen = torch.Generator().manual_seed(0)
     for _ in range(3):
         learner.train_epoch(gen)
-    learner.sync_target()
+    learner.algorithm.sync_target(learner.net)
     learner.train_epoch(gen)
     assert not learner.target.training
     moved = _buffers(learner.net)
@@ -53,7 +53,7 @@ def test_initial_sync_copies_parameters_only_and_batch_sync_copies_everything():
         learner = _learner(_cfg(target_bn=target_bn))
         gen = torch.Generator().manual_seed(1)
         learner.train_epoch(gen)
-        learner.sync_target()
+        learner.algorithm.sync_target(learner.net)
         for p_t, p in zip(learner.target.parameters(), learner.net.parameters(), strict=True):
             assert torch.equal(p_t, p)
         same = [torch.equal(a, b) for a, b in zip(_buffers(learner.target).values(),
@@ -108,7 +108,7 @@ def test_population_members_match_single_runs_with_the_initial_target():
         singles.append([])
         for epoch in range(4):
             if epoch and epoch % 2 == 0:
-                learner.sync_target()
+                learner.algorithm.sync_target(learner.net)
             singles[-1].append(float(learner.train_epoch(gen)[0]))
     configs = [TrainConfig(**{**cfg.to_dict(), "seed": s}) for s in (0, 1)]
     pop = Learner(configs, configs[0].make_game())
@@ -116,7 +116,7 @@ def test_population_members_match_single_runs_with_the_initial_target():
     pops = [[], []]
     for epoch in range(4):
         if epoch and epoch % 2 == 0:
-            pop.sync_target()
+            pop.algorithm.sync_target(pop.net)
         losses, _ = pop.train_epoch(gens)
         for k in range(2):
             pops[k].append(float(losses[k]))

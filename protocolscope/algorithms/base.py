@@ -103,9 +103,10 @@ class Channel:
     listens: ClassVar[bool] = True
     #: the C-Net reads its own previous message (an index; row ``2**bits`` = "none yet")
     own_message_input: ClassVar[bool] = False
-    #: the receivers get a real-valued function of the message output in training, and
-    #: something else (its thresholded bits) at execution
-    differentiable: ClassVar[bool] = False
+    #: the receivers get a real value in training (DIAL's logistic of the noisy message)
+    #: and its thresholded bits at execution, so batch norm statistics of training may not
+    #: fit execution (recalibration); a word channel sends the same kind of word in both
+    changes_at_execution: ClassVar[bool] = False
     #: the message head scores 2**bits words (one output per word, not per bit)
     per_word: ClassVar[bool] = False
     #: the receivers' errors reach the sender through :meth:`deliver` (DIAL, Gumbel)

@@ -37,7 +37,7 @@ class DRUChannel(Channel):
     """``message_bits`` real values through the DRU."""
 
     name: ClassVar[str] = "dial"
-    differentiable: ClassVar[bool] = True
+    changes_at_execution: ClassVar[bool] = True
     gradient_crosses: ClassVar[bool] = True
 
     def send(self, m: Tensor, *, dru: DRU, epsilon: float, noisy_channel: bool,

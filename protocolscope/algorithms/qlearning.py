@@ -95,7 +95,7 @@ def make_target(net: torch.nn.Module, target_bn: str) -> torch.nn.Module:
     lagged copy of the same function.  ``"initial"`` (the original code, comm.lua):
     it stays in evaluation mode with every batch norm's running statistics at their
     initial values (mean 0, variance 1), so each batch norm is the fixed affine map
-    ``gamma * x / sqrt(1 + eps) + beta``; :func:`sync_target` copies parameters only.
+    ``gamma * x / sqrt(1 + eps) + beta``; :func:`copy_to_target` copies parameters only.
     """
     target = copy.deepcopy(net)
     target.requires_grad_(False)
@@ -114,7 +114,7 @@ def target_mode(target: torch.nn.Module, target_bn: str) -> None:
     target.train(target_bn == "batch")
 
 
-def sync_target(target: torch.nn.Module, net: torch.nn.Module, target_bn: str) -> None:
+def copy_to_target(target: torch.nn.Module, net: torch.nn.Module, target_bn: str) -> None:
     """theta^- <- theta.  ``"batch"``: parameters and batch norm buffers (the whole
     state).  ``"initial"``: parameters only, as ``params_target:copy(params)`` of the
     flattened ``getParameters()`` vector in comm.lua, which holds no buffers."""
@@ -188,8 +188,8 @@ class QLearning(Algorithm):
             self.sync_target(net)
 
     def sync_target(self, net: torch.nn.Module) -> None:
-        """theta^- <- theta now (:func:`sync_target`)."""
-        sync_target(self.target, net, self.config.target_bn)
+        """theta^- <- theta now (:func:`copy_to_target`)."""
+        copy_to_target(self.target, net, self.config.target_bn)
 
     def target_step(self, channel: Any, message_q: bool = False) -> TargetStep:
         """The target network, in its epoch's mode, as an observer of this epoch's

@@ -106,7 +106,7 @@ def recalibrate_message_norm(
     require(net.spec.bn_eval == "running",
             "recalibrate re-estimates running statistics, which bn_eval='batch' never uses")
     calibrated = copy.deepcopy(net).eval()
-    if not get_channel(method, game.message_bits).differentiable:
+    if not get_channel(method, game.message_bits).changes_at_execution:
         return calibrated
     norm = calibrated.msg_bn
     norm.train()  # batch statistics, and running statistics := those (momentum 1)

@@ -123,7 +123,7 @@ def analyze_checkpoint(
     metrics["evaluation"] = evaluate(checkpoint, episodes=n_episodes, seed=seed)
     metrics["checkpoint"] = {"path": str(checkpoint.path), "epoch": checkpoint.epoch,
                              "config": cfg.to_dict(), **checkpoint.meta}
-    if method.differentiable and metrics["mutual_information"] is not None:  # heard ones
+    if method.changes_at_execution and metrics["mutual_information"] is not None:  # heard ones
         hist = activation_histogram(episodes)
         metrics["activations"] = {"bimodality": bimodality(hist.values),
                                   "n": int(len(hist.values))}

@@ -323,7 +323,7 @@ def channel_section(episodes: Episodes, sigma: float | None, method: str | None)
     parts = []
     # a record of another trainer may name a method of its own, with no DRU known of it
     dru = (method is not None and method in ALGORITHMS
-           and get_channel(method, episodes.message_length).differentiable)
+           and get_channel(method, episodes.message_length).changes_at_execution)
     if dru and sigma is not None and sigma > 0:
         from protocolscope.analysis.channel import plot_dru_density
 

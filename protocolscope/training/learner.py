@@ -132,10 +132,6 @@ class Learner:
         rewards = trace.episode_reward.view(self.size, -1).mean(1)
         return total, losses, rewards
 
-    def sync_target(self) -> None:
-        """theta^- <- theta for every run now (Q-learning algorithms)."""
-        self.algorithm.sync_target(self.net)
-
     def start_from(self, path: str | Path) -> None:
         """Every run's network <- the weights of the checkpoint at ``path`` (``init_from``;
         a population's directory: each run its member of the same seed), its target
@@ -146,7 +142,7 @@ class Learner:
         weights = [initial_weights(init_checkpoint(path, c.seed), c, self.game)
                    for c in self.configs]
         load_member_states(self.net, [{"model": w} for w in weights], "model")
-        self.sync_target()
+        self.algorithm.sync_target(self.net)
 
     # -------------------------------------------------------------- checkpoints
     def member_network(self, k: int) -> Any:
