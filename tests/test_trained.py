@@ -39,3 +39,15 @@ def test_checkpoint_reproduces_its_final_evaluation(path):
     kinds = {seg.get("cpu") for seg in segments(read_record(path.parent))}
     tolerance = dict(abs=1e-6) if kinds == {cpu_kind()} else dict(rel=1e-3, abs=1e-6)
     assert result["mean_reward"] == pytest.approx(float(last["test_reward"]), **tolerance)
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=[p.parent.name for p in CHECKPOINTS])
+def test_a_shipped_run_names_its_inputs_inside_the_repository(path):
+    """A run started from another (``init_from``) names it by a path of this repository,
+    in its config.json and in its checkpoint, so a user can follow it."""
+    import json
+
+    saved = json.loads((path.parent / "config.json").read_text()).get("init_from")
+    assert load_checkpoint(path).config.init_from == saved
+    if saved is not None:
+        assert not Path(saved).is_absolute() and (TRAINED.parent / saved).is_file(), saved
