@@ -534,6 +534,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_crossplay(args: argparse.Namespace) -> int:
+    """Can the agents of two runs play together? Every ordered pair, raw and relabelled."""
+    from protocolscope.reports.crossplay import crossplay_runs
+    from protocolscope.runs.storage import atomic_save_figure
+
+    if args.plot:  # before the minutes of playing
+        check_output(args.plot, args.overwrite)
+    result = crossplay_runs(args.runs, n_episodes=args.episodes, seed=args.seed,
+                            compatible=args.compatible)
+    print(result.to_text())
+    if args.plot:
+        atomic_save_figure(result.plot(), args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train Switch n=3 with DIAL, then print and draw its protocol."""
     from protocolscope.reports.analyze import analyze_checkpoint
@@ -714,6 +732,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="kappa from which two protocols count as the same")
     p.add_argument("--json", action="store_true", help="also print every comparison as JSON")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("crossplay", help="the senders of each run with the receivers of each "
+                                         "other, raw and after relabelling the words")
+    p.add_argument("runs", nargs="+", metavar="RUN", type=PathArg("input", "run"),
+                   help="run directories, population or sweep directories (every run in "
+                        "them) or checkpoints, of one game")
+    p.add_argument("--episodes", type=int, default=1000,
+                   help="greedy held-out episodes every pair plays")
+    p.add_argument("--seed", type=seed_value, default=0)
+    p.add_argument("--compatible", type=float, default=0.9,
+                   help="the fraction of self-play that relabelled cross-play must reach "
+                        "both ways for two runs to count as compatible")
+    p.add_argument("--plot", metavar="FILE.png", type=PathArg("output", "file"),
+                   help="also draw both matrices as heatmaps")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
+    p.add_argument("--json", action="store_true", help="also print the result as JSON")
+    p.set_defaults(func=cmd_crossplay)
 
     p = sub.add_parser("timeline", help="when a run's protocol formed and whether it stayed "
                                         "(its --snapshot-every snapshots)")

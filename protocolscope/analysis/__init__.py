@@ -2,7 +2,7 @@
 (:mod:`protocolscope.episodes`) and of policies played through :mod:`protocolscope.execution.play`.
 What reads run directories and checkpoints is one layer up, in :mod:`protocolscope.reports`.
 
-The analyses that play a policy (:mod:`.causal`, :mod:`.switch_tree`) load on first use of
+The analyses that play a policy (:mod:`.causal`, :mod:`.switch_tree`, :mod:`.crossplay`) load on first use of
 one of their names: importing this package, or reading a record, loads no model, algorithm
 or training module (tests/test_import_graph.py).
 """
@@ -180,6 +180,8 @@ __all__ = [
 
 #: the names of the analyses that play a policy, and their modules (loaded on first use)
 _PLAYING = {
+    "CrossPlay": "protocolscope.analysis.crossplay",
+    "cross_play": "protocolscope.analysis.crossplay",
     "CausalInfluence": "protocolscope.analysis.causal",
     "MessageAblation": "protocolscope.analysis.causal",
     "causal_influence": "protocolscope.analysis.causal",
