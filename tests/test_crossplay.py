@@ -88,6 +88,9 @@ def test_runs_of_different_games_or_message_heads_are_refused():
         cross_play([dial, ps.load_checkpoint(TRAINED / "switch4_dial" / "checkpoint.pt")])
     with pytest.raises(ProtocolscopeError, match="message heads of one width"):
         cross_play([dial, ps.load_checkpoint(TRAINED / "switch3_rial" / "checkpoint.pt")])
+    with pytest.raises(ProtocolscopeError, match="reads its own previous word"):
+        cross_play([ps.load_checkpoint(TRAINED / f"switch3_{m}" / "checkpoint.pt")
+                    for m in ("rial", "gumbel")])
 
 
 def test_the_command_prints_the_matrices_and_refuses_bad_input(tmp_path, capsys):
@@ -103,3 +106,10 @@ def test_the_command_prints_the_matrices_and_refuses_bad_input(tmp_path, capsys)
     err = capsys.readouterr().err
     assert err.startswith("protocolscope: error: cross-play needs runs of one game")
     assert err.count("\n") == 1
+
+
+def test_word_channels_with_a_value_head_cross_play_with_those_without():
+    gumbel, pg = (ps.load_checkpoint(TRAINED / f"switch3_{m}" / "checkpoint.pt")
+                  for m in ("gumbel", "pg"))  # pg's C-Net has a value output after the words
+    result = cross_play([gumbel, pg], n_episodes=100)
+    assert result.raw.shape == (2, 2) and 0 <= result.raw.min() <= result.raw.max() <= 1.2

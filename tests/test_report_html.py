@@ -66,7 +66,8 @@ def _check_page(page: str) -> list[bytes]:
     ("record", "lewis.npz", {"Record", "Learning curve", "Protocol", "Metrics", "Channel"}),
     ("run", "run", {"Run", "Learning curve", "Protocol", "Metrics", "Channel",
                     "Protocol over training"}),
-    ("sweep", "sweep", {"Learning curves", "Runs and their protocols", "Protocols"}),
+    ("sweep", "sweep", {"Learning curves", "Runs and their protocols", "Protocols",
+                        "Cross-play"}),
 ])
 def test_report_of_each_kind(inputs, kind, where, sections):
     assert report_kind(inputs / where) == kind
@@ -82,6 +83,7 @@ def test_report_of_each_kind(inputs, kind, where, sections):
     if kind == "sweep":
         assert "rial_s0" in report.html and "rial_s1" in report.html
         assert "protocol(s)" in report.html
+        assert 'alt="parity cross-play"' in report.html  # the heatmaps of the runs' game
 
 
 def test_analyze_links_to_its_report(inputs, capsys):

@@ -2,9 +2,9 @@
 (:mod:`protocolscope.episodes`) and of policies played through :mod:`protocolscope.execution.play`.
 What reads run directories and checkpoints is one layer up, in :mod:`protocolscope.reports`.
 
-The analyses that play a policy (:mod:`.causal`, :mod:`.switch_tree`, :mod:`.crossplay`) load on first use of
-one of their names: importing this package, or reading a record, loads no model, algorithm
-or training module (tests/test_import_graph.py).
+The analyses that play a policy (:mod:`.causal`, :mod:`.switch_tree`, :mod:`.crossplay`)
+load on first use of one of their names: importing this package, or reading a record,
+loads no model, algorithm or training module (tests/test_import_graph.py).
 """
 
 import importlib

@@ -162,12 +162,15 @@ def _words_to_bits(words: Tensor, n_bits: int) -> Tensor:
 
 class _Mixed:
     """Two actors in one episode: the agents of ``mask`` (n,) play with ``first``'s
-    outputs, the others with ``second``'s; each actor keeps its own memory."""
+    outputs, the others with ``second``'s; each actor keeps its own memory.  Outputs after
+    the message head (a policy-gradient run's value) are dropped: nothing plays them."""
 
     def __init__(self, first: Any, second: Any, mask: Tensor) -> None:
         self.first = first.stepper() if hasattr(first, "stepper") else first
         self.second = second.stepper() if hasattr(second, "stepper") else second
         self.mask = mask
+        self.keep = [getattr(getattr(a, "spec", None), "message_outputs", None)
+                     for a in (first, second)]
 
     def task_gates(self, obs: Tensor) -> tuple[Any, Any]:
         return self.first.task_gates(obs), self.second.task_gates(obs)
@@ -178,6 +181,8 @@ class _Mixed:
         t1, t2 = (None, None) if task is None else task
         q1, m1, h1 = self.first(obs, heard, prev_action, h1, prev_message, t1, step=step)
         q2, m2, h2 = self.second(obs, heard, prev_action, h2, prev_message, t2, step=step)
+        if self.keep[0] is not None:
+            m1, m2 = m1[..., :self.keep[0]], m2[..., :self.keep[1]]
         mask = self.mask.view(1, -1, 1)
         return torch.where(mask, q1, q2), torch.where(mask, m1, m2), (h1, h2)
 
@@ -280,12 +285,15 @@ def word_map(first: Policy, second: Policy, n_episodes: int = 1000, seed: int = 
 
 
 def _check_compatible(policies: Sequence[Policy], names: Sequence[str]) -> None:
-    """One game, and message heads of one width (a word channel scores ``2**bits``
-    words, a bit channel outputs ``bits`` values: one kind)."""
+    """One game, and message heads of one kind: the same width (a word channel scores
+    ``2**bits`` words, a bit channel outputs ``bits`` values) and the same inputs (RIAL
+    reads its own previous word, the others do not)."""
     first = policies[0]
 
-    def width(policy: Policy) -> int | None:
-        return getattr(getattr(policy.actor, "spec", None), "message_outputs", None)
+    def head(policy: Policy) -> tuple[Any, Any]:
+        spec = getattr(policy.actor, "spec", None)
+        return (getattr(spec, "message_outputs", None),
+                getattr(spec, "own_message_input", None))
 
     for policy, name in zip(policies[1:], names[1:], strict=True):
         require(type(policy.game) is type(first.game)
@@ -293,10 +301,14 @@ def _check_compatible(policies: Sequence[Policy], names: Sequence[str]) -> None:
                 f"cross-play needs runs of one game: {names[0]} plays "
                 f"{type(first.game).__name__} {first.game.config()}, {name} "
                 f"{type(policy.game).__name__} {policy.game.config()}")
-        require(width(policy) == width(first),
+        (width, own), (theirs, their_own) = head(first), head(policy)
+        require(width == theirs,
                 f"cross-play needs message heads of one width: {names[0]} ({first.method}) "
-                f"has {width(first)} message outputs, {name} ({policy.method}) "
-                f"{width(policy)}")
+                f"has {width} message outputs, {name} ({policy.method}) {theirs}")
+        require(own == their_own,
+                f"cross-play needs message heads of one kind: {names[0]} ({first.method}) "
+                f"{'reads' if own else 'does not read'} its own previous word, {name} "
+                f"({policy.method}) {'does' if their_own else 'does not'}")
 
 
 def cross_play(sources: Sequence[Any], names: Sequence[str] | None = None,

@@ -550,7 +550,39 @@ def sweep_report(sweep: Path, n_episodes: int = 1000, seed: int = 0,
         runs_body += note(f"Without a checkpoint yet: {', '.join(not_ready)}.")
     sections.append(Section("Runs and their protocols", runs_body))
     sections.append(Section("Protocols", "".join(cluster_parts)))
+    sections.append(crossplay_section(ready, by_game, n_episodes, seed))
     return f"Sweep report: {sweep.name}", sections
+
+
+def crossplay_section(runs: list[Path], by_game: dict[str, list[str]], n_episodes: int,
+                      seed: int) -> Section:
+    """Per game with two runs or more: the cross-play matrices (docs/analysis.md,
+    section 12) as heatmaps and a table."""
+    from protocolscope.analysis.crossplay import cross_play
+    from protocolscope.runs.checkpoint import load_checkpoint
+
+    where = {r.name: r for r in runs}
+    parts = [note("Run i's senders with run j's receivers (the diagonal: self-play), raw and "
+                  "after the best relabelling of run i's words; docs/analysis.md, section 12.")]
+    for game, names in by_game.items():
+        if len(names) < 2:
+            continue
+        try:
+            result = cross_play([load_checkpoint(where[n] / CHECKPOINT_FILE) for n in names],
+                                names=names, n_episodes=n_episodes, seed=seed)
+        except ProtocolscopeError as err:  # e.g. message heads of different widths
+            parts.append(note(f"{game}: no cross-play ({err})."))
+            continue
+        summary = result.summary()
+        parts.append(f"<h3>{esc(game)}</h3>" + figure(result.plot(), f"{game} cross-play")
+                     + table(("self-play", "cross-play", "relabelled", "compatible groups"),
+                             [(summary["self_play"], summary["cross_play"],
+                               summary["cross_play_relabelled"],
+                               "; ".join("{" + ", ".join(g) + "}"
+                                         for g in result.clusters()))], left=0))
+    if len(parts) == 1:
+        parts.append(note("No game has two runs: nothing to cross-play."))
+    return Section("Cross-play", "".join(parts))
 
 
 def build_report(
