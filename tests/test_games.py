@@ -8,6 +8,7 @@ state in place of a perfect digit classifier).
 from __future__ import annotations
 
 import itertools
+from fractions import Fraction
 from math import sqrt
 
 import pytest
@@ -234,7 +235,38 @@ def test_switch_oracle_exact_values():
         assert game.oracle_reward() == pytest.approx(brute_force_cover(n, steps), abs=1e-12)
 
 
-@pytest.mark.parametrize("n", [3, 4])
+def _cover_by_counting(n: int, steps: int) -> Fraction:
+    """P(all n prisoners have been in the room after ``steps`` days), counted exactly day
+    by day: the number of distinct visitors is a Markov chain (k -> k with k/n, k -> k + 1
+    with (n - k)/n); no inclusion-exclusion."""
+    p = [Fraction(0)] * (n + 1)
+    p[0] = Fraction(1)
+    for _ in range(steps):
+        nxt = [Fraction(0)] * (n + 1)
+        for k, pk in enumerate(p):
+            if pk:
+                nxt[k] += pk * Fraction(k, n)
+                if k < n:
+                    nxt[k + 1] += pk * Fraction(n - k, n)
+        p = nxt
+    return p[n]
+
+
+def test_switch_n5_oracle_against_a_count_and_brute_force():
+    """Issue 43: the normalisation of Switch n = 5 (T = 4n - 6 = 14 days)."""
+    game = make_game("switch", n_agents=5)
+    assert game.n_steps == 14
+    exact = _cover_by_counting(5, 14)
+    assert game.oracle_reward() == pytest.approx(float(exact), abs=1e-12)
+    assert exact == Fraction(192360168, 244140625)  # 0.78791
+    assert exact == Fraction(5**14 - 5 * 4**14 + 10 * 3**14 - 10 * 2**14 + 5, 5**14)
+    for steps in (5, 6, 7):  # every sequence of days, enumerated
+        short = make_game("switch", n_agents=5, n_steps=steps)
+        assert short.oracle_reward() == pytest.approx(brute_force_cover(5, steps), abs=1e-12)
+        assert brute_force_cover(5, steps) == pytest.approx(float(_cover_by_counting(5, steps)))
+
+
+@pytest.mark.parametrize("n", [3, 4, 5])
 def test_switch_oracle_monte_carlo(n):
     """Tell on the first day everyone has visited (read from the hidden state)."""
     game = make_game("switch", n_agents=n)
