@@ -1,0 +1,109 @@
+"""How long the paper's whole grid takes on this machine, from measured per-epoch costs
+(issue 43, item 3): Figures 3a, 3b (50,000 epochs), 4a, 4b, 5 and Appendix C's sigma sweep,
+every method and seed of their sweep specs, as the sweeps train them (the seeds of one
+configuration as one population).
+
+    python analysis/bench/grid_estimate.py [--epochs 10] [--specs fig3a_switch3 ...]
+
+For each distinct configuration (the seeds of a population together) it builds the
+learner of the population, warms it up, times ``--epochs`` training epochs (one thread;
+compiled where the spec says ``compile``, after the compile) and one evaluation of the
+test and validation episodes, then adds up ``epochs x epoch + epochs / eval_every x
+evaluation`` over the grid.  Prints each configuration, the total in core-hours and the
+wall time with two workers (two cores), with the CPU (``lscpu``).  Benchmark on a quiet
+machine; the figure is an estimate (the compile's own time and the checkpoints are left
+out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from protocolscope.sweep.spec import load_spec
+from protocolscope.training.learner import Learner
+from protocolscope.training.loop import EVAL_SEED_OFFSET, VALID_SEED_OFFSET, _evaluate
+
+ROOT = Path(__file__).resolve().parents[2]
+OUTPUTS = ()  # the figures go to stdout
+#: the paper's grid, as this project's sweep specs hold it
+SPECS = ("fig3a_switch3", "fig3b_switch4_50k", "fig4a_multistep", "fig4b_colourdigit",
+         "fig5_sigma", "appc_sigma_sweep")
+
+
+def _cpu() -> str:
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return "unknown CPU"
+    return next((line.split(":", 1)[1].strip() for line in text.splitlines()
+                 if line.startswith("Model name")), "unknown CPU")
+
+
+def populations(spec_names: list[str]) -> list[tuple[str, object, list[int]]]:
+    """(spec, config of seed 0's member, seeds) for every population of the grid."""
+    out = []
+    for name in spec_names:
+        groups: dict[str, tuple[object, list[int]]] = {}
+        for run in load_spec(ROOT / "analysis" / "sweeps" / f"{name}.toml").runs:
+            key = repr(dataclasses.replace(run.config, seed=0))
+            groups.setdefault(key, (run.config, []))[1].append(run.config.seed)
+        out += [(name, cfg, seeds) for cfg, seeds in groups.values()]
+    return out
+
+
+def measure(config, seeds: list[int], epochs: int) -> tuple[float, float]:
+    """(seconds per training epoch, seconds per evaluation) of the population."""
+    configs = [dataclasses.replace(config, seed=s) for s in seeds]
+    game = config.make_game()
+    learner = Learner(configs, game)
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+    for k in range(3 if not config.compile else 5):  # warm-up (and the compile)
+        learner.train_epoch(gens, k)
+    start = time.perf_counter()
+    for k in range(epochs):
+        learner.train_epoch(gens, 5 + k)
+    per_epoch = (time.perf_counter() - start) / epochs
+    start = time.perf_counter()
+    _evaluate(learner, game, config.method, config.eval_episodes,
+              [s + EVAL_SEED_OFFSET for s in seeds], "test")
+    valid = config.eval_episodes if config.valid_episodes is None else config.valid_episodes
+    _evaluate(learner, game, config.method, valid, [s + VALID_SEED_OFFSET for s in seeds],
+              "train")
+    return per_epoch, time.perf_counter() - start
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--epochs", type=int, default=10, help="timed epochs per population")
+    parser.add_argument("--specs", nargs="+", default=list(SPECS), choices=SPECS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    print(f"CPU: {_cpu()}; one thread per population; {args.epochs} timed epochs each")
+    total = 0.0
+    by_spec: dict[str, float] = {}
+    for spec, cfg, seeds in populations(args.specs):
+        per_epoch, per_eval = measure(cfg, seeds, args.epochs)
+        seconds = cfg.epochs * per_epoch + cfg.epochs / cfg.eval_every * per_eval
+        total += seconds
+        by_spec[spec] = by_spec.get(spec, 0.0) + seconds
+        what = (f"{cfg.game} {cfg.method}{'' if cfg.share_parameters else '-NS'}"
+                f" sigma {cfg.sigma:g} x{len(seeds)}" + (" compiled" if cfg.compile else ""))
+        print(f"{spec:18s} {what:40s} {per_epoch * 1e3:8.1f} ms/epoch  "
+              f"{per_eval:6.2f} s/evaluation  {cfg.epochs:6d} epochs: {seconds / 3600:6.2f} h",
+              flush=True)
+    for spec, seconds in by_spec.items():
+        print(f"{spec}: {seconds / 3600:.2f} core-hours")
+    print(f"the grid: {total / 3600:.1f} core-hours, about {total / 3600 / 2:.1f} hours of "
+          "wall time on two cores (two workers)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
