@@ -526,11 +526,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
     clusters = compare_runs(args.paths, n_episodes=args.episodes, seed=args.seed,
                             agents=args.agents, threshold=args.threshold)
     print(clusters.to_text())
+    playable = [Path(p) for p in args.paths if Path(p).suffix != ".npz"]  # a record: no play
+    formed = None
+    if playable:
+        from protocolscope.analysis.causal import formed_fraction
+        from protocolscope.reports.crossplay import checkpoints_of
+        from protocolscope.runs.checkpoint import load_checkpoint
+
+        found = [item for p in playable for item in checkpoints_of(p)]
+        formed = formed_fraction([load_checkpoint(c) for _, c in found],
+                                 names=[n for n, _ in found], n_episodes=args.episodes,
+                                 seed=args.seed)
+        print()
+        print(formed)
     if args.json:
         names = list(clusters.names)
         pairs = {f"{names[i]} ~ {names[j]}": c.to_dict()
                  for (i, j), c in clusters.comparisons.items()}
-        print(json.dumps({"groups": clusters.groups(), "pairs": pairs}, indent=2))
+        print(json.dumps({"groups": clusters.groups(), "pairs": pairs,
+                          "formed": None if formed is None else formed.to_dict()}, indent=2))
     return 0
 
 

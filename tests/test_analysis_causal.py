@@ -406,3 +406,23 @@ def test_more_than_eight_bits_is_refused() -> None:
                       net=build_network(config, game), epoch=0)
     with pytest.raises(ProtocolscopeError, match="message_bits must be <= 8, got 9"):
         causal_influence(ckpt)
+
+
+def test_a_protocol_has_formed_where_the_shuffled_messages_cost_reward() -> None:
+    from protocolscope import load_checkpoint
+    from protocolscope.analysis import formed_fraction, protocol_formed
+
+    trained = Path(__file__).resolve().parents[1] / "trained"
+    dial = load_checkpoint(trained / "switch3_dial" / "checkpoint.pt")
+    nocomm = load_checkpoint(trained / "switch3_nocomm" / "checkpoint.pt")
+    found = protocol_formed(dial, n_episodes=300, seed=1)
+    ablation = message_ablation(dial, "shuffle", n_episodes=300, seed=1)
+    assert found.formed and found.p_value < 1e-6
+    assert found.drop == pytest.approx(ablation.drop, abs=1e-6)  # the same shuffles (float32)
+    silent = protocol_formed(nocomm, n_episodes=300, seed=1)
+    assert not silent.formed and silent.drop == 0 and silent.p_value == 1.0
+    both = formed_fraction([dial, nocomm], names=["dial", "nocomm"], n_episodes=300, seed=1)
+    assert (both.n_formed, both.fraction) == (1, 0.5)
+    assert str(both).startswith("1 of 2 runs formed a protocol")
+    with pytest.raises(ProtocolscopeError, match="alpha must be in"):
+        protocol_formed(dial, alpha=0)

@@ -113,6 +113,7 @@ def test_compare_cli(inputs, capsys):
                  "--episodes", "100", "--json"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("protocol 1: rial_s0") and '"pairs"' in out
+    assert "of 2 runs formed a protocol (shuffle drop > 0" in out and '"n_formed"' in out
 
 
 _CHECK = """<script>

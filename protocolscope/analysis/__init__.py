@@ -181,6 +181,10 @@ __all__ = [
 #: the names of the analyses that play a policy, and their modules (loaded on first use)
 _PLAYING = {
     "CrossPlay": "protocolscope.analysis.crossplay",
+    "FormedFraction": "protocolscope.analysis.causal",
+    "ProtocolFormed": "protocolscope.analysis.causal",
+    "formed_fraction": "protocolscope.analysis.causal",
+    "protocol_formed": "protocolscope.analysis.causal",
     "cross_play": "protocolscope.analysis.crossplay",
     "CausalInfluence": "protocolscope.analysis.causal",
     "MessageAblation": "protocolscope.analysis.causal",

@@ -41,8 +41,9 @@ ablation_generator = intervention_generator
 #: what an ablation mode does to what the receivers hear
 _INTERVENTION_OF = {"zero": "zero", "shuffle": "permute", "random": "random"}
 
-__all__ = ["ABLATIONS", "MAX_BITS", "CausalInfluence", "MessageAblation", "ablation_generator",
-           "causal_influence", "communication_report", "message_ablation", "receiving_agents"]
+__all__ = ["ABLATIONS", "MAX_BITS", "CausalInfluence", "FormedFraction", "MessageAblation",
+           "ProtocolFormed", "ablation_generator", "causal_influence", "communication_report",
+           "formed_fraction", "message_ablation", "protocol_formed", "receiving_agents"]
 
 #: the most message bits :func:`causal_influence` enumerates (2**8 = 256 counterfactuals)
 MAX_BITS = 8
@@ -383,6 +384,103 @@ def message_ablation(
     policy = _policy_on(checkpoint, device)
     intact = _greedy_mean_reward(policy, n_episodes, seed, None)
     return _ablation(policy, mode, n_episodes, seed, intact)
+
+
+# ---------------------------------------------------------------------------------------------
+# has a protocol formed?
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ProtocolFormed(Readable):
+    """Whether a run's messages matter to what its receivers do (:func:`protocol_formed`).
+
+    Attributes
+    ----------
+    formed : bool
+        The shuffle ablation's drop is positive and significant: the one-sided paired
+        t-test of the per-episode rewards, intact against shuffled, has ``p < alpha``.
+    drop : float
+        Normalised intact minus shuffled reward, on the same episodes.
+    p_value, alpha : float
+        The test's p-value (1 when no episode's reward moved) and its level.
+    n_episodes, seed : int
+        The held-out episodes played (as :func:`message_ablation`).
+    """
+
+    formed: bool
+    drop: float
+    p_value: float
+    alpha: float
+    n_episodes: int
+    seed: int
+
+
+def protocol_formed(checkpoint: PolicySource, n_episodes: int = 1000, seed: int = 0,
+                    alpha: float = 0.01, device: str = "cpu") -> ProtocolFormed:
+    """Has ``checkpoint``'s protocol formed?  Its messages matter when its receivers do
+    worse with each message moved to another episode (the ``"shuffle"`` ablation of
+    :func:`message_ablation`, same episodes, same shuffles) than with their own: a
+    one-sided paired t-test of the per-episode rewards (``scipy.stats.ttest_rel``,
+    ``alternative="greater"``) at level ``alpha``."""
+    from scipy.stats import ttest_rel
+
+    _check_common(n_episodes, seed)
+    require(0 < alpha < 1, f"alpha must be in (0, 1), got {alpha!r}")
+    policy = _policy_on(checkpoint, device)
+    intact = play(policy, n_episodes, seed, split=SPLIT).episode_reward.double()
+    shuffled = play(policy, n_episodes, seed, split=SPLIT,
+                    intervene=Intervention("permute", seed=seed)).episode_reward.double()
+    oracle = policy.game.oracle_reward()
+    moved = bool((intact != shuffled).any())
+    p = float(ttest_rel(intact.numpy(), shuffled.numpy(), alternative="greater").pvalue
+              ) if moved else 1.0
+    drop = float((intact - shuffled).mean()) / oracle
+    return ProtocolFormed(formed=bool(drop > 0 and p < alpha), drop=drop, p_value=p,
+                          alpha=alpha, n_episodes=n_episodes, seed=seed)
+
+
+@dataclass(frozen=True)
+class FormedFraction(Readable):
+    """In how many runs a protocol formed (:func:`formed_fraction`): each run's test."""
+
+    names: tuple[str, ...]
+    runs: tuple[ProtocolFormed, ...]
+
+    @property
+    def n_formed(self) -> int:
+        return sum(r.formed for r in self.runs)
+
+    @property
+    def fraction(self) -> float:
+        return self.n_formed / len(self.runs)
+
+    def as_table(self) -> tuple[list[str], list[list[Any]]]:
+        return (["run", "formed", "shuffle drop", "p"],
+                [[n, r.formed, r.drop, r.p_value] for n, r in
+                 zip(self.names, self.runs, strict=True)])
+
+    def _title(self) -> str:
+        alpha = self.runs[0].alpha if self.runs else float("nan")
+        return (f"{self.n_formed} of {len(self.runs)} runs formed a protocol (shuffle drop > 0, "
+                f"one-sided paired t-test p < {alpha:g})")
+
+    def to_dict(self) -> dict[str, Any]:
+        return plain({"n_formed": self.n_formed, "n_runs": len(self.runs),
+                      "fraction": self.fraction,
+                      "runs": {n: r.to_dict() for n, r in zip(self.names, self.runs,
+                                                              strict=True)}})
+
+
+def formed_fraction(sources: Any, names: Any = None, n_episodes: int = 1000, seed: int = 0,
+                    alpha: float = 0.01) -> FormedFraction:
+    """:func:`protocol_formed` of each of ``sources`` (checkpoints or policies)."""
+    sources = list(sources)
+    require(sources, "formed_fraction needs at least one run")
+    names = tuple(names) if names is not None else tuple(f"run{k}" for k in range(len(sources)))
+    require(len(names) == len(sources), "one name per run")
+    return FormedFraction(names=names, runs=tuple(
+        protocol_formed(s, n_episodes=n_episodes, seed=seed, alpha=alpha) for s in sources))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -529,8 +529,13 @@ def sweep_report(sweep: Path, n_episodes: int = 1000, seed: int = 0,
             rep = records[group[0]]
             cluster_parts.append(f"<h3>{esc(game)} protocol #{k + 1}, as {esc(group[0])} "
                                  "sends it</h3>" + protocol_section(rep).body)
+    from protocolscope.analysis.causal import formed_fraction
+    from protocolscope.runs.checkpoint import load_checkpoint
+
+    formed = formed_fraction([load_checkpoint(r / CHECKPOINT_FILE) for r in ready],
+                             names=[r.name for r in ready], n_episodes=n_episodes, seed=seed)
     rows = []
-    for run in ready:
+    for run, test in zip(ready, formed.runs, strict=True):
         ep, cfg, curve = records[run.name], read_config(run), run_curve(run)
         feature = most_informative_feature(ep)
         sig = (signalling_information(ep, feature, n_shuffles=n_shuffles, seed=seed)
@@ -538,13 +543,15 @@ def sweep_report(sweep: Path, n_episodes: int = 1000, seed: int = 0,
         final = curve["test_normalised"][-1] if curve else math.nan
         rows.append((run.name, cfg.get("method"), "yes" if cfg.get("share_parameters", True)
                      else "no", cfg.get("seed"), int(curve["epoch"][-1]) if curve else "-",
-                     final, label[run.name], message_entropy(ep).value,
+                     final, label[run.name], f"{'yes' if test.formed else 'no'} "
+                     f"({test.drop:.3f})", message_entropy(ep).value,
                      feature or "-", sig.value if sig else math.nan))
     not_ready = [r.name for r in runs if r not in ready]
     runs_body = note("One row per run: its final test reward and the protocol it formed "
                      "(runs with the same number share a protocol up to relabelling of the "
-                     "messages and of the agents, docs/analysis.md)") + table(
-        ("run", "method", "sharing", "seed", "epochs", "final test", "protocol",
+                     "messages and of the agents, docs/analysis.md). " + formed._title()
+                     + ": 'formed' is that test, with the shuffle drop.") + table(
+        ("run", "method", "sharing", "seed", "epochs", "final test", "protocol", "formed",
          "entropy (bits)", "most informative feature", "bits about it"), rows, left=3)
     if not_ready:
         runs_body += note(f"Without a checkpoint yet: {', '.join(not_ready)}.")
