@@ -1,5 +1,5 @@
 """How long the paper's whole grid takes on this machine, from measured per-epoch costs
-(issue 43, item 3): Figures 3a, 3b (50,000 epochs), 4a, 4b, 5 and Appendix C's sigma sweep,
+(issue 43, item 3): Figures 3a, 3b, 4a, 4b, 5 and Appendix C's sigma sweep at the paper's budgets,
 every method and seed of their sweep specs, as the sweeps train them (the seeds of one
 configuration as one population).
 
@@ -33,7 +33,7 @@ from protocolscope.training.loop import EVAL_SEED_OFFSET, VALID_SEED_OFFSET, _ev
 ROOT = Path(__file__).resolve().parents[2]
 OUTPUTS = ()  # the figures go to stdout
 #: the paper's grid, as this project's sweep specs hold it
-SPECS = ("fig3a_switch3", "fig3b_switch4_50k", "fig4a_multistep", "fig4b_colourdigit",
+SPECS = ("fig3a_switch3", "fig3b_switch4", "fig4a_multistep", "fig4b_colourdigit",
          "fig5_sigma", "appc_sigma_sweep")
 
 
