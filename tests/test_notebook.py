@@ -24,3 +24,15 @@ def test_notebook_executes():
     assert "topographic_similarity            1.000" in text  # the record built by hand
     assert "protocol 2: colourdigit_dialns" in text  # shared and -NS: two protocols
     assert "I(message; object) = 2.000 bits" in text  # the Lewis game, one file
+    assert "After the best relabelling" in text and "runs formed a protocol" in text
+
+
+def test_the_committed_notebook_is_executed():
+    """A reader who opens the notebook in the repository sees its output and figures."""
+    nbformat = pytest.importorskip("nbformat")
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    code = [cell for cell in nb.cells if cell.cell_type == "code"]
+    assert all(cell.outputs for cell in code)
+    outputs = [o for cell in code for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 5
