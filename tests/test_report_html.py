@@ -80,6 +80,9 @@ def test_report_of_each_kind(inputs, kind, where, sections):
         # the known protocol's metrics, with their baselines, are in the page
         assert "topographic_similarity" in report.html and "1.000" in report.html
         assert "No learning curve" in report.html
+    if kind == "run":  # the game's own view: its tables are tables, not preformatted text
+        view = report.html.split("<h3>The game's own view</h3>", 1)[1].split("<h3>", 1)[0]
+        assert "<table>" in view and "<pre>" not in view
     if kind == "sweep":
         assert "rial_s0" in report.html and "rial_s1" in report.html
         assert "protocol(s)" in report.html
@@ -122,7 +125,8 @@ window.addEventListener("load", function () {
   var ok = imgs.filter(function (i) { return i.complete && i.naturalWidth > 0; }).length;
   var out = document.createElement("div");
   out.id = "image-check";
-  out.textContent = "images loaded: " + ok + " of " + imgs.length;
+  out.textContent = "images loaded: " + ok + " of " + imgs.length + "; page width " +
+    document.documentElement.scrollWidth + " of " + window.innerWidth;
   document.body.appendChild(out);
 });
 </script>"""
@@ -140,11 +144,15 @@ def _chromium(binary: str, *args: str) -> subprocess.CompletedProcess:
 
 def _loaded(binary: str, page: str, path) -> tuple[int, int]:
     """Images the browser decoded in ``page``: a copy with a check script appended (the
-    report itself has none) is loaded and its DOM dumped once the load event has run."""
+    report itself has none) is loaded in a 1,280-pixel window and its DOM dumped once the
+    load event has run.  The page must fit the window's width (no table runs off it)."""
     path.write_text(page.replace("</body>", _CHECK + "</body>"))
-    result = _chromium(binary, "--virtual-time-budget=15000", "--dump-dom", path.as_uri())
-    found = re.search(r"images loaded: (\d+) of (\d+)", result.stdout)
+    result = _chromium(binary, "--window-size=1280,2000", "--virtual-time-budget=15000",
+                       "--dump-dom", path.as_uri())
+    found = re.search(r"images loaded: (\d+) of (\d+); page width (\d+) of (\d+)",
+                      result.stdout)
     assert found, f"no image check in the dumped DOM: {result.stderr[-500:]}"
+    assert int(found.group(3)) <= int(found.group(4)), found.group(0)
     return int(found.group(1)), int(found.group(2))
 
 
@@ -164,6 +172,12 @@ def test_report_renders_in_a_headless_browser(inputs, tmp_path):
     broken = report.html.replace(first, "data:image/png;base64,AAAA", 1)
     assert _loaded(binary, broken, tmp_path / "broken.html") == (report.n_images - 1,
                                                                  report.n_images)
+    # a table wider than the window scrolls inside itself: the page keeps the window's width
+    from protocolscope.reports.html_report import Section, render_page, table
+
+    wide = render_page("wide", [Section("A wide table", table(
+        [f"a long column name {k}" for k in range(40)], [[0.123456] * 40]))])
+    assert _loaded(binary, wide, tmp_path / "wide.html") == (0, 0)
     shot = tmp_path / "shot.png"
     result = _chromium(binary, "--window-size=1200,2400", f"--screenshot={shot}",
                        page_path.as_uri())

@@ -29,6 +29,7 @@ import html
 import io
 import json
 import math
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +52,8 @@ body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto;
        padding: 0 1em; color: #222; line-height: 1.4; }
 h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; padding-bottom: .2em;
        margin-top: 2em; } h3 { font-size: 1.05em; }
-table { border-collapse: collapse; margin: .8em 0; font-size: .9em; }
+table { border-collapse: collapse; margin: .8em 0; font-size: .9em; display: block;
+        max-width: 100%; overflow-x: auto; }
 th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
 th { background: #f3f3f3; } td.l, th.l { text-align: left; }
 pre { background: #f7f7f7; padding: .8em; overflow-x: auto; font-size: .85em; }
@@ -158,6 +160,48 @@ def pre(text: str) -> str:
     return f"<pre>{esc(text)}</pre>"
 
 
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def text_html(text: str) -> str:
+    """A protocol view's text as a page reads it: each run of two or more lines of the same
+    number (two or more) of space-separated columns, all but the first mostly numbers, is
+    an HTML table (the first line its header); a decision tree (``|---``) stays
+    preformatted; other lines are paragraphs."""
+    out: list[str] = []
+    prose: list[str] = []
+
+    def flush() -> None:
+        if prose:
+            out.append(pre("\n".join(prose)) if any("|---" in line for line in prose)
+                       else "<p>" + "<br>".join(esc(line) for line in prose) + "</p>")
+            prose.clear()
+
+    for block in re.split(r"\n\s*\n", text.strip("\n")):
+        lines, i = block.splitlines(), 0
+        while i < len(lines):
+            width, j = len(lines[i].split()), i + 1
+            while (width >= 2 and j < len(lines) and "|" not in lines[j]
+                   and len(lines[j].split()) == width):
+                j += 1
+            body = [line.split() for line in lines[i + 1:j]]
+            if "|" not in lines[i] and body and all(
+                    sum(map(_is_number, row)) * 2 >= len(row) for row in body):
+                flush()
+                out.append(table(lines[i].split(), body))
+                i = j
+            else:
+                prose.append(lines[i])
+                i += 1
+        flush()
+    return "".join(out)
+
+
 def render_page(title: str, sections: Sequence[Section], subtitle: str = "") -> str:
     """The whole page: inline style, a table of contents, the sections; no script."""
     from protocolscope.version import __version__
@@ -251,7 +295,7 @@ def protocol_section(episodes: Episodes, max_senders: int = 4) -> Section:
         from protocolscope.reports.analyze import protocol_summary
 
         text, _, figures = protocol_summary(episodes)
-        parts.append("<h3>The game's own view</h3>" + pre(text))
+        parts.append("<h3>The game's own view</h3>" + text_html(text))
         parts += [figure(fig, name) for name, fig in figures.items()]
     except ProtocolscopeError as err:
         parts.append(note(f"No game-specific view ({err})."))
