@@ -500,7 +500,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_timeline(args: argparse.Namespace) -> int:
     """When a run's protocol formed and whether it stayed: its snapshots, measured."""
-    from protocolscope.reports.runs import snapshot_paths, snapshot_timeline
+    from protocolscope.reports.runs import (
+        formed_over_training,
+        snapshot_paths,
+        snapshot_timeline,
+    )
     from protocolscope.runs.storage import atomic_save_figure, atomic_write_text
 
     require(args.episodes > 0, f"--episodes must be a positive integer, got {args.episodes}")
@@ -510,11 +514,22 @@ def cmd_timeline(args: argparse.Namespace) -> int:
     snapshot_paths(args.run)  # no run or no snapshots: one line
     timeline = snapshot_timeline(args.run, n_episodes=args.episodes, seed=args.seed)
     print(timeline.to_text())
+    epochs, tests, since = formed_over_training(args.run, n_episodes=args.episodes,
+                                                seed=args.seed)
+    marks = " ".join(f"{e}:{'yes' if r.formed else 'no'}" for e, r in zip(epochs, tests,
+                                                                          strict=True))
+    print(f"\nmessages matter (shuffle drop > 0, one-sided paired t-test p < "
+          f"{tests[0].alpha:g}) at each snapshot: {marks}; "
+          + (f"formed from epoch {since} on" if since is not None else "not formed at the end"))
     if args.plot:
         atomic_save_figure(timeline.plot(), args.plot, dpi=120)
         print(f"wrote {args.plot}")
     if args.json:
-        atomic_write_text(args.json, json.dumps(timeline.to_dict(), indent=2) + "\n")
+        data = {**timeline.to_dict(), "messages_matter": {
+            "epochs": epochs, "formed": [r.formed for r in tests],
+            "drop": [r.drop for r in tests], "p_value": [r.p_value for r in tests],
+            "formed_from": since}}
+        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -92,7 +92,13 @@ def test_the_timeline_command_prints_plots_and_writes_json(tmp_path, capsys):
     expected = snapshot_timeline(run, n_episodes=100)
     assert out.startswith(expected.to_text())
     assert png.stat().st_size > 0
-    assert json.loads(js.read_text())["epochs"] == [50, 100, 150, 200]
+    data = json.loads(js.read_text())
+    assert data["epochs"] == [50, 100, 150, 200]
+    matter = data["messages_matter"]
+    assert matter["epochs"] == [50, 100, 150, 200] and len(matter["formed"]) == 4
+    assert "messages matter (shuffle drop > 0" in out
+    since = matter["formed_from"]  # the first epoch from which every later test passes
+    assert since is None or all(matter["formed"][matter["epochs"].index(since):])
     assert main(["timeline", str(run), "--json", str(js)]) == 2  # exists: refused
     assert "already exists" in capsys.readouterr().err
     assert main(["timeline", str(tmp_path)]) == 2

@@ -135,6 +135,24 @@ def snapshot_timeline(
                              **kwargs)
 
 
+def formed_over_training(run_dir: str | Path, n_episodes: int = 500, seed: int = 0,
+                         alpha: float = 0.01) -> tuple[list[int], list[Any], int | None]:
+    """When a run's messages began to matter: :func:`protocol_formed` of each snapshot
+    (and the final checkpoint), and the first epoch from which every later one is formed
+    (None if the last is not).  Returns (epochs, their tests, that epoch)."""
+    from protocolscope.analysis.causal import protocol_formed
+
+    found = [(epoch, protocol_formed(load_checkpoint(path), n_episodes=n_episodes, seed=seed,
+                                     alpha=alpha)) for epoch, path in snapshot_paths(run_dir)]
+    epochs, tests = [e for e, _ in found], [r for _, r in found]
+    since = None
+    for epoch, test in reversed(found):
+        if not test.formed:
+            break
+        since = epoch
+    return epochs, tests, since
+
+
 def read_tracked(run_dir: str | Path) -> dict[str, list[float]]:
     """The epochs and tracked columns of ``RUN/metrics.csv`` (NaN where a metric did not
     apply); {} for a run that tracked none."""
