@@ -900,6 +900,47 @@ def rules_block(results: Path) -> str:
     return "\n".join(lines)
 
 
+# --- Colour-Digit with 8 seeds (issue 40, item 3) ------------------------------------------
+
+#: the cells of analysis/sweeps/fig4_colourdigit_8seeds.toml, by their run names' middle
+CD8_CELLS = (("(a) today's defaults", "presetNone_tbnbatch_px1"),
+             ("(b) `--target-bn initial --pixel-scale 255`", "presetNone_tbninitial_px255"),
+             ("(c) `--preset original`", "presetoriginal_tbninitial_px255"))
+CD8_BUDGET = 20000
+
+
+def cd8_block(results: Path) -> str:
+    """Colour-Digit at 20,000 epochs with 8 seeds a cell: finals, the fraction of seeds at
+    0.9, DIAL - RIAL with Welch's test; a cell still training is cut where its seeds are."""
+    lines = ["| cell | epochs (DIAL, RIAL) | DIAL final (per seed) | RIAL final (per seed) "
+             f"| reach {LEVEL:g}: DIAL, RIAL | DIAL - RIAL (95 % CI; Welch) |",
+             "|---|---|---|---|---|---|"]
+    for label, cell in CD8_CELLS:
+        found = {}
+        for method in ("dial", "rial"):
+            try:
+                found[method] = group(results, f"cd8_{method}_{cell}")
+            except ClaimError:  # not started yet
+                found[method] = None
+        if not any(found.values()):
+            lines.append(f"| {label} | not started | | | | |")
+            continue
+        d, r = found["dial"], found["rial"]
+
+        def cells(g: Group | None) -> tuple[str, str]:
+            if g is None:
+                return "-", "not started"
+            state = "" if g.epochs >= CD8_BUDGET else " (still training)"
+            return number(g.epochs), f"{mean_std(g.finals)} ({per_seed(g.finals)}){state}"
+
+        (de, dt), (re_, rt) = cells(d), cells(r)
+        reach_text = ", ".join(f"{g.reached()} of {g.n}" if g else "-" for g in (d, r))
+        done = d is not None and r is not None and min(d.epochs, r.epochs) >= CD8_BUDGET
+        versus = compare(d, r).text() if done else "waits for both cells"
+        lines.append(f"| {label} | {de}, {re_} | {dt} | {rt} | {reach_text} | {versus} |")
+    return "\n".join(lines)
+
+
 # --- the page -----------------------------------------------------------------------------
 
 BLOCKS: dict[str, Callable[[Path], str]] = {
@@ -911,6 +952,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "mpe": mpe_block,
     "rules": rules_block,
     "appc": appc_block,
+    "cd8": cd8_block,
 }
 
 
