@@ -417,3 +417,32 @@ def test_mpe_results_collects_a_sweep_a_one_method_sweep_and_a_population(tmp_pa
                    "mpe_reference_nocommlong_s2.csv": "c"}
     with pytest.raises(SystemExit, match="several runs of seed 0"):
         results.collect(tmp_path / "two", "mpe-reference", "dialwarm")
+
+
+def test_save_inprogress_keeps_unfinished_runs_and_every_curve(tmp_path, monkeypatch):
+    _on_path(monkeypatch)
+    import importlib
+    import json
+    import shutil
+
+    from protocolscope import TrainConfig, train
+
+    save_inprogress = importlib.import_module("save_inprogress")
+    sweep = tmp_path / "sweep"
+    cfg = TrainConfig(game="parity", hidden=8, epochs=10, eval_every=5, eval_episodes=10)
+    train(cfg, sweep / "done_s0", quiet=True)
+    shutil.copytree(sweep / "done_s0", sweep / "going_s0")
+    config = json.loads((sweep / "going_s0" / "config.json").read_text())
+    config["epochs"] = 40  # as a run that has 30 epochs to go
+    (sweep / "going_s0" / "config.json").write_text(json.dumps(config))
+    (sweep / "spec.toml").write_text("[base]\ngame = 'parity'\n")
+    monkeypatch.setattr(save_inprogress, "INPROGRESS", tmp_path / "inprogress")
+    monkeypatch.setattr(save_inprogress, "RESULTS", tmp_path / "results")
+    (tmp_path / "results").mkdir()
+    assert save_inprogress.save(sweep) == (2, 1)
+    kept = tmp_path / "inprogress" / "sweep"
+    assert sorted(p.name for p in kept.iterdir()) == ["going_s0", "spec.toml"]
+    assert sorted(p.name for p in (kept / "going_s0").iterdir()) == [
+        "best.pt", "checkpoint.pt", "config.json", "metrics.csv", "run.json"]
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["done_s0.csv",
+                                                                        "going_s0.csv"]

@@ -416,8 +416,9 @@ class CNet(nn.Module):
             self._copy_group_zero()
 
     def _copy_group_zero(self) -> None:
-        """Give every group group 0's initial weights (the original code's NS mode
-        copies one initialised network n times).  Every parameter is group-major."""
+        """Give every group group 0's initial weights (``--ns-init copy``: an identical
+        start, which the original code did not use; docs/learners.md, "How -NS agents
+        start").  Every parameter is group-major."""
         with torch.no_grad():
             for p in self.parameters():
                 rows = p.view(self.spec.groups, -1)
