@@ -303,19 +303,29 @@ SWITCH3 = {"DIAL": "switch3_dial", "DIAL-NS": "switch3_dialns", "RIAL": "switch3
 def fig3a_all_four_optimal(results: Path) -> Claim:
     groups = {k: group(results, v) for k, v in SWITCH3.items()}
     copy = group(results, "switch3_rialnscopy")
-    ns = groups["RIAL-NS"]
+    old_ns = groups["RIAL-NS"]
+    try:  # today's defaults, 8 seeds at 5e275ef (analysis/sweeps/switch3_rialns_original.toml)
+        ns = group(results, _RIALNS.format(**_TODAY))
+    except ClaimError:
+        ns = None
+    if ns is not None and ns.epochs >= RIALNS_BUDGET:
+        groups["RIAL-NS"] = ns
     holds = [k for k, g in groups.items() if g.solved() == g.n]
     fails = [k for k in groups if k not in holds]
     measured = "; ".join(describe(k, g) for k, g in groups.items())
+    if groups["RIAL-NS"] is not old_ns:
+        measured += (f". RIAL-NS: 8 seeds of today's defaults (revision 5e275ef); the page's "
+                     f"earlier 3 seeds, trained at revision f99b1dd (2026-12-14), ended at "
+                     f"{summary(old_ns)}, {old_ns.solved()} of {old_ns.n} solved")
     measured += (f". RIAL-NS starts as the original code's -NS agents do (each agent's "
-                 f"weights drawn independently); any evaluation >= {SOLVED:g}: "
-                 f"{ns.reached(SOLVED)} of "
-                 f"{ns.n}. An identical start (`--ns-init copy`, which the original did not "
-                 f"use): {summary(copy)}, {copy.solved()} of {copy.n} solved")
+                 f"weights drawn independently). An identical start (`--ns-init copy`, which "
+                 f"the original did not use): {summary(copy)}, {copy.solved()} of {copy.n} "
+                 "solved")
     verdict = (f"holds for {', '.join(holds)}" if holds else "holds for none")
     if fails:
+        ns_now = groups["RIAL-NS"]
         verdict += (f"; **not for {', '.join(fails)}**: with the original's start "
-                    f"{ns.solved()} of {ns.n} seeds end at {SOLVED:g} or above")
+                    f"{ns_now.solved()} of {ns_now.n} seeds end at {SOLVED:g} or above")
     return Claim("3a, Switch n = 3", "all four methods learn an optimal policy in 5k episodes",
                  measured, verdict)
 
@@ -941,6 +951,59 @@ def cd8_block(results: Path) -> str:
     return "\n".join(lines)
 
 
+# --- Switch n = 3 RIAL-NS under the original's settings (issue 40, item 2) -----------------
+
+_RIALNS = "rialns_p{p}_be{be}_mr{mr}_tb{tb}_g{g}_{gru}_rr{rr}_aq{aq}_gc{gc}_gv{gv}_ls{ls}"
+_TODAY = dict(p="None", be="running", mr="False", tb="batch", g="one", gru="pytorch",
+              rr="bits", aq="False", gc="10", gv="0", ls="1")
+#: the cells of analysis/sweeps/switch3_rialns_original.toml, in its order
+RIALNS_CELLS = (
+    ("today's defaults", {}),
+    ("`--preset original`", dict(p="original", be="batch", mr="True", tb="initial",
+                                 g="uniform", gru="torch7", rr="one-hot", aq="True", gc="0",
+                                 gv="10", ls="0.5")),
+    ("the original's clipping (`--grad-clip 0 --grad-clip-value 10`)", dict(gc="0", gv="10")),
+    ("`--bn-eval batch`", dict(be="batch")),
+    ("`--message-relu`", dict(mr="True")),
+    ("`--target-bn initial`", dict(tb="initial")),
+    ("`--bn-gamma-init uniform`", dict(g="uniform")),
+    ("`--gru torch7`", dict(gru="torch7")),
+    ("`--rial-receiver one-hot`", dict(rr="one-hot")),
+    ("`--rial-avg-q`", dict(aq="True")),
+    ("`--loss-scale 0.5`", dict(ls="0.5")),
+)
+RIALNS_BUDGET = 5000
+
+
+def rialns_block(results: Path) -> str:
+    """Each cell's 8 seeds: final, how many end solved (>= 0.95) and reach 0.95 once, and
+    the difference from today's defaults with Welch's test once both have finished."""
+    lines = ["| RIAL-NS, Switch n = 3, with | epochs | final (per seed) | end >= 0.95 "
+             "| ever >= 0.95 | against today's defaults (95 % CI; Welch) |",
+             "|---|---|---|---|---|---|"]
+    groups = {}
+    for label, change in RIALNS_CELLS:
+        try:
+            groups[label] = group(results, _RIALNS.format(**{**_TODAY, **change}))
+        except ClaimError:
+            groups[label] = None
+    base = groups[RIALNS_CELLS[0][0]]
+    for label, _ in RIALNS_CELLS:
+        g = groups[label]
+        if g is None:
+            lines.append(f"| {label} | not started | | | | |")
+            continue
+        done = g.epochs >= RIALNS_BUDGET
+        state = "" if done else " (still training)"
+        versus = ("-" if g is base else compare(g, base).text()
+                  if done and base is not None and base.epochs >= RIALNS_BUDGET
+                  else "waits for both cells")
+        lines.append(f"| {label} | {number(g.epochs)} | {mean_std(g.finals)} "
+                     f"({per_seed(g.finals)}){state} | {g.solved()} of {g.n} "
+                     f"| {g.reached(SOLVED)} of {g.n} | {versus} |")
+    return "\n".join(lines)
+
+
 # --- the page -----------------------------------------------------------------------------
 
 BLOCKS: dict[str, Callable[[Path], str]] = {
@@ -953,6 +1016,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "rules": rules_block,
     "appc": appc_block,
     "cd8": cd8_block,
+    "rialns": rialns_block,
 }
 
 
