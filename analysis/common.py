@@ -6,6 +6,8 @@ import csv
 import re
 import sys
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,34 @@ RESULTS = HERE / "results"
 FIGURES = HERE / "figures"
 TRAINED = HERE.parent / "trained"
 _NAME = re.compile(r"^(?P<config>.+)_s(?P<seed>\d+)$")
+
+
+def cpu_name() -> str:
+    """The CPU's model name as ``lscpu`` gives it, for the benchmarks' first line."""
+    import subprocess
+
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return "unknown CPU"
+    return next((line.split(":", 1)[1].strip() for line in text.splitlines()
+                 if line.startswith("Model name")), "unknown CPU")
+
+
+@contextmanager
+def base_worktree(revision: str, tmp: str | Path) -> Iterator[Path]:
+    """``revision`` checked out into ``tmp/base`` (a git worktree of this repository) for
+    the ``with`` block, removed after: what a benchmark against another revision runs."""
+    import subprocess
+
+    base = Path(tmp) / "base"
+    subprocess.run(["git", "-C", str(HERE.parent), "worktree", "add", "-q", "--detach",
+                    str(base), revision], check=True)
+    try:
+        yield base
+    finally:
+        subprocess.run(["git", "-C", str(HERE.parent), "worktree", "remove", "--force",
+                        str(base)], check=False)
 
 
 def config_and_seed(name: str) -> tuple[str, int] | None:

@@ -31,6 +31,9 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "analysis"))  # analysis/: common.py
+from common import base_worktree, cpu_name  # noqa: E402
+
 OUTPUTS = ()  # the figures go to stdout
 
 #: one timing, run in a subprocess with the package of one revision first on the path
@@ -137,14 +140,6 @@ def _in_process(base: Path, members: int, rounds: int, epochs: int) -> list[floa
     return ratios
 
 
-def _cpu() -> str:
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    except OSError:
-        return "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in text.splitlines()
-                 if line.startswith("Model name")), "unknown CPU")
-
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -155,32 +150,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--in-process", action="store_true",
                         help="time both revisions in one process, alternating")
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        base = Path(tmp) / "base"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach",
-                        str(base), args.base], check=True)
-        try:
-            how = "in one process" if args.in_process else "in subprocesses"
-            print(f"CPU: {_cpu()}; base {args.base} against this checkout; one thread, "
-                  f"alternating {how}")
+    with tempfile.TemporaryDirectory() as tmp, base_worktree(args.base, tmp) as base:
+        how = "in one process" if args.in_process else "in subprocesses"
+        print(f"CPU: {cpu_name()}; base {args.base} against this checkout; one thread, "
+              f"alternating {how}")
+        if args.in_process:
+            _copy_renamed(base, Path(tmp))
+            sys.path.insert(0, tmp)
+        for members in (1, args.members):
+            ratios = []
             if args.in_process:
-                _copy_renamed(base, Path(tmp))
-                sys.path.insert(0, tmp)
-            for members in (1, args.members):
-                ratios = []
-                if args.in_process:
-                    ratios = _in_process(base, members, args.rounds, args.epochs)
-                for k in range(0 if args.in_process else args.rounds):
-                    old = _time(base, members, args.epochs)
-                    new = _time(ROOT, members, args.epochs)
-                    ratios.append(old / new)
-                    print(f"S={members} round {k + 1}: base {old * 1e3:.1f} ms/epoch, "
-                          f"this {new * 1e3:.1f} ms/epoch, ratio {old / new:.3f}", flush=True)
-                print(f"S={members}: median ratio base/this {statistics.median(ratios):.3f} "
-                      f"over {args.rounds} rounds")
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                            str(base)], check=False)
+                ratios = _in_process(base, members, args.rounds, args.epochs)
+            for k in range(0 if args.in_process else args.rounds):
+                old = _time(base, members, args.epochs)
+                new = _time(ROOT, members, args.epochs)
+                ratios.append(old / new)
+                print(f"S={members} round {k + 1}: base {old * 1e3:.1f} ms/epoch, "
+                      f"this {new * 1e3:.1f} ms/epoch, ratio {old / new:.3f}", flush=True)
+            print(f"S={members}: median ratio base/this {statistics.median(ratios):.3f} "
+                  f"over {args.rounds} rounds")
     return 0
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,19 +30,14 @@ from protocolscope.training.learner import Learner
 from protocolscope.training.loop import EVAL_SEED_OFFSET, VALID_SEED_OFFSET, _evaluate
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "analysis"))  # analysis/: common.py
+from common import cpu_name  # noqa: E402
+
 OUTPUTS = ()  # the figures go to stdout
 #: the paper's grid, as this project's sweep specs hold it
 SPECS = ("fig3a_switch3", "fig3b_switch4", "fig4a_multistep", "fig4b_colourdigit",
          "fig5_sigma", "appc_sigma_sweep")
 
-
-def _cpu() -> str:
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    except OSError:
-        return "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in text.splitlines()
-                 if line.startswith("Model name")), "unknown CPU")
 
 
 def populations(spec_names: list[str]) -> list[tuple[str, object, list[int]]]:
@@ -85,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--specs", nargs="+", default=list(SPECS), choices=SPECS)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    print(f"CPU: {_cpu()}; one thread per population; {args.epochs} timed epochs each")
+    print(f"CPU: {cpu_name()}; one thread per population; {args.epochs} timed epochs each")
     total = 0.0
     by_spec: dict[str, float] = {}
     for spec, cfg, seeds in populations(args.specs):

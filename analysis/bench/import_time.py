@@ -21,6 +21,9 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "analysis"))  # analysis/: common.py
+from common import base_worktree, cpu_name  # noqa: E402
+
 OUTPUTS = ()  # the figures go to stdout
 
 SNIPPET = r"""
@@ -40,45 +43,30 @@ def _time(tree: Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _cpu() -> str:
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    except OSError:
-        return "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in text.splitlines()
-                 if line.startswith("Model name")), "unknown CPU")
-
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--base", required=True, help="the revision to compare with")
     parser.add_argument("--rounds", type=int, default=9)
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        base = Path(tmp) / "base"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach",
-                        str(base), args.base], check=True)
-        try:
-            print(f"CPU: {_cpu()}; import protocolscope.analysis, base {args.base} against "
-                  "this checkout, alternating fresh interpreters")
-            times: dict[str, list[float]] = {"base": [], "this": []}
-            modules = {}
-            for k in range(args.rounds):
-                order = (("base", base), ("this", ROOT)) if k % 2 == 0 else (
-                    ("this", ROOT), ("base", base))
-                for name, tree in order:
-                    found = _time(tree)
-                    times[name].append(found["s"])
-                    modules[name] = found["modules"]
-                print(f"round {k + 1}: base {times['base'][-1] * 1e3:.0f} ms, "
-                      f"this {times['this'][-1] * 1e3:.0f} ms", flush=True)
-            med = {name: statistics.median(v) for name, v in times.items()}
-            print(f"median: base {med['base'] * 1e3:.0f} ms ({modules['base']} protocolscope "
-                  f"modules), this {med['this'] * 1e3:.0f} ms ({modules['this']} modules); "
-                  f"ratio base/this {med['base'] / med['this']:.2f} over {args.rounds} rounds")
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                            str(base)], check=False)
+    with tempfile.TemporaryDirectory() as tmp, base_worktree(args.base, tmp) as base:
+        print(f"CPU: {cpu_name()}; import protocolscope.analysis, base {args.base} against "
+              "this checkout, alternating fresh interpreters")
+        times: dict[str, list[float]] = {"base": [], "this": []}
+        modules = {}
+        for k in range(args.rounds):
+            order = (("base", base), ("this", ROOT)) if k % 2 == 0 else (
+                ("this", ROOT), ("base", base))
+            for name, tree in order:
+                found = _time(tree)
+                times[name].append(found["s"])
+                modules[name] = found["modules"]
+            print(f"round {k + 1}: base {times['base'][-1] * 1e3:.0f} ms, "
+                  f"this {times['this'][-1] * 1e3:.0f} ms", flush=True)
+        med = {name: statistics.median(v) for name, v in times.items()}
+        print(f"median: base {med['base'] * 1e3:.0f} ms ({modules['base']} protocolscope "
+              f"modules), this {med['this'] * 1e3:.0f} ms ({modules['this']} modules); "
+              f"ratio base/this {med['base'] / med['this']:.2f} over {args.rounds} rounds")
     return 0
 
 
