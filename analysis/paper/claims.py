@@ -505,8 +505,26 @@ def fig4b_dial_beats_rial(results: Path) -> Claim:
                     f"({d.reached()} of {d.n} reach 0.9), RIAL {mean_std(r.finals)} "
                     f"({r.reached()} of {r.n}), DIAL - RIAL {cmp.text()}")
         verdicts.append(order(cmp, label.split(",")[0]))
+    eight = []  # the 8-seed cells (analysis/sweeps/fig4_colourdigit_8seeds.toml) done so far
+    for label, cell in CD8_CELLS:
+        try:
+            d, r = (group(results, f"cd8_{m}_{cell}") for m in ("dial", "rial"))
+        except ClaimError:
+            continue
+        if min(d.epochs, r.epochs) < CD8_BUDGET:
+            continue
+        cmp = compare(d, r)
+        short = label.split(" ")[0]
+        rows.append(f"**cell {short} with 8 seeds**, {number(d.epochs)} epochs: DIAL "
+                    f"{mean_std(d.finals)} ({d.reached()} of {d.n} reach 0.9), RIAL "
+                    f"{mean_std(r.finals)} ({r.reached()} of {r.n}), DIAL - RIAL {cmp.text()}")
+        verdicts.append(order(cmp, f"cell {short} with 8 seeds"))
+        eight.append(short)
+    pending = [label.split(" ")[0] for label, _ in CD8_CELLS
+               if label.split(" ")[0] not in eight]
+    note = f" (8 seeds: cells {', '.join(pending)} running)" if pending else ""
     return Claim("4b, Colour-Digit MNIST", "DIAL is substantially better than RIAL",
-                 "; ".join(rows), "; ".join(verdicts) + " (8 seeds per cell: running)")
+                 "; ".join(rows), "; ".join(verdicts) + note)
 
 
 def highest(g: Group) -> list[float]:
