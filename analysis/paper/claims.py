@@ -522,7 +522,8 @@ def fig4b_dial_beats_rial(results: Path) -> Claim:
         eight.append(short)
     pending = [label.split(" ")[0] for label, _ in CD8_CELLS
                if label.split(" ")[0] not in eight]
-    note = f" (8 seeds: cells {', '.join(pending)} running)" if pending else ""
+    note = (f" (8 seeds: {'cell' if len(pending) == 1 else 'cells'} {', '.join(pending)} "
+            "pending)" if pending else "")
     return Claim("4b, Colour-Digit MNIST", "DIAL is substantially better than RIAL",
                  "; ".join(rows), "; ".join(verdicts) + note)
 
