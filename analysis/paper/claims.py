@@ -448,12 +448,15 @@ def fig4a_rial_fails(results: Path) -> Claim:
     return Claim("4a", "RIAL fails to learn", measured, verdict)
 
 
+#: the 3-seed cells of Figure 4 that the DIAL-against-RIAL claims read, with their labels
+FIG4_CELLS = (("cell (a), today's defaults", CELL_A), ("cell (b), the original's target", CELL_B),
+              ("cell (c), `--preset original`", CELL_C))
+
+
 @claim
 def fig4a_dial_beats_rial(results: Path) -> Claim:
     rows, verdicts = [], []
-    for label, cell in (("cell (a), today's defaults", CELL_A),
-                        ("cell (b), the original's target", CELL_B),
-                        ("cell (c), `--preset original`", CELL_C)):
+    for label, cell in FIG4_CELLS:
         d, r = pair(results, MS, cell)
         cmp = compare(d, r)
         rows.append(f"{label}: DIAL {mean_std(d.finals)}, RIAL {mean_std(r.finals)}, "
@@ -496,9 +499,7 @@ def fig4b_dial_beats_rial(results: Path) -> Claim:
     rows.append(f"the Figure 4 runs, {number(d10.epochs)} epochs: DIAL {mean_std(d10.finals)},"
                 f" RIAL {mean_std(r10.finals)}, DIAL - RIAL {c10.text()}")
     verdicts.append(order(c10, "Figure 4 runs at 10k"))
-    for label, cell in (("cell (a), today's defaults", CELL_A),
-                        ("cell (b), the original's target", CELL_B),
-                        ("cell (c), `--preset original`", CELL_C)):
+    for label, cell in FIG4_CELLS:
         d, r = pair(results, CD, cell)
         cmp = compare(d, r)
         rows.append(f"{label}, {number(d.epochs)} epochs: DIAL {mean_std(d.finals)} "

@@ -8,8 +8,9 @@ A speaker with one logit per (object, word) and a listener with one per (word, o
 team reward with a running-mean baseline and an entropy bonus (0.01), Adam.  Prints the
 greedy success rate every 500 epochs per seed and learning rate.  Measured on 2026-12-24
 (AMD EPYC): 8 objects, lr 0.1, 3 seeds, every seed at 1.00 by epoch 500; lr 0.01, every
-seed at 0.88-1.00 by epoch 1,500; ``--method pg`` on the same game (the C-Net, RMSProp) stays at chance (0.11-0.15)
-for lr 5e-4 to 5e-3 and entropy 0.01 to 0.1 (docs/results.md, "Learning rules compared").
+seed at 0.88-1.00 by epoch 1,500; ``--method pg`` on the same game (the C-Net, RMSProp)
+stays at chance (0.11-0.15) for lr 5e-4 to 5e-3 and entropy 0.01 to 0.1 (docs/results.md,
+"Learning rules compared").
 """
 
 from __future__ import annotations

@@ -89,7 +89,8 @@ def bimodality(
         x = np.random.default_rng(seed).choice(x, _MAX_FIT_VALUES, replace=False)
     spread = float(x.std())
     z = (x - x.mean()) / spread  # fit in standard units: reg_covar is then relative
-    # scikit-learn on first use: it is 1.07 of the 1.21 s that importing the analyses took
+    # scikit-learn on first use: it was 88 % of importing the analyses (python -X importtime,
+    # AMD EPYC, 2026-12-24)
     from sklearn.mixture import GaussianMixture
 
     gmm = GaussianMixture(n_components=2, n_init=3, random_state=seed, reg_covar=1e-6)

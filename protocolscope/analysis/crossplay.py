@@ -254,15 +254,24 @@ def _together(first: Policy, second: Policy, mask: Tensor, n_episodes: int, seed
                 actor.train(mode)
 
 
-def _words_sent(policy: Policy, n_episodes: int, seed: int,
-                senders: Tensor) -> tuple[Tensor, Tensor]:
-    """The words ``policy``'s agents send (T-1, B, n) and where an agent of ``senders``
-    sends one that someone hears at the next step (T-1, B, n) bool, greedily on the
-    episodes of ``seed``."""
-    trace = play(policy, n_episodes, seed, record=True)
+def _words_sent(trace: Any, senders: Tensor) -> tuple[Tensor, Tensor]:
+    """The words the agents of a recorded greedy ``trace`` send (T-1, B, n), and where an
+    agent of ``senders`` sends one that someone hears at the next step (T-1, B, n) bool."""
     words = _bits_to_words(trace.records["messages"])[:-1]
     heard = trace.records["heard"][1:].any(dim=2)  # (T-1, B, n): agent s heard next step
     return words, heard & trace.alive[:-1].unsqueeze(-1) & senders.view(1, 1, -1)
+
+
+def _matching(a: tuple[Tensor, Tensor], b: tuple[Tensor, Tensor],
+              n_words: int) -> tuple[int, ...]:
+    """The word map of most agreement between two runs' words on the same episodes."""
+    (words_a, where_a), (words_b, where_b) = a, b
+    both = where_a & where_b
+    counts = np.zeros((n_words, n_words))
+    np.add.at(counts, (words_a[both].numpy(), words_b[both].numpy()), 1)
+    rows, cols = linear_sum_assignment(counts, maximize=True)
+    mapping = dict(zip(rows.tolist(), cols.tolist(), strict=True))
+    return tuple(mapping[u] for u in range(n_words))
 
 
 def word_map(first: Policy, second: Policy, n_episodes: int = 1000, seed: int = 0,
@@ -271,17 +280,12 @@ def word_map(first: Policy, second: Policy, n_episodes: int = 1000, seed: int = 
     episodes, how often ``first``'s senders send word u where ``second``'s send word v;
     the assignment u -> v of most agreement (Hungarian).  ``map[u]`` is u's new word."""
     game = first.game
-    n_words = 2 ** game.message_bits
     if senders is None:
         senders = torch.ones(game.n_agents, dtype=torch.bool)
-    a, where_a = _words_sent(first, n_episodes, seed, senders)
-    b, where_b = _words_sent(second, n_episodes, seed, senders)
-    both = where_a & where_b
-    counts = np.zeros((n_words, n_words))
-    np.add.at(counts, (a[both].numpy(), b[both].numpy()), 1)
-    rows, cols = linear_sum_assignment(counts, maximize=True)
-    mapping = dict(zip(rows.tolist(), cols.tolist(), strict=True))
-    return tuple(mapping[u] for u in range(n_words))
+    with torch.inference_mode():
+        a, b = (_words_sent(play(p, n_episodes, seed, record=True), senders)
+                for p in (first, second))
+    return _matching(a, b, 2 ** game.message_bits)
 
 
 def _check_compatible(policies: Sequence[Policy], names: Sequence[str]) -> None:
@@ -348,13 +352,17 @@ def cross_play(sources: Sequence[Any], names: Sequence[str] | None = None,
     raw, relabelled = np.zeros((n, n)), np.zeros((n, n))
     maps = [[identity] * n for _ in range(n)]
     with torch.inference_mode():
-        for i, j in itertools.product(range(n), repeat=2):
-            if i == j:  # self-play: the run's own evaluation
-                raw[i, i] = relabelled[i, i] = _mean_reward(policies[i], n_episodes, seed)
-                continue
+        # self-play, the run's own evaluation, and the words each run sends: one recorded
+        # play of each run on the episodes every pair plays
+        own = [play(p, n_episodes, seed, record=True) for p in policies]
+        words = [_words_sent(trace, senders) for trace in own]
+        for i, trace in enumerate(own):
+            raw[i, i] = relabelled[i, i] = (float(trace.episode_reward.mean())
+                                            / policies[i].game.oracle_reward())
+        for i, j in itertools.permutations(range(n), 2):
             raw[i, j] = np.mean([_together(policies[i], policies[j], m, n_episodes, seed, None)
                                  for m in masks])
-            maps[i][j] = word_map(policies[i], policies[j], n_episodes, seed, senders)
+            maps[i][j] = _matching(words[i], words[j], n_words)
             relabelled[i, j] = (raw[i, j] if maps[i][j] == identity else np.mean(
                 [_together(policies[i], policies[j], m, n_episodes, seed, maps[i][j])
                  for m in masks]))
