@@ -28,6 +28,7 @@ _EXPORTS = {
     "TrainResult": "protocolscope.training.loop",
     "train": "protocolscope.training.loop",
     "train_population": "protocolscope.training.loop",
+    "teach": "protocolscope.training.teach",
     "decentralised_agents": "protocolscope.interop.agents",
     "parallel_env": "protocolscope.interop.pettingzoo_env",  # needs the pettingzoo extra
 }

@@ -370,6 +370,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
           f"{result.count('skipped')} skipped, {result.count('failed')} failed"
           + (f", {held} held by another process or stopped" if held else "")
           + (f", {waiting} still queued or running on Slurm" if waiting else ""))
+    formed, tested = result.formed()
+    if tested:
+        print(f"a protocol formed in {formed} of {tested} finished runs that send messages "
+              "(summary.csv, 'formed': the shuffle ablation's drop, p < 0.01)")
     return 1 if result.count("failed") or held else 0
 
 
@@ -581,6 +585,41 @@ def cmd_crossplay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_teach(args: argparse.Namespace) -> int:
+    """Freeze each run's senders and train fresh receivers on them, beside the baselines."""
+    from protocolscope.reports.crossplay import checkpoints_of, unique_names
+    from protocolscope.runs.checkpoint import load_checkpoint
+    from protocolscope.runs.storage import atomic_save_figure, atomic_write_text
+    from protocolscope.training.teach import CONDITIONS, teach
+
+    conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    for c in conditions:
+        require(c in CONDITIONS, f"--conditions: unknown condition {c!r}; choose from "
+                                 f"{', '.join(CONDITIONS)}")
+    for path in (args.plot, args.csv):  # before the minutes of training
+        if path:
+            check_output(path, args.overwrite)
+    found = [item for p in args.runs for item in checkpoints_of(p)]
+    result = teach([load_checkpoint(c) for _, c in found], args.epochs,
+                   names=unique_names([n for n, _ in found]), conditions=conditions,
+                   eval_every=args.eval_every, episodes=args.episodes, seed=args.seed)
+    print(result.to_text())
+    if args.csv:
+        lines = ["run,condition,epoch,normalised_reward,own"]
+        for k, name in enumerate(result.names):
+            for c, cond in enumerate(result.conditions):
+                lines += [f"{name},{cond},{int(e)},{v:.6g},{result.own[k]:.6g}"
+                          for e, v in zip(result.epochs, result.curves[k, c], strict=True)]
+        atomic_write_text(args.csv, "\n".join(lines) + "\n")
+        print(f"wrote {args.csv}")
+    if args.plot:
+        atomic_save_figure(result.plot(), args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train Switch n=3 with DIAL, then print and draw its protocol."""
     from protocolscope.reports.analyze import analyze_checkpoint
@@ -778,6 +817,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     p.add_argument("--json", action="store_true", help="also print the result as JSON")
     p.set_defaults(func=cmd_crossplay)
+
+    p = sub.add_parser("teach", help="freeze each run's senders and train fresh receivers "
+                                     "on them, beside a shuffled and a silent baseline")
+    p.add_argument("runs", nargs="+", metavar="RUN", type=PathArg("input", "run"),
+                   help="run directories, population or sweep directories (every run in "
+                        "them) or checkpoints, of one game, learning rule and network")
+    p.add_argument("--epochs", type=int, required=True,
+                   help="epochs of the fresh receivers' training")
+    p.add_argument("--eval-every", type=int, default=None,
+                   help="epochs between greedy evaluations (default: epochs / 20)")
+    p.add_argument("--episodes", type=int, default=500,
+                   help="held-out episodes per evaluation (the run's own evaluation's)")
+    p.add_argument("--seed", type=seed_value, default=0,
+                   help="the fresh receivers' weights and episodes (run k: seed + k)")
+    p.add_argument("--conditions", default="protocol,shuffled,nocomm",
+                   help="what the fresh receivers hear, comma-separated: protocol (the "
+                        "run's words), shuffled (permuted per episode), nocomm (nothing)")
+    p.add_argument("--csv", metavar="FILE.csv", type=PathArg("output", "file"),
+                   help="also write the learning curves")
+    p.add_argument("--plot", metavar="FILE.png", type=PathArg("output", "file"),
+                   help="also draw the learning curves")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace existing --csv and --plot files")
+    p.add_argument("--json", action="store_true", help="also print the result as JSON")
+    p.set_defaults(func=cmd_teach)
 
     p = sub.add_parser("timeline", help="when a run's protocol formed and whether it stayed "
                                         "(its --snapshot-every snapshots)")

@@ -67,7 +67,7 @@ ACCEPTED = {
     ("rollout", "--seed", "0"), ("evaluate", "--seed", "0"), ("sample", "--seed", "0"),
     ("analyze", "--seed", "0"), ("report", "--seed", "0"), ("report", "--shuffles", "0"),
     ("compare", "--seed", "0"), ("timeline", "--seed", "0"), ("demo", "--seed", "0"),
-    ("crossplay", "--seed", "0"),
+    ("crossplay", "--seed", "0"), ("teach", "--seed", "0"),
     ("bench", "--warmup", "0"),
     ("sweep", "--checkpoint-seconds", "1e308"), ("sweep", "--snapshot-every", "0"),
     ("sweep", "--out", "already exists"),

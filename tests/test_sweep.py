@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from protocolscope import TrainConfig, load_checkpoint, train
+from protocolscope.analysis.causal import protocol_formed
 from protocolscope.cli import main
 from protocolscope.errors import ProtocolscopeError
 from protocolscope.sweep import RunTask, group_populations, load_spec, run_one, run_sweep
@@ -71,8 +72,8 @@ def test_local_sweep_trains_every_run_and_resumes_the_interrupted_one(local_swee
     assert list(rows) == NAMES
     assert list(next(iter(rows.values()))) == [
         "run", "method", "seed", "status", "final_epoch", "final_test_normalised",
-        "best_test_normalised", "best_pt_epoch", "best_pt_test_normalised", "wall_s",
-        "error"]
+        "best_test_normalised", "best_pt_epoch", "best_pt_test_normalised", "formed",
+        "formed_drop", "formed_p", "wall_s", "error"]
     for name, row in rows.items():
         assert (row["status"], row["final_epoch"], row["error"]) == ("done", "20", "")
         assert float(row["best_test_normalised"]) >= float(row["final_test_normalised"])
@@ -84,6 +85,10 @@ def test_local_sweep_trains_every_run_and_resumes_the_interrupted_one(local_swee
         assert load_checkpoint(out / name / "best.pt").epoch == int(best["epoch"])
         assert float(row["best_pt_test_normalised"]) == pytest.approx(
             float(best["test_normalised"]), rel=1e-5)
+        # formed: the shuffle test of the final checkpoint, on the run's eval_episodes
+        test = protocol_formed(load_checkpoint(out / name / "checkpoint.pt"), n_episodes=20)
+        assert row["formed"] == ("yes" if test.formed else "no")
+        assert float(row["formed_drop"]) == pytest.approx(test.drop, rel=1e-5, abs=1e-9)
     assert json.loads((out / NAMES[0] / "run.json").read_text())["resumed_from_epoch"] == 10
     assert json.loads((out / NAMES[1] / "run.json").read_text())["resumed_from_epoch"] is None
 

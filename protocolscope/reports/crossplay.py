@@ -27,15 +27,20 @@ def checkpoints_of(path: str | Path) -> list[tuple[str, Path]]:
     return [(f"{path.name}/{p.name}", p / CHECKPOINT_FILE) for p in members]
 
 
+def unique_names(names: Sequence[str]) -> list[str]:
+    """``names`` in order, a name that repeats getting `` (2)``, `` (3)``, ..."""
+    out, seen = [], {}
+    for name in names:
+        seen[name] = seen.get(name, 0) + 1
+        out.append(name if seen[name] == 1 else f"{name} ({seen[name]})")
+    return out
+
+
 def crossplay_runs(paths: Sequence[str | Path], n_episodes: int = 1000, seed: int = 0,
                    compatible: float = 0.9) -> CrossPlay:
     """:func:`cross_play` of every run that ``paths`` name (:func:`checkpoints_of`), in
-    order; a name that repeats gets `` (2)``, `` (3)``, ..."""
+    order (:func:`unique_names`)."""
     found = [item for p in paths for item in checkpoints_of(p)]
-    names, seen = [], {}
-    for name, _ in found:
-        seen[name] = seen.get(name, 0) + 1
-        names.append(name if seen[name] == 1 else f"{name} ({seen[name]})")
     checkpoints = [load_checkpoint(p) for _, p in found]
-    return cross_play(checkpoints, names=names, n_episodes=n_episodes, seed=seed,
-                      compatible=compatible)
+    return cross_play(checkpoints, names=unique_names([n for n, _ in found]),
+                      n_episodes=n_episodes, seed=seed, compatible=compatible)

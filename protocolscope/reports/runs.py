@@ -153,6 +153,26 @@ def formed_over_training(run_dir: str | Path, n_episodes: int = 500, seed: int =
     return epochs, tests, since
 
 
+def run_formed(run_dir: str | Path, n_episodes: int = 1000, seed: int = 0,
+               alpha: float = 0.01) -> Any:
+    """:func:`protocol_formed` of a run directory's final checkpoint, on at most
+    ``n_episodes`` episodes (the run's own ``eval_episodes`` if fewer); None for a run
+    without a readable checkpoint or one that sends nothing (NoComm)."""
+    from protocolscope.analysis.causal import protocol_formed
+
+    path = Path(run_dir) / CHECKPOINT_FILE
+    if not path.is_file():
+        return None
+    try:
+        checkpoint = load_checkpoint(path)
+    except ProtocolscopeError:
+        return None
+    if checkpoint.config.method == "nocomm":
+        return None
+    episodes = min(n_episodes, max(2, checkpoint.config.eval_episodes))
+    return protocol_formed(checkpoint, n_episodes=episodes, seed=seed, alpha=alpha)
+
+
 def read_tracked(run_dir: str | Path) -> dict[str, list[float]]:
     """The epochs and tracked columns of ``RUN/metrics.csv`` (NaN where a metric did not
     apply); {} for a run that tracked none."""

@@ -14,7 +14,10 @@ from protocolscope.sweep.spec import SweepSpec, format_value
 from protocolscope.sweep.task import RunResult
 
 SUMMARY_FIELDS = ("status", "final_epoch", "final_test_normalised", "best_test_normalised",
-                  "best_pt_epoch", "best_pt_test_normalised", "wall_s", "error")
+                  "best_pt_epoch", "best_pt_test_normalised", "formed", "formed_drop",
+                  "formed_p", "wall_s", "error")
+#: the statuses of a run whose final checkpoint is there to test
+_FINISHED = ("done", "skipped")
 SUMMARY_FILE = "summary.csv"
 
 
@@ -29,6 +32,11 @@ class SweepResult:
 
     def count(self, status: str) -> int:
         return sum(row["status"] == status for row in self.rows)
+
+    def formed(self) -> tuple[int, int]:
+        """(runs whose protocol formed, runs tested): the ``formed`` column."""
+        tested = [row["formed"] for row in self.rows if row.get("formed")]
+        return sum(f == "yes" for f in tested), len(tested)
 
 
 def one_line(message: str) -> str:
@@ -59,6 +67,18 @@ def metrics_summary(out: Path) -> dict[str, Any]:
             "wall_s": f"{rows[-1]['wall_s']:.3f}"}
 
 
+def formed_summary(run_dir: Path) -> dict[str, str]:
+    """Whether the run's protocol formed (:func:`protocolscope.reports.runs.run_formed`):
+    ``yes``/``no``, the shuffle ablation's drop and the test's p-value; blank for a run
+    that sends nothing."""
+    from protocolscope.reports.runs import run_formed
+
+    test = run_formed(run_dir)
+    if test is None:
+        return {}
+    return {"formed": "yes" if test.formed else "no", "formed_drop": f"{test.drop:.6g}",
+            "formed_p": f"{test.p_value:.3g}"}
+
 
 def result_of(name: str, out: Path, status: str, error: str = "") -> RunResult:
     """A run's result, its summary read from ``out`` (where its files are now)."""
@@ -72,6 +92,8 @@ def write_summary(spec: SweepSpec, out: Path, results: dict[str, RunResult]) -> 
     for run in spec.runs:
         result = results[run.name]
         fields = {"status": result.status, "error": result.error, **result.summary}
+        if result.status in _FINISHED:
+            fields.update(formed_summary(out / run.name))
         rows.append({"run": run.name, **{k: format_value(v) for k, v in run.values.items()},
                      **{k: fields.get(k, "") for k in SUMMARY_FIELDS}})
     path = out / SUMMARY_FILE

@@ -203,21 +203,20 @@ def _train_runs(configs: list[TrainConfig], outs: list[Path | None], options: Ru
             lock.release()
 
 
-def _evaluate(learner: Any, game: Any, method: str, episodes: int, seeds: list[int],
-              split: str) -> list[dict[str, Any]] | None:
-    """Greedy evaluation of every run on ``split`` (None for 0 episodes): member k plays
-    ``episodes`` episodes from generator ``seeds[k]`` through the DRU's execution channel,
-    in eval mode (batch norm on running statistics), the episodes that
-    :func:`protocolscope.evaluate` of its checkpoint plays."""
+def evaluate_members(net: Any, dru: Any, game: Any, method: str, episodes: int,
+                     seeds: list[int], split: str) -> list[dict[str, Any]] | None:
+    """Greedy evaluation of every run of the (population) network ``net`` on ``split``
+    (None for 0 episodes): member k plays ``episodes`` episodes from generator
+    ``seeds[k]`` through the DRU's execution channel, in eval mode (batch norm on running
+    statistics), the episodes that :func:`protocolscope.evaluate` of its checkpoint plays."""
     if not episodes:
         return None
-    net = learner.net
     was_training = net.training
     net.eval()
     try:
         with torch.inference_mode():
             trace = rollout(net, game, episodes, [generator(s) for s in seeds],
-                            channel=get_channel(method, game.message_bits), dru=learner.dru,
+                            channel=get_channel(method, game.message_bits), dru=dru,
                             split=split)
     finally:
         net.train(was_training)
@@ -405,10 +404,12 @@ def _evaluation(runs: Runs, done: int, wall: Callable[[], float]) -> list[dict |
     config = runs.configs[0]
     mean_loss, rewards = runs.tally.means()
     _stop_diverged(runs, mean_loss, done)
-    evs = _evaluate(runs.learner, runs.game, config.method, config.eval_episodes,
-                    [c.seed + EVAL_SEED_OFFSET for c in runs.configs], "test")
-    valids = _evaluate(runs.learner, runs.game, config.method, config.validation_episodes,
-                       [c.seed + VALID_SEED_OFFSET for c in runs.configs], VALID_SPLIT)
+    net, dru = runs.learner.net, runs.learner.dru
+    evs = evaluate_members(net, dru, runs.game, config.method, config.eval_episodes,
+                           [c.seed + EVAL_SEED_OFFSET for c in runs.configs], "test")
+    valids = evaluate_members(net, dru, runs.game, config.method,
+                              config.validation_episodes,
+                              [c.seed + VALID_SEED_OFFSET for c in runs.configs], VALID_SPLIT)
     runs.wall = wall()
     rows: list[dict | None] = []
     for k in range(runs.size):
