@@ -46,7 +46,7 @@ def test_the_shuffled_lesson_permutes_each_episodes_words_and_keeps_the_permutat
     """Naive oracle: the word each agent hears is perm_b[word sent], one bijection per
     episode for all its steps; protocol rows hear the words, silent rows zeros."""
     per = 200  # episodes per member; members: protocol, shuffled, nocomm
-    lesson = Lesson(_Echo(), ["protocol", "shuffled", "nocomm"], seed=3)
+    lesson = Lesson(_Echo(), ["protocol", "shuffled", "nocomm"], seeds=[3, 3, 3])
     batch = _batch(3 * per)
     gen = torch.Generator().manual_seed(0)
     seen: dict[int, dict[int, int]] = {}
@@ -69,7 +69,7 @@ def test_the_shuffled_lesson_permutes_each_episodes_words_and_keeps_the_permutat
 
 
 def test_the_shuffle_flips_real_valued_bits_where_the_new_word_differs():
-    lesson = Lesson(_Echo(), ["shuffled"], seed=0)
+    lesson = Lesson(_Echo(), ["shuffled"], seeds=[0])
     batch = _batch(50)
     sent = torch.rand(50, 2, 2)
     heard = lesson.receive(batch, 1, sent)
@@ -130,12 +130,13 @@ def test_teach_runs_on_every_game_and_learning_rule(name):
 
 
 def test_several_runs_are_taught_side_by_side_as_one_population():
-    runs = [_checkpoint("multistep_dial"), _checkpoint("multistep_dial_s1")]
-    together = teach(runs, 3, eval_every=3, episodes=32, conditions=("protocol",))
-    alone = teach(runs[1:], 3, eval_every=3, episodes=32, conditions=("protocol",), seed=1)
-    assert together.curves.shape == (2, 1, 1)
-    # run 1 in the population starts from seed + 1: as run 1 taught alone from seed 1
-    assert together.curves[1, 0, 0] == pytest.approx(alone.curves[0, 0, 0], abs=1e-6)
+    runs = [_checkpoint("switch3_dialseeds"), _checkpoint("switch3_dialseeds_s1")]
+    together = teach(runs, 20, eval_every=5, episodes=100)
+    alone = teach(runs[1:], 20, eval_every=5, episodes=100, seed=1)
+    assert together.curves.shape == (2, 3, 4)
+    # run 1 in the population starts from seed + 1 under every condition, with its own
+    # streams: as run 1 taught alone from seed 1
+    np.testing.assert_allclose(together.curves[1], alone.curves[0], atol=1e-6)
     assert together.own[1] == pytest.approx(alone.own[0], abs=1e-9)
 
 

@@ -31,7 +31,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from protocolscope.algorithms import get_channel
 from protocolscope.analysis.readable import Readable, plain, text_table
 from protocolscope.config import TrainConfig
 from protocolscope.errors import require
@@ -132,19 +131,21 @@ class Lesson:
     member-major) hears under ``conditions[k]`` (:data:`CONDITIONS`).
 
     ``"shuffled"`` maps each sent word w of episode b to ``perm_b[w]``, a permutation drawn
-    when the episode starts.  A sent bit becomes ``1 - bit`` where the new word's digit
+    when the episode starts from member k's own stream (seeded by ``seeds[k]``).  A sent bit becomes ``1 - bit`` where the new word's digit
     differs, so hard words are permuted exactly and DIAL's real-valued training messages
     keep their distance from the threshold.
     """
 
-    def __init__(self, game: Any, conditions: Sequence[str], seed: int) -> None:
+    def __init__(self, game: Any, conditions: Sequence[str], seeds: Sequence[int]) -> None:
+        require(len(seeds) == len(conditions), "one seed per member")
         for c in conditions:
             require(c in CONDITIONS, f"unknown condition {c!r}; choose from "
                                      f"{', '.join(CONDITIONS)}")
         self._game = game
         codes = torch.tensor([CONDITIONS.index(c) for c in conditions])
         self._shuffled, self._silent = codes == 1, codes == 2
-        self._perms = torch.Generator().manual_seed(seed ^ _SHUFFLE_STREAM)
+        # one stream per member: a member's permutations do not depend on the others
+        self._perms = [torch.Generator().manual_seed(s ^ _SHUFFLE_STREAM) for s in seeds]
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._game, name)
@@ -157,9 +158,13 @@ class Lesson:
             return self._game.receive(batch, t, sent)
         rows, bits = sent.shape[0], sent.shape[-1]
         if bool(self._shuffled.any()):
-            if "lesson_word_map" not in batch.state:  # the episode's permutation
-                keys = torch.rand(rows, 2**bits, generator=self._perms)
-                batch.state["lesson_word_map"] = keys.argsort(-1)
+            if "lesson_word_map" not in batch.state:  # each episode's permutation
+                per, words = rows // len(self._perms), 2**bits
+                keys = [torch.rand(per, words, generator=g) if shuffled
+                        else torch.arange(words).expand(per, words).float()
+                        for g, shuffled in zip(self._perms, self._shuffled.tolist(),
+                                               strict=True)]
+                batch.state["lesson_word_map"] = torch.cat(keys).argsort(-1)
             perm = batch.state["lesson_word_map"]
             words = _words(sent)
             mapped = perm.gather(1, words.view(rows, -1)).view_as(words)
@@ -329,7 +334,7 @@ def teach(checkpoints: Sequence[Any], epochs: int, *, names: Sequence[str] | Non
 
     members = [(k, c) for k in range(k_runs) for c in conditions]  # member-major
     base = _student_config(first.config, epochs)
-    lesson = Lesson(game, [c for _, c in members], seed)
+    lesson = Lesson(game, [c for _, c in members], [seed + k for k, _ in members])
     learner = Learner([dataclasses.replace(base, seed=seed + k) for k, _ in members], lesson)
     frozen = stack_networks([copy.deepcopy(teachers[k]) for k, _ in members])
     learner.net = Taught(learner.net, frozen)
