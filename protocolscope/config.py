@@ -10,6 +10,7 @@ from typing import Any
 
 from protocolscope.algorithms import METHODS, algorithm_class, get_channel
 from protocolscope.algorithms.qlearning import TD_LOSSES, QLearning
+from protocolscope.algorithms.dial import DRUChannel
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
 from protocolscope.model.device import check_device_name
@@ -82,7 +83,8 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "learning": ("method", "epochs", "batch_size", "hidden", "epsilon", "epsilon_start",
                  "epsilon_decay", "td_loss", "gamma", "lr", "momentum", "rms_alpha", "rms_eps",
                  "optimizer", "graves_decay", "graves_eps", "grad_clip", "target_update",
-                 "init_from", "gumbel_temperature", "entropy_coef", "value_coef"),
+                 "init_from", "gumbel_temperature", "entropy_coef", "value_coef",
+                 "advantage_norm", "ppo_epochs", "ppo_minibatches", "ppo_clip", "gae_lambda"),
     "channel": ("sigma", "threshold", "sigma_start", "sigma_ramp"),
     "original code's differences (--preset original sets them; docs/learners.md)": (
         "bn_eval", "message_relu", "input_bn", "target_messages", "target_bn", "pixel_scale",
@@ -170,8 +172,16 @@ FIELD_HELP = {
                  "(DIR/seed-S/checkpoint.pt)",
     "gumbel_temperature": "gumbel: temperature tau of the relaxed sample "
                           "softmax((logits + g) / tau) whose gradient the word gets",
-    "entropy_coef": "pg: weight of the policies' entropy bonus",
-    "value_coef": "pg: weight of the value baseline's squared error",
+    "entropy_coef": "pg, ppo: weight of the policies' entropy bonus",
+    "value_coef": "pg, ppo: weight of the value baseline's squared error",
+    "advantage_norm": "pg, ppo: standardise the advantages over each run's batch (pg) or "
+                      "minibatch (ppo) to mean 0, std 1 (off: the textbook estimator, with "
+                      "which pg stays at chance on Lewis 8 x 3 bits)",
+    "ppo_epochs": "ppo: passes over each epoch's episodes",
+    "ppo_minibatches": "ppo: minibatches of whole episodes per pass (one optimiser step "
+                       "each)",
+    "ppo_clip": "ppo: epsilon of the clipped ratio, clip(rho, 1 - eps, 1 + eps)",
+    "gae_lambda": "ppo: lambda of the generalised advantage estimate",
     "eval_every": "epochs between greedy test evaluations",
     "eval_episodes": "episodes per test evaluation",
     "valid_episodes": "episodes per validation evaluation, which picks best.pt (default: "
@@ -271,6 +281,11 @@ class TrainConfig:
     gumbel_temperature: float = 1.0
     entropy_coef: float = 0.01
     value_coef: float = 0.5
+    advantage_norm: bool = True
+    ppo_epochs: int = 4
+    ppo_minibatches: int = 2
+    ppo_clip: float = 0.2
+    gae_lambda: float = 0.95
     # evaluation and bookkeeping
     eval_every: int = 100
     eval_episodes: int = 1000
@@ -339,9 +354,9 @@ class TrainConfig:
         require(self.sigma_start is None or self.sigma_start >= 0,
                 f"sigma_start must be >= 0, got {self.sigma_start!r}")
         self._check_ramp("sigma", "noise", "constant")
-        require(not self.sigma_ramp or self.method == "dial",
-                f"sigma_ramp moves the DRU's noise, which only method 'dial' has; method "
-                f"{self.method!r} does not")
+        require(not self.sigma_ramp or isinstance(get_channel(self.method, 1), DRUChannel),
+                f"sigma_ramp moves the DRU's noise, which only methods 'dial' and 'ppo' have; "
+                f"method {self.method!r} does not")
         require(self.reward_scale > 0, f"reward_scale must be > 0, got {self.reward_scale!r}")
         require(0 <= self.gamma <= 1, f"gamma must be in [0, 1], got {self.gamma!r}")
         require(self.lr > 0, f"lr must be > 0, got {self.lr!r}")
@@ -358,12 +373,27 @@ class TrainConfig:
                 f"gumbel_temperature must be > 0, got {self.gumbel_temperature!r}")
         require(self.entropy_coef >= 0, f"entropy_coef must be >= 0, got {self.entropy_coef!r}")
         require(self.value_coef >= 0, f"value_coef must be >= 0, got {self.value_coef!r}")
+        for name in ("ppo_epochs", "ppo_minibatches"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
+                    f"{name} must be a positive integer, got {value!r}")
+        require(self.ppo_minibatches <= self.batch_size,
+                f"ppo_minibatches ({self.ppo_minibatches}) must be at most batch_size "
+                f"({self.batch_size}): a minibatch holds whole episodes")
+        require(0 < self.ppo_clip < 1, f"ppo_clip must be in (0, 1), got {self.ppo_clip!r}")
+        require(0 <= self.gae_lambda <= 1,
+                f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}")
+        require(not (self.compile and getattr(algorithm_class(self.method), "own_updates",
+                                              False)),
+                f"compile does not support method {self.method!r} yet: its epoch takes "
+                "several optimiser steps (drop --compile)")
         require(self.pixel_scale > 0, f"pixel_scale must be > 0, got {self.pixel_scale!r}")
         require(self.loss_scale > 0, f"loss_scale must be > 0, got {self.loss_scale!r}")
         require(0 <= self.graves_decay < 1,
                 f"graves_decay must be in [0, 1), got {self.graves_decay!r}")
         require(self.graves_eps > 0, f"graves_eps must be > 0, got {self.graves_eps!r}")
-        for name in ("message_relu", "input_bn", "rial_avg_q", "message_logistic"):
+        for name in ("message_relu", "input_bn", "rial_avg_q", "message_logistic",
+                     "advantage_norm"):
             value = getattr(self, name)
             require(isinstance(value, bool), f"{name} must be true or false, got {value!r}")
         for name, allowed in CHOICES.items():

@@ -18,20 +18,23 @@ from protocolscope.training.loop import read_metrics
 
 
 def test_every_algorithm_is_one_file_with_a_channel():
-    assert METHODS == ("dial", "rial", "nocomm", "pg", "gumbel")
+    assert METHODS == ("dial", "rial", "nocomm", "pg", "gumbel", "ppo", "ppo-words",
+                       "ppo-nocomm")
     for name, cls in ALGORITHMS.items():
         assert cls.name == name and cls.channel_class.name == name
         assert cls.__module__ == f"protocolscope.algorithms.{cls.__module__.split('.')[-1]}"
-    assert [get_channel(m, 3).message_outputs for m in METHODS] == [3, 8, 0, 8, 8]
-    assert [algorithm_class(m).has_target for m in METHODS] == [True] * 3 + [False, True]
+    assert [get_channel(m, 3).message_outputs for m in METHODS] == [3, 8, 0, 8, 8, 3, 8, 0]
+    assert [algorithm_class(m).has_target for m in METHODS] == (
+        [True] * 3 + [False, True] + [False] * 3)
     assert [get_channel(m, 1).gradient_crosses for m in METHODS] == [
-        True, False, False, False, True]
+        True, False, False, False, True, True, False, False]
 
 
 # ------------------------------------------------------------- policy gradient
 
 
 def _pg(**kw):
+    kw.setdefault("advantage_norm", False)  # the textbook estimator, by hand
     return PolicyGradient(TrainConfig(method="pg", **kw))
 
 

@@ -71,5 +71,5 @@ def test_every_setting_is_in_one_help_group(capsys):
     assert titles == ["options", *FIELD_GROUPS]
     with pytest.raises(SystemExit):
         main(["--help"])
-    assert "train agents with one of the 5 methods (dial, rial, nocomm, pg, gumbel)" in " ".join(
-        capsys.readouterr().out.split())
+    assert ("train agents with one of the 8 methods (dial, rial, nocomm, pg, gumbel, ppo, "
+            "ppo-words, ppo-nocomm)") in " ".join(capsys.readouterr().out.split())

@@ -8,6 +8,9 @@ rial       :mod:`~protocolscope.algorithms.rial`       a word chosen from Q-valu
 nocomm     :mod:`~protocolscope.algorithms.nocomm`     silent
 pg         :mod:`~protocolscope.algorithms.pg`         a word sampled from a policy
 gumbel     :mod:`~protocolscope.algorithms.gumbel`     straight-through Gumbel-softmax
+ppo        :mod:`~protocolscope.algorithms.ppo`        DRU, the gradient crosses
+ppo-words  :mod:`~protocolscope.algorithms.ppo`        a word sampled as an action
+ppo-nocomm :mod:`~protocolscope.algorithms.ppo`        silent
 =========  ==========================================  ===============================
 
 What they share: :mod:`~protocolscope.algorithms.rollout` (the engine that plays a batch
@@ -31,13 +34,15 @@ from protocolscope.algorithms.dial import DIAL, DRUChannel
 from protocolscope.algorithms.gumbel import Gumbel, GumbelChannel
 from protocolscope.algorithms.nocomm import NoComm, SilentChannel
 from protocolscope.algorithms.pg import PolicyGradient, PolicyWordChannel
+from protocolscope.algorithms.ppo import PPO, PPONoComm, PPOWords
 from protocolscope.algorithms.rial import RIAL, QWordChannel
 from protocolscope.algorithms.rollout import Trace, greedy_action, rollout
 from protocolscope.errors import require
 
 #: name -> algorithm class (the CLI's ``--method`` choices, in this order)
 ALGORITHMS: dict[str, type[Algorithm]] = {
-    cls.name: cls for cls in (DIAL, RIAL, NoComm, PolicyGradient, Gumbel)}
+    cls.name: cls for cls in (DIAL, RIAL, NoComm, PolicyGradient, Gumbel, PPO, PPOWords,
+                              PPONoComm)}
 METHODS = tuple(ALGORITHMS)
 
 
@@ -55,6 +60,6 @@ def get_channel(name: str, message_bits: int) -> Channel:
 
 
 __all__ = ["ALGORITHMS", "METHODS", "Algorithm", "Channel", "DIAL", "DRUChannel", "Gumbel",
-           "GumbelChannel", "NoComm", "PolicyGradient", "PolicyWordChannel", "QWordChannel",
+           "GumbelChannel", "NoComm", "PPO", "PPONoComm", "PPOWords", "PolicyGradient", "PolicyWordChannel", "QWordChannel",
            "RIAL", "Sent", "SilentChannel", "Trace", "algorithm_class", "epsilon_greedy",
            "get_channel", "greedy_action", "index_to_bits", "rollout"]

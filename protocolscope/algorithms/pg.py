@@ -7,7 +7,8 @@ the softmax policies (illegal actions have probability 0); the word is sent as i
 binary digits.  No gradient crosses the channel: each agent learns from the team's
 return alone.  Per agent and step, with ``G_t = c r_t + gamma G_{t+1}`` (``c =
 reward_scale``, 1 by default) and the
-advantage ``A_t = G_t - V_t`` (no gradient through ``A``)::
+advantage ``A_t = G_t - V_t`` (no gradient through ``A``; with ``advantage_norm``, the
+default, standardised over each run's batch)::
 
     L = sum alive * [ -A_t (log pi(u_t) + log pi(m_t))          (policy gradient)
                       + value_coef (G_t - V_t)^2                 (the baseline)
@@ -53,6 +54,19 @@ def log_policy(logits: Tensor, mask: Tensor | None) -> Tensor:
 def entropy(logp: Tensor) -> Tensor:
     """The entropy of each row of a log-policy."""
     return -(logp.exp() * logp).sum(-1)
+
+
+def standardised(advantage: Tensor, alive: Tensor, members: int) -> Tensor:
+    """(T, R, n) advantages shifted and scaled to mean 0 and standard deviation 1 over
+    each member's alive agent steps (its own rows: a member is its single run)."""
+    t, rows, n = advantage.shape
+    a = advantage.reshape(t, members, rows // members, n)
+    w = alive.reshape(t, members, rows // members, 1).expand_as(a).to(a.dtype)
+    dims = (0, 2, 3)
+    count = w.sum(dims, keepdim=True).clamp(min=1)
+    mean = (a * w).sum(dims, keepdim=True) / count
+    var = ((a - mean).pow(2) * w).sum(dims, keepdim=True) / count
+    return ((a - mean) / (var.sqrt() + 1e-8)).reshape(t, rows, n)
 
 
 def returns(rewards: Tensor, gamma: float) -> Tensor:
@@ -148,6 +162,8 @@ class PolicyGradient(Algorithm):
             log_prob = log_prob + logp_m.gather(-1, extras["words"].unsqueeze(-1)).squeeze(-1)
             ent = ent + entropy(logp_m)
         advantage = (g - value).detach()
+        if cfg.advantage_norm:  # 0.12 -> 0.38 on Lewis 8 x 3 bits (docs/learners.md, "pg")
+            advantage = standardised(advantage, trace.alive, members)
         per_step = (-advantage * log_prob + cfg.value_coef * (g - value).pow(2)
                     - cfg.entropy_coef * ent) * alive
         t, rows, n = per_step.shape

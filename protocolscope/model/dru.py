@@ -53,11 +53,17 @@ class DRU(nn.Module):
             return (m > self.threshold).to(m.dtype)
         if self.sigma == 0:
             return torch.sigmoid(m) if self.logistic else m
+        return self.noisy(m, self.draw_noise(m, generator))
+
+    def draw_noise(self, m: Tensor, generator: Generators | None = None) -> Tensor:
+        """Standard normal draws of ``m``'s shape, each member's from its generator."""
         if generator is None:
-            noise = torch.randn(m.shape, dtype=m.dtype)
-        else:
-            noise = per_member(generator, m,
-                               lambda g, x: randn(x.shape, g, dtype=x.dtype))
+            return torch.randn(m.shape, dtype=m.dtype)
+        return per_member(generator, m, lambda g, x: randn(x.shape, g, dtype=x.dtype))
+
+    def noisy(self, m: Tensor, noise: Tensor) -> Tensor:
+        """The training channel with the given standard normal ``noise``:
+        ``Logistic(m + sigma * noise)`` (a replay of the same draws)."""
         noisy = m + self.sigma * noise
         return torch.sigmoid(noisy) if self.logistic else noisy
 

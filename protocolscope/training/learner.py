@@ -115,11 +115,21 @@ class Learner:
         if self.compiled is not None:
             total, losses, rewards = self.compiled.forward(generators)
             self.compiled.update(total)
+        elif getattr(algo, "own_updates", False):  # several steps an epoch (PPO): self.step
+            losses, trace = algo.update(self, generators)
+            rewards = trace.episode_reward.view(self.size, -1).mean(1)
         else:
             total, losses, rewards = self.epoch_loss(generators)
             apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
                          lambda ps, norm: clip_per_member(ps, self.size, norm))
         return losses.detach(), rewards
+
+    def step(self, losses: Tensor) -> None:
+        """One optimiser step on (S,) each run's loss (a diverged run's left out), for an
+        algorithm that takes several steps an epoch (``own_updates``)."""
+        total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
+        apply_update(self.config, self.optimizer, total, list(self.net.parameters()),
+                     lambda ps, norm: clip_per_member(ps, self.size, norm))
 
     def epoch_loss(self, generators: Generators, batch: GameBatch | None = None
                    ) -> tuple[Tensor, Tensor, Tensor]:
