@@ -971,6 +971,40 @@ def cd8_block(results: Path) -> str:
     return "\n".join(lines)
 
 
+# --- teaching fresh receivers (issue 42, item 2) -------------------------------------------
+
+#: the cases of analysis/paper/teaching.py, in its order: (curve file, what was taught)
+TEACH_CASES = (
+    ("switch3_dial", "Switch n = 3 DIAL, 4 seeds"), ("switch3_dialns", "Switch n = 3 DIAL-NS"),
+    ("switch3_rial", "Switch n = 3 RIAL"), ("switch3_rialns", "Switch n = 3 RIAL-NS"),
+    ("switch3_gumbel", "Switch n = 3 Gumbel"), ("switch3_pg", "Switch n = 3 pg"),
+    ("lewis_dial", "Lewis DIAL"), ("multistep_dial", "Multi-Step DIAL, seeds 0 and 1"),
+    ("colourdigit_dial", "Colour-Digit DIAL"))
+
+
+def teaching_block(results: Path) -> str:
+    """Fresh receivers taught by each shipped run's frozen senders: the run's own score,
+    and per condition the final greedy score and the first epoch at 0.9 x own."""
+    lines = ["| taught | run | own | protocol: final (epoch at 0.9 x own) | shuffled | nocomm |",
+             "|---|---|---|---|---|---|"]
+    for case, label in TEACH_CASES:
+        rows = read_table(results, f"teach_{case}.csv")
+        runs: dict[str, dict[str, list[tuple[int, float]]]] = {}
+        own: dict[str, float] = {}
+        for row in rows:
+            runs.setdefault(row["run"], {}).setdefault(row["condition"], []).append(
+                (int(row["epoch"]), float(row["normalised_reward"])))
+            own[row["run"]] = float(row["own"])
+        for run, conditions in runs.items():
+            cells = []
+            for condition in ("protocol", "shuffled", "nocomm"):
+                curve = conditions[condition]
+                at = next((e for e, v in curve if v >= 0.9 * own[run]), None)
+                cells.append(f"{curve[-1][1]:.3f} ({'-' if at is None else number(at)})")
+            lines.append(f"| {label} | `{run}` | {own[run]:.3f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # --- Switch n = 3 RIAL-NS under the original's settings (issue 40, item 2) -----------------
 
 _RIALNS = "rialns_p{p}_be{be}_mr{mr}_tb{tb}_g{g}_{gru}_rr{rr}_aq{aq}_gc{gc}_gv{gv}_ls{ls}"
@@ -1037,6 +1071,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "appc": appc_block,
     "cd8": cd8_block,
     "rialns": rialns_block,
+    "teaching": teaching_block,
 }
 
 
