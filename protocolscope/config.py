@@ -30,7 +30,7 @@ CHOICES = {"method": METHODS, "ns_init": NS_INITS, "optimizer": OPTIMIZERS,
            "bn_stats": ("pooled", "per-agent"), "receiver_layout": ("slot", "full"),
            "gru": ("pytorch", "torch7"), "rial_receiver": ("bits", "one-hot"),
            "first_actions": ("zero", "all"), "test_channel": EXECUTIONS,
-           "td_loss": TD_LOSSES}
+           "td_loss": TD_LOSSES, "critic": ("local", "central")}
 #: preset fields that only some games take: a preset sets them where the game does
 #: (the original's Switch model read one message slot and had no pixels)
 GAME_FIELDS = ("pixel_scale", "first_actions", "receiver_layout")
@@ -84,7 +84,8 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
                  "epsilon_decay", "td_loss", "gamma", "lr", "momentum", "rms_alpha", "rms_eps",
                  "optimizer", "graves_decay", "graves_eps", "grad_clip", "target_update",
                  "init_from", "gumbel_temperature", "entropy_coef", "value_coef",
-                 "advantage_norm", "ppo_epochs", "ppo_minibatches", "ppo_clip", "gae_lambda"),
+                 "advantage_norm", "ppo_epochs", "ppo_minibatches", "ppo_clip", "gae_lambda",
+                 "critic"),
     "channel": ("sigma", "threshold", "sigma_start", "sigma_ramp"),
     "original code's differences (--preset original sets them; docs/learners.md)": (
         "bn_eval", "message_relu", "input_bn", "target_messages", "target_bn", "pixel_scale",
@@ -182,6 +183,9 @@ FIELD_HELP = {
                        "each)",
     "ppo_clip": "ppo: epsilon of the clipped ratio, clip(rho, 1 - eps, 1 + eps)",
     "gae_lambda": "ppo: lambda of the generalised advantage estimate",
+    "critic": "ppo: each agent's value from its own history ('local'), or one value from "
+              "every agent's features in training ('central': MAPPO; execution stays "
+              "decentralised)",
     "eval_every": "epochs between greedy test evaluations",
     "eval_episodes": "episodes per test evaluation",
     "valid_episodes": "episodes per validation evaluation, which picks best.pt (default: "
@@ -286,6 +290,7 @@ class TrainConfig:
     ppo_minibatches: int = 2
     ppo_clip: float = 0.2
     gae_lambda: float = 0.95
+    critic: str = "local"
     # evaluation and bookkeeping
     eval_every: int = 100
     eval_episodes: int = 1000
@@ -383,6 +388,10 @@ class TrainConfig:
         require(0 < self.ppo_clip < 1, f"ppo_clip must be in (0, 1), got {self.ppo_clip!r}")
         require(0 <= self.gae_lambda <= 1,
                 f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}")
+        require(self.critic == "local" or getattr(algorithm_class(self.method), "own_updates",
+                                                  False),
+                f"critic 'central' is the PPO methods' option; method {self.method!r} has "
+                "no critic to centralise")
         require(not (self.compile and getattr(algorithm_class(self.method), "own_updates",
                                               False)),
                 f"compile does not support method {self.method!r} yet: its epoch takes "

@@ -64,6 +64,7 @@ ACCEPTED = {
     ("train", "--grad-clip-value", "0"), ("train", "--valid-episodes", "0"),
     ("train", "--entropy-coef", "0"), ("train", "--value-coef", "0"),
     ("train", "--epsilon-decay", "0"), ("train", "--sigma-ramp", "0"),
+    ("train", "--gae-lambda", "0"),
     ("rollout", "--seed", "0"), ("evaluate", "--seed", "0"), ("sample", "--seed", "0"),
     ("analyze", "--seed", "0"), ("report", "--seed", "0"), ("report", "--shuffles", "0"),
     ("compare", "--seed", "0"), ("timeline", "--seed", "0"), ("demo", "--seed", "0"),
@@ -77,7 +78,7 @@ ACCEPTED_SPEC = {
     ("seed", "0"), ("sigma", "0"), ("threshold", "0"), ("threshold", "-1"), ("epsilon", "0"),
     ("gamma", "0"), ("momentum", "0"), ("rms_alpha", "0"), ("graves_decay", "0"),
     ("grad_clip", "0"), ("grad_clip_value", "0"), ("valid_episodes", "0"),
-    ("entropy_coef", "0"), ("value_coef", "0"), ("epsilon_decay", "0"),
+    ("entropy_coef", "0"), ("value_coef", "0"), ("epsilon_decay", "0"), ("gae_lambda", "0"),
     ("sigma_ramp", "0"),
 }
 

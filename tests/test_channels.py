@@ -23,7 +23,8 @@ def _head(method, seed: int = 0) -> torch.Tensor:
 
 
 def test_names_widths_and_inputs():
-    assert METHODS == ("dial", "rial", "nocomm", "pg", "gumbel")
+    assert METHODS == ("dial", "rial", "nocomm", "pg", "gumbel", "ppo", "ppo-words",
+                       "ppo-nocomm")
     dial, rial, nocomm = (get_channel(m, BITS) for m in METHODS[:3])
     assert (type(dial), type(rial), type(nocomm)) == (DRUChannel, QWordChannel, SilentChannel)
     assert [m.message_outputs for m in (dial, rial, nocomm)] == [BITS, 2**BITS, 0]

@@ -175,3 +175,29 @@ def test_the_textbook_estimator_stays_available():
     cfg = ps.TrainConfig(game="lewis", method="pg", advantage_norm=False)
     cfg.validate()
     assert not math.isnan(cfg.lr)
+
+
+def test_the_central_critic_sees_every_agent_and_trains(tmp_path):
+    """MAPPO: one value per episode step, the same for every agent, a function of every
+    agent's features; a run trains, resumes and evaluates (decentralised)."""
+    cfg = ps.TrainConfig(game="lewis", method="ppo-words", critic="central", hidden=16,
+                         batch_size=8, epochs=4, eval_every=2, eval_episodes=20,
+                         valid_episodes=0)
+    learner = Learner(cfg, cfg.make_game())
+    net = learner.net
+    assert net.spec.central_critic and net.spec.extra_outputs == 32
+    features = torch.randn(5, 2, 32)
+    value = learner.algorithm.value_of(net)(features)
+    assert value.shape == (5, 2) and torch.equal(value[:, 0], value[:, 1])
+    moved = features.clone()
+    moved[:, 1] += 1.0  # the other agent's features move the first agent's value
+    assert not torch.allclose(learner.algorithm.value_of(net)(moved)[:, 0], value[:, 0])
+    half = ps.TrainConfig(**{**cfg.to_dict(), "epochs": 2})
+    ps.train(half, tmp_path / "r", quiet=True)
+    resumed = ps.train(cfg, tmp_path / "r", resume=True, quiet=True)
+    whole = ps.train(cfg, quiet=True)
+    assert resumed.history[-1]["loss"] == pytest.approx(whole.history[-1]["loss"], rel=1e-6)
+    ckpt = ps.load_checkpoint(tmp_path / "r" / "checkpoint.pt")
+    assert ps.evaluate(ckpt, episodes=20)["episodes"] == 20
+    with pytest.raises(ProtocolscopeError, match="critic 'central' is the PPO methods'"):
+        ps.TrainConfig(game="lewis", method="dial", critic="central").validate()

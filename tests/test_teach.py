@@ -169,3 +169,15 @@ def test_the_teach_command_writes_curves_and_refuses_in_one_line(tmp_path, capsy
     assert main(["teach", str(TRAINED / "lewis_dial"), "--epochs", "2", "--csv",
                  str(out)]) != 0  # exists, no --overwrite
     assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method,critic", [("ppo", "local"), ("ppo-words", "central")])
+def test_teach_takes_ppo_runs(tmp_path, method, critic):
+    import protocolscope as ps
+
+    cfg = ps.TrainConfig(game="lewis", method=method, critic=critic, hidden=16, batch_size=8,
+                         epochs=2, eval_every=2, eval_episodes=10, valid_episodes=0)
+    ps.train(cfg, tmp_path / "run", quiet=True)
+    result = teach([load_checkpoint(tmp_path / "run" / "checkpoint.pt")], 2, eval_every=1,
+                   episodes=16)
+    assert result.curves.shape == (1, 3, 2) and np.isfinite(result.curves).all()

@@ -167,6 +167,11 @@ class Algorithm:
         self.config = config
 
     @classmethod
+    def extra_outputs_of(cls, config: TrainConfig) -> int:
+        """The network outputs after the message head that ``config`` needs."""
+        return cls.extra_outputs
+
+    @classmethod
     def channel(cls, message_bits: int, config: TrainConfig | None = None) -> Channel:
         """This algorithm's channel for ``message_bits`` digits."""
         return cls.channel_class(message_bits)

@@ -2,8 +2,12 @@
 into (docs/learners.md, "PPO").
 
 Each agent's C-Net outputs logits for its environment actions, its message head and one
-value ``V`` (a local critic: each agent's own history).  Three channels make three
-methods:
+value ``V`` (a local critic: each agent's own history).  With ``critic="central"``
+(MAPPO, Yu et al. 2022) it outputs :data:`CRITIC_FEATURES` features instead, and one MLP
+per run over all agents' features gives the value of the episode's step, every agent's
+(:meth:`protocolscope.model.cnet.CNet.central_value`): the critic sees every agent's
+history in training, and execution, which uses no value, stays decentralised.  Three
+channels make three methods:
 
 =============  ==============================================================
 ``ppo``        DIAL's DRU: the receivers' policy and value losses reach the
@@ -84,6 +88,9 @@ class PPOSilentChannel(SilentChannel):
     name: ClassVar[str] = "ppo-nocomm"
 
 
+#: each agent's features for the centralised critic (``critic="central"``)
+CRITIC_FEATURES = 32
+
 # ------------------------------------------------------------------- the estimates
 
 
@@ -157,10 +164,12 @@ class Episodes:
 
 class Collect(StepObserver):
     """Records every step's inputs and choices for the replays (``states``: the game's
-    state when the step's messages were received, where messages must be received again)."""
+    state when the step's messages were received, where messages must be received again);
+    ``value_of(extra_out)`` gives the (rows, n) values of a step's extra outputs."""
 
-    def __init__(self, record_states: bool) -> None:
+    def __init__(self, record_states: bool, value_of: Any = None) -> None:
         self.record_states = record_states
+        self.value_of = value_of or local_value
         self.episodes = Episodes()
 
     def before_act(self, step: Step) -> None:
@@ -179,9 +188,14 @@ class Collect(StepObserver):
         word = step.sent.message_input
         ep.actions.append(step.actions)
         ep.words.append(word)
-        ep.values.append(step.extra_out[..., 0])
+        ep.values.append(self.value_of(step.extra_out))
         ep.log_prob.append(_log_prob(step.scores, step.mask, step.actions,
                                      step.message_out if word is not None else None, word)[0])
+
+
+def local_value(extra: Tensor) -> Tensor:
+    """Each agent's own value: its one extra output (a local critic)."""
+    return extra[..., 0]
 
 
 def _log_prob(scores: Tensor, mask: Tensor, actions: Tensor, word_scores: Tensor | None,
@@ -217,6 +231,20 @@ class PPO(Algorithm):
     #: the learner hands the epoch to :meth:`update` (several optimiser steps)
     own_updates: ClassVar[bool] = True
 
+    @classmethod
+    def extra_outputs_of(cls, config: Any) -> int:
+        """One value per agent, or with ``critic="central"`` each agent's
+        :data:`CRITIC_FEATURES` features for the centralised critic."""
+        return CRITIC_FEATURES if config.critic == "central" else cls.extra_outputs
+
+    def value_of(self, net: Any) -> Any:
+        """(rows, n, extra) -> (rows, n) values: local, or the central critic's one value
+        of each episode's step for every agent (``net.central_value``)."""
+        if self.config.critic != "central":
+            return local_value
+        n = net.spec.n_agents
+        return lambda extra: net.central_value(extra).unsqueeze(-1).expand(-1, n)
+
     def update(self, learner: Learner, generators: Generators) -> tuple[Tensor, Trace]:
         """One epoch: collect, then ``ppo_epochs`` x ``ppo_minibatches`` steps through
         ``learner.step``; returns (S,) the mean minibatch loss of each run and the
@@ -224,7 +252,8 @@ class PPO(Algorithm):
         cfg = self.config
         game, size = learner.game, learner.size
         channel = _NoisyChannel(self.channel(game.message_bits, cfg))
-        collect = Collect(record_states=channel.gradient_crosses)
+        collect = Collect(record_states=channel.gradient_crosses,
+                          value_of=self.value_of(learner.net))
 
         def act(scores: Tensor, mask: Tensor) -> Tensor:  # the policy's own sampling
             return sample_categorical(log_policy(scores, mask).exp(), generators)
@@ -273,6 +302,7 @@ class PPO(Algorithm):
         run = net.stepper() if hasattr(net, "stepper") else net
         embed_once = game.static_observation and game.obs_kind == "image"
         h = task = sent = None
+        value_of = self.value_of(net)
         log_probs, entropies, values = [], [], []
         for t in range(len(ep.obs)):
             obs = ep.obs[t][rows]
@@ -285,7 +315,8 @@ class PPO(Algorithm):
                 task = run.task_gates(obs)
             prev_message = None if ep.prev_message[t] is None else ep.prev_message[t][rows]
             q, m, h = run(obs, incoming, ep.prev_action[t][rows], h, prev_message, task, step=t)
-            m, value = m[..., :-1], m[..., -1]
+            extra = self.extra_outputs_of(self.config)
+            m, value = m[..., :-extra], value_of(m[..., -extra:])
             if crosses:  # the receivers' losses reach the senders through the DRU
                 sent = dru.noisy(m, ep.noise[t][rows])
             word = ep.words[t]

@@ -8,12 +8,19 @@ the colour of its partner's goal, says one of 10 words and moves (50 actions = 5
 10 words); the team reward is minus the mean of the two distances to the goals.  Both run
 ``n_steps`` (the environments' ``max_cycles``, 25) steps, truncated, never terminated.
 
-Both are :class:`~protocolscope.games.parallel_env.ParallelEnvGame` s: the environments'
-own code plays every step.  Their normalisation (docs/games.md) runs from a scripted
-listener that goes to the landmarks' centroid without listening (``reference_low``, the
-best a listener can do without the goal, to a first approximation) to one that goes to the
-goal named by a scripted speaker (``reference_high``); both are measured by
-:func:`reference_returns` with the environment's own code.
+Both are :class:`~protocolscope.games.parallel_env.ParallelEnvGame` s.  The option
+``engine`` says what plays the steps: ``"mpe2"`` (the default, with which the shipped
+checkpoints were trained) runs ``B`` copies of the environment, its own code stepping
+each copy in turn; ``"torch"`` runs the batched world of
+:mod:`protocolscope.games.mpe_torch` (mpe2's dynamics, observations and rewards, all
+episodes in one set of tensor operations a step, no mpe2 needed).  The torch engine draws
+its initial states from the batch's generator: numpy's per-episode seeding cannot be
+replayed, so its episodes are not mpe2's (its ``seed`` state is -1).  Their normalisation
+(docs/games.md) runs from a scripted listener that goes to the landmarks' centroid
+without listening (``reference_low``, the best a listener can do without the goal, to a
+first approximation) to one that goes to the goal named by a scripted speaker
+(``reference_high``); both are measured by :func:`reference_returns`, for each engine on
+its own episodes (:data:`REFERENCES`).
 """
 
 from __future__ import annotations
@@ -27,7 +34,13 @@ import torch
 from torch import Tensor
 
 from protocolscope.errors import require
-from protocolscope.games.base import FeatureSpec, OptionSpec, StateSpec
+from protocolscope.games.base import FeatureSpec, GameBatch, OptionSpec, StateSpec
+from protocolscope.games.mpe_torch import (
+    WORLD_KEYS,
+    MPEWorld,
+    ReferenceWorld,
+    SpeakerListenerWorld,
+)
 from protocolscope.games.parallel_env import (
     EnvDeclaration,
     MessageRoute,
@@ -44,6 +57,8 @@ N_LANDMARKS = 3
 LEAD, DEADBAND = 0.2, 0.04
 #: who speaks: the learned agents, or reference_high's script (a diagnosis of the listeners)
 SPEAKERS = ("learned", "scripted")
+#: what plays the steps: B copies of the mpe2 environment, or the batched torch world
+ENGINES = ("mpe2", "torch")
 
 
 def _speaker_listener(**kwargs: Any) -> Any:
@@ -59,20 +74,33 @@ def _reference(**kwargs: Any) -> Any:
 
 
 class MPEGame(ParallelEnvGame):
-    """An MPE communication task: the options, the goals and the scripted references."""
+    """An MPE communication task: the options, the goals, the scripted references and the
+    choice of engine (mpe2's environment copies, or :mod:`~protocolscope.games.mpe_torch`'s
+    batched world)."""
 
     options = ()  # set by the subclasses
     #: where each agent's raw observation holds the goal colour it sees ("colour": agent ->
     #: slice) and, for a mover, its velocity and the landmarks' relative positions
     #: ("moves": agent -> (velocity start, landmarks start))
     layout: ClassVar[dict[str, Any]]
-    def __init__(self, n_steps: int = 25, speaker: str = "learned") -> None:
+    #: the task's batched torch world (engine="torch")
+    world_class: ClassVar[type[MPEWorld]]
+    #: a game built without __init__ (analysis/paper/mpe_references.py) plays mpe2
+    engine = "mpe2"
+    world: MPEWorld | None = None
+
+    def __init__(self, n_steps: int = 25, speaker: str = "learned",
+                 engine: str = "mpe2") -> None:
         require(speaker in SPEAKERS,
                 f"{self.name}: speaker must be one of {', '.join(SPEAKERS)}, got {speaker!r}")
+        require(engine in ENGINES,
+                f"{self.name}: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        self.engine = engine
+        self.world = self.world_class() if engine == "torch" else None
         self.speaker = "learned"  # the references are measured with the learned channel
         self.scripted_speakers = False
         self._setup(n_steps)
-        measured = REFERENCE_DEFAULTS.get((self.name, n_steps))
+        measured = REFERENCES[engine].get((self.name, n_steps))
         if measured is not None:
             self.reference_low, self.reference_high = measured
         else:  # another horizon: measure the references now (deterministic, a few seconds)
@@ -88,12 +116,101 @@ class MPEGame(ParallelEnvGame):
         return word_bits(self.goals(raw).clamp(min=0), self.message_bits)
 
     @classmethod
-    def available(cls) -> bool:
-        """Whether mpe2 is installed (``protocolscope rollout`` skips the game without it)."""
-        return importlib.util.find_spec("mpe2") is not None
+    def available(cls, engine: str = "mpe2") -> bool:
+        """Whether the game can be built with ``engine``: the torch engine always, mpe2's
+        when mpe2 is installed (``protocolscope rollout``, which builds the default game,
+        skips it without)."""
+        return engine == "torch" or importlib.util.find_spec("mpe2") is not None
 
     def env_kwargs(self) -> dict[str, Any]:
         return {"max_cycles": self.n_steps}
+
+    def _new_env(self) -> Any:
+        if self.world is not None:  # the torch world answers the spaces one copy would
+            return self.world
+        return super()._new_env()
+
+    # ------------------------------------------------------------ the torch engine
+    def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:
+        """Start ``batch_size`` episodes: mpe2 copies reset with seeds drawn from
+        ``generator`` (even for training, odd for ``split="test"``), or, with the torch
+        engine, initial states drawn from ``generator`` itself (continuous draws: a test
+        episode is a training episode with probability 0)."""
+        if self.world is None:
+            return super().reset(batch_size, generator, split)
+        self._new_batch(batch_size, generator, split)  # the checks, before any draw
+        return self.start(self.world.draw(batch_size, generator), generator, split)
+
+    def start(self, world_state: dict[str, Tensor], generator: torch.Generator,
+              split: str = "train") -> GameBatch:
+        """A batch of the torch engine that starts from ``world_state``.
+
+        Parameters
+        ----------
+        world_state : dict of str to Tensor
+            A state of the game's world (:meth:`MPEWorld.draw` or :meth:`MPEWorld.initial`,
+            e.g. from mpe2 environments' positions and goals).
+        generator : torch.Generator
+            The batch's generator.
+        split : str
+            ``"train"`` or ``"test"``.
+
+        Returns
+        -------
+        GameBatch
+            The batch, with the state entries of the mpe2 engine's (``seed`` -1: no
+            environment seed) and the world's (:data:`~protocolscope.games.mpe_torch.WORLD_KEYS`).
+        """
+        require(self.world is not None,
+                f"{self.name}: start() is the torch engine's; build the game with "
+                "engine='torch'")
+        assert self.world is not None
+        b = world_state["agent_pos"].shape[0]
+        batch = self._new_batch(b, generator, split)
+        batch.state.update(world_state)
+        raw = self.world.observe(world_state)
+        batch.state["seed"] = torch.full((b,), -1, dtype=torch.long)
+        batch.state["raw"] = raw
+        batch.state["live"] = torch.ones(b, self.n_agents, dtype=torch.bool)
+        batch.state["words"] = torch.full((b, self.n_steps, self.n_agents), -1,
+                                          dtype=torch.long)
+        batch.state["messages"] = torch.zeros(b, self.n_steps, self.n_agents,
+                                              self.message_bits)
+        batch.state.update(self.reset_state(raw))
+        return batch
+
+    def step(
+        self, batch: GameBatch, t: int, actions: Tensor, messages: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """The adapter's step (:meth:`ParallelEnvGame.step`); with the torch engine every
+        running episode moves in one call of the world, with the same words written in,
+        the same team reward (the agents' mean, shifted by ``-reference_low / n_steps``)
+        and the same end (truncated at ``n_steps``, never earlier)."""
+        if self.world is None:
+            return super().step(batch, t, actions, messages)
+        state = batch.state
+        if self.scripted_speakers:
+            messages = self.script(state["raw"])
+        if messages is not None:
+            state["messages"][:, t] = messages.detach().float()
+            said = self.words(messages.detach())
+            state["words"][:, t] = torch.where(self._vocab_said > 1, said, -1)
+        env_actions = self.env_actions(actions, None if messages is None
+                                       else messages.detach())
+        running = ~batch.done
+        before = {k: state[k] for k in (*WORLD_KEYS, "raw")}
+        team = self.world.step(state, env_actions).mean(-1).float()
+        state["raw"] = self.world.observe(state)
+        if not bool(running.all()):  # an episode that has ended stays as it was
+            for key, old in before.items():
+                keep = running.view(-1, *([1] * (old.dim() - 1)))
+                state[key] = torch.where(keep, state[key], old)
+        ended = running & (t == self.n_steps - 1)
+        state["live"] = state["live"] & ~ended[:, None]
+        # the adapter's shift: -reference_low / T on every step of a running episode
+        reward = torch.where(running, team - self.reference_low / self.n_steps, 0.0)
+        batch.done = batch.done | ended
+        return reward, ended
 
     def goals(self, raw: Tensor) -> Tensor:
         """(B, n) the landmark whose colour each agent sees (-1: none), from the first
@@ -117,7 +234,9 @@ class MPEGame(ParallelEnvGame):
     # ------------------------------------------------------- descriptions for analysis
     def state_specs(self) -> tuple[StateSpec, ...]:
         n, t = self.n_agents, self.n_steps
-        return (StateSpec("seed", (), n_values=None, help="the environment seed"),
+        return (StateSpec("seed", (), n_values=None,
+                          help="the environment seed (-1: the torch engine's episodes have "
+                               "none)"),
                 StateSpec("words", (t, n), n_values=None, per_step=True,
                           help="the word each agent said (-1: it has no words)"),
                 StateSpec("goal", (n,), n_values=N_LANDMARKS,
@@ -154,15 +273,19 @@ class MPEGame(ParallelEnvGame):
 class MPESpeakerListener(MPEGame):
     name = "mpe-speaker-listener"
     description = ("mpe2 simple_speaker_listener_v4: a speaker names the goal colour in 1 of "
-                   "3 words, a listener moves to it (needs mpe2)")
+                   "3 words, a listener moves to it (needs mpe2, or engine=torch)")
     options = (OptionSpec("n_steps", 25, "steps per episode (the environment's max_cycles)"),
                OptionSpec("speaker", "learned", "'learned', or 'scripted': every speaker says "
-                          "the landmark it sees (the listeners' ceiling, docs/games.md)"))
+                          "the landmark it sees (the listeners' ceiling, docs/games.md)"),
+               OptionSpec("engine", "mpe2", "'mpe2': B copies of the mpe2 environment; "
+                          "'torch': the same task as one batched torch world (no mpe2 "
+                          "needed; its own initial states, docs/games.md)"))
     declaration = EnvDeclaration(
         make=_speaker_listener,
         routes=(MessageRoute("speaker_0", "listener_0", vocab=3, obs_slice=(8, 11)),),
         install_hint=INSTALL_HINT)
     layout: ClassVar[dict[str, Any]] = {"colour": {0: (0, 3)}, "moves": {1: (0, 2)}}
+    world_class = SpeakerListenerWorld
 
     def targets(self, goals: Tensor) -> Tensor:
         return torch.stack([torch.full_like(goals[:, 0], -1), goals[:, 0]], dim=1)
@@ -171,7 +294,8 @@ class MPESpeakerListener(MPEGame):
 class MPEReference(MPEGame):
     name = "mpe-reference"
     description = ("mpe2 simple_reference_v3: two agents, each names its partner's goal "
-                   "colour in 1 of 10 words and moves to its own (needs mpe2)")
+                   "colour in 1 of 10 words and moves to its own (needs mpe2, or "
+                   "engine=torch)")
     options = MPESpeakerListener.options
     declaration = EnvDeclaration(
         make=_reference,
@@ -180,6 +304,7 @@ class MPEReference(MPEGame):
         install_hint=INSTALL_HINT)
     layout: ClassVar[dict[str, Any]] = {"colour": {0: (8, 11), 1: (8, 11)},
                                         "moves": {0: (0, 2), 1: (0, 2)}}
+    world_class = ReferenceWorld
 
     def targets(self, goals: Tensor) -> Tensor:
         return goals.flip(1)  # each agent sees its partner's goal
@@ -213,7 +338,8 @@ def _controller(rel: Tensor, vel: Tensor) -> Tensor:
 
 def reference_returns(game: MPEGame, episodes: int = REFERENCE_EPISODES,
                       seed: int = 0) -> tuple[Returns, Returns]:
-    """The environment's own team returns of the two scripted references.
+    """The environment's own team returns of the two scripted references (the torch
+    engine's world's, for a game with ``engine="torch"``).
 
     ``low``: every mover goes to the centroid of the landmarks and every speaker says
     word 0 (no information).  ``high``: every speaker says the landmark it sees (word =
@@ -258,3 +384,11 @@ REFERENCE_DEFAULTS: dict[tuple[str, int], tuple[float, float]] = {
     ("mpe-speaker-listener", 25): (-14.916627, -8.237120),
     ("mpe-reference", 25): (-17.117109, -8.332098),
 }
+#: the same for engine="torch": reference_returns(make_game(name, engine="torch"), 1000,
+#: seed=0), on the torch engine's own initial states (docs/games.md gives the command)
+TORCH_REFERENCE_DEFAULTS: dict[tuple[str, int], tuple[float, float]] = {
+    ("mpe-speaker-listener", 25): (-14.892412, -8.649832),
+    ("mpe-reference", 25): (-17.224594, -8.387573),
+}
+#: engine -> its references: each engine is normalised on its own episodes
+REFERENCES = {"mpe2": REFERENCE_DEFAULTS, "torch": TORCH_REFERENCE_DEFAULTS}

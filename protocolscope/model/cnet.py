@@ -8,7 +8,10 @@ Per agent and step::
 
 ``M`` is ``message_bits`` real values for DIAL, ``2**message_bits`` Q-values for
 RIAL (word logits for policy gradient and Gumbel-softmax) and 0 for NoComm; policy
-gradient adds one output, its value baseline (``extra_outputs``), after them.
+gradient adds one output, its value baseline (``extra_outputs``), after them.  With
+``central_critic`` the extra outputs are each agent's features for a centralised critic
+(:meth:`CNet.central_value`: one MLP per run over all agents' features, MAPPO's value in
+training; execution never calls it).
 TaskNet is a lookup for discrete observations (switch, parity) and a 2-layer MLP
 [C*28*28 -> H -> H] with batch norm after the first layer for images, and the same MLP
 [d -> H -> H] for float vectors (``obs_kind="vector"``, someone else's environment:
@@ -85,6 +88,7 @@ class CNetSpec:
     bn_eval: str = "running"  # "batch": eval mode normalises with the batch's statistics
     population: int = 1  # S independent runs stacked on the group axis (population.py)
     extra_outputs: int = 0  # outputs after the message head (policy gradient's value)
+    central_critic: bool = False  # an MLP over all agents' extra outputs: one value (MAPPO)
     # the original code's network (docs/learners.md, "Where the original code differs")
     bn_gamma_init: str = "one"  # "uniform": every batch norm scale starts U(0, 1) (Torch7)
     bn_stats: str = "pooled"  # "per-agent": statistics over each agent's B rows (shared mode)
@@ -404,6 +408,10 @@ class CNet(nn.Module):
         self.out_fc1 = GroupLinear(g, hdim, hdim)
         self.out_fc2 = GroupLinear(g, hdim, spec.n_actions + spec.message_outputs
                                    + spec.extra_outputs)
+        if spec.central_critic:  # one per run (population axis), over the n agents' features
+            self.critic_fc1 = GroupLinear(spec.population, spec.n_agents * spec.extra_outputs,
+                                          hdim)
+            self.critic_fc2 = GroupLinear(spec.population, hdim, 1)
         self._agent_index: dict[int, Tensor] = {}
         if spec.bn_gamma_init == "uniform":  # Torch7's BatchNormalization:reset()
             with torch.no_grad():
@@ -420,7 +428,9 @@ class CNet(nn.Module):
         start, which the original code did not use; docs/learners.md, "How -NS agents
         start").  Every parameter is group-major."""
         with torch.no_grad():
-            for p in self.parameters():
+            for name, p in self.named_parameters():
+                if name.startswith("critic_"):  # one critic per run, not per agent
+                    continue
                 rows = p.view(self.spec.groups, -1)
                 rows[1:] = rows[0]
 
@@ -450,6 +460,14 @@ class CNet(nn.Module):
         n, rows = x.shape[0] // s, x.shape[1]
         return x.reshape(s, n, rows, *x.shape[2:]).transpose(1, 2).reshape(
             s * rows, n, *x.shape[2:])
+
+    def central_value(self, features: Tensor) -> Tensor:
+        """(B, n, F) every agent's critic features (the extra outputs) -> (B,) the
+        centralised critic's value of each episode's step (``central_critic``)."""
+        b, n, f = features.shape
+        s = self.spec.population
+        x = features.reshape(s, b // s, n * f)  # rows member-major: each run its own MLP
+        return self.critic_fc2(F.relu(self.critic_fc1(x))).reshape(b)
 
     def initial_state(self, batch_size: int) -> tuple[Tensor, Tensor]:
         """Zero recurrent state: one (G, R, H) tensor per GRU layer."""

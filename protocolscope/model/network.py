@@ -43,6 +43,7 @@ def build_network(config: Any, game: Any) -> CNet:
         gru=config.gru,
         listens=channel.listens,
         own_message_input=channel.own_message_input,
-        extra_outputs=config.algorithm_class.extra_outputs,
+        extra_outputs=config.algorithm_class.extra_outputs_of(config),
+        central_critic=getattr(config, "critic", "local") == "central",
     )
     return CNet(spec)

@@ -112,6 +112,10 @@ class Taught(nn.Module):
     def stepper(self) -> _Stepper:
         return _Stepper(self.student, self.teacher, self.spec.message_outputs)
 
+    def central_value(self, features: Tensor) -> Tensor:
+        """The fresh network's centralised critic (MAPPO runs)."""
+        return self.student.central_value(features)
+
 
 # ------------------------------------------------------------- what the receivers hear
 
