@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocolscope.algorithms import METHODS, algorithm_class, get_channel
-from protocolscope.algorithms.qlearning import TD_LOSSES, QLearning
 from protocolscope.algorithms.dial import DRUChannel
+from protocolscope.algorithms.qlearning import TD_LOSSES, QLearning
 from protocolscope.errors import ProtocolscopeError, require
 from protocolscope.games import Game, game_class, make_game
 from protocolscope.model.device import check_device_name

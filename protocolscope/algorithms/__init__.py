@@ -60,6 +60,7 @@ def get_channel(name: str, message_bits: int) -> Channel:
 
 
 __all__ = ["ALGORITHMS", "METHODS", "Algorithm", "Channel", "DIAL", "DRUChannel", "Gumbel",
-           "GumbelChannel", "NoComm", "PPO", "PPONoComm", "PPOWords", "PolicyGradient", "PolicyWordChannel", "QWordChannel",
+           "GumbelChannel", "NoComm", "PPO", "PPONoComm", "PPOWords", "PolicyGradient",
+           "PolicyWordChannel", "QWordChannel",
            "RIAL", "Sent", "SilentChannel", "Trace", "algorithm_class", "epsilon_greedy",
            "get_channel", "greedy_action", "index_to_bits", "rollout"]

@@ -135,9 +135,10 @@ class Lesson:
     member-major) hears under ``conditions[k]`` (:data:`CONDITIONS`).
 
     ``"shuffled"`` maps each sent word w of episode b to ``perm_b[w]``, a permutation drawn
-    when the episode starts from member k's own stream (seeded by ``seeds[k]``).  A sent bit becomes ``1 - bit`` where the new word's digit
-    differs, so hard words are permuted exactly and DIAL's real-valued training messages
-    keep their distance from the threshold.
+    when the episode starts from member k's own stream (seeded by ``seeds[k]``).  A sent
+    bit becomes ``1 - bit`` where the new word's digit differs, so hard words are permuted
+    exactly and DIAL's real-valued training messages keep their distance from the
+    threshold.
     """
 
     def __init__(self, game: Any, conditions: Sequence[str], seeds: Sequence[int]) -> None:
