@@ -904,8 +904,10 @@ def plain_mean_std(values: list[float]) -> str:
 
 # --- learning rules -----------------------------------------------------------------------
 
-RULE_GAMES = ("lewis", "switch", "parity", "colour-digit")
-RULE_METHODS = ("dial", "rial", "pg", "gumbel")
+RULE_GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit")
+#: pg-textbook: 0.2.0's pg (``--no-advantage-norm``), whose curves were collected before
+#: pg standardised its advantages; ppo, ppo-words and the fixed pg: learning_rules_ppo.toml
+RULE_METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words")
 
 
 def rules_block(results: Path) -> str:
@@ -915,7 +917,10 @@ def rules_block(results: Path) -> str:
              "|---|---|---|---|---|---|---|---|"]
     for game in RULE_GAMES:
         for method in RULE_METHODS:
-            g = group(results, f"rules_{game}_{method}")
+            try:
+                g = group(results, f"rules_{game}_{method}")
+            except ClaimError:  # not trained on this game (lewis4: the baselines only)
+                continue
             info, base = [], []
             for seed in g.curves:
                 row = metrics.get(f"rules_{game}_{method}_s{seed}")

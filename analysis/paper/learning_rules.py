@@ -29,8 +29,10 @@ from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 METRICS = RESULTS / "rules_metrics.csv"
-GAMES = ("lewis", "switch", "parity", "colour-digit")
-METHODS = ("dial", "rial", "pg", "gumbel")
+GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit")
+#: pg-textbook: 0.2.0's pg (--no-advantage-norm), collected before pg standardised its
+#: advantages
+METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words")
 COLUMNS = ("signalling_information", "topographic_similarity", "positional_disentanglement")
 OUTPUTS = ()  # the table goes to stdout; --collect writes analysis/results/rules_*
 
