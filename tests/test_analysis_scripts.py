@@ -74,7 +74,7 @@ def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
     if script == "fig4_target.py":
         assert "| multi-step | rial | (b) defaults + --target-bn initial" in done.stdout
     if script == "learning_rules.py":
-        assert "| lewis | pg | 3 |" in done.stdout
+        assert "| lewis | pg-textbook | 3 |" in done.stdout
     if script == "mnist_eval_channels.py":
         assert "| colourdigit_dial | colour-digit | dial |" in done.stdout
         assert "| multistep_rial | multi-step | rial |" in done.stdout
