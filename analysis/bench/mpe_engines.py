@@ -110,12 +110,13 @@ def _jax_actions(jax, env, key, batch_size: int) -> dict:
             for a, k in zip(env.agents, keys, strict=True)}
 
 
-def jaxmarl_section(names: list[str], batches: list[int], steps: int, rounds: int) -> None:
+def jaxmarl_section(names: list[str], batches: list[int], steps: int, rounds: int,
+                    torch_rates: dict[tuple[str, int], float]) -> None:
     """JaxMARL's jitted, vmapped step of the same tasks, where jaxmarl is importable.
 
-    Not run where this script was written (jaxmarl is not installed there): its API as
-    JaxMARL documents it (``jaxmarl.make``, ``env.reset(key)``, ``env.step(key, state,
-    actions)``)."""
+    Its API as JaxMARL documents it (``jaxmarl.make``, ``env.reset(key)``,
+    ``env.step(key, state, actions)``), run with jaxmarl 0.2.0 and jax 0.10.2 in a venv of
+    their own; the ratio is against the torch engine's rate of the same B in this run."""
     try:
         import jax
         import jaxmarl
@@ -141,7 +142,10 @@ def jaxmarl_section(names: list[str], batches: list[int], steps: int, rounds: in
                     _, state, reward, _, _ = step(keys, state, acts[t])
                     jax.block_until_ready(reward)
                 rates.append(b * steps / (time.perf_counter() - start))
-            print(f"{name} B={b}: JaxMARL {statistics.median(rates):,.0f} copy-steps/s")
+            rate = statistics.median(rates)
+            mine = torch_rates.get((name, b))
+            versus = f"; torch/JaxMARL {mine / rate:.2f}x" if mine else ""
+            print(f"{name} B={b}: JaxMARL {rate:,.0f} copy-steps/s{versus}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,10 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     print(f"CPU: {cpu_name()}; torch {torch.__version__} on {args.threads} thread(s); "
           f"median of {args.rounds} rounds, the engines taking turns")
-    ratios = []
+    ratios, torch_rates = [], {}
     for name in args.games:
         for b in args.batches:
             rates = compare(name, b, args.rounds)
+            torch_rates[name, b] = rates["torch"]
             ratio = rates["torch"] / rates["mpe2"]
             ratios.append(ratio)
             print(f"{name} B={b}: torch/adapter {ratio:.1f}x (torch {rates['torch']:,.0f}, "
@@ -173,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{spent['mpe2'] / spent['torch']:.2f}x less time with torch (torch "
                   f"{spent['torch']:.3f} s, adapter {spent['mpe2']:.3f} s)", flush=True)
     jaxmarl_section(args.games, args.batches, ps.make_game(args.games[0],
-                                                          engine="torch").n_steps, args.rounds)
+                                                          engine="torch").n_steps, args.rounds,
+                    torch_rates)
     return 0
 
 
