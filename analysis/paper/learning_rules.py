@@ -4,7 +4,8 @@ Gumbel-softmax channel on the same games (analysis/sweeps/learning_rules.toml).
     python analysis/paper/learning_rules.py --collect runs/learning_rules
     python analysis/paper/learning_rules.py
 
-``--collect DIR`` copies each finished run's curve (one that reached its epochs) to
+``--collect DIR`` copies each finished run's curve (one that reached its epochs; with
+``--partial`` also one stopped before) to
 ``analysis/results/rules_*.csv`` and measures its protocol on 1,000 greedy test
 episodes of its final checkpoint: signalling information about the game's meaning
 (the first feature), and, on Lewis, topographic similarity and positional
@@ -58,14 +59,14 @@ def _measure(checkpoint: Path) -> dict[str, float]:
     return row
 
 
-def collect(sweep: Path) -> int:
+def collect(sweep: Path, partial: bool = False) -> int:
     rows = []
     for run in sorted(sweep.glob("rules_*")):
         metrics, checkpoint = run / "metrics.csv", run / "checkpoint.pt"
         if not (metrics.is_file() and checkpoint.is_file()):
             continue
         config = json.loads((run / "config.json").read_text())
-        if int(_read_curve(metrics)[-1]["epoch"]) < int(config["epochs"]):
+        if int(_read_curve(metrics)[-1]["epoch"]) < int(config["epochs"]) and not partial:
             continue  # not finished: the table compares whole budgets
         shutil.copyfile(metrics, RESULTS / f"{run.name}.csv")
         rows.append({"run": run.name, **_measure(checkpoint)})
@@ -142,9 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--collect", type=Path, metavar="DIR",
                         help="copy the finished runs' curves and measure their protocols")
+    parser.add_argument("--partial", action="store_true",
+                        help="with --collect, also runs stopped before their epochs (the "
+                             "table then cuts a configuration where its seeds are)")
     args = parser.parse_args(argv)
     if args.collect is not None:
-        status = collect(args.collect)
+        status = collect(args.collect, partial=args.partial)
         if status:
             return status
     return table()
