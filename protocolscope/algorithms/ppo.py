@@ -146,7 +146,7 @@ class _NoisyChannel:
 
 
 @dataclass
-class Episodes:
+class Collected:
     """What a collection recorded, per step (lists over T of (rows, n, ...) tensors)."""
 
     obs: list[Tensor] = field(default_factory=list)
@@ -170,7 +170,7 @@ class Collect(StepObserver):
     def __init__(self, record_states: bool, value_of: Any = None) -> None:
         self.record_states = record_states
         self.value_of = value_of or local_value
-        self.episodes = Episodes()
+        self.episodes = Collected()
 
     def before_act(self, step: Step) -> None:
         ep = self.episodes
@@ -291,7 +291,7 @@ class PPO(Algorithm):
         """Episodes per run in one minibatch (``batch_size / ppo_minibatches``, rounded up)."""
         return -(-self.config.batch_size // self.config.ppo_minibatches)
 
-    def replay(self, learner: Learner, trace: Trace, ep: Episodes, rows: Tensor
+    def replay(self, learner: Learner, trace: Trace, ep: Collected, rows: Tensor
                ) -> tuple[Tensor, Tensor, Tensor]:
         """The current network on the recorded episodes ``rows``: (T, R, n) log-probs of
         what was taken, entropies and values.  With a channel whose gradient crosses, each
@@ -328,7 +328,7 @@ class PPO(Algorithm):
             values.append(value)
         return torch.stack(log_probs), torch.stack(entropies), torch.stack(values)
 
-    def minibatch_loss(self, learner: Learner, trace: Trace, ep: Episodes, rows: Tensor,
+    def minibatch_loss(self, learner: Learner, trace: Trace, ep: Collected, rows: Tensor,
                        advantages: Tensor, returns: Tensor, old_log_prob: Tensor) -> Tensor:
         """(S,) each run's PPO loss on its episodes of ``rows`` (module docstring)."""
         cfg, size = self.config, learner.size
