@@ -1010,6 +1010,19 @@ def teaching_block(results: Path) -> str:
     return "\n".join(lines)
 
 
+# --- MPE from scratch (issue 41, item 3) ---------------------------------------------------
+
+
+def mpe_scratch_block(results: Path) -> str:
+    """The side-by-side table of ``mpe_scratch.csv`` (analysis/paper/mpe_scratch.py)."""
+    from mpe_scratch import table_text
+
+    path = results / "mpe_scratch.csv"
+    if not path.is_file():
+        raise ClaimError(f"no {path}")
+    return table_text(path)
+
+
 # --- Switch n = 3 RIAL-NS under the original's settings (issue 40, item 2) -----------------
 
 _RIALNS = "rialns_p{p}_be{be}_mr{mr}_tb{tb}_g{g}_{gru}_rr{rr}_aq{aq}_gc{gc}_gv{gv}_ls{ls}"
@@ -1077,6 +1090,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "cd8": cd8_block,
     "rialns": rialns_block,
     "teaching": teaching_block,
+    "mpe-scratch": mpe_scratch_block,
 }
 
 

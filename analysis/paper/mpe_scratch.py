@@ -78,30 +78,37 @@ def _mean_std(values: list[float]) -> str:
     return f"{statistics.mean(values):.3f} +- {statistics.stdev(values):.3f}"
 
 
-def table() -> int:
-    if not TABLE.is_file():
-        print(f"mpe_scratch: error: no {TABLE} (measure a sweep first)", file=sys.stderr)
-        return 2
-    with open(TABLE, encoding="utf-8") as fh:
+def table_text(path: Path = TABLE) -> str:
+    """The side-by-side table of the rows in ``path``: mean +- sample std over seeds."""
+    with open(path, encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
     configs: dict[str, list[dict[str, str]]] = {}
     for row in rows:
         configs.setdefault(row["config"], []).append(row)
-    print("| configuration | seeds | epochs | normalised (greedy, 1,000 test episodes) | "
-          "environment return | words shuffled: drop | bits about the goal (shuffled) | "
-          "formed | wall s | env steps/s per run |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    lines = ["| configuration | seeds | epochs | normalised (greedy, 1,000 test episodes) | "
+             "environment return | words shuffled: drop | bits about the goal (shuffled) | "
+             "formed | wall s | env steps/s per run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for config, runs in configs.items():
-        def col(name: str) -> list[float]:
+        def col(name: str, runs: list[dict[str, str]] = runs) -> list[float]:
             return [float(r[name]) for r in runs if r[name] != ""]
         formed = [r["formed"] for r in runs if r["formed"]]
         bits = (f"{_mean_std(col('bits'))} ({_mean_std(col('bits_baseline'))})"
                 if col("bits") else "-")
-        print(f"| `{config}` | {len(runs)} | {runs[0]['epochs']} | {_mean_std(col('normalised'))} "
-              f"| {_mean_std(col('env_return'))} | {_mean_std(col('drop'))} | {bits} | "
-              + (f"{sum(f == 'yes' for f in formed)} of {len(formed)}" if formed else "-")
-              + f" | {statistics.mean(col('wall_s')):.0f} | "
-              f"{statistics.mean(col('env_steps_per_s')):.0f} |")
+        lines.append(
+            f"| `{config}` | {len(runs)} | {runs[0]['epochs']} | {_mean_std(col('normalised'))} "
+            f"| {_mean_std(col('env_return'))} | {_mean_std(col('drop'))} | {bits} | "
+            + (f"{sum(f == 'yes' for f in formed)} of {len(formed)}" if formed else "-")
+            + f" | {statistics.mean(col('wall_s')):.0f} | "
+            f"{statistics.mean(col('env_steps_per_s')):.0f} |")
+    return "\n".join(lines)
+
+
+def table() -> int:
+    if not TABLE.is_file():
+        print(f"mpe_scratch: error: no {TABLE} (measure a sweep first)", file=sys.stderr)
+        return 2
+    print(table_text())
     return 0
 
 
