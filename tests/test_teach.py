@@ -126,7 +126,8 @@ def test_teach_runs_on_every_game_and_learning_rule(name):
     assert result.curves.shape == (1, 3, 2)
     assert np.all(np.isfinite(result.curves)) and np.isfinite(result.own).all()
     assert "receivers hear" in str(result)
-    json.dumps(result.to_dict())
+    data = json.loads(json.dumps(result.to_dict()))
+    assert data["meta"]["version"] and "git_revision" in data["meta"]
 
 
 def test_several_runs_are_taught_side_by_side_as_one_population():

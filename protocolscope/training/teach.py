@@ -36,8 +36,10 @@ from protocolscope.config import TrainConfig
 from protocolscope.errors import require
 from protocolscope.model.device import generator
 from protocolscope.model.population import stack_networks
+from protocolscope.runs.storage import git_revision
 from protocolscope.training.learner import Learner
 from protocolscope.training.loop import EVAL_SEED_OFFSET, evaluate_members
+from protocolscope.version import __version__
 
 #: what the fresh receivers hear: the frozen senders' words, the words permuted per
 #: episode, nothing
@@ -198,6 +200,8 @@ class Teaching(Readable):
     method: str
     episodes: int
     seed: int
+    #: the package version, git revision and the runs' checkpoints and epochs
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def epochs_to(self, fraction: float = 0.9) -> np.ndarray:
         """(K, C) the first evaluation epoch at which the taught receivers reach
@@ -358,5 +362,9 @@ def teach(checkpoints: Sequence[Any], epochs: int, *, names: Sequence[str] | Non
             marks.append(done)
             scores.append([r["normalised_reward"] for r in rows])
     curves = np.array(scores).T.reshape(k_runs, n_cond, len(marks))
+    meta = {"version": __version__, "git_revision": git_revision(),
+            "runs": [{"checkpoint": str(c.path), "epoch": c.epoch} for c in checkpoints],
+            "eval_every": eval_every}
     return Teaching(names=names, conditions=conditions, epochs=np.array(marks),
-                    curves=curves, own=own, method=method, episodes=episodes, seed=seed)
+                    curves=curves, own=own, method=method, episodes=episodes, seed=seed,
+                    meta=meta)
