@@ -70,6 +70,15 @@ def measure(run: Path, episodes: int) -> dict[str, object] | None:
     return row
 
 
+def _epoch_of(run: Path) -> int | None:
+    """The last epoch of a run's ``metrics.csv`` (None without one)."""
+    try:
+        with open(run / "metrics.csv", encoding="utf-8") as fh:
+            return int(list(csv.DictReader(fh))[-1]["epoch"])
+    except (OSError, IndexError, KeyError, ValueError):
+        return None
+
+
 def _mean_std(values: list[float]) -> str:
     if not values:
         return "-"
@@ -87,8 +96,8 @@ def table_text(path: Path = TABLE) -> str:
         configs.setdefault(row["config"], []).append(row)
     lines = ["| configuration | seeds | epochs | normalised (greedy, 1,000 test episodes) | "
              "environment return | words shuffled: drop | bits about the goal (shuffled) | "
-             "formed | wall s | env steps/s per run |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "formed | wall s, env steps/s per run (a shared machine: not speeds) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for config, runs in configs.items():
         def col(name: str, runs: list[dict[str, str]] = runs) -> list[float]:
             return [float(r[name]) for r in runs if r[name] != ""]
@@ -99,7 +108,7 @@ def table_text(path: Path = TABLE) -> str:
             f"| `{config}` | {len(runs)} | {runs[0]['epochs']} | {_mean_std(col('normalised'))} "
             f"| {_mean_std(col('env_return'))} | {_mean_std(col('drop'))} | {bits} | "
             + (f"{sum(f == 'yes' for f in formed)} of {len(formed)}" if formed else "-")
-            + f" | {statistics.mean(col('wall_s')):.0f} | "
+            + f" | {statistics.mean(col('wall_s')):.0f}, "
             f"{statistics.mean(col('env_steps_per_s')):.0f} |")
     return "\n".join(lines)
 
@@ -117,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("sweeps", nargs="*", type=Path)
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--table", action="store_true", help="print the committed rows")
+    parser.add_argument("--keep", action="store_true",
+                        help="skip runs already measured at the same epoch")
     args = parser.parse_args(argv)
     if args.table or not args.sweeps:
         return table()
@@ -127,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
             kept = {r["run"]: r for r in csv.DictReader(fh)}
     for sweep in args.sweeps:
         for run in sorted(p for p in sweep.iterdir() if p.is_dir() and _SEED.search(p.name)):
+            if args.keep and run.name in kept and _epoch_of(run) == int(kept[run.name]["epochs"]):
+                continue
             row = measure(run, args.episodes)
             if row is not None:
                 kept[run.name] = row
