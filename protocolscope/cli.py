@@ -605,12 +605,7 @@ def cmd_teach(args: argparse.Namespace) -> int:
                    eval_every=args.eval_every, episodes=args.episodes, seed=args.seed)
     print(result.to_text())
     if args.csv:
-        lines = ["run,condition,epoch,normalised_reward,own"]
-        for k, name in enumerate(result.names):
-            for c, cond in enumerate(result.conditions):
-                lines += [f"{name},{cond},{int(e)},{v:.6g},{result.own[k]:.6g}"
-                          for e, v in zip(result.epochs, result.curves[k, c], strict=True)]
-        atomic_write_text(args.csv, "\n".join(lines) + "\n")
+        atomic_write_text(args.csv, result.to_csv())
         print(f"wrote {args.csv}")
     if args.plot:
         atomic_save_figure(result.plot(), args.plot, dpi=120)

@@ -70,7 +70,8 @@ def test_sigma_ramps_linearly_then_stays():
     ({"sigma_ramp": 10}, "and sigma_ramp .* go together"),
     ({"sigma_start": 0.0}, "and sigma_ramp .* go together"),
     ({"sigma_start": -1.0, "sigma_ramp": 10}, "sigma_start must be >= 0"),
-    ({"sigma_start": 0.0, "sigma_ramp": 10, "method": "rial"}, "only methods 'dial' and 'ppo' have"),
+    ({"sigma_start": 0.0, "sigma_ramp": 10, "method": "rial"},
+     "only methods 'dial' and 'ppo' have"),
     ({"sigma_start": 0.0, "sigma_ramp": 10, "compile": True},
      "compile and sigma_ramp do not combine"),
 ])

@@ -38,15 +38,6 @@ CASES = {
 }
 
 
-def curves_csv(result) -> str:
-    lines = ["run,condition,epoch,normalised_reward,own"]
-    for k, name in enumerate(result.names):
-        for c, cond in enumerate(result.conditions):
-            lines += [f"{name},{cond},{int(e)},{v:.6g},{result.own[k]:.6g}"
-                      for e, v in zip(result.epochs, result.curves[k, c], strict=True)]
-    return "\n".join(lines) + "\n"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="+", choices=sorted(CASES), help="these cases only")
@@ -65,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
               f"--epochs {epochs} --eval-every {every} --episodes {args.episodes}")
         print(result.to_text())
         if not args.no_write:
-            atomic_write_text(RESULTS / f"teach_{case}.csv", curves_csv(result))
+            atomic_write_text(RESULTS / f"teach_{case}.csv", result.to_csv())
         to = result.epochs_to(0.9)
         for k, name in enumerate(result.names):
             cells = [f"{result.final[k, c]:.3f} ({'-' if to[k, c] != to[k, c] else int(to[k, c])})"

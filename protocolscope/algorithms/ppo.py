@@ -302,7 +302,7 @@ class PPO(Algorithm):
         run = net.stepper() if hasattr(net, "stepper") else net
         embed_once = game.static_observation and game.obs_kind == "image"
         h = task = sent = None
-        value_of = self.value_of(net)
+        value_of, extra = self.value_of(net), self.extra_outputs_of(self.config)
         log_probs, entropies, values = [], [], []
         for t in range(len(ep.obs)):
             obs = ep.obs[t][rows]
@@ -315,7 +315,6 @@ class PPO(Algorithm):
                 task = run.task_gates(obs)
             prev_message = None if ep.prev_message[t] is None else ep.prev_message[t][rows]
             q, m, h = run(obs, incoming, ep.prev_action[t][rows], h, prev_message, task, step=t)
-            extra = self.extra_outputs_of(self.config)
             m, value = m[..., :-extra], value_of(m[..., -extra:])
             if crosses:  # the receivers' losses reach the senders through the DRU
                 sent = dru.noisy(m, ep.noise[t][rows])

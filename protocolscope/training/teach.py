@@ -238,6 +238,15 @@ class Teaching(Readable):
             parts.append(line)
         return "\n".join([parts[0], "", *parts[1:]])
 
+    def to_csv(self) -> str:
+        """The curves as CSV text: run, condition, epoch, normalised_reward, own."""
+        lines = ["run,condition,epoch,normalised_reward,own"]
+        for k, name in enumerate(self.names):
+            for c, cond in enumerate(self.conditions):
+                lines += [f"{name},{cond},{int(e)},{v:.6g},{self.own[k]:.6g}"
+                          for e, v in zip(self.epochs, self.curves[k, c], strict=True)]
+        return "\n".join(lines) + "\n"
+
     def to_dict(self) -> dict[str, Any]:
         out = super().to_dict()
         out["epochs_to_0.9"] = self.epochs_to(0.9)
