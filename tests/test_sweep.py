@@ -40,10 +40,10 @@ SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.
            "mpe_speaker_listener_scripted_b16.toml": 3,
            "fig4_target_compiled.toml": 18, "fig4_differences.toml": 24,
            "fig4_colourdigit_8seeds.toml": 48, "switch5.toml": 6,
-           "switch3_rialns_original.toml": 88, "fig4_cellb_2x2.toml": 24,
+           "switch3_rialns_original.toml": 88, "fig4_cellb_2x2.toml": 12,
            "learning_rules_ppo.toml": 36, "mpe_scratch_speaker_listener.toml": 18,
            "mpe_scratch_reference.toml": 18, "lewis_baselines.toml": 6,
-           "mpe_scratch_scripted.toml": 3}
+           "mpe_scratch_scripted.toml": 3, "multistep_original_ship.toml": 2}
 
 
 def _summary(path):
