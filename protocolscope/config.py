@@ -392,10 +392,6 @@ class TrainConfig:
                                                   False),
                 f"critic 'central' is the PPO methods' option; method {self.method!r} has "
                 "no critic to centralise")
-        require(not (self.compile and getattr(algorithm_class(self.method), "own_updates",
-                                              False)),
-                f"compile does not support method {self.method!r} yet: its epoch takes "
-                "several optimiser steps (drop --compile)")
         require(self.pixel_scale > 0, f"pixel_scale must be > 0, got {self.pixel_scale!r}")
         require(self.loss_scale > 0, f"loss_scale must be > 0, got {self.loss_scale!r}")
         require(0 <= self.graves_decay < 1,

@@ -199,6 +199,17 @@ def test_bench_plain_and_bench_compiled_print_their_ratios():
         assert text in done.stdout
 
 
+def test_compiled_levers_prints_each_lever_against_default():
+    done = subprocess.run([sys.executable, str(script_path("compiled_levers.py")), "--epochs",
+                           "1", "--rounds", "1", "--members", "0", "--lever", "cpp_wrapper",
+                           "--backend", "aot_eager"],
+                          cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    for text in ("compile cpp_wrapper S=1", "within tolerance of eager: True",
+                 "cpp_wrapper against default, S=1", "the plain baseline"):
+        assert text in done.stdout
+
+
 def test_export_run_writes_curve_checkpoint_and_every_command(tmp_path, monkeypatch, capsys):
     from protocolscope import TrainConfig, load_checkpoint, train
 

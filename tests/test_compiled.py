@@ -38,7 +38,7 @@ def _losses(configs, compile_: bool, epochs: int = 2, backend: str | None = None
     game = configs[0].make_game()
     learner = Learner(configs if len(configs) > 1 else configs[0], game)
     if compile_:
-        learner.compiled = compiled_module.CompiledEpoch(learner, backend=backend)
+        learner.compiled = compiled_module.compile_learner(learner, backend=backend)
     gens = [torch.Generator().manual_seed(100 + c.seed) for c in configs]
     out = []
     for epoch in range(epochs):
@@ -68,6 +68,28 @@ def test_compiled_losses_equal_eager_over_updates(game, method, members, options
                for s in range(members)]
     torch.testing.assert_close(_losses(configs, True), _losses(configs, False),
                                rtol=RTOL, atol=ATOL)
+
+
+#: the PPO rules (several optimiser steps an epoch: compiled replays and steps,
+#: compiled.CompiledSteps), populations, the central critic, the torch MPE engine
+PPO_CASES = [
+    ("switch", "ppo", 2, {}),
+    ("lewis", "ppo-words", 1, {"ppo_minibatches": 3}),  # minibatches of 3, 3 and 2
+    ("parity", "ppo-nocomm", 1, {}),
+    ("colour-digit", "ppo", 2, {"critic": "central"}),
+    ("mpe-speaker-listener", "ppo", 1, {"game_params": {"engine": "torch"}}),
+]
+
+
+@pytest.mark.parametrize("game,method,members,options", PPO_CASES)
+def test_compiled_ppo_equals_eager_over_an_epoch(game, method, members, options):
+    # one epoch is 8 optimiser steps; from the next epoch on, eager itself moves by 2.5e-3
+    # relative when its weights are perturbed by 1e-7 (colour-digit, central critic,
+    # population of 2: RMSProp's first steps blow up rounding), so one epoch is compared
+    configs = [TrainConfig(game=game, method=method, seed=s, batch_size=8, **options)
+               for s in range(members)]
+    torch.testing.assert_close(_losses(configs, True, epochs=1),
+                               _losses(configs, False, epochs=1), rtol=RTOL, atol=ATOL)
 
 
 def test_a_game_registered_from_outside_compiles():

@@ -161,9 +161,8 @@ def test_a_ppo_population_member_is_its_single_run_and_resumes(tmp_path):
     assert resumed.history[-1]["test_reward"] == whole.history[-1]["test_reward"]
 
 
-def test_ppo_refuses_compile_and_bad_settings():
-    for kw, message in (({"compile": True}, "compile does not support method 'ppo'"),
-                        ({"ppo_minibatches": 64}, "must be at most batch_size"),
+def test_ppo_refuses_bad_settings():
+    for kw, message in (({"ppo_minibatches": 64}, "must be at most batch_size"),
                         ({"ppo_clip": 1.5}, "ppo_clip must be in"),
                         ({"gae_lambda": -0.1}, "gae_lambda must be in"),
                         ({"ppo_epochs": 0}, "ppo_epochs must be a positive integer")):

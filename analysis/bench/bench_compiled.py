@@ -3,7 +3,7 @@ FLOP bound, all timed in one process (issue 27's targets, docs/performance.md).
 
     python analysis/bench/bench_compiled.py [--game switch|multi-step] [--members 8]
                                       [--epochs 10] [--rounds 5] [--profile]
-                                      [--backend inductor]
+                                      [--backend inductor] [--method dial|ppo|...]
 
 Times, one thread, in alternating rounds (:func:`protocolscope.training.bench.alternating_medians`):
 the eager single run, the compiled single run, the plain ``nn.GRU`` baseline of
@@ -103,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--game", choices=("switch", "multi-step"), default="switch")
     parser.add_argument("--agents", type=int, default=3, help="Switch's n")
+    parser.add_argument("--method", default="dial",
+                        help="learning rule (dial; ppo and its kin compile their replays "
+                             "and steps, compiled.CompiledSteps)")
     parser.add_argument("--members", type=int, default=8, help="population size (0: none)")
     parser.add_argument("--epochs", type=int, default=10, help="timed epochs per round")
     parser.add_argument("--rounds", type=int, default=5)
@@ -120,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         from torch._inductor import config as inductor_config
 
         inductor_config.cpp.enable_kernel_profile = True
-    config = (TrainConfig(game="switch", n_agents=args.agents) if args.game == "switch"
-              else TrainConfig(game="multi-step"))
+    config = (TrainConfig(game="switch", n_agents=args.agents, method=args.method)
+              if args.game == "switch" else TrainConfig(game="multi-step", method=args.method))
     label = f"{args.game}" + (f" n={args.agents}" if args.game == "switch" else "")
     steps, compile_s, eager_s = {}, {}, {}
     sizes = (1,) + ((args.members,) if args.members else ())
@@ -137,15 +140,15 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 eager_s[name] = first
             steps[name] = lambda learner=learner, gens=gens: _step(learner, gens)
-    if args.game == "switch":
+    if args.game == "switch" and args.method == "dial":
         import bench_plain
 
         plain = bench_plain.PlainLearner(config)
         g_plain = torch.Generator().manual_seed(0)
         steps["plain S=1"] = lambda: float(plain.train_epoch(g_plain))
     if args.profile:
-        print(f"{label} DIAL, B={config.batch_size}, one thread: percent of an epoch's wall "
-              "time (the profiler's own cost inflates 'other')")
+        print(f"{label} {args.method}, B={config.batch_size}, one thread: percent of an "
+              "epoch's wall time (the profiler's own cost inflates 'other')")
         print(f"{'':>14} {'ms/epoch':>9} {'events':>7} {'matmul':>7} {'elementwise':>11} "
               f"{'dispatch':>8} {'other':>6}")
         for name, step in steps.items():
@@ -163,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         return (f"{statistics.median(ratios):.2f}x (rounds: "
                 + " ".join(f"{r:.2f}" for r in ratios) + ")")
 
-    print(f"{label} DIAL, B={config.batch_size}, T={config.make_game().n_steps}, one thread, "
+    print(f"{label} {args.method}, B={config.batch_size}, T={config.make_game().n_steps}, "
+          "one thread, "
           f"{args.rounds} alternating rounds of {args.epochs} epochs (ratios only: name the "
           "CPU beside them)")
     for name, sec in compile_s.items():
@@ -186,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  compiled population of {m} against the eager one: "
               f"{ratio(f'eager S={m}', f'compiled S={m}')}")
     for name, values in times.items():
+        if args.method not in ("dial", "rial"):  # epoch_flops counts a Q-learner's epoch
+            print(f"  {name:>14}: {1000 * statistics.median(values):8.2f} ms/epoch")
+            continue
         s = int(name.split("=")[1])
         bound = s * flops / peak
         print(f"  {name:>14}: {1000 * statistics.median(values):8.2f} ms/epoch, "

@@ -274,14 +274,15 @@ class PPO(Algorithm):
         per, mb = cfg.batch_size, self.minibatch_size()
         totals = torch.zeros(size)
         steps = 0
+        loss_of = learner.compiled_function(self.minibatch_loss)
         for _ in range(cfg.ppo_epochs):
             order = per_member(generators, torch.zeros(size * per, 1),
                                lambda g, x: rand((x.shape[0],), g).argsort().unsqueeze(-1))
             order = (order.view(size, per) + torch.arange(size).unsqueeze(-1) * per)
             for j in range(0, per, mb):
                 rows = order[:, j:j + mb].reshape(-1)
-                losses = self.minibatch_loss(learner, trace, ep, rows, advantages[:, rows],
-                                             returns[:, rows], old_log_prob[:, rows])
+                losses = loss_of(learner, trace, ep, rows, advantages[:, rows],
+                                 returns[:, rows], old_log_prob[:, rows])
                 learner.step(losses)
                 totals += losses.detach()
                 steps += 1

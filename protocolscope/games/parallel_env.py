@@ -323,8 +323,8 @@ class ParallelEnvGame(Game):
         discrete = ((heard == 0) | (heard == 1)).all(-1)
         last = self._vocab_heard - 1
         past = discrete & (_index(heard.detach()) > last)
-        if not past.any():
-            return heard
+        # no early return when nothing is past: a branch on a value would stop a compiled
+        # replay (PPO's, --compile) from being one graph
         return torch.where(past.unsqueeze(-1), word_bits(last, self.message_bits), heard)
 
     def said(self, batch: GameBatch, t: int, messages: Tensor) -> Tensor:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import types
 
 import torch
 from torch import Tensor
@@ -39,6 +40,11 @@ UNCOMPILABLE_GAMES = ("mpe-reference", "mpe-speaker-listener")
 #: the tests set "aot_eager" (the same capture and backward graph, no code generation)
 BACKEND = "inductor"
 
+#: inductor's options for both compiled programs (``torch.compile(options=...)``); empty:
+#: inductor's defaults.  ``analysis/bench/compiled_levers.py`` times the alternatives
+#: (docs/performance.md, "Levers tried on the compiled epoch")
+INDUCTOR_OPTIONS: dict = {}
+
 
 def _copy_generator(g: torch.Generator) -> torch.Generator:
     copy = torch.Generator(device=g.device)
@@ -46,7 +52,103 @@ def _copy_generator(g: torch.Generator) -> torch.Generator:
     return copy
 
 
-class CompiledEpoch:
+def _require_compilable(game, backend: str) -> None:
+    python_env = hasattr(game, "env") or (game.name in UNCOMPILABLE_GAMES
+                                          and getattr(game, "engine", None) != "torch")
+    require(not python_env,
+            f"--compile: game {game.name!r} steps a Python environment, which cannot be "
+            "compiled; train it without --compile")
+    if backend == "inductor":
+        require(any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++",
+                                              "clang++", "c++")),
+                "--compile: no C++ compiler found (g++, clang++ or $CXX), which "
+                "torch.compile's CPU code needs; install one or train without --compile")
+
+
+def _own_code(fn):
+    """``fn`` (a function or bound method) with a code object of its own.
+
+    Dynamo keeps its compiled graphs per code object; a second learner in the process
+    (a test, a sweep worker's next population) compiling the same method fails its
+    guards, and torch 2.13 then raised KeyError while it worked out why
+    (``recompilation_reason_for_no_tensor_aliasing_guard``).  A copy of the code is a
+    cache of its own, so each learner compiles its own graphs."""
+    func = getattr(fn, "__func__", fn)
+    code = func.__code__.replace(co_name=f"{func.__code__.co_name}_{id(fn)}")
+    copy = types.FunctionType(code, func.__globals__, code.co_name, func.__defaults__,
+                              func.__closure__)
+    copy.__kwdefaults__ = func.__kwdefaults__
+    return types.MethodType(copy, fn.__self__) if hasattr(fn, "__self__") else copy
+
+
+def _refusal(game, error: Exception) -> ProtocolscopeError:
+    first = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+    return ProtocolscopeError(f"--compile: the epoch of game {game.name!r} cannot be compiled "
+                              f"as one graph ({first}); train it without --compile")
+
+
+class CompiledSteps:
+    """The compiled optimiser step, and compiled loss functions, of an algorithm that takes
+    several steps an epoch (``own_updates``: PPO).
+
+    Its epoch cannot be one program (the minibatches' order is drawn between the steps,
+    and each step changes the weights the next replays with), so the pieces are compiled:
+    :meth:`function` compiles a loss the algorithm computes over recorded episodes (PPO's
+    minibatch replay: forward and backward as one graph each), :meth:`update` runs the
+    backward and the compiled clip-and-step.  The collection of the episodes, one forward
+    pass without gradients, stays eager.  ``backend`` and ``options`` as
+    :class:`CompiledEpoch`.
+    """
+
+    def __init__(self, learner, backend: str | None = None,
+                 options: dict | None = None) -> None:
+        backend = backend or BACKEND
+        options = dict(INDUCTOR_OPTIONS if options is None else options)
+        _require_compilable(learner.game, backend)
+        self.learner, self.backend = learner, backend
+        self._extra = {"options": options} if options and backend == "inductor" else {}
+        self._step = torch.compile(self._clip_and_step, backend=backend, dynamic=False,
+                                   **self._extra)
+        self._functions: dict = {}
+        # torch.optim wraps its step in a profiler record_function, which dynamo drops with
+        # a warning on every run's first compiled step ("Profiler record function ... will
+        # be ignored"); the profile label is all that is lost, so the warning says nothing
+        logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
+
+    def function(self, fn):
+        """``fn`` compiled (whole graph, static shapes), once per function."""
+        key = getattr(fn, "__qualname__", repr(fn))
+        if key not in self._functions:
+            compiled = torch.compile(_own_code(fn), backend=self.backend, fullgraph=True,
+                                     dynamic=False, **self._extra)
+            self._functions[key] = lambda *args: self._call(compiled, *args)
+        return self._functions[key]
+
+    def _call(self, compiled, *args):
+        try:
+            return compiled(*args)
+        except torch._dynamo.exc.TorchDynamoException as error:  # a game's Python
+            raise _refusal(self.learner.game, error) from error
+
+    def _clip_and_step(self) -> None:
+        learner, cfg = self.learner, self.learner.config
+        params = list(learner.net.parameters())
+        if cfg.grad_clip > 0:
+            clip_per_member(params, learner.size, cfg.grad_clip)
+        if cfg.grad_clip_value > 0:
+            torch.nn.utils.clip_grad_value_(params, cfg.grad_clip_value, foreach=True)
+        learner.optimizer.step()
+
+    def update(self, total: Tensor) -> None:
+        """Backpropagate ``total`` (the compiled backward graph), clip, step (compiled):
+        :func:`protocolscope.training.learner.apply_update`'s steps."""
+        cfg = self.learner.config
+        self.learner.optimizer.zero_grad(set_to_none=True)
+        (total * cfg.loss_scale if cfg.loss_scale != 1 else total).backward()
+        self._step()
+
+
+class CompiledEpoch(CompiledSteps):
     """A :class:`~protocolscope.training.learner.Learner`'s epoch, compiled (module docstring).
 
     ``backend`` is ``torch.compile``'s (default :data:`BACKEND`): ``"inductor"`` (C++
@@ -54,26 +156,12 @@ class CompiledEpoch:
     without code generation: the cheap check that the epoch is one graph).
     """
 
-    def __init__(self, learner, backend: str | None = None) -> None:
-        backend = backend or BACKEND
-        game = learner.game
-        require(not hasattr(game, "env") and game.name not in UNCOMPILABLE_GAMES,
-                f"--compile: game {game.name!r} steps a Python environment, which cannot be "
-                "compiled; train it without --compile")
-        if backend == "inductor":
-            require(any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++",
-                                                  "clang++", "c++")),
-                    "--compile: no C++ compiler found (g++, clang++ or $CXX), which "
-                    "torch.compile's CPU code needs; install one or train without --compile")
-        self.learner, self.backend = learner, backend
+    def __init__(self, learner, backend: str | None = None,
+                 options: dict | None = None) -> None:
+        super().__init__(learner, backend, options)
         self.plan: list | None = None  # each run's draws: (kind, shape, dtype)
-        self._forward = torch.compile(self._epoch, backend=backend, fullgraph=True,
-                                      dynamic=False)
-        self._step = torch.compile(self._clip_and_step, backend=backend, dynamic=False)
-        # torch.optim wraps its step in a profiler record_function, which dynamo drops with
-        # a warning on every run's first compiled step ("Profiler record function ... will
-        # be ignored"); the profile label is all that is lost, so the warning says nothing
-        logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
+        self._forward = torch.compile(self._epoch, backend=self.backend, fullgraph=True,
+                                      dynamic=False, **self._extra)
 
     # ------------------------------------------------------------------ forward
     def _epoch(self, done: Tensor, state: dict[str, Tensor], tapes: list[list[Tensor]]
@@ -113,25 +201,14 @@ class CompiledEpoch:
         try:
             return self._forward(batch.done, batch.state, tapes)
         except torch._dynamo.exc.TorchDynamoException as error:  # a game's Python
-            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
-            raise ProtocolscopeError(
-                f"--compile: the epoch of game {learner.game.name!r} cannot be compiled as "
-                f"one graph ({first}); train it without --compile") from error
+            raise _refusal(learner.game, error) from error
 
-    # ------------------------------------------------------------------- update
-    def _clip_and_step(self) -> None:
-        learner, cfg = self.learner, self.learner.config
-        params = list(learner.net.parameters())
-        if cfg.grad_clip > 0:
-            clip_per_member(params, learner.size, cfg.grad_clip)
-        if cfg.grad_clip_value > 0:
-            torch.nn.utils.clip_grad_value_(params, cfg.grad_clip_value, foreach=True)
-        learner.optimizer.step()
 
-    def update(self, total: Tensor) -> None:
-        """Backpropagate ``total`` (the compiled backward graph), clip, step (compiled):
-        :func:`protocolscope.training.learner.apply_update`'s steps."""
-        cfg = self.learner.config
-        self.learner.optimizer.zero_grad(set_to_none=True)
-        (total * cfg.loss_scale if cfg.loss_scale != 1 else total).backward()
-        self._step()
+def compile_learner(learner, backend: str | None = None, options: dict | None = None
+                    ) -> CompiledSteps:
+    """What ``TrainConfig.compile`` compiles of ``learner``: its whole epoch
+    (:class:`CompiledEpoch`), or for an algorithm that takes several steps an epoch
+    (``own_updates``) its steps and losses (:class:`CompiledSteps`)."""
+    if getattr(learner.algorithm, "own_updates", False):
+        return CompiledSteps(learner, backend, options)
+    return CompiledEpoch(learner, backend, options)

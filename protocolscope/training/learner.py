@@ -91,9 +91,9 @@ class Learner:
         self.epsilon = base.epsilon_at(None)
         self.compiled = None
         if base.compile:  # the same epoch as one compiled program (compiled.py)
-            from protocolscope.training.compiled import CompiledEpoch
+            from protocolscope.training.compiled import compile_learner
 
-            self.compiled = CompiledEpoch(self)
+            self.compiled = compile_learner(self)
 
     @property
     def target(self) -> torch.nn.Module | None:
@@ -112,12 +112,12 @@ class Learner:
         self.epsilon = cfg.epsilon_at(epoch)
         self.dru.sigma = cfg.sigma_at(epoch)
         self.net.train()
-        if self.compiled is not None:
-            total, losses, rewards = self.compiled.forward(generators)
-            self.compiled.update(total)
-        elif getattr(algo, "own_updates", False):  # several steps an epoch (PPO): self.step
+        if getattr(algo, "own_updates", False):  # several steps an epoch (PPO): self.step
             losses, trace = algo.update(self, generators)
             rewards = trace.episode_reward.view(self.size, -1).mean(1)
+        elif self.compiled is not None:
+            total, losses, rewards = self.compiled.forward(generators)
+            self.compiled.update(total)
         else:
             total, losses, rewards = self.epoch_loss(generators)
             apply_update(cfg, self.optimizer, total, list(self.net.parameters()),
@@ -128,8 +128,16 @@ class Learner:
         """One optimiser step on (S,) each run's loss (a diverged run's left out), for an
         algorithm that takes several steps an epoch (``own_updates``)."""
         total = torch.where(self.active, losses, torch.zeros_like(losses)).sum()
+        if self.compiled is not None:
+            self.compiled.update(total)
+            return
         apply_update(self.config, self.optimizer, total, list(self.net.parameters()),
                      lambda ps, norm: clip_per_member(ps, self.size, norm))
+
+    def compiled_function(self, fn):
+        """``fn`` compiled when the run trains compiled (``TrainConfig.compile``), else
+        ``fn``: for a loss an ``own_updates`` algorithm computes several times an epoch."""
+        return fn if self.compiled is None else self.compiled.function(fn)
 
     def epoch_loss(self, generators: Generators, batch: GameBatch | None = None
                    ) -> tuple[Tensor, Tensor, Tensor]:
