@@ -9,15 +9,15 @@ A lever is a set of inductor options (``torch.compile(options=...)``, through
 :data:`protocolscope.training.compiled.INDUCTOR_OPTIONS`'s hook): ``cpp_wrapper`` (the
 generated wrapper that calls the kernels in C++, not Python), ``max_autotune`` (inductor's
 C++ GEMM templates tried against ATen's matmuls, the faster kept per shape) and ``both``.
-For each lever and for ``default`` (inductor's defaults, what ``--compile`` trains with)
-it compiles a single run and a population of ``--members``, prints each compile's
-seconds, then times every compiled step, the eager single run and (Switch) the plain ``nn.GRU`` baseline in
-alternating rounds (:func:`protocolscope.training.bench.alternating_medians`), and prints,
-as medians over rounds: each step against the FLOP bound, each lever against ``default``,
-the single runs against the plain baseline and the populations against ``--members`` eager
-single runs.  It also checks that each lever's losses equal the eager epoch's within
-``tests/test_compiled.py``'s tolerance.  Run it on a quiet machine and name the CPU
-(``lscpu``) beside what it prints.
+For each lever and for ``default`` (inductor's defaults, what ``--compile`` trains with) it
+compiles a single run and a population of ``--members``, prints each compile's seconds, then
+times every compiled step, the eager single run and (Switch) the plain ``nn.GRU`` baseline
+in alternating rounds (:func:`protocolscope.training.bench.alternating_medians`), and
+prints, as medians over rounds: each step against the FLOP bound, each lever against
+``default``, the single runs against the plain baseline and the populations against
+``--members`` eager single runs. It also checks that each lever's losses equal the eager
+epoch's within ``tests/test_compiled.py``'s tolerance. Run it on a quiet machine and name
+the CPU (``lscpu``) beside what it prints.
 """
 
 from __future__ import annotations
