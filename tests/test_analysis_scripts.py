@@ -52,6 +52,22 @@ def test_every_figure_script_is_listed_and_declares_its_outputs():
         assert "\nOUTPUTS = " in script_path(script).read_text(), script
 
 
+@pytest.mark.parametrize("script", sorted(p.name for p in ANALYSIS.glob("*/*.py")
+                                           if p.name != "common.py"))
+def test_every_analysis_script_imports(script, monkeypatch):
+    # a script whose import breaks when the package moves is found here, not by its next
+    # user (grid_estimate.py imported a function that had been renamed)
+    _module(script, monkeypatch)
+
+
+def test_grid_estimate_prints_the_grid_in_core_hours():
+    done = subprocess.run([sys.executable, str(script_path("grid_estimate.py")), "--epochs", "1",
+                           "--specs", "fig5_sigma"],
+                          cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "fig5_sigma: " in done.stdout and "core-hours" in done.stdout
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_script_writes_every_declared_output(script, tmp_path, monkeypatch):
     outputs = _module(script, monkeypatch).OUTPUTS

@@ -9,7 +9,7 @@ A lever is a set of inductor options (``torch.compile(options=...)``, through
 :data:`protocolscope.training.compiled.INDUCTOR_OPTIONS`'s hook): ``cpp_wrapper`` (the
 generated wrapper that calls the kernels in C++, not Python), ``max_autotune`` (inductor's
 C++ GEMM templates tried against ATen's matmuls, the faster kept per shape) and ``both``.
-For each lever and for ``default`` (inductor's defaults, what ``--compile`` trains with) it
+For each lever and for ``default`` (inductor's own defaults; ``--compile`` keeps ``cpp_wrapper``) it
 compiles a single run and a population of ``--members``, prints each compile's seconds, then
 times every compiled step, the eager single run and (Switch) the plain ``nn.GRU`` baseline
 in alternating rounds (:func:`protocolscope.training.bench.alternating_medians`), and

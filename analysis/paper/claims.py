@@ -1076,6 +1076,66 @@ def rialns_block(results: Path) -> str:
     return "\n".join(lines)
 
 
+# --- Figure 4's cell (b) separated on Multi-Step (issue 40, item 4) --------------------------
+
+#: the 2 x 2 at 20,000 epochs: (label, the curves' cell); the diagonal corners are
+#: fig4_target.toml's 50,000-epoch runs cut at 20,000, the others fig4_cellb_2x2.toml's
+MS2X2_CELLS = (("`--target-bn batch --pixel-scale 1` (cell a)", "tbnbatch_px1"),
+               ("`--target-bn initial --pixel-scale 1`", "tbninitial_px1"),
+               ("`--target-bn batch --pixel-scale 255`", "tbnbatch_px255"),
+               ("`--target-bn initial --pixel-scale 255` (cell b)", "tbninitial_px255"))
+MS2X2_BUDGET = 20000
+
+
+def ms2x2_groups(results: Path) -> dict[tuple[str, str], Group | None]:
+    """{(method, cell): the seeds cut at 20,000, or None where no curve is committed}."""
+    out: dict[tuple[str, str], Group | None] = {}
+    for _, cell in MS2X2_CELLS:
+        for method in ("dial", "rial"):
+            try:
+                out[method, cell] = group(results, f"fig4t_multi-step_{method}_{cell}",
+                                          MS2X2_BUDGET)
+            except ClaimError:
+                out[method, cell] = None
+    return out
+
+
+def ms2x2_block(results: Path) -> str:
+    """The 2 x 2 table, then each setting's effect alone on RIAL and on DIAL (Welch)."""
+    groups = ms2x2_groups(results)
+    lines = ["| Multi-Step, today's defaults with | epochs (DIAL, RIAL) | DIAL final (per seed) "
+             f"| RIAL final (per seed) | reach {LEVEL:g}: DIAL, RIAL "
+             "| DIAL - RIAL (95 % CI; Welch) |",
+             "|---|---|---|---|---|---|"]
+
+    def done(g: Group | None) -> bool:
+        return g is not None and g.epochs >= MS2X2_BUDGET
+
+    def text(g: Group | None) -> tuple[str, str]:
+        if g is None:
+            return "-", "not started"
+        state = "" if done(g) else " (still training)"
+        return number(g.epochs), f"{mean_std(g.finals)} ({per_seed(g.finals)}){state}"
+
+    for label, cell in MS2X2_CELLS:
+        d, r = groups["dial", cell], groups["rial", cell]
+        (de, dt), (re_, rt) = text(d), text(r)
+        reach_text = ", ".join(f"{g.reached()} of {g.n}" if g else "-" for g in (d, r))
+        versus = compare(d, r).text() if done(d) and done(r) else "waits for both"
+        lines.append(f"| {label} | {de}, {re_} | {dt} | {rt} | {reach_text} | {versus} |")
+    lines += ["", "| one setting alone, against cell (a) | DIAL: with - without (95 % CI; Welch) "
+              "| RIAL: with - without (95 % CI; Welch) |", "|---|---|---|"]
+    for label, cell in (("the original's target network (`--target-bn initial`)",
+                         "tbninitial_px1"),
+                        ("raw pixels (`--pixel-scale 255`)", "tbnbatch_px255")):
+        row = [label]
+        for method in ("dial", "rial"):
+            a, b = groups[method, cell], groups[method, "tbnbatch_px1"]
+            row.append(compare(a, b).text() if done(a) and done(b) else "waits for the cell")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 # --- the page -----------------------------------------------------------------------------
 
 BLOCKS: dict[str, Callable[[Path], str]] = {
@@ -1091,6 +1151,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "rialns": rialns_block,
     "teaching": teaching_block,
     "mpe-scratch": mpe_scratch_block,
+    "ms2x2": ms2x2_block,
 }
 
 

@@ -37,6 +37,8 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 PREFIX = "fig4t_"
 CELLS = {"tbninitial_px255": "(b) defaults + --target-bn initial --pixel-scale 255",
          "tbnbatch_px1": "(a) today's defaults",
+         "tbninitial_px1": "defaults + --target-bn initial (fig4_cellb_2x2.toml)",
+         "tbnbatch_px255": "defaults + --pixel-scale 255 (fig4_cellb_2x2.toml)",
          "presetoriginal": "(c) --preset original",
          "presetfirst-release": "(d) --preset first-release"}
 #: a run of fig4_target.toml (cells a, b) or of fig4_presets.toml (cells c, d)

@@ -40,10 +40,20 @@ UNCOMPILABLE_GAMES = ("mpe-reference", "mpe-speaker-listener")
 #: the tests set "aot_eager" (the same capture and backward graph, no code generation)
 BACKEND = "inductor"
 
-#: inductor's options for both compiled programs (``torch.compile(options=...)``); empty:
-#: inductor's defaults.  ``analysis/bench/compiled_levers.py`` times the alternatives
-#: (docs/performance.md, "Levers tried on the compiled epoch")
-INDUCTOR_OPTIONS: dict = {}
+#: inductor's options for the compiled programs (``torch.compile(options=...)``).  The
+#: C++ wrapper calls the kernels from C++ instead of generated Python: 1.05x the epoch's
+#: speed at S = 1 on Switch and Multi-Step, 1.01x / 1.03x at S = 8, quiet 2-core AMD EPYC
+#: (``analysis/bench/compiled_levers.py``; docs/performance.md, "Levers tried")
+INDUCTOR_OPTIONS: dict = {"cpp_wrapper": True}
+
+
+class _NoShimNotice(logging.Filter):
+    """Drops inductor's notice that an operation without a C++ shim (the embedding-bag
+    backward, ``_foreach_norm``) goes through its proxy executor under the C++ wrapper:
+    said once per kernel and compile, about nothing the user can change."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "missing a c-shim implementation" not in record.getMessage()
 
 
 def _copy_generator(g: torch.Generator) -> torch.Generator:
@@ -114,6 +124,9 @@ class CompiledSteps:
         # a warning on every run's first compiled step ("Profiler record function ... will
         # be ignored"); the profile label is all that is lost, so the warning says nothing
         logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
+        ir_log = logging.getLogger("torch._inductor.ir")
+        if not any(isinstance(f, _NoShimNotice) for f in ir_log.filters):
+            ir_log.addFilter(_NoShimNotice())
 
     def function(self, fn):
         """``fn`` compiled (whole graph, static shapes), once per function."""
