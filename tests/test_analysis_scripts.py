@@ -1,5 +1,6 @@
 """Every analysis/ script runs on the committed results and writes every output it declares."""
 
+import csv
 import importlib
 import subprocess
 import sys
@@ -58,6 +59,21 @@ def test_every_analysis_script_imports(script, monkeypatch):
     # a script whose import breaks when the package moves is found here, not by its next
     # user (grid_estimate.py imported a function that had been renamed)
     _module(script, monkeypatch)
+
+
+def test_ms_protocol_rereads_the_committed_codes(tmp_path):
+    out = tmp_path / "ms_protocol.csv"
+    done = subprocess.run([sys.executable, str(script_path("ms_protocol.py")), "--csv", str(out)],
+                          cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    with open(out, encoding="utf-8") as fh:
+        fresh = list(csv.DictReader(fh))
+    with open(ANALYSIS / "results" / "ms_protocol.csv", encoding="utf-8") as fh:
+        committed = list(csv.DictReader(fh))
+    assert [r["word"] for r in fresh] == [r["word"] for r in committed]
+    for a, b in zip(fresh, committed, strict=True):  # another CPU's rounding: near, not equal
+        np.testing.assert_allclose([float(v) for v in a["p_bit1"].split()],
+                                   [float(v) for v in b["p_bit1"].split()], atol=0.02)
 
 
 def test_grid_estimate_prints_the_grid_in_core_hours():

@@ -1136,6 +1136,42 @@ def ms2x2_block(results: Path) -> str:
     return "\n".join(lines)
 
 
+# --- the paper-order Multi-Step protocol, opened (issue 40, item 5) -------------------------
+
+
+def ms_protocol_block(results: Path) -> str:
+    """Each digit's word under ``--preset original`` and today's defaults (the shipped
+    checkpoints, ``ms_protocol.csv`` of analysis/paper/ms_protocol.py), then per run the
+    distinct words, the digits that share one, and how well the word names the digit."""
+    table = read_table(results, "ms_protocol.csv")
+    runs = list(dict.fromkeys(r["run"] for r in table))
+    word = {(r["run"], r["agent"], r["digit"]): r for r in table}
+    lines = ["| digit | " + " | ".join(f"{run}: agent 1 word (P(bit = 1) at t1..t4) | agent 2"
+                                       for run in runs) + " |",
+             "|---|" + "---|---|" * len(runs)]
+    for digit in range(10):
+        cells = []
+        for run in runs:
+            a1, a2 = word[run, "1", str(digit)], word[run, "2", str(digit)]
+            cells += [f"`{a1['word']}` ({a1['p_bit1']})", f"`{a2['word']}`"]
+        lines.append(f"| {digit} | " + " | ".join(cells) + " |")
+    lines += ["", "| run | checkpoint (epoch) | distinct words of the ten digits (agent 1) "
+              "| digits sharing a word | decoding in sample, held-out half, chance "
+              "(agent 1; agent 2) |", "|---|---|---|---|---|"]
+    for run in runs:
+        mine = [r for r in table if r["run"] == run]
+        first = [r for r in mine if r["agent"] == "1"]
+        words: dict[str, list[str]] = {}
+        for r in first:
+            words.setdefault(r["word"], []).append(r["digit"])
+        shared = ", ".join(" and ".join(ds) for ds in words.values() if len(ds) > 1) or "none"
+        acc = "; ".join(f"{r['decoding']}, {r['held_out']}, {r['chance']}"
+                        for r in (first[0], next(r for r in mine if r["agent"] == "2")))
+        lines.append(f"| {run} | `{first[0]['checkpoint']}` ({number(int(first[0]['epoch']))}) "
+                     f"| {len(words)} | {shared} | {acc} |")
+    return "\n".join(lines)
+
+
 # --- the page -----------------------------------------------------------------------------
 
 BLOCKS: dict[str, Callable[[Path], str]] = {
@@ -1152,6 +1188,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "teaching": teaching_block,
     "mpe-scratch": mpe_scratch_block,
     "ms2x2": ms2x2_block,
+    "ms-protocol": ms_protocol_block,
 }
 
 
