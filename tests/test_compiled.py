@@ -92,6 +92,41 @@ def test_compiled_ppo_equals_eager_over_an_epoch(game, method, members, options)
                                _losses(configs, False, epochs=1), rtol=RTOL, atol=ATOL)
 
 
+def test_more_learners_than_dynamos_recompile_limit_compile_in_one_process():
+    # a sweep worker's ninth population of one method failed with FailOnRecompileLimitHit
+    # while the learners shared the epoch's code object (compiled._own_code)
+    for k in range(torch._dynamo.config.recompile_limit + 2):
+        cfg = TrainConfig(game="parity", method="dial", seed=k, batch_size=2 + k, hidden=8)
+        learner = Learner(cfg, cfg.make_game())
+        learner.compiled = compiled_module.compile_learner(learner)
+        learner.train_epoch(torch.Generator().manual_seed(k), 0)
+
+
+def test_the_optimiser_step_stays_compiled_past_the_ninth_learner():
+    # torch.optim's step is a frame of its own (it breaks the graph on purpose), shared by
+    # every learner: at dynamo's default limit the ninth learner's step ran eagerly, with a
+    # warning on stderr (compiled.STEP_RECOMPILE_LIMIT); the warning is dynamo's log, so a
+    # fresh process reads it
+    import subprocess
+    import sys
+
+    script = (
+        "import torch\n"
+        "from protocolscope.config import TrainConfig\n"
+        "from protocolscope.training.learner import Learner\n"
+        "from protocolscope.training import compiled as cm\n"
+        "cm.BACKEND = 'aot_eager'\n"
+        "for k in range(torch._dynamo.config.recompile_limit + 2):\n"
+        "    cfg = TrainConfig(game='parity', seed=k, batch_size=2 + k, hidden=8)\n"
+        "    learner = Learner(cfg, cfg.make_game())\n"
+        "    learner.compiled = cm.compile_learner(learner)\n"
+        "    learner.train_epoch(torch.Generator().manual_seed(k), 0)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "recompile_limit" not in done.stderr
+
+
 def test_a_game_registered_from_outside_compiles():
     from protocolscope.games import GAMES, register
     from tests.test_extending import CopyBit

@@ -46,6 +46,12 @@ BACKEND = "inductor"
 #: (``analysis/bench/compiled_levers.py``; docs/performance.md, "Levers tried")
 INDUCTOR_OPTIONS: dict = {"cpp_wrapper": True}
 
+#: dynamo's recompile limit while the optimiser's step runs: torch.optim's step breaks the
+#: graph on purpose, so its own frame (``Optimizer.step``'s wrapper, one code object for
+#: every learner) is cached apart, and the ninth learner of a process (a sweep worker's
+#: ninth population) fell back to an eager step at the default limit of 8
+STEP_RECOMPILE_LIMIT = 256
+
 
 class _NoShimNotice(logging.Filter):
     """Drops inductor's notice that an operation without a C++ shim (the embedding-bag
@@ -78,9 +84,11 @@ def _require_compilable(game, backend: str) -> None:
 def _own_code(fn):
     """``fn`` (a function or bound method) with a code object of its own.
 
-    Dynamo keeps its compiled graphs per code object; a second learner in the process
-    (a test, a sweep worker's next population) compiling the same method fails its
-    guards, and torch 2.13 then raised KeyError while it worked out why
+    Dynamo keeps its compiled graphs per code object, at most 8 (its recompile limit); so
+    a process that compiles a ninth learner of the same method (a sweep worker's ninth
+    population, ``analysis/bench/grid_estimate.py --compile``) failed with
+    ``FailOnRecompileLimitHit``, and a second learner's failed guards made torch 2.13
+    raise KeyError while it worked out why
     (``recompilation_reason_for_no_tensor_aliasing_guard``).  A copy of the code is a
     cache of its own, so each learner compiles its own graphs."""
     func = getattr(fn, "__func__", fn)
@@ -117,8 +125,8 @@ class CompiledSteps:
         _require_compilable(learner.game, backend)
         self.learner, self.backend = learner, backend
         self._extra = {"options": options} if options and backend == "inductor" else {}
-        self._step = torch.compile(self._clip_and_step, backend=backend, dynamic=False,
-                                   **self._extra)
+        self._step = torch.compile(_own_code(self._clip_and_step), backend=backend,
+                                   dynamic=False, **self._extra)
         self._functions: dict = {}
         # torch.optim wraps its step in a profiler record_function, which dynamo drops with
         # a warning on every run's first compiled step ("Profiler record function ... will
@@ -158,7 +166,8 @@ class CompiledSteps:
         cfg = self.learner.config
         self.learner.optimizer.zero_grad(set_to_none=True)
         (total * cfg.loss_scale if cfg.loss_scale != 1 else total).backward()
-        self._step()
+        with torch._dynamo.config.patch(recompile_limit=STEP_RECOMPILE_LIMIT):
+            self._step()
 
 
 class CompiledEpoch(CompiledSteps):
@@ -173,8 +182,8 @@ class CompiledEpoch(CompiledSteps):
                  options: dict | None = None) -> None:
         super().__init__(learner, backend, options)
         self.plan: list | None = None  # each run's draws: (kind, shape, dtype)
-        self._forward = torch.compile(self._epoch, backend=self.backend, fullgraph=True,
-                                      dynamic=False, **self._extra)
+        self._forward = torch.compile(_own_code(self._epoch), backend=self.backend,
+                                      fullgraph=True, dynamic=False, **self._extra)
 
     # ------------------------------------------------------------------ forward
     def _epoch(self, done: Tensor, state: dict[str, Tensor], tapes: list[list[Tensor]]
