@@ -1060,10 +1060,10 @@ def rialns_block(results: Path) -> str:
         except ClaimError:
             groups[label] = None
     base = groups[RIALNS_CELLS[0][0]]
+    unrun = [label for label, _ in RIALNS_CELLS if groups[label] is None]
     for label, _ in RIALNS_CELLS:
         g = groups[label]
         if g is None:
-            lines.append(f"| {label} | not started | | | | |")
             continue
         done = g.epochs >= RIALNS_BUDGET
         state = "" if done else " (still training)"
@@ -1073,6 +1073,9 @@ def rialns_block(results: Path) -> str:
         lines.append(f"| {label} | {number(g.epochs)} | {mean_std(g.finals)} "
                      f"({per_seed(g.finals)}){state} | {g.solved()} of {g.n} "
                      f"| {g.reached(SOLVED)} of {g.n} | {versus} |")
+    if unrun:
+        lines += ["", "Not run (the sweep was stopped once today's defaults solved it): "
+                  + ", ".join(unrun) + "."]
     return "\n".join(lines)
 
 
