@@ -186,6 +186,20 @@ def test_resume_across_eager_and_compiled_segments(tmp_path):
     assert read_metrics(tmp_path / "parts" / "metrics.csv")[-1]["epoch"] == 50
 
 
+def test_a_compiled_ppo_run_resumes_into_its_own_curve(tmp_path):
+    # an eager first sitting, a compiled second: the same episodes (the collection is
+    # eager in both), the evaluations of the run trained eagerly throughout
+    cfg = TrainConfig(game="parity", method="ppo", batch_size=8, eval_every=5,
+                      eval_episodes=64, epochs=10)
+    whole = train(cfg, tmp_path / "whole", quiet=True)
+    train(dataclasses.replace(cfg, epochs=5), tmp_path / "parts", quiet=True)
+    parts = train(dataclasses.replace(cfg, compile=True), tmp_path / "parts", resume=True,
+                  quiet=True)
+    assert [r["epoch"] for r in parts.history] == [r["epoch"] for r in whole.history]
+    assert parts.history[0]["test_reward"] == whole.history[0]["test_reward"]
+    assert parts.history[-1]["loss"] == pytest.approx(whole.history[-1]["loss"], rel=1e-3)
+
+
 def test_a_python_environment_game_is_refused_in_one_line():
     pytest.importorskip("mpe2")
     cfg = TrainConfig(game="mpe-speaker-listener", compile=True)
