@@ -703,12 +703,48 @@ FIG4_ROWS = (  # (game, label, dial config, rial config, budgets)
 )
 
 
+#: fig4_differences_rest.toml's rows, cell (c) with one setting at today's value, at
+#: 20,000 epochs: (label, cell); a row still training says so
+FIG4_DIFFERENCES = (
+    ("(c) with `--bn-stats pooled`", "presetoriginal_rlfull_stpooled_guniform_torch7"),
+    ("(c) with `--bn-gamma-init one`", "presetoriginal_rlfull_stper-agent_gone_torch7"),
+    ("(c) with `--gru pytorch`", "presetoriginal_rlfull_stper-agent_guniform_pytorch"),
+)
+DIFFERENCES_BUDGET = 20000
+
+
+def _difference_row(results: Path, label: str, cell: str) -> str:
+    found = []
+    for method in ("dial", "rial"):
+        try:
+            found.append(group(results, MS.format(method=method, cell=cell)))
+        except ClaimError:
+            found.append(None)
+    texts = []
+    for g in found:
+        if g is None:
+            texts.append("not started")
+        else:
+            state = "" if g.epochs >= DIFFERENCES_BUDGET else " (still training)"
+            texts.append(f"{mean_std(g.finals)} ({per_seed(g.finals)}){state}")
+    d, r = found
+    done = all(g is not None and g.epochs >= DIFFERENCES_BUDGET for g in found)
+    epochs = ", ".join(number(g.epochs) if g else "-" for g in found)
+    reach_text = ", ".join(f"{g.reached()} of {g.n}" if g else "-" for g in found)
+    medians = ", ".join(epoch(g.median()) if g else "-" for g in found)
+    versus = compare(d, r).text() if done else "waits for both"
+    return (f"| Multi-Step | {label} | {epochs} | {texts[0]} | {texts[1]} | {reach_text} "
+            f"| {medians} | {versus} |")
+
+
 def fig4_block(results: Path) -> str:
     lines = ["| game | cell | epochs | DIAL final (per seed) | RIAL final (per seed) "
              f"| reach {LEVEL:g}: DIAL, RIAL | median epoch to {LEVEL:g}: DIAL, RIAL "
              "| DIAL - RIAL (95 % CI; Welch) |",
              "|---|---|---|---|---|---|---|---|"]
     for game, label, dial_config, rial_config, budgets in FIG4_ROWS:
+        if label.startswith("(d)") and game == "Multi-Step":
+            lines += [_difference_row(results, lab, cell) for lab, cell in FIG4_DIFFERENCES]
         for at in budgets:
             d, r = group(results, dial_config, at), group(results, rial_config, at)
             lines.append(
