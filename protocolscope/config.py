@@ -197,8 +197,9 @@ FIELD_HELP = {
     "compile": "train each epoch as one compiled program (torch.compile; a C++ compiler "
                "needed): about 1.6x faster per epoch on Switch and Multi-Step, but the first "
                "epoch compiles for about a minute (seconds once inductor's cache holds the "
-               "same shapes), so it pays only for runs of several thousand epochs "
-               "(docs/performance.md, 'The compiled epoch')",
+               "same shapes), so it pays only for runs of several thousand epochs; the PPO "
+               "rules compile their replays and steps (docs/performance.md, 'The compiled "
+               "epoch')",
     "ns_init": "with --no-sharing: 'independent' draws each agent's initial weights (the "
                "original code: util.lua's copyManyTimes resets every copy), 'copy' starts "
                "all agents from one draw (an identical start the original did not use)",
