@@ -66,7 +66,10 @@ def collect(sweep: Path, partial: bool = False) -> int:
         if not (metrics.is_file() and checkpoint.is_file()):
             continue
         config = json.loads((run / "config.json").read_text())
-        if int(_read_curve(metrics)[-1]["epoch"]) < int(config["epochs"]) and not partial:
+        curve = _read_curve(metrics)
+        if not curve:  # started, not yet evaluated: nothing to compare
+            continue
+        if int(curve[-1]["epoch"]) < int(config["epochs"]) and not partial:
             continue  # not finished: the table compares whole budgets
         shutil.copyfile(metrics, RESULTS / f"{run.name}.csv")
         rows.append({"run": run.name, **_measure(checkpoint)})
