@@ -57,7 +57,8 @@ CASES = [  # (game, method, members, options): every rule, every game, populatio
     ("switch", "rial", 1, {"n_agents": 3}),
     ("multi-step", "dial", 2, {}),
     ("colour-digit", "rial", 2, {"target_bn": "initial", "pixel_scale": 255.0,
-                                 "target_update": 1}),  # the original's target, synced
+                                 "target_update": 1,  # the original's target, synced
+                                 "rial_receiver": "one-hot"}),  # and its receiver
     ("lewis", "pg", 2, {}),
 ]
 
@@ -92,21 +93,12 @@ def test_compiled_ppo_equals_eager_over_an_epoch(game, method, members, options)
                                _losses(configs, False, epochs=1), rtol=RTOL, atol=ATOL)
 
 
-def test_more_learners_than_dynamos_recompile_limit_compile_in_one_process():
-    # a sweep worker's ninth population of one method failed with FailOnRecompileLimitHit
-    # while the learners shared the epoch's code object (compiled._own_code)
-    for k in range(torch._dynamo.config.recompile_limit + 2):
-        cfg = TrainConfig(game="parity", method="dial", seed=k, batch_size=2 + k, hidden=8)
-        learner = Learner(cfg, cfg.make_game())
-        learner.compiled = compiled_module.compile_learner(learner)
-        learner.train_epoch(torch.Generator().manual_seed(k), 0)
-
-
 def test_the_optimiser_step_stays_compiled_past_the_ninth_learner():
-    # torch.optim's step is a frame of its own (it breaks the graph on purpose), shared by
-    # every learner: at dynamo's default limit the ninth learner's step ran eagerly, with a
-    # warning on stderr (compiled.STEP_RECOMPILE_LIMIT); the warning is dynamo's log, so a
-    # fresh process reads it
+    # a process's ninth compiled learner of one method failed with FailOnRecompileLimitHit
+    # while the learners shared the epoch's code object (compiled._own_code: the process
+    # then exits non-zero); torch.optim's step is a frame of its own (it breaks the graph on
+    # purpose), shared by every learner, and past the limit it ran eagerly, with dynamo's
+    # warning on stderr (compiled.STEP_RECOMPILE_LIMIT); a fresh process reads both
     import subprocess
     import sys
 
@@ -244,3 +236,15 @@ def test_a_game_that_cannot_be_one_graph_is_refused_in_one_line():
     learner = Learner(cfg, Branchy())
     with pytest.raises(ProtocolscopeError, match="cannot be compiled as one graph"):
         learner.train_epoch(torch.Generator().manual_seed(0), 0)
+
+
+def test_the_rial_one_hot_receiver_runs_under_inductors_cpp_wrapper():
+    # 2 ** arange(bits) compiled to a C++-wrapper call of aten's int64 pow.Scalar that
+    # failed at run time ("aoti_torch_cpu_pow_Scalar ... API call failed"): every
+    # multi-step RIAL run of --preset original --compile (cnet.message_features)
+    cfg = TrainConfig(game="multi-step", method="rial", rial_receiver="one-hot", batch_size=4)
+    net = Learner(cfg, cfg.make_game()).net
+    fn = torch.compile(net.message_features, backend="inductor", dynamic=False,
+                       options=compiled_module.INDUCTOR_OPTIONS)
+    bits = torch.randint(0, 2, (4, 2, net.spec.message_bits)).float()
+    torch.testing.assert_close(fn(bits, 1), net.message_features(bits, 1))

@@ -543,7 +543,11 @@ class CNet(nn.Module):
             if step == 0:
                 x = incoming.new_zeros(*incoming.shape[:-1], size)
             else:
-                weights = 2 ** torch.arange(spec.message_bits, device=incoming.device)
+                # a constant, not 2 ** arange: inductor's C++ wrapper (compiled.INDUCTOR_OPTIONS)
+                # calls aten's int64 pow.Scalar through a shim that fails at run time
+                # (multi-step RIAL, --preset original, --compile; torch 2.13)
+                weights = torch.tensor([1 << k for k in range(spec.message_bits)],
+                                       device=incoming.device)
                 index = (incoming.round().long() * weights).sum(-1)
                 x = F.one_hot(index, size).to(incoming.dtype)
         if spec.receiver_layout == "full":  # slot j of agent a: x_a if j is a's partner
