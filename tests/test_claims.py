@@ -30,11 +30,13 @@ def _block(page: str, claims, name: str) -> str:
     return page.split(begin, 1)[1].split(end, 1)[0]
 
 
-def test_the_page_holds_what_the_data_gives(claims):
-    page = claims.PAGE.read_text(encoding="utf-8")
+def test_the_pages_hold_what_the_data_gives(claims):
+    pages = {path: path.read_text(encoding="utf-8") for path in claims.PAGES}
     for name, text in claims.render().items():
-        assert _block(page, claims, name) == f"\n{text}\n", (
-            f"docs/results.md's {name} block is stale: "
+        holders = [path for path, page in pages.items() if claims.holds(page, name)]
+        assert len(holders) == 1, f"block {name} is on {len(holders)} pages"
+        assert _block(pages[holders[0]], claims, name) == f"\n{text}\n", (
+            f"{holders[0].name}'s {name} block is stale: "
             "run `python analysis/paper/claims.py --write`")
     assert claims.check() == []
     assert claims.main(["--check"]) == 0
@@ -77,8 +79,8 @@ def test_write_replaces_the_blocks_and_nothing_else(claims, tmp_path):
     page = claims.PAGE.read_text(encoding="utf-8")
     stale = page
     for name in claims.BLOCKS:
-        begin, end = claims.markers(name)
-        stale = stale.replace(_block(page, claims, name), "\nstale\n")
+        if claims.holds(page, name):
+            stale = stale.replace(_block(page, claims, name), "\nstale\n")
     path = tmp_path / "results.md"
     path.write_text(stale, encoding="utf-8")
     assert claims.check(page=path)
@@ -149,3 +151,18 @@ def test_claims_reads_the_curves_without_torch():
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+def test_a_block_on_no_page_fails_the_check(claims, tmp_path, monkeypatch):
+    copies = []
+    for path in claims.PAGES:
+        copy = tmp_path / path.name
+        copy.write_text(path.read_text(encoding="utf-8"), encoding="utf-8")
+        copies.append(copy)
+    monkeypatch.setattr(claims, "PAGES", tuple(copies))
+    assert claims.check() == []
+    beyond = copies[1].read_text(encoding="utf-8")
+    begin, end = claims.markers("teaching")
+    cut = beyond.split(begin)[0] + beyond.split(end)[1]
+    copies[1].write_text(cut, encoding="utf-8")
+    assert "+ block teaching: on none of the pages" in claims.check()

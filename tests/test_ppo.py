@@ -139,7 +139,7 @@ def test_the_first_minibatch_step_starts_at_ratio_one():
 def test_ppo_solves_a_lewis_game(method):
     """Two objects, one bit: measured (seed 0), both at 1.0 from the first evaluation
     (epoch 30).  The default game (4 objects, 2 bits): ppo-words at 1.0 by epoch 60, ppo
-    by epoch 420 (docs/results.md, learning rules)."""
+    by epoch 420 (docs/beyond_the_paper.md, learning rules)."""
     result = ps.train(ps.TrainConfig(game="lewis", method=method, epochs=60, eval_every=60,
                                      eval_episodes=200, valid_episodes=0,
                                      game_params={"n_objects": 2}, message_bits=1), quiet=True)

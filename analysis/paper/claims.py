@@ -1,16 +1,16 @@
-"""The claims registry of docs/results.md: every number of its generated tables, one
-function per claim, over the committed curves.
+"""The claims registry of docs/results.md and docs/beyond_the_paper.md: every number of
+their generated tables, one function per claim, over the committed curves.
 
     python analysis/paper/claims.py            # print every block
-    python analysis/paper/claims.py --write    # rewrite the blocks in docs/results.md
-    python analysis/paper/claims.py --check    # exit 1 (and show the diff) if the page differs
+    python analysis/paper/claims.py --write    # rewrite the blocks in both pages
+    python analysis/paper/claims.py --check    # exit 1 (and show the diff) if a page differs
 
-The page holds each block between two markers, ``<!-- NAME:begin -->`` and
+Each block sits on one of :data:`PAGES`, between two markers, ``<!-- NAME:begin -->`` and
 ``<!-- NAME:end -->`` (:data:`BLOCKS` names them); ``--write`` replaces what is between
-them and nothing else.  ``--results DIR`` and ``--page PATH`` read other curves or another
-page (``tests/test_claims.py`` checks that a changed curve fails ``--check``).
+them and nothing else.  ``--results DIR`` and ``--page PATH`` read other curves or one
+other page (``tests/test_claims.py`` checks that a changed curve fails ``--check``).
 
-One set of rules serves the whole page:
+One set of rules serves both pages:
 
 * a configuration's seeds are compared at its *budget*: the last epoch that every seed
   reached (or ``at``, where a row cuts the curves earlier);
@@ -47,7 +47,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "analysis" / "results"
 PAGE = ROOT / "docs" / "results.md"
-OUTPUTS = ()  # the blocks go to stdout, or into docs/results.md with --write
+#: the pages that hold the blocks: the paper's claims, and what goes beyond them
+PAGES = (PAGE, ROOT / "docs" / "beyond_the_paper.md")
+OUTPUTS = ()  # the blocks go to stdout, or into PAGES with --write
 
 LAST = 5  #: a seed's final reward: the mean of its last LAST evaluations
 LEVEL = 0.9  #: "reaches 0.9": the level whose fraction of seeds and median epoch are reported
@@ -1240,24 +1242,44 @@ def markers(name: str) -> tuple[str, str]:
     return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
 
 
+def holds(page: str, name: str) -> bool:
+    """Whether ``page`` holds block ``name`` (once; twice is an error)."""
+    begin, end = markers(name)
+    pattern = re.compile(re.escape(begin) + r"\n.*?" + re.escape(end), re.DOTALL)
+    found = len(pattern.findall(page))
+    if found > 1 or page.count(begin) != found:
+        raise ClaimError(f"a page must hold at most one {begin} ... {end}")
+    return found == 1
+
+
 def splice(page: str, blocks: dict[str, str]) -> str:
-    """``page`` with every block between its markers replaced."""
+    """``page`` with every block it holds replaced between its markers."""
     for name, text in blocks.items():
+        if not holds(page, name):
+            continue
         begin, end = markers(name)
         pattern = re.compile(re.escape(begin) + r"\n.*?" + re.escape(end), re.DOTALL)
-        if len(pattern.findall(page)) != 1:
-            raise ClaimError(f"the page must hold exactly one {begin} ... {end}")
         replacement = f"{begin}\n{text}\n{end}"
         page = pattern.sub(lambda _, r=replacement: r, page)
     return page
 
 
-def check(results: Path = RESULTS, page: Path = PAGE) -> list[str]:
-    """The diff between the page and the blocks rendered from ``results`` (empty: agree)."""
-    text = page.read_text(encoding="utf-8")
-    wanted = splice(text, render(results))
-    return list(difflib.unified_diff(text.splitlines(), wanted.splitlines(), str(page),
-                                     f"{page} rendered from {results}", lineterm=""))
+def check(results: Path = RESULTS, page: Path | None = None) -> list[str]:
+    """The diff between the pages (:data:`PAGES`, or ``page`` alone) and the blocks
+    rendered from ``results`` (empty: they agree); with every page, a block that none of
+    them holds is a difference too."""
+    blocks = render(results)
+    pages = PAGES if page is None else (page,)
+    diff, held = [], set()
+    for path in pages:
+        text = path.read_text(encoding="utf-8")
+        held |= {name for name in blocks if holds(text, name)}
+        wanted = splice(text, blocks)
+        diff += difflib.unified_diff(text.splitlines(), wanted.splitlines(), str(path),
+                                     f"{path} rendered from {results}", lineterm="")
+    if page is None:
+        diff += [f"+ block {name}: on none of the pages" for name in blocks if name not in held]
+    return diff
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1268,24 +1290,27 @@ def main(argv: list[str] | None = None) -> int:
                       help="exit 1 if the page differs from the rendered blocks")
     parser.add_argument("--results", type=Path, default=RESULTS, metavar="DIR",
                         help=f"the committed curves (default {RESULTS})")
-    parser.add_argument("--page", type=Path, default=PAGE, metavar="PATH",
-                        help=f"the page (default {PAGE})")
+    parser.add_argument("--page", type=Path, default=None, metavar="PATH",
+                        help="one page (default: " + ", ".join(p.name for p in PAGES) + ")")
     args = parser.parse_args(argv)
+    pages = PAGES if args.page is None else (args.page,)
+    names = " and ".join(str(p) for p in pages)
     try:
         if args.check:
             diff = check(args.results, args.page)
             if diff:
                 print("\n".join(diff))
-                print(f"claims: {args.page} differs from the data; run "
+                print(f"claims: {names} differs from the data; run "
                       "`python analysis/paper/claims.py --write`", file=sys.stderr)
                 return 1
-            print(f"claims: {args.page} agrees with {args.results}")
+            print(f"claims: {names} agrees with {args.results}")
             return 0
         blocks = render(args.results)
         if args.write:
-            text = args.page.read_text(encoding="utf-8")
-            args.page.write_text(splice(text, blocks), encoding="utf-8")
-            print(f"claims: wrote {len(blocks)} blocks into {args.page}")
+            for path in pages:
+                text = path.read_text(encoding="utf-8")
+                path.write_text(splice(text, blocks), encoding="utf-8")
+                print(f"claims: wrote {sum(holds(text, n) for n in blocks)} blocks into {path}")
             return 0
     except ClaimError as err:
         print(f"claims: error: {err}", file=sys.stderr)
