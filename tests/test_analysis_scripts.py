@@ -234,11 +234,12 @@ def test_bench_plain_and_bench_compiled_print_their_ratios():
 def test_compiled_levers_prints_each_lever_against_default():
     done = subprocess.run([sys.executable, str(script_path("compiled_levers.py")), "--epochs",
                            "1", "--rounds", "1", "--members", "0", "--lever", "cpp_wrapper",
-                           "--backend", "aot_eager"],
+                           "--lever", "bias_after_bmm", "--backend", "aot_eager"],
                           cwd=ANALYSIS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     for text in ("compile cpp_wrapper S=1", "within tolerance of eager: True",
-                 "cpp_wrapper against default, S=1", "the plain baseline"):
+                 "cpp_wrapper against default, S=1", "the plain baseline",
+                 "bias_after_bmm against cpp_wrapper (today's --compile), S=1"):
         assert text in done.stdout
 
 

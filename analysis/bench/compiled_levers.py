@@ -8,7 +8,12 @@ one process (issue 43, docs/performance.md "Levers tried on the compiled epoch")
 A lever is a set of inductor options (``torch.compile(options=...)``, through
 :data:`protocolscope.training.compiled.INDUCTOR_OPTIONS`'s hook): ``cpp_wrapper`` (the
 generated wrapper that calls the kernels in C++, not Python), ``max_autotune`` (inductor's
-C++ GEMM templates tried against ATen's matmuls, the faster kept per shape) and ``both``.
+C++ GEMM templates tried against ATen's matmuls, the faster kept per shape) and ``both``;
+or a change of the traced program: ``bias_after_bmm`` (today's options, with every
+population layer's ``baddbmm(bias, x, W)`` written as ``bmm(x, W) + bias``, so that the
+bias joins the next fused kernel instead of being copied into the output group by group;
+it swaps ``cnet.group_affine`` around each of its own calls, so both programs live in one
+process).
 For each lever and for ``default`` (inductor's own defaults; ``--compile`` keeps ``cpp_wrapper``) it
 compiles a single run and a population of ``--members``, prints each compile's seconds, then
 times every compiled step, the eager single run and (Switch) the plain ``nn.GRU`` baseline
@@ -34,6 +39,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from protocolscope.config import TrainConfig  # noqa: E402
+from protocolscope.model import cnet  # noqa: E402
 from protocolscope.training import compiled as compiled_module  # noqa: E402
 from protocolscope.training.bench import alternating_medians, epoch_flops, peak_matmul_rate  # noqa: E402
 from protocolscope.training.compiled import CompiledEpoch  # noqa: E402
@@ -41,11 +47,26 @@ from protocolscope.training.learner import Learner  # noqa: E402
 
 LEVERS = {
     "default": {},
+    "bias_after_bmm": {"cpp_wrapper": True},
     "cpp_wrapper": {"cpp_wrapper": True},
     "max_autotune": {"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"},
     "both": {"cpp_wrapper": True, "max_autotune": True,
              "max_autotune_gemm_backends": "CPP,ATEN"},
 }
+
+
+_GROUP_AFFINE = cnet.group_affine
+
+
+def _bias_after_bmm(bias, x, weight):
+    """``cnet.group_affine`` with the bias added after a plain ``bmm`` (groups > 1)."""
+    if x.dim() == 2 or x.shape[0] == 1:
+        return _GROUP_AFFINE(bias, x, weight)
+    return torch.bmm(x, weight) + bias
+
+
+#: levers that change the traced program: the group_affine each one traces and runs with
+PATCHES = {"bias_after_bmm": _bias_after_bmm}
 
 
 def _learner(config: TrainConfig, members: int, options: dict | None):
@@ -57,7 +78,10 @@ def _learner(config: TrainConfig, members: int, options: dict | None):
     return learner, (gens if members > 1 else gens[0])
 
 
-def _step(learner: Learner, gens) -> float:
+def _step(learner: Learner, gens, lever: str = "default") -> float:
+    # dynamo guards each learner's compiled epoch on the group_affine it traced, so the
+    # right one is put back before every call
+    cnet.group_affine = PATCHES.get(lever, _GROUP_AFFINE)
     losses, _ = learner.train_epoch(gens)
     return float(losses.reshape(-1)[0])
 
@@ -92,12 +116,14 @@ def main(argv: list[str] | None = None) -> int:
         if s == 1:
             steps["eager S=1"] = lambda learner=eager, gens=gens: _step(learner, gens)
         for lever in levers:
+            cnet.group_affine = PATCHES.get(lever, _GROUP_AFFINE)
             learner, gens = _learner(config, s, LEVERS[lever])
             t0 = time.perf_counter()
-            loss = _step(learner, gens)
+            loss = _step(learner, gens, lever)
             compile_s[f"{lever} S={s}"] = time.perf_counter() - t0 - eager_first
             checks[f"{lever} S={s}"] = abs(loss - reference) <= 1e-6 + 1e-5 * abs(reference)
-            steps[f"{lever} S={s}"] = lambda learner=learner, gens=gens: _step(learner, gens)
+            steps[f"{lever} S={s}"] = (lambda learner=learner, gens=gens, lever=lever:
+                                       _step(learner, gens, lever))
     if args.game == "switch":
         import bench_plain
 
@@ -127,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
             if lever != "default":
                 print(f"  {lever} against default, S={s}: speed "
                       f"{ratio(f'default S={s}', f'{lever} S={s}')}")
+            if lever in PATCHES and f"cpp_wrapper S={s}" in times:
+                print(f"  {lever} against cpp_wrapper (today's --compile), S={s}: speed "
+                      f"{ratio(f'cpp_wrapper S={s}', f'{lever} S={s}')}")
         if "plain S=1" in times:
             print(f"  {lever} single run against the plain baseline: "
                   f"{ratio('plain S=1', f'{lever} S=1')}")
