@@ -43,6 +43,7 @@ SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.
            "switch3_rialns_original.toml": 88, "fig4_cellb_2x2.toml": 12,
            "learning_rules_ppo.toml": 36, "mpe_scratch_speaker_listener.toml": 18,
            "mpe_scratch_reference.toml": 18, "lewis_baselines.toml": 6,
+           "lewis_ppo_words_entropy.toml": 3, "lewis4_ppo_words_entropy.toml": 3,
            "mpe_scratch_scripted.toml": 3, "multistep_original_ship.toml": 2,
            "fig4_differences_rest.toml": 12}
 

@@ -944,8 +944,10 @@ def plain_mean_std(values: list[float]) -> str:
 
 RULE_GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit")
 #: pg-textbook: 0.2.0's pg (``--no-advantage-norm``), whose curves were collected before
-#: pg standardised its advantages; ppo, ppo-words and the fixed pg: learning_rules_ppo.toml
-RULE_METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words")
+#: pg standardised its advantages; ppo, ppo-words and the fixed pg: learning_rules_ppo.toml;
+#: ppo-words-ent05: ppo-words with --entropy-coef 0.05 (lewis*_ppo_words_entropy.toml)
+RULE_METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words",
+                "ppo-words-ent05")
 
 
 def rules_block(results: Path) -> str:

@@ -33,7 +33,8 @@ METRICS = RESULTS / "rules_metrics.csv"
 GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit")
 #: pg-textbook: 0.2.0's pg (--no-advantage-norm), collected before pg standardised its
 #: advantages
-METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words")
+METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words",
+           "ppo-words-ent05")
 COLUMNS = ("signalling_information", "topographic_similarity", "positional_disentanglement")
 OUTPUTS = ()  # the table goes to stdout; --collect writes analysis/results/rules_*
 
