@@ -7,7 +7,8 @@ Compiles the DIAL epoch of a population of ``--members`` runs with inductor's de
 options (under today's C++ wrapper the profiler no longer sees which operation the
 compiled program called), trains three epochs, profiles the fourth under
 ``torch.profiler`` and prints the ``aten::copy_`` calls of that epoch, counted by input
-shapes and by the chain of operations that called them.  Counts, not times: they do not depend on a quiet machine.
+shapes and by the chain of operations that called them.  Counts, not times: they do not
+depend on a quiet machine.
 """
 
 from __future__ import annotations
