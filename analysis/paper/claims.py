@@ -739,6 +739,27 @@ def _difference_row(results: Path, label: str, cell: str) -> str:
             f"| {medians} | {versus} |")
 
 
+def differences_block(results: Path) -> str:
+    """Each of the original's settings put back to today's value alone, against cell (c)
+    itself, both cut at :data:`DIFFERENCES_BUDGET`: does one setting decide either method?"""
+    rows = (("`--receiver-layout slot`", "presetoriginal_rlslot_stper-agent_guniform_torch7"),
+            *((label.removeprefix("(c) with "), cell) for label, cell in FIG4_DIFFERENCES))
+    lines = ["| Multi-Step, `--preset original` with | DIAL final | DIAL: with - without "
+             "(95 % CI; Welch) | RIAL final | RIAL: with - without (95 % CI; Welch) |",
+             "|---|---|---|---|---|"]
+    base = {m: group(results, MS.format(method=m, cell=CELL_C), at=DIFFERENCES_BUDGET)
+            for m in ("dial", "rial")}
+    lines.append(f"| nothing (cell c) | {mean_std(base['dial'].finals)} | - "
+                 f"| {mean_std(base['rial'].finals)} | - |")
+    for label, cell in rows:
+        cells = []
+        for m in ("dial", "rial"):
+            g = group(results, MS.format(method=m, cell=cell), at=DIFFERENCES_BUDGET)
+            cells += [mean_std(g.finals), compare(g, base[m]).text()]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def fig4_block(results: Path) -> str:
     lines = ["| game | cell | epochs | DIAL final (per seed) | RIAL final (per seed) "
              f"| reach {LEVEL:g}: DIAL, RIAL | median epoch to {LEVEL:g}: DIAL, RIAL "
@@ -1231,6 +1252,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "teaching": teaching_block,
     "mpe-scratch": mpe_scratch_block,
     "ms2x2": ms2x2_block,
+    "fig4-differences": differences_block,
     "ms-protocol": ms_protocol_block,
 }
 
