@@ -739,6 +739,34 @@ def _difference_row(results: Path, label: str, cell: str) -> str:
             f"| {medians} | {versus} |")
 
 
+def _best(curve) -> dict:
+    """The evaluation ``best.pt`` keeps: the first at the highest validation reward."""
+    return max(curve, key=lambda r: (r["valid_normalised"], -r["epoch"]))
+
+
+def switch5_block(results: Path) -> str:
+    """Switch n = 5 (issue 43), DIAL and RIAL as far as they have trained: finals at each
+    method's budget, the fraction of seeds at 0.9, and each seed's ``best.pt`` (chosen on
+    validation; its test reward is that evaluation's, on the 1,000 test episodes)."""
+    lines = ["| method | seeds | epochs | final (per seed) | reach 0.9 | median epoch to 0.9 "
+             "| `best.pt` per seed: epoch, validation, test | `best.pt` test >= 0.9 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for method in ("dial", "rial"):
+        try:
+            g = group(results, f"switch5_{method}")
+        except ClaimError:
+            lines.append(f"| {method.upper()} | - | - | not started | - | - | - | - |")
+            continue
+        best = [_best(c) for c in g.curves.values()]
+        kept = "; ".join(f"{number(int(b['epoch']))}, {b['valid_normalised']:.3f}, "
+                         f"{b['test_normalised']:.3f}" for b in best)
+        good = sum(b["test_normalised"] >= LEVEL for b in best)
+        lines.append(f"| {method.upper()} | {g.n} | {number(g.epochs)} | {mean_std(g.finals)} "
+                     f"({per_seed(g.finals)}) | {g.reached()} of {g.n} | {epoch(g.median())} "
+                     f"| {kept} | {good} of {g.n} |")
+    return "\n".join(lines)
+
+
 def differences_block(results: Path) -> str:
     """Each of the original's settings put back to today's value alone, against cell (c)
     itself, both cut at :data:`DIFFERENCES_BUDGET`: does one setting decide either method?"""
@@ -1253,6 +1281,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {
     "mpe-scratch": mpe_scratch_block,
     "ms2x2": ms2x2_block,
     "fig4-differences": differences_block,
+    "switch5": switch5_block,
     "ms-protocol": ms_protocol_block,
 }
 
