@@ -1295,11 +1295,15 @@ def markers(name: str) -> tuple[str, str]:
     return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
 
 
+def _pattern(name: str) -> re.Pattern:
+    begin, end = markers(name)
+    return re.compile(re.escape(begin) + r"\n.*?" + re.escape(end), re.DOTALL)
+
+
 def holds(page: str, name: str) -> bool:
     """Whether ``page`` holds block ``name`` (once; twice is an error)."""
     begin, end = markers(name)
-    pattern = re.compile(re.escape(begin) + r"\n.*?" + re.escape(end), re.DOTALL)
-    found = len(pattern.findall(page))
+    found = len(_pattern(name).findall(page))
     if found > 1 or page.count(begin) != found:
         raise ClaimError(f"a page must hold at most one {begin} ... {end}")
     return found == 1
@@ -1311,9 +1315,8 @@ def splice(page: str, blocks: dict[str, str]) -> str:
         if not holds(page, name):
             continue
         begin, end = markers(name)
-        pattern = re.compile(re.escape(begin) + r"\n.*?" + re.escape(end), re.DOTALL)
         replacement = f"{begin}\n{text}\n{end}"
-        page = pattern.sub(lambda _, r=replacement: r, page)
+        page = _pattern(name).sub(lambda _, r=replacement: r, page)
     return page
 
 
@@ -1338,9 +1341,9 @@ def check(results: Path = RESULTS, page: Path | None = None) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--write", action="store_true", help="rewrite the blocks in the page")
+    mode.add_argument("--write", action="store_true", help="rewrite the blocks in the pages")
     mode.add_argument("--check", action="store_true",
-                      help="exit 1 if the page differs from the rendered blocks")
+                      help="exit 1 if a page differs from the rendered blocks")
     parser.add_argument("--results", type=Path, default=RESULTS, metavar="DIR",
                         help=f"the committed curves (default {RESULTS})")
     parser.add_argument("--page", type=Path, default=None, metavar="PATH",
