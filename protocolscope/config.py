@@ -83,9 +83,9 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
     "learning": ("method", "epochs", "batch_size", "hidden", "epsilon", "epsilon_start",
                  "epsilon_decay", "td_loss", "gamma", "lr", "momentum", "rms_alpha", "rms_eps",
                  "optimizer", "graves_decay", "graves_eps", "grad_clip", "target_update",
-                 "init_from", "gumbel_temperature", "entropy_coef", "value_coef",
-                 "advantage_norm", "ppo_epochs", "ppo_minibatches", "ppo_clip", "gae_lambda",
-                 "critic"),
+                 "init_from", "init_grow", "gumbel_temperature", "entropy_coef",
+                 "value_coef", "advantage_norm", "ppo_epochs", "ppo_minibatches", "ppo_clip",
+                 "gae_lambda", "critic"),
     "channel": ("sigma", "threshold", "sigma_start", "sigma_ramp"),
     "original code's differences (--preset original sets them; docs/learners.md)": (
         "bn_eval", "message_relu", "input_bn", "target_messages", "target_bn", "pixel_scale",
@@ -171,6 +171,10 @@ FIELD_HELP = {
                  "sharing); the optimiser starts fresh, the target network as a copy; a "
                  "population's directory: each run from its member of the same seed "
                  "(DIR/seed-S/checkpoint.pt)",
+    "init_grow": "with init_from: the checkpoint may be of the same game with fewer agents "
+                 "or days (Switch n = 4 to start n = 5); the added agents' lookup rows are "
+                 "this run's own, the added days' batch norm statistics the checkpoint's "
+                 "last day's",
     "gumbel_temperature": "gumbel: temperature tau of the relaxed sample "
                           "softmax((logits + g) / tau) whose gradient the word gets",
     "entropy_coef": "pg, ppo: weight of the policies' entropy bonus",
@@ -280,6 +284,7 @@ class TrainConfig:
     grad_clip: float = 10.0  # max global L2 norm of the gradient (0: off)
     target_update: int = 100  # epochs between target network resets
     init_from: str | None = None  # a checkpoint whose network weights every run starts from
+    init_grow: bool = False  # init_from may have fewer agents and days (a curriculum)
     #: where the original Lua code differs from the paper and today's defaults
     original: OriginalCode = field(default_factory=lambda: OriginalCode())
     # the other algorithms' options (docs/learners.md, "Algorithms")
@@ -352,6 +357,8 @@ class TrainConfig:
         require(self.sigma >= 0, f"sigma must be >= 0, got {self.sigma!r}")
         require(self.init_from is None or (isinstance(self.init_from, str) and self.init_from),
                 f"init_from must be a checkpoint path, got {self.init_from!r}")
+        require(not self.init_grow or self.init_from is not None,
+                "init_grow needs init_from (the checkpoint to grow)")
         check_device_name(self.device)
         require(0 <= self.epsilon <= 1, f"epsilon must be in [0, 1], got {self.epsilon!r}")
         require(self.epsilon_start is None or 0 <= self.epsilon_start <= 1,

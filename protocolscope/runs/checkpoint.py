@@ -152,14 +152,83 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def initial_weights(path: str | Path, config: TrainConfig, game: Game) -> dict[str, Any]:
+def initial_weights(path: str | Path, config: TrainConfig, game: Game,
+                    base: dict[str, Any] | None = None) -> dict[str, Any]:
     """The network ``state_dict`` of the checkpoint at ``path``, checked to fit the network
-    that ``config`` builds for ``game`` (``init_from``), or a one-line error."""
+    that ``config`` builds for ``game`` (``init_from``), or a one-line error.  With
+    ``config.init_grow`` the checkpoint may have fewer agents and days
+    (:func:`grown_weights`); what it lacks comes from ``base``, the run's own initial
+    weights (default: a network built here)."""
     data = read_checkpoint_file(path)
-    _load_weights(build_network(config, game), data,
-                  f"{path}: its weights do not fit this run's network",
-                  "; init_from needs the same game, method, hidden size and sharing")
+    net = build_network(config, game)
+    if config.init_grow:
+        if base is not None:
+            net.load_state_dict(base)
+        return grown_weights(data, path, net)
+    _load_weights(net, data, f"{path}: its weights do not fit this run's network",
+                  "; init_from needs the same game, method, hidden size and sharing "
+                  "(--init-grow: fewer agents or days)")
     return data["model"]
+
+
+def grown_weights(data: dict[str, Any], path: str | Path, net: CNet) -> dict[str, Any]:
+    """``net``'s ``state_dict`` with the weights of a checkpoint of the same game for
+    fewer agents or fewer days copied in (``init_grow``, docs/learners.md): every weight
+    of the same shape; the checkpoint's rows of the agent lookup (the added agents keep
+    ``net``'s rows); and each per-step batch norm statistic for the checkpoint's days,
+    its last day's for the added days.  Anything else that differs is a one-line error."""
+    from protocolscope.model.cnet import StepBatchNorm
+
+    old = data["model"]
+    old_config = checkpoint_config(data, path)
+    old_net = build_network(old_config, old_config.make_game())
+    old_spec, spec = old_net.spec, net.spec
+    fail = f"{path}: init_grow cannot grow this checkpoint into this run's network"
+    if old_spec.groups != 1 or spec.groups != 1:
+        raise ProtocolscopeError(f"{fail} (it grows shared networks only, not -NS ones)")
+    if old_spec.n_agents > spec.n_agents:
+        raise ProtocolscopeError(f"{fail} (the checkpoint has {old_spec.n_agents} agents, "
+                                 f"more than this run's {spec.n_agents})")
+    per_step = {f"{name}.{b}" for name, m in net.named_modules()
+                if isinstance(m, StepBatchNorm) for b in ("running_mean", "running_var")}
+    grown = {k: v.clone() for k, v in net.state_dict().items()}
+    for key, new in grown.items():
+        had = old.get(key)
+        if not isinstance(had, torch.Tensor):
+            raise ProtocolscopeError(f"{fail} (the checkpoint has no {key})")
+        if key == "lookup":
+            _grow_lookup(new, had, old_net, net, fail)
+        elif key in per_step and had.shape[1:] == new.shape[1:] and len(had) <= len(new):
+            new[:len(had)] = had
+            new[len(had):] = had[-1]
+        elif had.shape == new.shape:
+            new.copy_(had)
+        else:
+            raise ProtocolscopeError(f"{fail} ({key}: {tuple(had.shape)} into "
+                                     f"{tuple(new.shape)}; it grows agents and days only)")
+    return grown
+
+
+def _grow_lookup(new: torch.Tensor, had: torch.Tensor, old_net: CNet, net: CNet,
+                 fail: str) -> None:
+    """The lookup table's sections (``CNet.lookup_offsets``), each copied whole, but for
+    the agent section, whose rows for ``old_net``'s agents are copied."""
+    if had.shape != old_net.lookup.shape:
+        raise ProtocolscopeError(f"{fail} (lookup: {tuple(had.shape)})")
+    old_sections = _sections(old_net)
+    for name, (start, size) in _sections(net).items():
+        old_start, old_size = old_sections.get(name, (0, None))
+        if old_size != size and not (name == "agent" and old_size is not None):
+            raise ProtocolscopeError(f"{fail} (its {name} inputs: {old_size} rows, this "
+                                     f"run's {size}; it grows agents and days only)")
+        new[start:start + old_size] = had[old_start:old_start + old_size]
+
+
+def _sections(net: CNet) -> dict[str, tuple[int, int]]:
+    """Each input of ``net``'s lookup table: (first row, rows)."""
+    starts = sorted(net.lookup_offsets.values()) + [net.vocab]
+    return {name: (start, starts[starts.index(start) + 1] - start)
+            for name, start in net.lookup_offsets.items()}
 
 
 def _load_weights(net: CNet, data: dict[str, Any], problem: str, hint: str = "") -> None:

@@ -157,8 +157,9 @@ class Learner:
         from protocolscope.runs.checkpoint import initial_weights
         from protocolscope.runs.rundir import init_checkpoint
 
-        weights = [initial_weights(init_checkpoint(path, c.seed), c, self.game)
-                   for c in self.configs]
+        weights = [initial_weights(init_checkpoint(path, c.seed), c, self.game,
+                                   member_network(self.net, k).state_dict())
+                   for k, c in enumerate(self.configs)]
         load_member_states(self.net, [{"model": w} for w in weights], "model")
         self.algorithm.sync_target(self.net)
 

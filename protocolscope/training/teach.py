@@ -48,8 +48,8 @@ CONDITIONS = ("protocol", "shuffled", "nocomm")
 #: replays an episode stream
 _SHUFFLE_STREAM = 0x7EAC4
 #: config fields that say how long, where and how often a run trained, not what it learned
-_BOOKKEEPING = ("seed", "epochs", "compile", "init_from", "eval_every", "eval_episodes",
-                "valid_episodes", "threads", "device")
+_BOOKKEEPING = ("seed", "epochs", "compile", "init_from", "init_grow", "eval_every",
+                "eval_episodes", "valid_episodes", "threads", "device")
 
 
 # ------------------------------------------------------------------ the two networks
@@ -279,7 +279,8 @@ class Teaching(Readable):
 
 
 def _student_config(config: TrainConfig, epochs: int) -> TrainConfig:
-    return dataclasses.replace(config, seed=0, epochs=epochs, compile=False, init_from=None)
+    return dataclasses.replace(config, seed=0, epochs=epochs, compile=False, init_from=None,
+                               init_grow=False)
 
 
 def _check_teachers(checkpoints: Sequence[Any], names: Sequence[str]) -> None:
