@@ -88,3 +88,75 @@ def test_a_population_directory_starts_each_run_from_its_own_seeds_member(
     err = capsys.readouterr().err.strip()
     assert code != 0 and len(err.splitlines()) == 1
     assert "seed-5/checkpoint.pt" in err and not out.exists()
+
+
+# ------------------------------------------------------------------ init_grow
+
+SWITCH = dict(game="switch", method="dial", hidden=8, batch_size=4, eval_every=2,
+              eval_episodes=4, valid_episodes=0)
+
+
+@pytest.fixture(scope="module")
+def switch3(tmp_path_factory):
+    out = tmp_path_factory.mktemp("switch3") / "run"
+    train(TrainConfig(**SWITCH, n_agents=3, epochs=4, seed=5), out, quiet=True)
+    return out / "checkpoint.pt"
+
+
+def test_a_grown_network_keeps_every_weight_and_draws_only_the_new_agents_row(switch3):
+    old = load_checkpoint(switch3).net
+    configs = [TrainConfig(**SWITCH, n_agents=4, epochs=1, seed=s, init_from=str(switch3),
+                           init_grow=True) for s in (0, 1)]
+    learner = Learner(configs, configs[0].make_game())
+    fresh = [learner.member_network(k).state_dict() for k in (0, 1)]
+    learner.start_from(switch3)
+    was, offsets = old.state_dict(), old.lookup_offsets
+    for k in (0, 1):
+        net = learner.member_network(k)
+        now = net.state_dict()
+        agent, new_agent = net.lookup_offsets["agent"], net.lookup_offsets["agent"] + 3
+        for name, rows in (("obs", 2), ("action", 3), ("agent", 3)):
+            start = net.lookup_offsets[name]
+            assert torch.equal(now["lookup"][start:start + rows],
+                               was["lookup"][offsets[name]:offsets[name] + rows]), name
+        assert torch.equal(now["lookup"][new_agent], fresh[k]["lookup"][new_agent])
+        assert agent + 4 == net.vocab
+        for stat in ("msg_bn.running_mean", "msg_bn.running_var"):  # 6 days into 10
+            assert now[stat].shape[0] == 10 and torch.equal(now[stat][:6], was[stat])
+            assert torch.equal(now[stat][6:], was[stat][-1:].expand(4, -1))
+        for key in now.keys() - {"lookup", "msg_bn.running_mean", "msg_bn.running_var"}:
+            assert torch.equal(now[key], was[key]), key
+    assert not torch.equal(fresh[0]["lookup"][agent + 3], fresh[1]["lookup"][agent + 3])
+
+
+def test_growing_into_the_same_shape_is_init_from(switch3):
+    def start(grow):
+        cfg = TrainConfig(**SWITCH, n_agents=3, epochs=1, seed=0, init_from=str(switch3),
+                          init_grow=grow)
+        learner = Learner([cfg], cfg.make_game())
+        learner.start_from(switch3)
+        return learner.member_network(0).state_dict()
+
+    assert _same(start(True), start(False))
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--agents", "2"], "the checkpoint has 3 agents, more than this run's 2"),
+    (["--agents", "4", "--method", "rial"], "it grows agents and days only"),
+    (["--agents", "4", "--hidden", "16"], "it grows agents and days only"),
+    (["--agents", "4", "--no-sharing"], "shared networks only"),
+])
+def test_what_init_grow_cannot_grow_is_one_line_before_the_run_exists(
+        tmp_path, switch3, capsys, flags, message):
+    out = tmp_path / "run"
+    code = main(["train", "switch", "--method", "dial", "--hidden", "8", *flags, "--epochs",
+                 "1", "--init-from", str(switch3), "--init-grow", "--out", str(out),
+                 "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1 and message in err, err
+    assert not out.exists()
+
+
+def test_init_grow_without_init_from_is_refused():
+    with pytest.raises(ProtocolscopeError, match="init_grow needs init_from"):
+        TrainConfig(**SWITCH, init_grow=True)

@@ -213,8 +213,9 @@ def _grow_lookup(new: torch.Tensor, had: torch.Tensor, old_net: CNet, net: CNet,
                  fail: str) -> None:
     """The lookup table's sections (``CNet.lookup_offsets``), each copied whole, but for
     the agent section, whose rows for ``old_net``'s agents are copied."""
-    if had.shape != old_net.lookup.shape:
-        raise ProtocolscopeError(f"{fail} (lookup: {tuple(had.shape)})")
+    if had.shape != old_net.lookup.shape or had.shape[1:] != new.shape[1:]:
+        raise ProtocolscopeError(f"{fail} (lookup: {tuple(had.shape)} into "
+                                 f"{tuple(new.shape)}; it grows agents and days only)")
     old_sections = _sections(old_net)
     for name, (start, size) in _sections(net).items():
         old_start, old_size = old_sections.get(name, (0, None))
