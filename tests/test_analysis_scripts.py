@@ -490,3 +490,24 @@ def test_save_inprogress_keeps_unfinished_runs_and_every_curve(tmp_path, monkeyp
         "best.pt", "checkpoint.pt", "config.json", "metrics.csv", "run.json"]
     assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["done_s0.csv",
                                                                         "going_s0.csv"]
+
+
+def test_the_switch_table_protocols_score_as_counted(monkeypatch):
+    # two tables whose reward is known on the same episodes: the n = 3 relay "lit = two or
+    # more have visited", told by a first-time visitor who finds it lit, is the oracle; "tell
+    # on the last day" earns +1 where all visited by then and -1 elsewhere
+    m = _module("switch_table_protocol.py", monkeypatch)
+    room, steps = m.rooms(3, 4000, 7)
+    all_in = np.array([len(set(r)) == 3 for r in room])
+    relay = np.zeros(m.n_states(steps, False), np.int64)
+    last = relay.copy()
+    for t in range(steps):
+        for v in range(m.VISITS):
+            relay[(t * 2 + 0) * m.VISITS + v] = int(v == 0 and t > 0)
+            relay[(t * 2 + 1) * m.VISITS + v] = 2 if v == 0 else 1
+            for b in (0, 1):
+                last[(t * 2 + b) * m.VISITS + v] = 2 * (t == steps - 1)
+    np.testing.assert_array_equal(m.play(relay, room, 3, False), all_in.astype(float))
+    np.testing.assert_array_equal(m.play(last, room, 3, False), np.where(all_in, 1.0, -1.0))
+    found, score = m.search(room[:300], 3, False, last, np.random.default_rng(0))
+    assert score >= m.play(last, room[:300], 3, False).mean()

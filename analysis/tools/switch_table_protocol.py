@@ -1,0 +1,156 @@
+"""Issue 43's reference: the best one-bit table protocol that a local search finds for the
+switch riddle, against which DIAL's Switch n = 5 result is read.
+
+    python analysis/tools/switch_table_protocol.py [--agents 5] [--memory] [--restarts 4]
+
+A table protocol is what every prisoner does in the room, as a function of the day, the
+bulb it receives and how often it has been in the room before (0, 1, 2 or more), and with
+``--memory`` also whether it has ever received or sent a lit bulb: the bulb it leaves and
+whether it says Tell.  The same table for every prisoner (a shared network's symmetry).
+A local search over the table's entries (``search``), from silence and from random
+tables, on one fixed set of episodes drawn by the game itself (``protocolscope.games.switch``);
+the best table is then scored on a fresh set, normalised by the game's oracle (Tell on the first day
+every prisoner has been in the room).  It is a lower bound on what a one-bit protocol can
+reach, not the optimum: DIAL's recurrent agents can remember more than the table sees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import torch
+
+from protocolscope.games.switch import Switch
+
+OUTPUTS = ()  # the figures go to stdout
+VISITS = 3  # 0, 1, 2 or more earlier visits
+
+
+def rooms(n_agents: int, episodes: int, seed: int) -> tuple[np.ndarray, int]:
+    """(episodes, T) the prisoner in the room each day, drawn by the game; and T."""
+    game = Switch(n_agents)
+    batch = game.reset(episodes, torch.Generator().manual_seed(seed))
+    return batch.state["room"].numpy(), game.n_steps
+
+
+def n_states(steps: int, memory: bool) -> int:
+    return steps * 2 * VISITS * (2 if memory else 1)
+
+
+def play(table: np.ndarray, room: np.ndarray, n_agents: int, memory: bool) -> np.ndarray:
+    """Each episode's reward under ``table`` (entries 0-3: bulb = entry & 1, Tell = entry >> 1)."""
+    e, steps = room.shape
+    rows = np.arange(e)
+    visits = np.zeros((e, n_agents), np.int64)
+    lit = np.zeros((e, n_agents), np.int64)  # ever received or sent a lit bulb
+    seen = np.zeros((e, n_agents), bool)
+    bulb = np.zeros(e, np.int64)
+    alive = np.ones(e, bool)
+    reward = np.zeros(e)
+    for t in range(steps):
+        who = room[:, t]
+        seen[rows, who] = True
+        v = np.minimum(visits[rows, who], VISITS - 1)
+        state = (t * 2 + bulb) * VISITS + v
+        if memory:
+            state = state * 2 + np.maximum(lit[rows, who], bulb)
+        entry = table[state]
+        tell = alive & (entry >> 1 == 1)
+        reward[tell] = np.where(seen[tell].all(axis=1), 1.0, -1.0)
+        alive &= ~tell
+        lit[rows, who] |= bulb | (entry & 1)
+        bulb = entry & 1
+        visits[rows, who] += 1
+    return reward
+
+
+def search(room: np.ndarray, n_agents: int, memory: bool, start: np.ndarray,
+           gen: np.random.Generator) -> tuple[np.ndarray, float]:
+    """Local search from ``start``: change one entry, else light one state's bulb and make
+    another state tell at once (lighting alone is worth nothing until someone tells on it,
+    so single changes stall at silence), until neither raises the mean reward."""
+    table = start.copy()
+    best = play(table, room, n_agents, memory).mean()
+
+    def attempt(changes: list[tuple[int, int]]) -> bool:
+        nonlocal best
+        old = [(s, table[s]) for s, _ in changes]
+        for s, entry in changes:
+            table[s] = entry
+        score = play(table, room, n_agents, memory).mean()
+        if score > best + 1e-12:
+            best = score
+            return True
+        for s, entry in old:
+            table[s] = entry
+        return False
+
+    while True:
+        improved = False
+        for s in gen.permutation(len(table)):
+            for entry in range(4):
+                if entry != table[s]:
+                    improved |= attempt([(int(s), entry)])
+        if improved:
+            continue
+        for s1 in gen.permutation(len(table)):
+            for s2 in gen.permutation(len(table)):
+                if s1 != s2 and not table[s1] & 1 and not table[s2] >> 1:
+                    improved |= attempt([(int(s1), table[s1] | 1), (int(s2), table[s2] | 2)])
+        if not improved:
+            return table, best
+
+
+def describe(table: np.ndarray, steps: int, memory: bool) -> list[str]:
+    """One line per (bulb received, earlier visits[, lit]): the days it lights / tells."""
+    lines = []
+    for b in (0, 1):
+        for v in range(VISITS):
+            for m in ((0, 1) if memory else (None,)):
+                idx = [((t * 2 + b) * VISITS + v) * (2 if memory else 1) + (m or 0)
+                       for t in range(steps)]
+                light = [t + 1 for t, i in enumerate(idx) if table[i] & 1]
+                tell = [t + 1 for t, i in enumerate(idx) if table[i] >> 1]
+                key = f"bulb {b}, {v}{'+' if v == VISITS - 1 else ''} earlier visits"
+                key += "" if m is None else f", lit before {m}"
+                lines.append(f"  {key}: lights on days {light or '-'}; tells on days "
+                             f"{tell or '-'}")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, default=5)
+    parser.add_argument("--memory", action="store_true",
+                        help="the table also sees whether the prisoner ever had a lit bulb")
+    parser.add_argument("--episodes", type=int, default=20000, help="the search's episodes")
+    parser.add_argument("--test-episodes", type=int, default=200000)
+    parser.add_argument("--restarts", type=int, default=4,
+                        help="random starting tables beside silence")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    room, steps = rooms(args.agents, args.episodes, args.seed)
+    test, _ = rooms(args.agents, args.test_episodes, args.seed + 1)
+    gen = np.random.default_rng(args.seed)
+    size = n_states(steps, args.memory)
+    starts = [np.zeros(size, np.int64)] + [gen.integers(0, 2, size) for _ in range(args.restarts)]
+    found = [search(room, args.agents, args.memory, s, gen) for s in starts]
+    table, train = max(found, key=lambda f: f[1])
+    oracle = Switch(args.agents).oracle_reward()
+    scores = play(table, test, args.agents, args.memory)
+    mean, se = scores.mean(), scores.std(ddof=1) / np.sqrt(len(scores))
+    seen = "day, bulb, earlier visits" + (", lit before" if args.memory else "")
+    print(f"switch n = {args.agents}, T = {steps}, table of {size} states ({seen})")
+    print(f"search episodes {args.episodes} (seed {args.seed}): starts "
+          + ", ".join(f"{f[1] / oracle:.4f}" for f in found) + " normalised")
+    print(f"best table on {args.test_episodes} fresh episodes: reward {mean:.4f} +- {se:.4f} "
+          f"(standard error), oracle {oracle:.5f}, normalised {mean / oracle:.4f} "
+          f"+- {se / oracle:.4f}")
+    print("\n".join(describe(table, steps, args.memory)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
