@@ -389,6 +389,25 @@ def test_colour_digit_observations():
                 assert not obs[b, a, 1 - c].any()
 
 
+def test_colour_digit_symbols_are_the_digit_and_colour_one_hot():
+    pixels, symbols = make_game("colour-digit"), make_game("colour-digit", observation="symbols")
+    assert symbols.obs_kind == "vector" and symbols.obs_shape == (12,)
+    assert pixels.obs_kind == "image"  # the option changes its own instance only
+    batch, same = symbols.reset(16, gen(26)), pixels.reset(16, gen(26))
+    assert torch.equal(batch.state["digits"], same.state["digits"])  # the same episodes
+    for t in range(symbols.n_steps):
+        obs = symbols.observe(batch, t)
+        assert obs.dtype == torch.float32 and obs.shape == (16, 2, 12)
+        for b in range(16):
+            for a in range(2):
+                want = torch.zeros(12)
+                want[int(batch.state["digits"][b, a])] = 1
+                want[10 + int(batch.state["colours"][b, a])] = 1
+                assert torch.equal(obs[b, a], want)
+    with pytest.raises(ProtocolscopeError, match="observation must be 'pixels' or 'symbols'"):
+        make_game("colour-digit", observation="digits")
+
+
 @pytest.mark.parametrize("bits", [1, 3])
 def test_colour_digit_message_routing(bits):
     game = make_game("colour-digit", message_bits=bits, n_steps=3)

@@ -97,16 +97,25 @@ class ColourDigit(TwoAgentMnistGame):
                                        "original)"),
         OptionSpec("first_actions", "zero", "the steps before the last allow action 'zero' "
                                             "only, or 'all' (unrewarded; the original)"),
+        OptionSpec("observation", "pixels", "'pixels' (the coloured MNIST image) or "
+                                            "'symbols' (the digit and the colour one-hot: "
+                                            "the game without perception)"),
     )
     n_actions = 2
     obs_shape = (2, 28, 28)
 
     def __init__(self, n_steps: int = 2, message_bits: int = 1, mnist_dir: str | None = None,
-                 pixel_scale: float = 1.0, first_actions: str = "zero"):
+                 pixel_scale: float = 1.0, first_actions: str = "zero",
+                 observation: str = "pixels"):
         super().__init__(n_steps, message_bits, mnist_dir, pixel_scale)
         require(first_actions in ("zero", "all"),
                 f"{self.name}: first_actions must be 'zero' or 'all', got {first_actions!r}")
+        require(observation in ("pixels", "symbols"),
+                f"{self.name}: observation must be 'pixels' or 'symbols', got {observation!r}")
         self.first_actions = first_actions
+        self.observation = observation
+        if observation == "symbols":  # a float vector through the task MLP, as MPE's
+            self.obs_kind, self.obs_shape = "vector", (12,)
 
     def reset(self, batch_size: int, generator: torch.Generator, split: str = "train") -> GameBatch:
         batch = self._new_mnist_batch(batch_size, generator, split)
@@ -114,8 +123,11 @@ class ColourDigit(TwoAgentMnistGame):
         return batch
 
     def observe(self, batch: GameBatch, t: int) -> Tensor:
-        grey = self._images(batch, self._split(batch))  # (B, 2, 1, 28, 28)
         colour = torch.nn.functional.one_hot(batch.state["colours"], 2).float()
+        if self.observation == "symbols":  # (B, 2, 12): digit one-hot, then colour one-hot
+            digit = torch.nn.functional.one_hot(batch.state["digits"], 10).float()
+            return torch.cat([digit, colour], dim=-1)
+        grey = self._images(batch, self._split(batch))  # (B, 2, 1, 28, 28)
         return grey * colour.view(batch.size, 2, 2, 1, 1)
 
     def action_mask(self, batch: GameBatch, t: int) -> Tensor:
