@@ -44,7 +44,8 @@ SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.
            "learning_rules_ppo.toml": 36, "mpe_scratch_speaker_listener.toml": 18,
            "mpe_scratch_reference.toml": 18, "lewis_baselines.toml": 6,
            "lewis_ppo_words_entropy.toml": 3, "lewis4_ppo_words_entropy.toml": 3,
-           "mpe_scratch_scripted.toml": 3, "mpe_scratch_long_speaker_listener.toml": 6,
+           "mpe_scratch_scripted.toml": 3, "mpe_scratch_long_speaker_listener.toml": 3,
+           "mpe_scratch_long_speaker_listener_nocomm.toml": 3,
            "switch5_grow.toml": 3, "colourdigit_symbols.toml": 9, "multistep_original_ship.toml": 2,
            "fig4_differences_rest.toml": 12}
 

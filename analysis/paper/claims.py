@@ -744,6 +744,11 @@ def _best(curve) -> dict:
     return max(curve, key=lambda r: (r["valid_normalised"], -r["epoch"]))
 
 
+#: switch5.toml's methods from scratch, and switch5_grow.toml's DIAL from the n = 4 network
+SWITCH5_ROWS = (("DIAL", "switch5_dial"), ("RIAL", "switch5_rial"),
+                ("DIAL from n = 4 (`--init-grow`)", "switch5grow_dial"))
+
+
 def switch5_block(results: Path) -> str:
     """Switch n = 5 (issue 43), DIAL and RIAL as far as they have trained: finals at each
     method's budget, the fraction of seeds at 0.9, and each seed's ``best.pt`` (chosen on
@@ -751,17 +756,17 @@ def switch5_block(results: Path) -> str:
     lines = ["| method | seeds | epochs | final (per seed) | reach 0.9 | median epoch to 0.9 "
              "| `best.pt` per seed: epoch, validation, test | `best.pt` test >= 0.9 |",
              "|---|---|---|---|---|---|---|---|"]
-    for method in ("dial", "rial"):
+    for label, config in SWITCH5_ROWS:
         try:
-            g = group(results, f"switch5_{method}")
+            g = group(results, config)
         except ClaimError:
-            lines.append(f"| {method.upper()} | - | - | not started | - | - | - | - |")
+            lines.append(f"| {label} | - | - | not started | - | - | - | - |")
             continue
         best = [_best(c) for c in g.curves.values()]
         kept = "; ".join(f"{number(int(b['epoch']))}, {b['valid_normalised']:.3f}, "
                          f"{b['test_normalised']:.3f}" for b in best)
         good = sum(b["test_normalised"] >= LEVEL for b in best)
-        lines.append(f"| {method.upper()} | {g.n} | {number(g.epochs)} | {mean_std(g.finals)} "
+        lines.append(f"| {label} | {g.n} | {number(g.epochs)} | {mean_std(g.finals)} "
                      f"({per_seed(g.finals)}) | {g.reached()} of {g.n} | {epoch(g.median())} "
                      f"| {kept} | {good} of {g.n} |")
     return "\n".join(lines)
@@ -991,7 +996,7 @@ def plain_mean_std(values: list[float]) -> str:
 
 # --- learning rules -----------------------------------------------------------------------
 
-RULE_GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit")
+RULE_GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit", "colour-digit-symbols")
 #: pg-textbook: 0.2.0's pg (``--no-advantage-norm``), whose curves were collected before
 #: pg standardised its advantages; ppo, ppo-words and the fixed pg: learning_rules_ppo.toml;
 #: ppo-words-ent05: ppo-words with --entropy-coef 0.05 (lewis*_ppo_words_entropy.toml)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 METRICS = RESULTS / "rules_metrics.csv"
-GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit")
+GAMES = ("lewis", "lewis4", "switch", "parity", "colour-digit", "colour-digit-symbols")
 #: pg-textbook: 0.2.0's pg (--no-advantage-norm), collected before pg standardised its
 #: advantages
 METHODS = ("dial", "rial", "pg-textbook", "pg", "gumbel", "ppo", "ppo-words",
