@@ -2,15 +2,17 @@
 switch riddle, against which DIAL's Switch n = 5 result is read.
 
     python analysis/tools/switch_table_protocol.py [--agents 5] [--memory] [--restarts 4]
+        [--rounds 0]
 
 A table protocol is what every prisoner does in the room, as a function of the day, the
 bulb it receives and how often it has been in the room before (0, 1, 2 or more), and with
 ``--memory`` also whether it has ever received or sent a lit bulb: the bulb it leaves and
 whether it says Tell.  The same table for every prisoner (a shared network's symmetry).
 A local search over the table's entries (``search``), from silence and from random
-tables, on one fixed set of episodes drawn by the game itself (``protocolscope.games.switch``);
-the best table is then scored on a fresh set, normalised by the game's oracle (Tell on the first day
-every prisoner has been in the room).  It is a lower bound on what a one-bit protocol can
+tables, then (``--rounds``) from random changes of the best table found, on one fixed set
+of episodes drawn by the game itself (``protocolscope.games.switch``); the best table is
+then scored on a fresh set, normalised by the game's oracle (Tell on the first day every
+prisoner has been in the room).  It is a lower bound on what a one-bit protocol can
 reach, not the optimum: DIAL's recurrent agents can remember more than the table sees.
 """
 
@@ -129,6 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-episodes", type=int, default=200000)
     parser.add_argument("--restarts", type=int, default=4,
                         help="random starting tables beside silence")
+    parser.add_argument("--rounds", type=int, default=0,
+                        help="then this many times: change a share of the best table's "
+                             "entries at random (--kick) and search again from there")
+    parser.add_argument("--kick", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     room, steps = rooms(args.agents, args.episodes, args.seed)
@@ -138,12 +144,20 @@ def main(argv: list[str] | None = None) -> int:
     starts = [np.zeros(size, np.int64)] + [gen.integers(0, 2, size) for _ in range(args.restarts)]
     found = [search(room, args.agents, args.memory, s, gen) for s in starts]
     table, train = max(found, key=lambda f: f[1])
+    for _ in range(args.rounds):  # iterated local search: perturb the best, search again
+        kicked = table.copy()
+        where = gen.random(size) < args.kick
+        kicked[where] = gen.integers(0, 4, int(where.sum()))
+        again = search(room, args.agents, args.memory, kicked, gen)
+        found.append(again)
+        if again[1] > train:
+            table, train = again
     oracle = Switch(args.agents).oracle_reward()
     scores = play(table, test, args.agents, args.memory)
     mean, se = scores.mean(), scores.std(ddof=1) / np.sqrt(len(scores))
     seen = "day, bulb, earlier visits" + (", lit before" if args.memory else "")
     print(f"switch n = {args.agents}, T = {steps}, table of {size} states ({seen})")
-    print(f"search episodes {args.episodes} (seed {args.seed}): starts "
+    print(f"search episodes {args.episodes} (seed {args.seed}): starts, then rounds "
           + ", ".join(f"{f[1] / oracle:.4f}" for f in found) + " normalised")
     print(f"best table on {args.test_episodes} fresh episodes: reward {mean:.4f} +- {se:.4f} "
           f"(standard error), oracle {oracle:.5f}, normalised {mean / oracle:.4f} "
