@@ -744,9 +744,11 @@ def _best(curve) -> dict:
     return max(curve, key=lambda r: (r["valid_normalised"], -r["epoch"]))
 
 
-#: switch5.toml's methods from scratch, and switch5_grow.toml's DIAL from the n = 4 network
+#: switch5.toml's methods from scratch, switch5_grow.toml's DIAL from the n = 4 network and
+#: switch5_eps.toml's with epsilon 0.01
 SWITCH5_ROWS = (("DIAL", "switch5_dial"), ("RIAL", "switch5_rial"),
-                ("DIAL from n = 4 (`--init-grow`)", "switch5grow_dial"))
+                ("DIAL from n = 4 (`--init-grow`)", "switch5grow_dial"),
+                ("DIAL, epsilon 0.01", "switch5eps_dial"))
 
 
 def switch5_block(results: Path) -> str:
