@@ -499,7 +499,7 @@ def test_the_switch_table_protocols_score_as_counted(monkeypatch):
     m = _module("switch_table_protocol.py", monkeypatch)
     room, steps = m.rooms(3, 4000, 7)
     all_in = np.array([len(set(r)) == 3 for r in room])
-    relay = np.zeros(m.n_states(steps, False), np.int64)
+    relay = np.zeros(m.n_states(steps), np.int64)
     last = relay.copy()
     for t in range(steps):
         for v in range(m.VISITS):
@@ -507,7 +507,7 @@ def test_the_switch_table_protocols_score_as_counted(monkeypatch):
             relay[(t * 2 + 1) * m.VISITS + v] = 2 if v == 0 else 1
             for b in (0, 1):
                 last[(t * 2 + b) * m.VISITS + v] = 2 * (t == steps - 1)
-    np.testing.assert_array_equal(m.play(relay, room, 3, False), all_in.astype(float))
-    np.testing.assert_array_equal(m.play(last, room, 3, False), np.where(all_in, 1.0, -1.0))
-    found, score = m.search(room[:300], 3, False, last, np.random.default_rng(0))
-    assert score >= m.play(last, room[:300], 3, False).mean()
+    np.testing.assert_array_equal(m.play(relay, room, 3), all_in.astype(float))
+    np.testing.assert_array_equal(m.play(last, room, 3), np.where(all_in, 1.0, -1.0))
+    _, score = m.search(room[:300], 3, last, np.random.default_rng(0))
+    assert score >= m.play(last, room[:300], 3).mean()

@@ -379,16 +379,20 @@ def fig3b_dial_best(results: Path) -> Claim:
     return Claim("3b, Switch n = 4", "DIAL with sharing is best", measured, verdict)
 
 
-def best_tests(g: Group) -> list[float]:
-    """Each seed's test reward at the evaluation ``best.pt`` holds: the first with the
-    best validation reward."""
+def best_rows(g: Group) -> list[dict]:
+    """Each seed's evaluation that ``best.pt`` holds: the first with the best validation
+    reward."""
     out = []
     for curve in g.curves.values():
         if "valid_normalised" not in curve[0]:
             raise ClaimError(f"{g.config}: no validation column")
-        best = max(r["valid_normalised"] for r in curve)
-        out.append(next(r["test_normalised"] for r in curve if r["valid_normalised"] == best))
+        out.append(max(curve, key=lambda r: (r["valid_normalised"], -r["epoch"])))
     return out
+
+
+def best_tests(g: Group) -> list[float]:
+    """Each seed's test reward at the evaluation ``best.pt`` holds (:func:`best_rows`)."""
+    return [r["test_normalised"] for r in best_rows(g)]
 
 
 @claim
@@ -739,11 +743,6 @@ def _difference_row(results: Path, label: str, cell: str) -> str:
             f"| {medians} | {versus} |")
 
 
-def _best(curve) -> dict:
-    """The evaluation ``best.pt`` keeps: the first at the highest validation reward."""
-    return max(curve, key=lambda r: (r["valid_normalised"], -r["epoch"]))
-
-
 #: switch5.toml's methods from scratch, switch5_grow.toml's DIAL from the n = 4 network and
 #: switch5_eps.toml's with epsilon 0.01
 SWITCH5_ROWS = (("DIAL", "switch5_dial"), ("RIAL", "switch5_rial"),
@@ -764,7 +763,7 @@ def switch5_block(results: Path) -> str:
         except ClaimError:
             lines.append(f"| {label} | - | - | not started | - | - | - | - |")
             continue
-        best = [_best(c) for c in g.curves.values()]
+        best = best_rows(g)
         kept = "; ".join(f"{number(int(b['epoch']))}, {b['valid_normalised']:.3f}, "
                          f"{b['test_normalised']:.3f}" for b in best)
         good = sum(b["test_normalised"] >= LEVEL for b in best)
