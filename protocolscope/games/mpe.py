@@ -59,6 +59,8 @@ LEAD, DEADBAND = 0.2, 0.04
 SPEAKERS = ("learned", "scripted")
 #: what plays the steps: B copies of the mpe2 environment, or the batched torch world
 ENGINES = ("mpe2", "torch")
+#: how a listener hears a training message (ParallelEnvGame.heard_rule; docs/games.md)
+HEARD_RULES = ("sent", "expected")
 
 
 def _speaker_listener(**kwargs: Any) -> Any:
@@ -90,12 +92,15 @@ class MPEGame(ParallelEnvGame):
     world: MPEWorld | None = None
 
     def __init__(self, n_steps: int = 25, speaker: str = "learned",
-                 engine: str = "mpe2") -> None:
+                 engine: str = "mpe2", heard: str = "sent") -> None:
         require(speaker in SPEAKERS,
                 f"{self.name}: speaker must be one of {', '.join(SPEAKERS)}, got {speaker!r}")
         require(engine in ENGINES,
                 f"{self.name}: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        require(heard in HEARD_RULES,
+                f"{self.name}: heard must be one of {', '.join(HEARD_RULES)}, got {heard!r}")
         self.engine = engine
+        self.heard_rule = heard
         self.world = self.world_class() if engine == "torch" else None
         self.speaker = "learned"  # the references are measured with the learned channel
         self.scripted_speakers = False
@@ -279,7 +284,12 @@ class MPESpeakerListener(MPEGame):
                           "the landmark it sees (the listeners' ceiling, docs/games.md)"),
                OptionSpec("engine", "mpe2", "'mpe2': B copies of the mpe2 environment; "
                           "'torch': the same task as one batched torch world (no mpe2 "
-                          "needed; its own initial states, docs/games.md)"))
+                          "needed; its own initial states, docs/games.md)"),
+               OptionSpec("heard", "sent", "how a listener hears a training message: 'sent', "
+                          "its values as sent; 'expected', the expected bits of the word "
+                          "the environment would deliver, so that the patterns past the "
+                          "vocabulary cost in training what they cost at execution "
+                          "(docs/games.md)"))
     declaration = EnvDeclaration(
         make=_speaker_listener,
         routes=(MessageRoute("speaker_0", "listener_0", vocab=3, obs_slice=(8, 11)),),

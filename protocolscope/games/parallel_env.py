@@ -108,6 +108,10 @@ class ParallelEnvGame(Game):
     reference_high: float = 1.0
     #: whether :meth:`script`, not the learned agents, says the words
     scripted_speakers: bool = False
+    #: how a listener hears a message that is not exact bits (:meth:`receive`): ``"sent"``,
+    #: its values as sent; ``"expected"``, the expected bits of the word the environment
+    #: would deliver if each bit were 1 with the probability its value gives
+    heard_rule: str = "sent"
 
     def env_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``declaration.make`` for this game's options."""
@@ -320,12 +324,28 @@ class ParallelEnvGame(Game):
         if t == 0 or sent is None:
             return torch.zeros(batch.size, self.n_agents, self.message_bits)
         heard = torch.einsum("rs,bsk->brk", self._hears, sent)
+        if self.heard_rule == "expected":
+            return self._expected_heard(heard)
         discrete = ((heard == 0) | (heard == 1)).all(-1)
         last = self._vocab_heard - 1
         past = discrete & (_index(heard.detach()) > last)
         # no early return when nothing is past: a branch on a value would stop a compiled
         # replay (PPO's, --compile) from being one graph
         return torch.where(past.unsqueeze(-1), word_bits(last, self.message_bits), heard)
+
+    def _expected_heard(self, heard: Tensor) -> Tensor:
+        """(B, n, bits) values in [0, 1] -> the expected bits of the word each listener is
+        delivered when bit k is 1 with probability ``heard[..., k]``, independently: every
+        pattern past the listener's vocabulary delivers the last word.  Exact bits give the
+        delivered word's bits, as with ``"sent"``; in training a pattern past the vocabulary
+        therefore costs what it costs at execution."""
+        k = self.message_bits
+        patterns = word_bits(torch.arange(2 ** k), k).bool()  # (W, k)
+        delivered = word_bits(torch.minimum(torch.arange(2 ** k).unsqueeze(0),
+                                            self._vocab_heard.unsqueeze(1) - 1), k)  # (n, W, k)
+        h = heard.unsqueeze(-2)  # (B, n, 1, k)
+        p = torch.where(patterns, h, 1 - h).prod(-1)  # (B, n, W): each pattern's probability
+        return torch.einsum("bnw,nwk->bnk", p, delivered)
 
     def said(self, batch: GameBatch, t: int, messages: Tensor) -> Tensor:
         if self.scripted_speakers:  # the script's words, which step wrote into the env
