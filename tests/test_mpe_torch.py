@@ -236,6 +236,58 @@ def test_an_unknown_engine_is_a_one_line_error():
         ps.make_game("mpe-reference", engine="jax")
 
 
+def _naive_expected_heard(values, vocab):
+    """The oracle of hearing="expected": a loop over every bit pattern, its probability the
+    product over bits, the word delivered the pattern's index capped at the vocabulary."""
+    k = len(values)
+    out = [0.0] * k
+    for w in range(2 ** k):
+        p = 1.0
+        for j in range(k):
+            p *= values[j] if (w >> j) & 1 else 1 - values[j]
+        delivered = min(w, vocab - 1)
+        for j in range(k):
+            out[j] += p * ((delivered >> j) & 1)
+    return out
+
+
+@pytest.mark.parametrize("name", GAMES)
+def test_hearing_expected_is_the_expected_delivered_word(name):
+    game = ps.make_game(name, engine="torch", hearing="expected")
+    sent_rule = ps.make_game(name, engine="torch")
+    batch = game.reset(6, torch.Generator().manual_seed(0))
+    vocab = 3 if name == "mpe-speaker-listener" else 10
+    speaker = {1: 0} if name == "mpe-speaker-listener" else {0: 1, 1: 0}  # listener: speaker
+    sent = torch.rand(6, 2, game.message_bits, generator=torch.Generator().manual_seed(1))
+    sent[:3] = sent[:3].round()  # exact bits in the first three episodes
+    heard = game.receive(batch, 1, sent.requires_grad_())
+    for e in range(6):
+        for listener, s in speaker.items():
+            want = _naive_expected_heard(sent[e, s].tolist(), vocab)
+            assert heard[e, listener].tolist() == pytest.approx(want, abs=1e-6)
+    # on exact bits it is the default rule (the word the environment delivers)
+    assert torch.equal(heard[:3], sent_rule.receive(batch, 1, sent)[:3])
+    heard.sum().backward()  # DIAL's gradient crosses the channel
+    assert sent.grad[:, list(speaker.values())].abs().sum() > 0
+
+
+def test_hearing_expected_by_hand_on_speaker_listener():
+    # 3 words in 2 bits: pattern 11 is delivered as word 2 (bits 01), so the expected bits
+    # of (b0, b1) are (b0 (1 - b1), b1)
+    game = ps.make_game("mpe-speaker-listener", engine="torch", hearing="expected")
+    batch = game.reset(2, torch.Generator().manual_seed(0))
+    sent = torch.tensor([[[1.0, 1.0], [0.0, 0.0]], [[0.6, 0.7], [0.0, 0.0]]])
+    heard = game.receive(batch, 1, sent)[:, 1]
+    assert heard.flatten().tolist() == pytest.approx([0.0, 1.0, 0.6 * 0.3, 0.7])
+    assert torch.equal(game.receive(batch, 0, sent), torch.zeros(2, 2, 2))
+
+
+def test_an_unknown_hearing_rule_is_a_one_line_error():
+    with pytest.raises(ps.ProtocolscopeError, match="hearing must be one of sent, expected, "
+                                                    "got 'soft'"):
+        ps.make_game("mpe-speaker-listener", engine="torch", hearing="soft")
+
+
 def test_the_torch_world_never_imports_mpe2():
     tree = ast.parse(Path(mpe_torch.__file__).read_text())
     imported = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import)

@@ -59,7 +59,7 @@ LEAD, DEADBAND = 0.2, 0.04
 SPEAKERS = ("learned", "scripted")
 #: what plays the steps: B copies of the mpe2 environment, or the batched torch world
 ENGINES = ("mpe2", "torch")
-#: how a listener hears a training message (ParallelEnvGame.heard_rule; docs/games.md)
+#: how a listener hears a training message (ParallelEnvGame.hearing; docs/games.md)
 HEARD_RULES = ("sent", "expected")
 
 
@@ -92,15 +92,15 @@ class MPEGame(ParallelEnvGame):
     world: MPEWorld | None = None
 
     def __init__(self, n_steps: int = 25, speaker: str = "learned",
-                 engine: str = "mpe2", heard: str = "sent") -> None:
+                 engine: str = "mpe2", hearing: str = "sent") -> None:
         require(speaker in SPEAKERS,
                 f"{self.name}: speaker must be one of {', '.join(SPEAKERS)}, got {speaker!r}")
         require(engine in ENGINES,
                 f"{self.name}: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-        require(heard in HEARD_RULES,
-                f"{self.name}: heard must be one of {', '.join(HEARD_RULES)}, got {heard!r}")
+        require(hearing in HEARD_RULES,
+                f"{self.name}: hearing must be one of {', '.join(HEARD_RULES)}, got {hearing!r}")
         self.engine = engine
-        self.heard_rule = heard
+        self.hearing = hearing
         self.world = self.world_class() if engine == "torch" else None
         self.speaker = "learned"  # the references are measured with the learned channel
         self.scripted_speakers = False
@@ -285,7 +285,7 @@ class MPESpeakerListener(MPEGame):
                OptionSpec("engine", "mpe2", "'mpe2': B copies of the mpe2 environment; "
                           "'torch': the same task as one batched torch world (no mpe2 "
                           "needed; its own initial states, docs/games.md)"),
-               OptionSpec("heard", "sent", "how a listener hears a training message: 'sent', "
+               OptionSpec("hearing", "sent", "how a listener hears a training message: 'sent', "
                           "its values as sent; 'expected', the expected bits of the word "
                           "the environment would deliver, so that the patterns past the "
                           "vocabulary cost in training what they cost at execution "

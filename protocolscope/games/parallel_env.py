@@ -111,7 +111,7 @@ class ParallelEnvGame(Game):
     #: how a listener hears a message that is not exact bits (:meth:`receive`): ``"sent"``,
     #: its values as sent; ``"expected"``, the expected bits of the word the environment
     #: would deliver if each bit were 1 with the probability its value gives
-    heard_rule: str = "sent"
+    hearing: str = "sent"
 
     def env_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``declaration.make`` for this game's options."""
@@ -324,7 +324,7 @@ class ParallelEnvGame(Game):
         if t == 0 or sent is None:
             return torch.zeros(batch.size, self.n_agents, self.message_bits)
         heard = torch.einsum("rs,bsk->brk", self._hears, sent)
-        if self.heard_rule == "expected":
+        if self.hearing == "expected":
             return self._expected_heard(heard)
         discrete = ((heard == 0) | (heard == 1)).all(-1)
         last = self._vocab_heard - 1
