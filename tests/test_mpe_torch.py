@@ -282,6 +282,17 @@ def test_hearing_expected_by_hand_on_speaker_listener():
     assert torch.equal(game.receive(batch, 0, sent), torch.zeros(2, 2, 2))
 
 
+def test_a_run_with_hearing_expected_keeps_it(tmp_path):
+    config = ps.TrainConfig(game="mpe-speaker-listener", method="ppo",
+                            game_params={"engine": "torch", "hearing": "expected"},
+                            epochs=2, batch_size=4, eval_every=2, eval_episodes=4, hidden=8)
+    ps.train(config, str(tmp_path / "run"), quiet=True)
+    ckpt = ps.load_checkpoint(str(tmp_path / "run" / "checkpoint.pt"))
+    assert ckpt.game.hearing == "expected"
+    training = ps.evaluate(ckpt, episodes=8, seed=1, channel="training")
+    assert np.isfinite(training["mean_reward"])
+
+
 def test_an_unknown_hearing_rule_is_a_one_line_error():
     with pytest.raises(ps.ProtocolscopeError, match="hearing must be one of sent, expected, "
                                                     "got 'soft'"):
