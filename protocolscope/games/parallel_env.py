@@ -316,9 +316,10 @@ class ParallelEnvGame(Game):
         return self.view(batch.state["raw"])
 
     def receive(self, batch: GameBatch, t: int, sent: Tensor | None) -> Tensor:
-        """Each listener gets its speaker's message (linear in ``sent``); a row of exact
-        0/1 bits past the vocabulary is heard as the last word's bits, as the environment
-        delivers it."""
+        """Each listener gets its speaker's message: with ``hearing="sent"`` as sent (linear
+        in ``sent``), a row of exact 0/1 bits past the vocabulary heard as the last word's
+        bits, as the environment delivers it; with ``"expected"``, see
+        :meth:`_expected_heard`."""
         if self.scripted_speakers:  # the word the environment delivered
             return self.heard_bits(batch.state["raw"])
         if t == 0 or sent is None:
