@@ -60,7 +60,7 @@ SPEAKERS = ("learned", "scripted")
 #: what plays the steps: B copies of the mpe2 environment, or the batched torch world
 ENGINES = ("mpe2", "torch")
 #: how a listener hears a training message (ParallelEnvGame.hearing; docs/games.md)
-HEARD_RULES = ("sent", "expected")
+HEARING_RULES = ("sent", "expected")
 
 
 def _speaker_listener(**kwargs: Any) -> Any:
@@ -97,8 +97,8 @@ class MPEGame(ParallelEnvGame):
                 f"{self.name}: speaker must be one of {', '.join(SPEAKERS)}, got {speaker!r}")
         require(engine in ENGINES,
                 f"{self.name}: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-        require(hearing in HEARD_RULES,
-                f"{self.name}: hearing must be one of {', '.join(HEARD_RULES)}, got {hearing!r}")
+        require(hearing in HEARING_RULES,
+                f"{self.name}: hearing must be one of {', '.join(HEARING_RULES)}, got {hearing!r}")
         self.engine = engine
         self.hearing = hearing
         self.world = self.world_class() if engine == "torch" else None

@@ -195,6 +195,12 @@ class ParallelEnvGame(Game):
             self._hears[li, si] = 1.0
             self._vocab_heard[li] = r.vocab
             self._vocab_said[si] = r.vocab
+        # hearing="expected" (_expected_heard): every bit pattern (W, bits) and the bits of
+        # the word each listener is delivered for it (n, W, bits)
+        k = self.message_bits
+        self._patterns = word_bits(torch.arange(2 ** k), k).bool()
+        self._delivered = word_bits(torch.minimum(torch.arange(2 ** k).unsqueeze(0),
+                                                  self._vocab_heard.unsqueeze(1) - 1), k)
         #: (n, |U|) bool: agent a's legal actions are its moves, 0 .. moves[a] - 1
         self.legal_moves = torch.arange(self.n_actions).unsqueeze(0) < torch.tensor(
             self.moves).unsqueeze(1)
@@ -340,13 +346,9 @@ class ParallelEnvGame(Game):
         pattern past the listener's vocabulary delivers the last word.  Exact bits give the
         delivered word's bits, as with ``"sent"``; in training a pattern past the vocabulary
         therefore costs what it costs at execution."""
-        k = self.message_bits
-        patterns = word_bits(torch.arange(2 ** k), k).bool()  # (W, k)
-        delivered = word_bits(torch.minimum(torch.arange(2 ** k).unsqueeze(0),
-                                            self._vocab_heard.unsqueeze(1) - 1), k)  # (n, W, k)
-        h = heard.unsqueeze(-2)  # (B, n, 1, k)
-        p = torch.where(patterns, h, 1 - h).prod(-1)  # (B, n, W): each pattern's probability
-        return torch.einsum("bnw,nwk->bnk", p, delivered)
+        h = heard.unsqueeze(-2)  # (B, n, 1, bits)
+        p = torch.where(self._patterns, h, 1 - h).prod(-1)  # (B, n, W): each pattern's chance
+        return torch.einsum("bnw,nwk->bnk", p, self._delivered)
 
     def said(self, batch: GameBatch, t: int, messages: Tensor) -> Tensor:
         if self.scripted_speakers:  # the script's words, which step wrote into the env
