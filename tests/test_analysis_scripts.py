@@ -511,3 +511,89 @@ def test_the_switch_table_protocols_score_as_counted(monkeypatch):
     np.testing.assert_array_equal(m.play(last, room, 3), np.where(all_in, 1.0, -1.0))
     _, score = m.search(room[:300], 3, last, np.random.default_rng(0))
     assert score >= m.play(last, room[:300], 3).mean()
+
+
+def _fake_ippo(path: Path, drop: int | None = None) -> Path:
+    """A file that holds each text :data:`jaxmarl_ippo.PATCHES` edits, once (but ``drop``)."""
+    import jaxmarl_ippo
+
+    parts = [old for i, (_, old, _) in enumerate(jaxmarl_ippo.PATCHES) if i != drop]
+    path.write_text("# not JaxMARL's code: the patched places only\n" + "\n".join(parts))
+    return path
+
+
+def test_jaxmarl_patch_applies_each_edit_once_and_refuses_another_file(tmp_path, monkeypatch):
+    _on_path(monkeypatch)
+    import jaxmarl_ippo
+
+    text, done = jaxmarl_ippo.patched_source(_fake_ippo(tmp_path / "ippo_ff_mpe.py"))
+    assert done == [what for what, _, _ in jaxmarl_ippo.PATCHES]
+    for _, old, new in jaxmarl_ippo.PATCHES:
+        assert new in text
+    assert "io_callback" not in text and "pad(x[a], max_dim)" in text
+    with pytest.raises(SystemExit, match="matches 0 times, not once"):
+        jaxmarl_ippo.patched_source(_fake_ippo(tmp_path / "other.py", drop=2))
+    with pytest.raises(SystemExit, match="cannot read --ippo"):
+        jaxmarl_ippo.patched_source(tmp_path / "missing.py")
+
+
+def test_jaxmarl_reads_the_controller_of_protocolscope(monkeypatch):
+    _on_path(monkeypatch)
+    import jaxmarl_ippo
+
+    from protocolscope.games import mpe
+
+    assert jaxmarl_ippo.controller_constants() == {"LEAD": mpe.LEAD, "DEADBAND": mpe.DEADBAND}
+
+
+def test_jaxmarl_run_is_skipped_in_one_line_without_jaxmarl(tmp_path, monkeypatch, capsys):
+    _on_path(monkeypatch)
+    import importlib.util
+
+    import jaxmarl_ippo
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "jaxmarl" else real(name, *a))
+    code = jaxmarl_ippo.main(["run", "--ippo", str(tmp_path / "x.py"), "--out",
+                              str(tmp_path / "out")])
+    assert code == 0 and capsys.readouterr().out.startswith("jaxmarl_ippo: skipped:")
+    assert not (tmp_path / "out").exists()
+
+
+def test_jaxmarl_collect_computes_the_table_columns(tmp_path, monkeypatch):
+    # a reference task whose speakers name their partner's goal at every step: the heard
+    # words carry all the goal's entropy; the returns are set by hand, so normalised and
+    # drop are known
+    import json
+
+    _on_path(monkeypatch)
+    import jaxmarl_ippo
+
+    rng = np.random.default_rng(0)
+    goal = rng.integers(0, 3, (300, 2))
+    words = np.zeros((300, 25, 2), dtype=np.int64)
+    words[:, :, 0], words[:, :, 1] = goal[:, 1:2], goal[:, 0:1]  # each says the other's goal
+    greedy = np.full(1000, -10.0)
+    greedy[:500] = -12.0  # mean -11
+    shuffled = greedy - rng.uniform(1.0, 2.0, 1000)
+    out = tmp_path / "run"
+    out.mkdir()
+    np.savez(out / "mpe-reference_s4.npz", greedy_return=greedy, shuffled_return=shuffled,
+             low_return=np.full(1000, -17.0), high_return=np.full(1000, -9.0),
+             sampled_words=words, sampled_goal=goal, sampled_rewards=np.zeros((300, 25)),
+             train_curve=np.zeros(3))
+    (out / "run.json").write_text(json.dumps({"seeds": [4], "games": {"mpe-reference": {
+        "updates": 7, "env_steps": 14336, "wall_s": 2.0, "reference_low": -17.0,
+        "reference_high": -9.0}}}))
+    table = tmp_path / "mpe_scratch.csv"
+    assert jaxmarl_ippo.main(["collect", str(out), "--table", str(table)]) == 0
+    with open(table, encoding="utf-8") as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert row["run"] == "jaxmarl_ippo_mpe-reference_s4" and row["epochs"] == "7"
+    assert float(row["normalised"]) == pytest.approx((-11.0 + 17.0) / 8.0)
+    assert float(row["drop"]) == pytest.approx((greedy - shuffled).mean() / 8.0)
+    p = np.bincount(goal[:, 1]) / 300  # agent 0, the first sender heard, says goal[:, 1]
+    assert float(row["bits"]) == pytest.approx(-(p * np.log2(p)).sum())  # all it could carry
+    assert float(row["bits_baseline"]) < 0.01
+    assert row["formed"] == "yes" and float(row["env_steps_per_s"]) == pytest.approx(7168.0)

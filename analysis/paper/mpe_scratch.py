@@ -144,13 +144,24 @@ def main(argv: list[str] | None = None) -> int:
             if row is not None:
                 kept[run.name] = row
                 print(f"measured {run.name}: {row['normalised']:.3f}", flush=True)
-    tmp = TABLE.with_suffix(".csv.tmp")
+    merge_rows(kept)
+    return table()
+
+
+def merge_rows(rows: dict[str, dict[str, object]], path: Path = TABLE) -> None:
+    """Write ``rows`` (run name -> row of :data:`FIELDS`) into ``path`` atomically, replacing
+    the rows of the same runs and keeping the others."""
+    kept: dict[str, dict[str, object]] = {}
+    if path.is_file():
+        with open(path, encoding="utf-8") as fh:
+            kept = {r["run"]: r for r in csv.DictReader(fh)}
+    kept.update(rows)
+    tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", encoding="utf-8", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(FIELDS))
         writer.writeheader()
         writer.writerows(kept[name] for name in sorted(kept))
-    tmp.replace(TABLE)
-    return table()
+    tmp.replace(path)
 
 
 if __name__ == "__main__":
