@@ -528,7 +528,7 @@ def test_jaxmarl_patch_applies_each_edit_once_and_refuses_another_file(tmp_path,
 
     text, done = jaxmarl_ippo.patched_source(_fake_ippo(tmp_path / "ippo_ff_mpe.py"))
     assert done == [what for what, _, _ in jaxmarl_ippo.PATCHES]
-    for _, old, new in jaxmarl_ippo.PATCHES:
+    for _, _, new in jaxmarl_ippo.PATCHES:
         assert new in text
     assert "io_callback" not in text and "pad(x[a], max_dim)" in text
     with pytest.raises(SystemExit, match="matches 0 times, not once"):

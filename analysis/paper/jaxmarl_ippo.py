@@ -4,7 +4,8 @@ side-by-side table (docs/beyond_the_paper.md, "MPE from scratch").
 Two steps in two environments (JaxMARL needs jax; protocolscope needs torch):
 
     # 1. where jax, jaxmarl 0.2.0, distrax and PyYAML are installed (docs/beyond_the_paper.md):
-    python analysis/paper/jaxmarl_ippo.py run --ippo JaxMARL/baselines/IPPO/ippo_ff_mpe.py --out runs/jaxmarl_ippo
+    python analysis/paper/jaxmarl_ippo.py run --out runs/jaxmarl_ippo \
+        --ippo JaxMARL/baselines/IPPO/ippo_ff_mpe.py
     # 2. with protocolscope installed:
     python analysis/paper/jaxmarl_ippo.py collect runs/jaxmarl_ippo
 
@@ -100,7 +101,8 @@ def patched_source(path: Path) -> tuple[str, list[str]]:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise SystemExit(f"jaxmarl_ippo: error: cannot read --ippo {path}: {exc.strerror}")
+        raise SystemExit(
+            f"jaxmarl_ippo: error: cannot read --ippo {path}: {exc.strerror}") from None
     done = []
     for what, old, new in PATCHES:
         n = text.count(old)
@@ -146,7 +148,7 @@ def ippo_config(path: Path, env_name: str, timesteps: int) -> dict:
     try:
         config = yaml.safe_load(cfg_path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise SystemExit(f"jaxmarl_ippo: error: cannot read {cfg_path}: {exc.strerror}")
+        raise SystemExit(f"jaxmarl_ippo: error: cannot read {cfg_path}: {exc.strerror}") from None
     config.update(ENV_NAME=env_name, TOTAL_TIMESTEPS=timesteps, ENV_KWARGS={})
     for key in ("NUM_ENVS", "NUM_STEPS", "UPDATE_EPOCHS", "NUM_MINIBATCHES"):
         config[key] = int(config[key])
@@ -160,7 +162,7 @@ def controller_constants() -> dict[str, float]:
     for node in tree.body:
         if (isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple)
                 and [t.id for t in node.targets[0].elts] == ["LEAD", "DEADBAND"]):
-            return dict(zip(("LEAD", "DEADBAND"), ast.literal_eval(node.value)))
+            return dict(zip(("LEAD", "DEADBAND"), ast.literal_eval(node.value), strict=True))
     raise SystemExit("jaxmarl_ippo: error: no 'LEAD, DEADBAND = ...' in protocolscope/games/mpe.py")
 
 
@@ -290,7 +292,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise SystemExit(f"jaxmarl_ippo: error: cannot create --out {args.out}: {exc.strerror}")
+        raise SystemExit(
+            f"jaxmarl_ippo: error: cannot create --out {args.out}: {exc.strerror}") from None
     record: dict = {"seeds": args.seeds, "timesteps": args.timesteps, "patches": done,
                     "stubbed": stubbed, "ippo_file": str(args.ippo), "cpu": cpu_name(),
                     "jax": jax.__version__, "jaxmarl": version("jaxmarl"),
@@ -377,15 +380,15 @@ def episodes_of(data: dict, task: dict, game: str):
 
 
 def collect(args: argparse.Namespace) -> int:
+    from mpe_scratch import TABLE, merge_rows
     from scipy.stats import ttest_rel
 
-    from mpe_scratch import TABLE, merge_rows
     from protocolscope.analysis import message_state_information
 
     try:
         record = json.loads((args.out / "run.json").read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise SystemExit(f"jaxmarl_ippo: error: no readable {args.out}/run.json: {exc}")
+        raise SystemExit(f"jaxmarl_ippo: error: no readable {args.out}/run.json: {exc}") from None
     rows = {}
     for game, info in record["games"].items():
         task = TASKS[game]
