@@ -17,7 +17,7 @@ from protocolscope.model.device import check_device_name
 from protocolscope.model.dru import DRU, EXECUTIONS
 
 NS_INITS = ("independent", "copy")
-OPTIMIZERS = ("rmsprop", "graves")
+OPTIMIZERS = ("rmsprop", "graves", "adam")
 BN_EVALS = ("running", "batch")
 TARGET_MESSAGES = ("online", "own")
 TARGET_BNS = ("batch", "initial")
@@ -82,7 +82,7 @@ FIELD_GROUPS: dict[str, tuple[str, ...]] = {
              "share_parameters", "ns_init"),
     "learning": ("method", "epochs", "batch_size", "hidden", "epsilon", "epsilon_start",
                  "epsilon_decay", "td_loss", "gamma", "lr", "momentum", "rms_alpha", "rms_eps",
-                 "optimizer", "graves_decay", "graves_eps", "grad_clip", "target_update",
+                 "optimizer", "graves_decay", "graves_eps", "adam_eps", "grad_clip", "target_update",
                  "init_from", "init_grow", "gumbel_temperature", "entropy_coef",
                  "value_coef", "advantage_norm", "ppo_epochs", "ppo_minibatches", "ppo_clip",
                  "gae_lambda", "critic"),
@@ -124,16 +124,18 @@ FIELD_HELP = {
     "td_loss": "'squared' TD error (the paper) or 'huber': squared up to 1, linear "
                "beyond (DQN's error clipping)",
     "gamma": "discount factor",
-    "lr": "RMSProp learning rate",
+    "lr": "the optimiser's learning rate",
     "momentum": "heavy-ball momentum of torch's RMSProp (0; the original code never used "
                 "one: the paper's 'momentum 0.95' is --optimizer graves)",
     "rms_alpha": "RMSProp smoothing constant",
     "rms_eps": "RMSProp epsilon",
     "grad_clip": "clip the gradient's global L2 norm to this (0: off)",
     "grad_clip_value": "clamp every gradient element to +-this (0: off; the original: 10)",
-    "optimizer": "'rmsprop' (torch's RMSprop) or 'graves' (Graves 2013 RMSProp: centred, "
-                 "eps inside the root; the original code's first release)",
+    "optimizer": "'rmsprop' (torch's RMSprop), 'graves' (Graves 2013 RMSProp: centred, "
+                 "eps inside the root; the original code's first release) or 'adam' "
+                 "(torch's Adam, betas 0.9 / 0.999: what PPO is usually run with)",
     "graves_decay": "graves: decay of both running averages",
+    "adam_eps": "adam: epsilon (1e-5, CleanRL's and JaxMARL's PPO; torch's default is 1e-8)",
     "graves_eps": "graves: epsilon inside the square root",
     "bn_eval": "batch norm at evaluation: 'running' statistics, or each evaluation "
                "batch's own statistics ('batch', as the original code)",
@@ -278,9 +280,10 @@ class TrainConfig:
     momentum: float = 0.0  # torch's heavy-ball term; the original code never had one
     rms_alpha: float = 0.99
     rms_eps: float = 1e-8
-    optimizer: str = "rmsprop"  # or "graves" (protocolscope.training.optim.Graves)
+    optimizer: str = "rmsprop"  # or "graves" (protocolscope.training.optim.Graves), "adam"
     graves_decay: float = 0.95
     graves_eps: float = 0.01
+    adam_eps: float = 1e-5
     grad_clip: float = 10.0  # max global L2 norm of the gradient (0: off)
     target_update: int = 100  # epochs between target network resets
     init_from: str | None = None  # a checkpoint whose network weights every run starts from
@@ -376,6 +379,7 @@ class TrainConfig:
         require(0 <= self.momentum < 1, f"momentum must be in [0, 1), got {self.momentum!r}")
         require(0 <= self.rms_alpha < 1, f"rms_alpha must be in [0, 1), got {self.rms_alpha!r}")
         require(self.rms_eps > 0, f"rms_eps must be > 0, got {self.rms_eps!r}")
+        require(self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps!r}")
         # torch seeds are 64-bit, and evaluation uses seed + EVAL_SEED_OFFSET
         require(isinstance(self.seed, int) and 0 <= self.seed < 2**63,
                 f"seed must be an integer in [0, 2**63), got {self.seed!r}")

@@ -73,8 +73,22 @@ def test_optimizer_choice_reaches_the_learner():
     assert isinstance(Learner(_small(), _small().make_game()).optimizer, torch.optim.RMSprop)
     with pytest.raises(ProtocolscopeError, match="heavy-ball"):
         _small(optimizer="graves", momentum=0.9)
+    adam = Learner(_small(optimizer="adam", adam_eps=1e-6), _small().make_game()).optimizer
+    assert isinstance(adam, torch.optim.Adam) and adam.defaults["eps"] == 1e-6
     with pytest.raises(ProtocolscopeError, match="unknown optimizer"):
-        _small(optimizer="adam")
+        _small(optimizer="sgd")
+    with pytest.raises(ProtocolscopeError, match="adam_eps must be > 0"):
+        _small(optimizer="adam", adam_eps=0.0)
+
+
+def test_adam_resumes_exactly(tmp_path):
+    from protocolscope.training.loop import train
+
+    cfg = _small(optimizer="adam", epochs=100)
+    whole = train(cfg, tmp_path / "whole", quiet=True)
+    train(_small(optimizer="adam", epochs=50), tmp_path / "split", quiet=True)
+    resumed = train(cfg, tmp_path / "split", resume=True, quiet=True)
+    assert resumed.history[-1]["loss"] == whole.history[-1]["loss"]
 
 
 def test_graves_resumes_exactly(tmp_path):

@@ -30,14 +30,15 @@ def _single_losses(cfg, epochs):
     return [float(learner.train_epoch(gen)[0]) for _ in range(epochs)]
 
 
-@pytest.mark.parametrize("game,method,share", [
-    ("switch", "dial", True), ("switch", "rial", False), ("switch", "nocomm", True),
-    ("multi-step", "dial", False), ("colour-digit", "rial", True),
+@pytest.mark.parametrize("game,method,share,optimizer", [
+    ("switch", "dial", True, "rmsprop"), ("switch", "rial", False, "rmsprop"),
+    ("switch", "nocomm", True, "rmsprop"), ("multi-step", "dial", False, "rmsprop"),
+    ("colour-digit", "rial", True, "rmsprop"), ("switch", "dial", True, "adam"),
 ])
-def test_members_match_single_runs(game, method, share):
+def test_members_match_single_runs(game, method, share, optimizer):
     """Member k plays the episodes of ``--seed k``: the same losses, epoch after epoch
     (three updates, so the optimiser, the clipping and the target path agree too)."""
-    base = _config(game=game, method=method, share_parameters=share)
+    base = _config(game=game, method=method, share_parameters=share, optimizer=optimizer)
     configs = [dataclasses.replace(base, seed=s) for s in SEEDS]
     pop = Learner(configs, base.make_game())
     gens = [torch.Generator().manual_seed(s) for s in SEEDS]

@@ -54,9 +54,12 @@ def apply_update(config: TrainConfig, optimizer: torch.optim.Optimizer, loss: Te
 
 
 def make_optimizer(config: TrainConfig, params) -> torch.optim.Optimizer:
-    """``config.optimizer`` over ``params``: torch's RMSprop, or Graves' (optim.py)."""
+    """``config.optimizer`` over ``params``: torch's RMSprop, Graves' (optim.py), or torch's
+    Adam.  Each is element-wise, so the members of a population stay independent."""
     if config.optimizer == "graves":
         return Graves(params, lr=config.lr, decay=config.graves_decay, eps=config.graves_eps)
+    if config.optimizer == "adam":
+        return torch.optim.Adam(params, lr=config.lr, eps=config.adam_eps, foreach=True)
     return torch.optim.RMSprop(params, lr=config.lr, alpha=config.rms_alpha,
                                eps=config.rms_eps, momentum=config.momentum, foreach=True)
 
