@@ -81,22 +81,13 @@ def test_optimizer_choice_reaches_the_learner():
         _small(optimizer="adam", adam_eps=0.0)
 
 
-def test_adam_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("optimizer", ["graves", "adam"])
+def test_optimizer_resumes_exactly(tmp_path, optimizer):
     from protocolscope.training.loop import train
 
-    cfg = _small(optimizer="adam", epochs=100)
+    cfg = _small(optimizer=optimizer, epochs=100)
     whole = train(cfg, tmp_path / "whole", quiet=True)
-    train(_small(optimizer="adam", epochs=50), tmp_path / "split", quiet=True)
-    resumed = train(cfg, tmp_path / "split", resume=True, quiet=True)
-    assert resumed.history[-1]["loss"] == whole.history[-1]["loss"]
-
-
-def test_graves_resumes_exactly(tmp_path):
-    from protocolscope.training.loop import train
-
-    cfg = _small(optimizer="graves", epochs=100)
-    whole = train(cfg, tmp_path / "whole", quiet=True)
-    train(_small(optimizer="graves", epochs=50), tmp_path / "split", quiet=True)
+    train(_small(optimizer=optimizer, epochs=50), tmp_path / "split", quiet=True)
     resumed = train(cfg, tmp_path / "split", resume=True, quiet=True)
     assert resumed.history[-1]["loss"] == whole.history[-1]["loss"]
 
