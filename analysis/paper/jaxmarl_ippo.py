@@ -167,10 +167,11 @@ def controller_constants() -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------ playing
-def make_player(env, task: dict, network, n_logits: int):
-    """``play(params, keys, mode, perm)`` -> dict of (E, T, ...) arrays: ``mode`` "greedy",
-    "sample" or "low" / "high" (the scripted pairs); ``perm`` moves each listener's heard
-    words to another episode (the identity: none moved)."""
+def make_player(env, task: dict, network):
+    """``play(params, key, episodes, mode, perm=None)`` -> the (E, T, n) actions, (E, T)
+    team rewards and (E, ...) goals of ``episodes`` episodes from ``key``: ``mode``
+    "greedy", "sample", or "low" / "high" (the scripted pairs); ``perm`` moves each
+    listener's heard words to episode ``perm[e]``'s (None: none moved)."""
     import jax
     import jax.numpy as jnp
 
@@ -323,7 +324,7 @@ def run(args: argparse.Namespace) -> int:
         env = jaxmarl.make(task["env"])
         n_logits = max(env.action_space(a).n for a in env.agents)
         network = module.ActorCritic(n_logits, activation=config["ACTIVATION"])
-        play = make_player(env, task, network, n_logits)
+        play = make_player(env, task, network)
         test_key = jax.random.PRNGKey(TEST_KEY)
         any_params = jax.tree.map(lambda x: x[0], out["runner_state"][0].params)
         low = play(any_params, test_key, TEST_EPISODES, "low")["rewards"].sum(1)
