@@ -54,6 +54,7 @@ SHIPPED = {"fig3a_switch3.toml": 18, "fig3b_switch4.toml": 16, "fig4a_multistep.
            "mpe_scratch_10m_reference_nocomm.toml": 3,
            "mpe_scratch_scripted_reference.toml": 6,
            "mpe_scratch_scripted_reference_adam.toml": 6,
+           "mpe_scratch_scripted_reference_long.toml": 3,
            "switch5_grow.toml": 3, "switch5_eps.toml": 3, "colourdigit_symbols.toml": 9,
            "multistep_original_ship.toml": 2,
            "fig4_differences_rest.toml": 12}
