@@ -135,8 +135,8 @@ FIELD_HELP = {
                  "eps inside the root; the original code's first release) or 'adam' "
                  "(torch's Adam, betas 0.9 / 0.999: what PPO is usually run with)",
     "graves_decay": "graves: decay of both running averages",
-    "adam_eps": "adam: epsilon (1e-5, CleanRL's and JaxMARL's PPO; torch's default is 1e-8)",
     "graves_eps": "graves: epsilon inside the square root",
+    "adam_eps": "adam: epsilon (1e-5, CleanRL's and JaxMARL's PPO; torch's default is 1e-8)",
     "bn_eval": "batch norm at evaluation: 'running' statistics, or each evaluation "
                "batch's own statistics ('batch', as the original code)",
     "message_relu": "ReLU after the message layer, MsgNet = ReLU(Linear(BN(m))) (the original; "

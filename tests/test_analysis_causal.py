@@ -426,3 +426,21 @@ def test_a_protocol_has_formed_where_the_shuffled_messages_cost_reward() -> None
     assert str(both).startswith("1 of 2 runs formed a protocol")
     with pytest.raises(ProtocolscopeError, match="alpha must be in"):
         protocol_formed(dial, alpha=0)
+
+
+def test_shuffle_test_by_hand() -> None:
+    from scipy.stats import t as student_t
+
+    from protocolscope.analysis import shuffle_test
+
+    intact, shuffled = np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.5, 1.0, 3.5, 2.0])
+    formed, drop, p = shuffle_test(intact, shuffled, oracle=2.0, alpha=0.5)
+    assert drop == pytest.approx((0.5 + 1.0 - 0.5 + 2.0) / 4 / 2.0)
+    # the naive paired t: mean difference over its standard error, one-sided
+    d = intact - shuffled
+    t = d.mean() / (d.std(ddof=1) / math.sqrt(len(d)))
+    assert p == pytest.approx(student_t.sf(t, df=len(d) - 1))
+    assert formed == (p < 0.5)
+    assert shuffle_test(intact, intact, oracle=1.0) == (False, 0.0, 1.0)  # nothing moved
+    with pytest.raises(ProtocolscopeError, match="two 1-d arrays of one length"):
+        shuffle_test(intact, shuffled[:3], oracle=1.0)

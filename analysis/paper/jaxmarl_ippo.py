@@ -1,5 +1,5 @@
 """JaxMARL's IPPO on JaxMARL's own ports of the two MPE tasks: the last row of issue 41's
-side-by-side table (docs/beyond_the_paper.md, "MPE from scratch").
+side-by-side table (docs/results.md, "MPE from scratch, side by side").
 
 Two steps in two environments (JaxMARL needs jax; protocolscope needs torch):
 
@@ -28,11 +28,11 @@ config, versions, git revision, CPU, the patches, wall times).
 
 ``collect`` reads them through protocolscope's public API (``Episodes.from_arrays``,
 ``message_state_information``), computes the columns of ``analysis/paper/mpe_scratch.py``
-(normalised on JaxMARL's references; the drop in the same units; "formed" by the one-sided
-paired t-test of ``protocol_formed`` at 0.01) and merges the rows ``jaxmarl_ippo_<game>_s<seed>``
-into ``analysis/results/mpe_scratch.csv``.  Their "epochs" are IPPO updates (one update:
-``NUM_ENVS x NUM_STEPS`` environment steps); wall time includes jax's compilation, which
-is also recorded alone.
+(normalised on JaxMARL's references; the drop in the same units; "formed" by
+``protocol_formed``'s test, ``shuffle_test``, at 0.01) and merges the rows
+``jaxmarl_ippo_<game>_s<seed>`` into ``analysis/results/mpe_scratch.csv``.  Their
+"epochs" are IPPO updates (one update: ``NUM_ENVS x NUM_STEPS`` environment steps); wall
+time includes jax's compilation, which is also recorded alone.
 """
 
 from __future__ import annotations
@@ -357,7 +357,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------ collect
-def episodes_of(data: dict, task: dict, game: str):
+def episodes_of(data: dict, task: dict):
     """The sampled episodes as a protocolscope record: who hears whom, what each speaker
     sees (its meaning: the goal colour of the agent it speaks to)."""
     from protocolscope import Episodes
@@ -382,9 +382,8 @@ def episodes_of(data: dict, task: dict, game: str):
 
 def collect(args: argparse.Namespace) -> int:
     from mpe_scratch import TABLE, merge_rows
-    from scipy.stats import ttest_rel
 
-    from protocolscope.analysis import message_state_information
+    from protocolscope.analysis import message_state_information, shuffle_test
 
     try:
         record = json.loads((args.out / "run.json").read_text(encoding="utf-8"))
@@ -394,14 +393,11 @@ def collect(args: argparse.Namespace) -> int:
     for game, info in record["games"].items():
         task = TASKS[game]
         low, high = info["reference_low"], info["reference_high"]
-        per_seed = len(record["seeds"])
         for seed in record["seeds"]:
             data = dict(np.load(args.out / f"{game}_s{seed}.npz"))
             greedy, shuffled = data["greedy_return"], data["shuffled_return"]
-            mi = message_state_information(episodes_of(data, task, game), state="goal")
-            moved = bool((greedy != shuffled).any())
-            p = float(ttest_rel(greedy, shuffled, alternative="greater").pvalue) if moved else 1.0
-            drop = float((greedy - shuffled).mean()) / (high - low)
+            mi = message_state_information(episodes_of(data, task), state="goal")
+            formed, drop, _ = shuffle_test(greedy, shuffled, high - low)
             name = f"jaxmarl_ippo_{game}_s{seed}"
             rows[name] = {
                 "run": name, "config": f"jaxmarl_ippo_{game}", "game": game, "seed": seed,
@@ -409,9 +405,9 @@ def collect(args: argparse.Namespace) -> int:
                 "normalised": (float(greedy.mean()) - low) / (high - low),
                 "env_return": float(greedy.mean()), "drop": drop, "bits": mi.mi_bits,
                 "bits_baseline": mi.baseline_mean_bits,
-                "formed": "yes" if drop > 0 and p < 0.01 else "no",
-                "wall_s": info["wall_s"],
-                "env_steps_per_s": info["env_steps"] * per_seed / info["wall_s"] / per_seed}
+                "formed": "yes" if formed else "no", "wall_s": info["wall_s"],
+                # the seeds trained together, so a run's rate is its steps over their wall
+                "env_steps_per_s": info["env_steps"] / info["wall_s"]}
             print(f"{name}: normalised {rows[name]['normalised']:.3f}, return "
                   f"{rows[name]['env_return']:.3f}, drop {drop:.3f}, {mi.mi_bits:.3f} bits")
     merge_rows(rows, args.table or TABLE)

@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.table or not args.sweeps:
         return table()
     print(f"CPU: {cpu_name()}", flush=True)
-    kept: dict[str, dict[str, object]] = {}
+    kept: dict[str, dict[str, object]] = {}  # the committed rows, for --keep
+    measured: dict[str, dict[str, object]] = {}
     if TABLE.is_file():
         with open(TABLE, encoding="utf-8") as fh:
             kept = {r["run"]: r for r in csv.DictReader(fh)}
@@ -142,9 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             row = measure(run, args.episodes)
             if row is not None:
-                kept[run.name] = row
+                measured[run.name] = row
                 print(f"measured {run.name}: {row['normalised']:.3f}", flush=True)
-    merge_rows(kept)
+    merge_rows(measured)
     return table()
 
 

@@ -185,6 +185,7 @@ _PLAYING = {
     "ProtocolFormed": "protocolscope.analysis.causal",
     "formed_fraction": "protocolscope.analysis.causal",
     "protocol_formed": "protocolscope.analysis.causal",
+    "shuffle_test": "protocolscope.analysis.causal",
     "cross_play": "protocolscope.analysis.crossplay",
     "CausalInfluence": "protocolscope.analysis.causal",
     "MessageAblation": "protocolscope.analysis.causal",

@@ -25,7 +25,9 @@ import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from torch import Tensor
 
 from protocolscope.analysis.readable import Readable, plain
@@ -416,27 +418,43 @@ class ProtocolFormed(Readable):
     seed: int
 
 
+def shuffle_test(intact: ArrayLike, shuffled: ArrayLike, oracle: float,
+                 alpha: float = 0.01) -> tuple[bool, float, float]:
+    """``(formed, drop, p_value)`` of per-episode rewards with and without the messages
+    moved to other episodes (the same episodes, in the same order): ``drop`` is the mean
+    of ``intact - shuffled`` over ``oracle``, ``p_value`` a one-sided paired t-test
+    (``scipy.stats.ttest_rel``, ``alternative="greater"``; 1 when no reward moved), and
+    ``formed`` is ``drop > 0 and p_value < alpha``.  What :func:`protocol_formed` decides
+    with, for rewards played anywhere."""
+    from scipy.stats import ttest_rel
+
+    a = np.asarray(intact, dtype=np.float64)
+    b = np.asarray(shuffled, dtype=np.float64)
+    require(a.ndim == 1 and a.shape == b.shape and a.size > 1,
+            f"intact and shuffled must be two 1-d arrays of one length > 1, got shapes "
+            f"{a.shape} and {b.shape}")
+    require(0 < alpha < 1, f"alpha must be in (0, 1), got {alpha!r}")
+    p = float(ttest_rel(a, b, alternative="greater").pvalue) if (a != b).any() else 1.0
+    drop = float((a - b).mean()) / oracle
+    return bool(drop > 0 and p < alpha), drop, p
+
+
 def protocol_formed(checkpoint: PolicySource, n_episodes: int = 1000, seed: int = 0,
                     alpha: float = 0.01, device: str = "cpu") -> ProtocolFormed:
     """Has ``checkpoint``'s protocol formed?  Its messages matter when its receivers do
     worse with each message moved to another episode (the ``"shuffle"`` ablation of
     :func:`message_ablation`, same episodes, same shuffles) than with their own: a
     one-sided paired t-test of the per-episode rewards (``scipy.stats.ttest_rel``,
-    ``alternative="greater"``) at level ``alpha``."""
-    from scipy.stats import ttest_rel
-
+    ``alternative="greater"``) at level ``alpha`` (:func:`shuffle_test`)."""
     _check_common(n_episodes, seed)
     require(0 < alpha < 1, f"alpha must be in (0, 1), got {alpha!r}")
     policy = _policy_on(checkpoint, device)
     intact = play(policy, n_episodes, seed, split=SPLIT).episode_reward.double()
     shuffled = play(policy, n_episodes, seed, split=SPLIT,
                     intervene=Intervention("permute", seed=seed)).episode_reward.double()
-    oracle = policy.game.oracle_reward()
-    moved = bool((intact != shuffled).any())
-    p = float(ttest_rel(intact.numpy(), shuffled.numpy(), alternative="greater").pvalue
-              ) if moved else 1.0
-    drop = float((intact - shuffled).mean()) / oracle
-    return ProtocolFormed(formed=bool(drop > 0 and p < alpha), drop=drop, p_value=p,
+    formed, drop, p = shuffle_test(intact.numpy(), shuffled.numpy(),
+                                   policy.game.oracle_reward(), alpha)
+    return ProtocolFormed(formed=formed, drop=drop, p_value=p,
                           alpha=alpha, n_episodes=n_episodes, seed=seed)
 
 
